@@ -1,0 +1,1 @@
+"""hydra-nav robot-side thin client; never imports torch."""

@@ -1,0 +1,182 @@
+"""Training objective: flow losses + VQ commitment + deterministic anchoring MSE, with the
+paper's infilling curriculum (App. "Infilling Curriculum Strategy") and variable target horizon.
+
+Batch layout (all float32 unless noted; frames of the robot at time t, see DESIGN.md §2):
+
+==================  ==================  ================================================
+key                 shape               meaning
+==================  ==================  ================================================
+hist_latents        (B, K, C, h, w)     scaled VAE latents of I_{t-K+1..t}  (or ``hist_images``
+                                        (B, K, 3, S, S) in [0, 1], encoded by the frozen VAE)
+hist_poses          (B, K, 3)           p_{t-K+1..t} in the robot frame at t (last = 0)
+hist_actions        (B, K, 2)           a_{t-K..t-1} (v m/s, w rad/s)
+fut_latents         (B, H', C, h, w)    latents of I_{t+1..t+H'}  (or ``fut_images``), H' >= h
+fut_poses           (B, H', 3)          p_{t+1..t+H'} in the robot frame at t
+fut_actions         (B, H', 2)          a_{t..t+H'-1}
+hist_*_valid        (B, K) bool         optional; False = missing telemetry at that step
+target_horizon      int                 optional; else sampled in min_target_horizon..H
+==================  ==================  ================================================
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+
+from .flow import flow_matching_loss, flow_path
+from .geometry import poses_to_deltas
+from .tokenizer import patchify
+
+if TYPE_CHECKING:
+    from .config import HydraConfig
+    from .hydra import HydraModel
+
+__all__ = ["MASK_STATES", "curriculum_probabilities", "sample_mask_states", "compute_losses", "build_optimizer",
+           "optimizer_step"]
+
+# Order of the mask states sampled per sample (which future conditions the decoder sees).
+MASK_STATES = ("joint", "fkd", "ikd", "unconditional")
+
+
+def curriculum_probabilities(epoch: float, config: "HydraConfig") -> dict[str, float]:
+    """Eq. curriculum: p_joint = end + (start - end) * 1/2 (1 + cos(pi * min(1, (e - 1) / E_warmup))),
+    p_fkd = p_ikd = (1 - p_joint) / 2 — paper values start 0.5, end 0.1, E_warmup 10.
+
+    An unconditional state (both future modalities masked; trains the unbiased expert prior)
+    takes ``p_unconditional`` off the top, and the curriculum shares out the rest.
+    """
+    c = config
+    frac = min(1.0, max(0.0, (epoch - 1) / c.curriculum_warmup_epochs))
+    p_joint = c.p_joint_end + (c.p_joint_start - c.p_joint_end) * 0.5 * (1 + math.cos(math.pi * frac))
+    rest = 1.0 - c.p_unconditional
+    return {"joint": rest * p_joint, "fkd": rest * (1 - p_joint) / 2, "ikd": rest * (1 - p_joint) / 2,
+            "unconditional": c.p_unconditional}
+
+
+def sample_mask_states(batch_size: int, probs: dict[str, float], generator: torch.Generator | None = None,
+                       device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample, which future conditions are given: (pose_given, action_given), each (B,) bool.
+    joint: both; FKD: actions only (infer poses); IKD: poses only (infer actions); unconditional: none."""
+    p = torch.tensor([probs[s] for s in MASK_STATES], dtype=torch.float32)
+    state = torch.multinomial(p, batch_size, replacement=True, generator=generator).to(device)
+    pose_given = (state == 0) | (state == 2)
+    action_given = (state == 0) | (state == 1)
+    return pose_given, action_given
+
+
+def _rand(shape, generator, device) -> torch.Tensor:
+    return torch.rand(shape, generator=generator).to(device)
+
+
+def _randn(shape, generator, device) -> torch.Tensor:
+    return torch.randn(shape, generator=generator).to(device)
+
+
+def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: float = 1.0,
+                   generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """All training losses for one batch; ``loss`` is the total to back-propagate.
+
+    loss = L_flow(image) + L_flow(pose) + L_flow(action) + sum of VQ commitments
+           + det_loss_weight * (MSE_pose + MSE_action + MSE_image)
+    """
+    c = model.config
+    K, H = c.context_length, c.horizon
+    for key in ("hist_poses", "hist_actions", "fut_poses", "fut_actions"):
+        if key not in batch:
+            raise ValueError(f"batch is missing {key!r}")
+    hist_lat = batch["hist_latents"] if "hist_latents" in batch else model.encode_images(batch["hist_images"])
+    fut_lat = batch["fut_latents"] if "fut_latents" in batch else model.encode_images(batch["fut_images"])
+    B, device = hist_lat.shape[0], hist_lat.device
+    available = min(fut_lat.shape[1], batch["fut_poses"].shape[1], batch["fut_actions"].shape[1], H)
+    if "target_horizon" in batch:
+        h = int(batch["target_horizon"])
+    else:
+        lo = min(c.min_target_horizon, available)
+        h = int(torch.randint(lo, available + 1, (1,), generator=generator))
+    if not 1 <= h <= available:
+        raise ValueError(f"target_horizon={h} is invalid: expected 1..{available}")
+
+    # History telemetry dropout (missing pose/action readings), on top of any given validity.
+    ones = torch.ones(B, K, dtype=torch.bool, device=device)
+    pose_valid = batch.get("hist_pose_valid", ones) & (_rand((B, K), generator, device) >= c.history_pose_dropout)
+    action_valid = batch.get("hist_action_valid", ones) & (
+        _rand((B, K), generator, device) >= c.history_action_dropout)
+    ctx = model.encode_history(hist_lat, batch["hist_poses"], batch["hist_actions"],
+                               batch.get("hist_image_valid"), pose_valid, action_valid)  # (B, H*P, d)
+
+    fut_poses, fut_actions = batch["fut_poses"][:, :h], batch["fut_actions"][:, :h]
+    pose_given, action_given = sample_mask_states(B, curriculum_probabilities(epoch, c), generator, device)
+    queries = model.intent_queries(fut_poses, fut_actions, pose_given[:, None].expand(B, h),
+                                   action_given[:, None].expand(B, h))  # (B, h, d)
+    intents = model.decode_intents(ctx, queries)
+
+    # Targets.
+    deltas = poses_to_deltas(fut_poses)  # (B, h, 3)
+    patches = patchify(fut_lat[:, :h], c.patch_size)  # (B, h, P, patch_dim)
+    P, D = c.tokens_per_frame, c.code_dim
+
+    # Deterministic anchoring heads on the (straight-through) quantised codes.
+    det = model.decode_deterministic(intents.pose.quantized, intents.action.quantized)
+    det_pose = F.mse_loss(det.pose_deltas, deltas)
+    det_action = F.mse_loss(det.actions, fut_actions)
+    det_image = F.mse_loss(model.image_det_head(intents.image.quantized), patches)
+
+    # Rectified-flow losses, conditioned on each step's (slot's) quantised code.
+    n = B * h
+    s = _rand((n,), generator, device)
+    x1 = deltas.reshape(n, 3)
+    x0 = _randn((n, 3), generator, device)
+    flow_pose = flow_matching_loss(
+        model.pose_flow_head(flow_path(x0, x1, s[:, None]), s, intents.pose.quantized.reshape(n, D)), x0, x1)
+    s = _rand((n,), generator, device)
+    x1 = fut_actions.reshape(n, 2)
+    x0 = _randn((n, 2), generator, device)
+    flow_action = flow_matching_loss(
+        model.action_flow_head(flow_path(x0, x1, s[:, None]), s, intents.action.quantized.reshape(n, D)), x0, x1)
+    s = _rand((n,), generator, device)
+    x1 = patches.reshape(n, P, c.patch_dim)
+    x0 = _randn((n, P, c.patch_dim), generator, device)
+    flow_image = flow_matching_loss(
+        model.visual_flow_head(flow_path(x0, x1, s[:, None, None]), s, intents.image.quantized.reshape(n, P, D)),
+        x0, x1)
+
+    commit = intents.image.commitment + intents.pose.commitment + intents.action.commitment
+    det_total = det_pose + det_action + det_image
+    loss = flow_image + flow_pose + flow_action + commit + c.det_loss_weight * det_total
+    return {
+        "loss": loss,
+        "flow_image": flow_image, "flow_pose": flow_pose, "flow_action": flow_action,
+        "commitment": commit,
+        "det_pose": det_pose, "det_action": det_action, "det_image": det_image,
+        "vq_error_image": intents.image.error.mean().detach(),
+        "target_horizon": torch.tensor(float(h)),
+    }
+
+
+def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
+    """AdamW with the Table's settings (lr 2e-4, weight decay 0.08). Weight decay applies to
+    matrices only; biases, norms, mask embeddings and prediction tokens are not decayed."""
+    c = model.config
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (decay if p.dim() >= 2 and "mask_embedding" not in name and "prediction_tokens" not in name
+         else no_decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": c.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=c.learning_rate)
+
+
+def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+                   epoch: float = 1.0, generator: torch.Generator | None = None) -> dict[str, float]:
+    """One update: losses, backward, gradient clipping (1.0), AdamW step. Returns float losses."""
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    losses = model.training_step(batch, epoch=epoch, generator=generator)
+    losses["loss"].backward()
+    torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], model.config.grad_clip)
+    optimizer.step()
+    return {k: float(v) for k, v in losses.items()}

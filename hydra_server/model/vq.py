@@ -1,0 +1,118 @@
+"""Vector-quantised bottleneck with cosine matching and EMA codebooks (Sec. "The Discrete Bottleneck").
+
+Matching is by cosine similarity: intents and codes are compared on the unit sphere, the
+logits a planner samples from are ``cos(z, e_c) / temperature`` (Eq. gumbel's s_{t,c}), and the
+quantisation error that Manifold Rejection scores is the cosine distance ``1 - max_c cos(z, e_c)``
+(Sec. "Latent Optimization", C_vq). Codes are kept as EMA running means of the (normalised)
+intents assigned to them (van den Oord et al. 2017, App. A.1) and used normalised; a code whose
+EMA usage falls below a threshold is restarted on a random intent of the current batch, which
+also initialises the codebook from data on the first training step (usage starts at zero).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error"]
+
+
+def cosine_logits(z_unit: torch.Tensor, codes_unit: torch.Tensor, temperature: float) -> torch.Tensor:
+    """s_{.,c} = cos(z, e_c) / temperature: (..., D) x (V, D) -> (..., V)."""
+    return (z_unit @ codes_unit.t()) / temperature
+
+
+def quantisation_error(z_unit: torch.Tensor, codes_unit: torch.Tensor) -> torch.Tensor:
+    """C_vq's per-intent term: cosine distance to the nearest code, 1 - max_c cos(z, e_c)."""
+    return 1.0 - (z_unit @ codes_unit.t()).amax(dim=-1)
+
+
+@dataclass
+class VQOutput:
+    """One modality's quantisation. Shapes: leading dims ``...`` of the intents, V codes, D dims."""
+
+    z: torch.Tensor  # (..., D) continuous intents, unit-normalised
+    logits: torch.Tensor  # (..., V) cosine logits / temperature
+    codes: torch.Tensor  # (...) nearest code indices (long)
+    quantized: torch.Tensor  # (..., D) e_code with straight-through gradient to z
+    error: torch.Tensor  # (...) cosine quantisation error
+    commitment: torch.Tensor  # () beta * mean ||z - sg(e)||^2
+
+
+class VectorQuantizer(nn.Module):
+    def __init__(self, num_codes: int, dim: int, *, decay: float, commitment: float, temperature: float,
+                 dead_threshold: float, eps: float = 1e-5):
+        super().__init__()
+        self.num_codes, self.dim = num_codes, dim
+        self.decay, self.beta, self.temperature = decay, commitment, temperature
+        self.dead_threshold, self.eps = dead_threshold, eps
+        # EMA state: buffers, not parameters (updated by running means, never by the optimiser).
+        # Invariant: embedding = embedding_sum / usage wherever usage > 0. Usage starts at zero, so
+        # the first training step restarts every unpicked code on the data.
+        self.register_buffer("embedding", F.normalize(torch.randn(num_codes, dim), dim=-1))
+        self.register_buffer("embedding_sum", torch.zeros(num_codes, dim))
+        self.register_buffer("usage", torch.zeros(num_codes))
+
+    def codebook(self) -> torch.Tensor:
+        """Unit-normalised codes (V, D)."""
+        return F.normalize(self.embedding, dim=-1)
+
+    def lookup(self, codes: torch.Tensor) -> torch.Tensor:
+        """Code indices (...) -> unit code vectors (..., D)."""
+        return self.codebook()[codes]
+
+    def logits(self, z: torch.Tensor) -> torch.Tensor:
+        return cosine_logits(F.normalize(z, dim=-1), self.codebook(), self.temperature)
+
+    def forward(self, z: torch.Tensor, forbidden: torch.Tensor | None = None) -> VQOutput:
+        """Quantise intents z (..., D). ``forbidden`` (V,) bool marks codes never to choose
+        (code masking, App. "Emergent Physical Grounding"); they get -inf logits."""
+        z_unit = F.normalize(z, dim=-1)
+        book = self.codebook()
+        sim = z_unit @ book.t()  # (..., V)
+        if forbidden is not None:
+            sim = sim.masked_fill(forbidden, float("-inf"))
+        best, codes = sim.max(dim=-1)
+        e = book[codes]  # (..., D)
+        commit = self.beta * (z_unit - e.detach()).pow(2).sum(-1).mean()
+        quantized = z_unit + (e - z_unit).detach()  # straight-through estimator
+        if self.training and torch.is_grad_enabled():
+            self._ema_update(z_unit.detach().reshape(-1, self.dim), codes.reshape(-1))
+        return VQOutput(z=z_unit, logits=sim / self.temperature, codes=codes, quantized=quantized,
+                        error=1.0 - best, commitment=commit)
+
+    @torch.no_grad()
+    def _ema_update(self, flat: torch.Tensor, codes: torch.Tensor) -> None:
+        onehot = F.one_hot(codes, self.num_codes).to(flat.dtype)  # (N, V)
+        counts = onehot.sum(0)  # (V,)
+        sums = onehot.t() @ flat  # (V, D)
+        self.usage.mul_(self.decay).add_(counts, alpha=1 - self.decay)
+        self.embedding_sum.mul_(self.decay).add_(sums, alpha=1 - self.decay)
+        n = self.usage.sum()
+        smoothed = (self.usage + self.eps) / (n + self.num_codes * self.eps) * n  # Laplace smoothing
+        used = self.usage > 0
+        self.embedding.copy_(torch.where(used[:, None], self.embedding_sum / smoothed[:, None].clamp_min(self.eps),
+                                         self.embedding))
+        self._restart_dead(flat)
+
+    @torch.no_grad()
+    def _restart_dead(self, flat: torch.Tensor) -> None:
+        dead = self.usage < self.dead_threshold
+        n_dead = int(dead.sum())
+        if n_dead == 0 or flat.shape[0] == 0:
+            return
+        pick = torch.randint(0, flat.shape[0], (n_dead,), device=flat.device)
+        fresh = flat[pick]
+        self.embedding[dead] = fresh
+        # Restarted codes start with one sample's worth of usage so they are not immediately
+        # restarted again, and will be released if nothing picks them.
+        self.embedding_sum[dead] = fresh
+        self.usage[dead] = 1.0
+
+    def perplexity(self) -> torch.Tensor:
+        """exp(entropy) of the EMA code usage: how many codes are effectively in use."""
+        p = self.usage / self.usage.sum().clamp_min(self.eps)
+        return torch.exp(-(p * torch.log(p.clamp_min(1e-12))).sum())
