@@ -80,6 +80,9 @@ def test_metadata(model, ckpt, tmp_path):
     with safe_open(str(ckpt), framework="pt") as f:
         assert any(k.startswith("vae.") for k in f.keys())
     assert [p.name for p in tmp_path.iterdir()] == ["model.safetensors"]  # no temp file left behind
+    umask = os.umask(0)
+    os.umask(umask)
+    assert ckpt.stat().st_mode & 0o777 == 0o666 & ~umask  # readable by a server running as another user
 
 
 def test_save_refuses_bad_arguments(model, tmp_path):
@@ -276,8 +279,18 @@ def test_convert_refuses_to_unpickle_objects(model, tmp_path, capsys):
     assert "refuses to unpickle" in capsys.readouterr().err
 
 
+def test_convert_refuses_a_damaged_file(model, tmp_path, capsys):
+    torch.save(model.state_dict(), tmp_path / "model.pt")
+    data = (tmp_path / "model.pt").read_bytes()
+    for name, content in (("short.pt", data[: len(data) // 2]), ("junk.pt", b"not a state dict"), ("empty.pt", b"")):
+        (tmp_path / name).write_bytes(content)
+        assert convert_main([str(tmp_path / name), "--preset", "tiny", "--out", str(tmp_path / "o.safetensors")]) == 2
+        assert "truncated or corrupt" in capsys.readouterr().err, name
+
+
 def test_convert_shape_mismatch_against_preset(model, tmp_path, capsys):
     torch.save(model.state_dict(), tmp_path / "model.pt")
-    assert convert_main([str(tmp_path / "model.pt"), "--preset", "small", "--out", str(tmp_path / "o.safetensors")]) == 2
+    out = str(tmp_path / "o.safetensors")
+    assert convert_main([str(tmp_path / "model.pt"), "--preset", "small", "--out", out]) == 2
     assert "does not fit the model" in capsys.readouterr().err
     assert get_preset("small").d_model != model.config.d_model

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 
 from hydra_server.model.config import get_preset
 from hydra_server.model.vae import VAEAdapter
@@ -110,4 +111,15 @@ def test_from_folder_refuses_what_vae_config_cannot_describe(vae, tmp_path):
     raw["shift_factor"] = 0.1
     (folder / "config.json").write_text(json.dumps(raw))
     with pytest.raises(ValueError, match="shift_factor=0.1 is not supported"):
+        VAEAdapter.from_folder(folder)
+
+
+def test_from_folder_refuses_incomplete_weights(vae, tmp_path):
+    folder = tmp_path / "vae"
+    vae.autoencoder.save_pretrained(folder)
+    weights = folder / "diffusion_pytorch_model.safetensors"
+    state = load_file(str(weights))
+    del state["decoder.conv_norm_out.weight"]  # diffusers alone would re-initialise it randomly
+    save_file(state, str(weights))
+    with pytest.raises(ValueError, match="1 missing keys: decoder.conv_norm_out.weight"):
         VAEAdapter.from_folder(folder)

@@ -23,7 +23,7 @@ import dataclasses
 import json
 import logging
 import os
-import tempfile
+import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping
 
@@ -46,6 +46,7 @@ __all__ = [
     "load_checkpoint",
     "read_checkpoint_metadata",
     "check_state_compatible",
+    "looks_like_torch_save",
 ]
 
 log = logging.getLogger(__name__)
@@ -141,15 +142,19 @@ def save_checkpoint(
         # weights, views), and the copy cannot change while it is being written.
         tensors[key] = value.detach().to("cpu", copy=True).contiguous()
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    # safetensors writes its files with mode 0600, which would hide the checkpoint from a server
+    # running as another user; give it the mode the umask gives any new file instead.
+    os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+    mode = tmp.stat().st_mode & 0o777
     try:
-        save_file(tensors, tmp, metadata=metadata)
+        save_file(tensors, str(tmp), metadata=metadata)
+        os.chmod(tmp, mode)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return path
 
@@ -171,6 +176,14 @@ def _check_same_vae(vae: VAEAdapter, folder: Path, config: HydraConfig) -> None:
 
 
 # --- reading --------------------------------------------------------------------------------
+def looks_like_torch_save(path: str | os.PathLike[str]) -> bool:
+    """Whether a file starts like a ``torch.save`` file: a zip archive, or a raw pickle
+    (protocol >= 2, first byte 0x80) in the legacy format."""
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    return magic.startswith(b"PK\x03\x04") or magic[:1] == b"\x80"
+
+
 def _open(path: str | os.PathLike[str]):
     """Open a safetensors file for reading, or raise CheckpointError saying why it is not one."""
     path = Path(path)
@@ -181,10 +194,7 @@ def _open(path: str | os.PathLike[str]):
     if path.suffix.lower() in PICKLE_SUFFIXES:
         raise CheckpointError(f"checkpoint {str(path)!r} is a pickle-based PyTorch file ({path.suffix}); "
                               f"hydra-nav never unpickles checkpoints: {_convert_hint(path)}")
-    with open(path, "rb") as f:
-        magic = f.read(4)
-    # torch.save writes a zip archive (PK..) or, in the legacy format, a raw pickle (0x80).
-    if magic.startswith(b"PK\x03\x04") or magic[:1] == b"\x80":
+    if looks_like_torch_save(path):
         raise CheckpointError(f"checkpoint {str(path)!r} is a torch.save/pickle file despite its name; "
                               f"hydra-nav never unpickles checkpoints: {_convert_hint(path)}")
     try:
@@ -242,7 +252,8 @@ def check_state_compatible(
         ok = fdtype is not None and (fdtype.is_floating_point if dtype.is_floating_point else fdtype == dtype)
         if not ok:
             want = "a floating-point dtype" if dtype.is_floating_point else str(dtype)
-            problems.append(f"key {key!r}: dtype {fdtype if fdtype is not None else 'unsupported'} in the file, the model expects {want}")
+            have = fdtype if fdtype is not None else "unsupported"
+            problems.append(f"key {key!r}: dtype {have} in the file, the model expects {want}")
     if problems:
         raise CheckpointError(f"{where} does not fit the model: " + "; ".join(problems))
 

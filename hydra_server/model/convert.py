@@ -18,8 +18,10 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 
-from .checkpoint import VAE_PREFIX, CheckpointError, check_state_compatible, save_checkpoint
+from .checkpoint import VAE_PREFIX, CheckpointError, check_state_compatible, looks_like_torch_save, save_checkpoint
 from .config import HydraConfig, get_preset, preset_names
 from .hydra import HydraModel
 from .vae import VAEAdapter
@@ -50,17 +52,25 @@ def _extract_state_dict(obj: Any, source: str) -> dict[str, torch.Tensor]:
 
 def _load_plain(path: Path) -> Any:
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
+        try:
+            return load_file(str(path))
+        except SafetensorError as e:
+            raise CheckpointError(f"{path}: not a readable safetensors file, truncated or corrupt ({e})") from None
+    if not looks_like_torch_save(path):
+        raise CheckpointError(f"{path}: not a torch.save file (truncated or corrupt)")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{path}: holds objects other than tensors and plain containers, which "
-                              f"hydra-convert refuses to unpickle ({first})") from None
-    except (RuntimeError, EOFError) as e:
-        raise CheckpointError(f"{path}: not a readable torch.save file, truncated or corrupt ({e})") from None
+        # torch's message is a page of advice to pass weights_only=False; keep only the cause.
+        cause = str(e).partition("WeightsUnpickler error:")[2].strip().split("\n")[0].strip() or str(e).split("\n")[0]
+        if "Unsupported global" in cause:
+            culprit = cause.split(" was not an allowed global")[0]  # drop the advice to allowlist it
+            raise CheckpointError(f"{path}: holds objects other than tensors and plain containers, which "
+                                  f"hydra-convert refuses to unpickle ({culprit})") from None
+        raise CheckpointError(f"{path}: not a readable torch.save file, truncated or corrupt ({cause})") from None
+    except Exception as e:  # torch.load reports a damaged file as RuntimeError, EOFError, KeyError, ...
+        raise CheckpointError(f"{path}: not a readable torch.save file, truncated or corrupt "
+                              f"({type(e).__name__}: {e})") from None
 
 
 def convert(

@@ -122,11 +122,19 @@ class VAEAdapter(torch.nn.Module):
                 if f.name not in raw:
                     overrides[f.name] = getattr(config_fallback, f.name)
         try:
-            autoencoder = AutoencoderKL.from_pretrained(
-                str(folder), local_files_only=True, use_safetensors=True, low_cpu_mem_usage=False, **overrides
+            autoencoder, info = AutoencoderKL.from_pretrained(
+                str(folder), local_files_only=True, use_safetensors=True, low_cpu_mem_usage=False,
+                output_loading_info=True, **overrides
             )
         except (OSError, ValueError, RuntimeError, TypeError, KeyError) as e:
             raise ValueError(f"cannot load the VAE from {str(folder)!r}: {e}") from None
+        # diffusers only warns about missing weights and initialises them randomly; a frozen VAE
+        # with random layers would corrupt every latent without any error, so refuse instead.
+        for kind in ("missing_keys", "unexpected_keys", "mismatched_keys"):
+            if info.get(kind):
+                keys = [str(k[0] if isinstance(k, tuple) else k) for k in info[kind]]
+                raise ValueError(f"cannot load the VAE from {str(folder)!r}: {len(keys)} {kind.replace('_', ' ')}: "
+                                 f"{', '.join(keys[:10])}" + (", ..." if len(keys) > 10 else ""))
 
         ae_config = autoencoder.config
         config = cls._config_from_diffusers(ae_config, str(folder))
@@ -208,8 +216,8 @@ class VAEAdapter(torch.nn.Module):
             raise ValueError(f"array: expected a uint8 numpy array or tensor of shape (N, H, W, 3), "
                              f"got {type(array).__name__}")
         if tensor.dtype != torch.uint8 or tensor.ndim != 4 or tensor.shape[-1] != 3:
-            raise ValueError(f"array: expected uint8 of shape (N, H, W, 3), got {str(tensor.dtype).removeprefix('torch.')}"
-                             f" of shape {tuple(tensor.shape)}")
+            dtype = str(tensor.dtype).removeprefix("torch.")
+            raise ValueError(f"array: expected uint8 of shape (N, H, W, 3), got {dtype} of shape {tuple(tensor.shape)}")
         return tensor.permute(0, 3, 1, 2).to(torch.float32).div_(255.0)
 
 
