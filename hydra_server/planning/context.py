@@ -1,0 +1,116 @@
+"""Per-request planning state: the history encoded once, the unbiased expert prior, and the
+decode helpers every planner shares.
+
+All tensors carry a leading candidate axis B; the context itself has batch 1, and its memory
+keys/values are computed once and shared by every decoder pass of the request.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ..model.geometry import integrate_deltas
+from ..model.hydra import HydraModel, Intents
+from .types import Goal, History
+
+__all__ = ["PlanningContext", "Rollout"]
+
+
+@dataclass
+class Rollout:
+    """Deterministic decode of B candidates' codes."""
+
+    pose_codes: torch.Tensor  # (B, h)
+    action_codes: torch.Tensor  # (B, h)
+    poses: torch.Tensor  # (B, h, 3) robot frame at t
+    actions: torch.Tensor  # (B, h, 2)
+
+
+class PlanningContext:
+    """Encodes a :class:`History` once and decodes the unconditional prior for ``horizon`` steps.
+
+    ``forbidden_pose`` / ``forbidden_action`` (V,) bool are applied to every quantisation made
+    through this context, so no planner can pick a masked code.
+    """
+
+    def __init__(self, model: HydraModel, history: History, horizon: int,
+                 forbidden_pose: torch.Tensor | None = None, forbidden_action: torch.Tensor | None = None):
+        c = model.config
+        if not 1 <= horizon <= c.horizon:
+            raise ValueError(f"horizon={horizon} is invalid: expected 1..{c.horizon}")
+        self.model, self.horizon = model, horizon
+        self.device = next(model.parameters()).device
+        self.forbidden_pose, self.forbidden_action = forbidden_pose, forbidden_action
+        self.timing: dict[str, float] = {}
+        t0 = time.perf_counter()
+        latents = self._latents(history)  # (1, K, C, h_l, w_l)
+        t1 = time.perf_counter()
+        dev = self.device
+
+        def opt(m):
+            return None if m is None else m.to(dev)[None]
+
+        ctx = model.encode_history(latents, history.poses.to(dev).float()[None], history.actions.to(dev).float()[None],
+                                   opt(history.image_valid), opt(history.pose_valid), opt(history.action_valid))
+        self.memory = model.memory_kv(ctx)  # per-layer K/V, shared by every decode below
+        self.prior_query = model.intent_queries(batch_size=1, horizon=horizon)  # (1, h, d)
+        self.prior = self.decode(self.prior_query)
+        self.prior_rollout = self.rollout(self.prior.pose.codes, self.prior.action.codes)
+        t2 = time.perf_counter()
+        self.timing.update(vae=t1 - t0, encode=t2 - t1)
+
+    def _latents(self, history: History) -> torch.Tensor:
+        c = self.model.config
+        if history.latents is not None:
+            lat = history.latents.to(self.device).float()
+        else:
+            imgs = history.images.to(self.device).float()
+            lat = self.model.encode_images(imgs[None])[0]
+        if lat.shape[0] != c.context_length:
+            raise ValueError(f"history: expected {c.context_length} observations, got {lat.shape[0]}")
+        return lat[None]
+
+    def goal_latent(self, goal: Goal) -> torch.Tensor | None:
+        """The goal view as a latent (C, h, w), VAE-encoding a goal image if needed."""
+        if goal.latent is not None:
+            return goal.latent.to(self.device).float()
+        if goal.image is not None:
+            return self.model.encode_images(goal.image.to(self.device).float()[None, None])[0, 0]
+        return None
+
+    def decode(self, queries: torch.Tensor) -> Intents:
+        """One batched decoder pass for queries (B, h, d) against the shared memory."""
+        return self.model.decode_intents(self.memory, queries, self.forbidden_pose, self.forbidden_action)
+
+    def rollout(self, pose_codes: torch.Tensor, action_codes: torch.Tensor) -> Rollout:
+        """Deterministic linear heads on codes (B, h) -> integrated poses and actions."""
+        m = self.model
+        dec = m.decode_deterministic(m.pose_codebook.lookup(pose_codes), m.action_codebook.lookup(action_codes))
+        return Rollout(pose_codes, action_codes, integrate_deltas(dec.pose_deltas), dec.actions)
+
+    def decode_pose_intents(self, pose_z: torch.Tensor) -> torch.Tensor:
+        """Re-quantise continuous pose intents (B, h, D) through the pose codebook -> codes (B, h)."""
+        return self.model.pose_codebook(pose_z, self.forbidden_pose).codes
+
+    def actions_for_poses(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inverse kinodynamics: decode with the poses (B, h, 3) given and actions masked, then the
+        action codes' deterministic decode -> (action codes (B, h), actions (B, h, 2))."""
+        q = self.model.intent_queries(poses=poses)
+        it = self.decode(q)
+        return it.action.codes, self.model.action_det_head(it.action.quantized)
+
+    def rollout_actions(self, actions: torch.Tensor) -> Intents:
+        """Forward kinodynamics: decode with actions (B, h, 2) given and poses masked."""
+        return self.decode(self.model.intent_queries(actions=actions))
+
+    def flow_decode(self, pose_codes: torch.Tensor, action_codes: torch.Tensor,
+                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The flow heads (NFE from the config, 10 in the paper) on codes (B, h) -> integrated
+        poses (B, h, 3) and actions (B, h, 2)."""
+        m = self.model
+        deltas = m.flow_decode_pose(m.pose_codebook.lookup(pose_codes), generator=generator)
+        actions = m.flow_decode_action(m.action_codebook.lookup(action_codes), generator=generator)
+        return integrate_deltas(deltas), actions

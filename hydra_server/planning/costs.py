@@ -1,0 +1,144 @@
+"""Planning costs as pure functions, each named after the paper's equation.
+
+Shapes: B candidates, T planned steps (t = 1..T), P visual slots per step, V codes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["KPCWeights", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
+           "visual_quantisation_error", "kpc_cost", "subgoal_tracking_cost", "chamfer_path_cost",
+           "prior_deviation", "path_cost"]
+
+
+@dataclass(frozen=True)
+class KPCWeights:
+    """Weights of Eq. kpc. The paper gives no values; these defaults put each term on the scale of
+    a metre of C_geo over a 12-step horizon (sum of gamma^t ~ 6.5 at gamma 0.9) and are meant to be
+    tuned per deployment (set per request)."""
+
+    # Visual goal: latent MSE ~ 1 for unrelated views, so 0.2 per step ~ 1.3 m over the horizon.
+    img: float = 0.2
+    # Kinodynamic prior: NLL in nats of pose + action codes, ~1-4 per step for 64-entry codebooks.
+    prior: float = 0.05
+    # Predictive entropy of the visual codes, nats per slot (log 2048 = 7.6 at most).
+    ent: float = 0.05
+    # Manifold rejection: cosine quantisation error in [0, 2], usually 0.05-0.5.
+    vq: float = 1.0
+    # Temporal discount gamma in (0, 1): early infractions weigh most.
+    gamma: float = 0.9
+
+    def __post_init__(self) -> None:
+        for f in ("img", "prior", "ent", "vq"):
+            v = getattr(self, f)
+            if not (v >= 0 and v < float("inf")):
+                raise ValueError(f"weights.{f}={v!r} is invalid: expected a finite number >= 0")
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"weights.gamma={self.gamma!r} is invalid: expected a number in (0, 1)")
+
+
+def discount(gamma: float, steps: int, device=None) -> torch.Tensor:
+    """gamma^t for t = 1..T: (T,)."""
+    return gamma ** torch.arange(1, steps + 1, dtype=torch.float32, device=device)
+
+
+def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None) -> torch.Tensor:
+    """C_geo: L2 distance of the final predicted position to the goal. poses (B, T, 3) -> (B,).
+    Zero when there is no goal position (image-only goal)."""
+    if goal_xy is None:
+        return poses.new_zeros(poses.shape[0])
+    return torch.linalg.vector_norm(poses[:, -1, :2] - goal_xy.to(poses), dim=-1)
+
+
+def visual_goal_cost(pred_latents: torch.Tensor, goal_latent: torch.Tensor | None, visible: bool) -> torch.Tensor:
+    """C_img^(t): MSE of each step's predicted latent to the goal latent, only if the goal is
+    visible (Table goal_visibility_ablation). pred (B, T, C, h, w), goal (C, h, w) -> (B, T)."""
+    B, T = pred_latents.shape[:2]
+    if goal_latent is None or not visible:
+        return pred_latents.new_zeros(B, T)
+    return (pred_latents - goal_latent.to(pred_latents)).pow(2).flatten(2).mean(-1)
+
+
+def prior_nll(prior_logits: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+    """C_prior^(t): -log p_prior(c_t), the chosen code's NLL under the unconditional prior's
+    logits. prior_logits (1 or B, T, V), codes (B, T) -> (B, T)."""
+    logp = torch.log_softmax(prior_logits.float(), dim=-1).expand(codes.shape[0], -1, -1)
+    return -logp.gather(-1, codes[..., None]).squeeze(-1)
+
+
+def visual_entropy(image_logits: torch.Tensor) -> torch.Tensor:
+    """C_ent^(t): Shannon entropy (nats) of the visual code distribution, mean over the P slots.
+    image_logits (B, T, P, V) -> (B, T)."""
+    logp = torch.log_softmax(image_logits.float(), dim=-1)
+    return -(logp.exp() * logp).sum(-1).mean(-1)
+
+
+def visual_quantisation_error(image_error: torch.Tensor) -> torch.Tensor:
+    """C_vq^(t): cosine quantisation error of the visual intents, mean over slots.
+    (B, T, P) -> (B, T)."""
+    return image_error.float().mean(-1)
+
+
+def kpc_cost(*, c_geo: torch.Tensor, c_img: torch.Tensor, c_prior: torch.Tensor, c_ent: torch.Tensor,
+             c_vq: torch.Tensor, weights: KPCWeights) -> dict[str, torch.Tensor]:
+    """Eq. kpc: J = C_geo + sum_t gamma^t (l_img C_img + l_prior C_prior + l_ent C_ent + l_vq C_vq).
+
+    c_geo (B,); the others (B, T). Returns each weighted, discounted term per candidate (B,) and
+    ``total``; the terms add up to the total.
+    """
+    T = c_img.shape[1]
+    g = discount(weights.gamma, T, c_img.device)
+    terms = {
+        "geo": c_geo.float(),
+        "img": weights.img * (g * c_img).sum(-1),
+        "prior": weights.prior * (g * c_prior).sum(-1),
+        "ent": weights.ent * (g * c_ent).sum(-1),
+        "vq": weights.vq * (g * c_vq).sum(-1),
+    }
+    terms["total"] = terms["geo"] + terms["img"] + terms["prior"] + terms["ent"] + terms["vq"]
+    return terms
+
+
+def subgoal_tracking_cost(poses: torch.Tensor, subgoal: torch.Tensor) -> torch.Tensor:
+    """Eq. subgoal: J_track = ||tau_T - g|| + 1/(2T) sum_t ||tau_t - g||. poses (B, T, 3) -> (B,)."""
+    d = torch.linalg.vector_norm(poses[..., :2] - subgoal.to(poses), dim=-1)  # (B, T)
+    return d[:, -1] + d.sum(-1) / (2 * d.shape[1])
+
+
+def chamfer_path_cost(poses: torch.Tensor, path: torch.Tensor, progress_weight: float) -> torch.Tensor:
+    """Eq. chamfer: truncated Chamfer distance to the reference path minus a progress reward.
+
+    d_path = 1/|K| sum_{t in K} min_s ||tau_t - r_s|| - w_prog * argmin_s ||tau_T - r_s|| / (S - 1),
+    K = {t : l_t <= L_R} the prefix whose arc length l_t stays within the path's length L_R
+    (the first step is always kept). Nearest-point matching makes the cost blind to speed along
+    the path. poses (B, T, 3), path (S, 2) -> (B,).
+    """
+    xy = poses[..., :2]
+    ref = path.to(xy)
+    S = ref.shape[0]
+    steps = torch.linalg.vector_norm(torch.diff(xy, dim=1, prepend=torch.zeros_like(xy[:, :1])), dim=-1)
+    arc = torch.cumsum(steps, dim=1)  # (B, T) l_t, from the origin
+    L_ref = torch.linalg.vector_norm(torch.diff(ref, dim=0), dim=-1).sum() if S > 1 else ref.new_zeros(())
+    keep = arc <= L_ref
+    keep[:, 0] = True
+    dist = torch.cdist(xy, ref[None].expand(xy.shape[0], -1, -1))  # (B, T, S)
+    nearest = dist.min(-1).values  # (B, T)
+    mean_near = (nearest * keep).sum(-1) / keep.sum(-1)
+    reached = dist[:, -1].argmin(-1).float()  # (B,) index of the path point nearest tau_T
+    progress = reached / max(S - 1, 1)
+    return mean_near - progress_weight * progress
+
+
+def prior_deviation(poses: torch.Tensor, prior_poses: torch.Tensor) -> torch.Tensor:
+    """1/T sum_t ||p_t - p_t^prior||: distance to the unconditional expert trajectory. (B, T, 3) -> (B,)."""
+    return torch.linalg.vector_norm(poses[..., :2] - prior_poses[..., :2].to(poses), dim=-1).mean(-1)
+
+
+def path_cost(d_path: torch.Tensor, deviation: torch.Tensor, omega: float) -> torch.Tensor:
+    """Eq. pathcost: J_track = omega d_path + max(1 - omega, 0) * prior deviation.
+    omega = 1 follows the path strictly, < 1 trusts the prior more, > 1 amplifies the path with
+    the clamped prior term vanishing."""
+    return omega * d_path + max(1.0 - omega, 0.0) * deviation
