@@ -1,0 +1,107 @@
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from hydra_server.planning import CodeConstraints, CodeMotionTable, Deadline, Goal, History, KPCWeights
+from hydra_server.planning.context import PlanningContext
+from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
+
+
+def _history(batch):
+    return History(poses=batch["hist_poses"][0], actions=batch["hist_actions"][0], latents=batch["hist_latents"][0])
+
+
+def test_plan_shapes_and_argmin(tiny_model, tiny_batch):
+    cfg = DLPConfig(iterations=3, candidates=6)
+    plan = DiscreteLatentPlanner(tiny_model, cfg).plan(_history(tiny_batch), Goal(position=[1.0, 0.5]),
+                                                       generator=torch.Generator().manual_seed(0))
+    h = tiny_model.config.horizon
+    assert plan.actions.shape == (h, 2) and plan.poses.shape == (h, 3)
+    assert plan.candidate_poses.shape == (18, h, 3) and plan.candidate_costs.shape == (18,)
+    assert plan.iterations_done == 3 and not plan.partial
+    # The winner is the argmin over every candidate evaluated, in every iteration.
+    assert plan.cost_terms["total"] == pytest.approx(float(plan.candidate_costs.min()), rel=1e-5)
+    parts = sum(plan.cost_terms[k] for k in ("geo", "img", "prior", "ent", "vq"))
+    assert parts == pytest.approx(plan.cost_terms["total"], rel=1e-5)
+    # C_geo is the winner's final-position distance to the goal.
+    best = plan.candidate_poses[int(plan.candidate_costs.argmin())]
+    assert plan.cost_terms["geo"] == pytest.approx(float(np.hypot(best[-1, 0] - 1.0, best[-1, 1] - 0.5)), rel=1e-4)
+    assert {"vae", "encode", "search", "decode", "total"} <= set(plan.timing)
+    assert np.isfinite(plan.actions).all() and np.isfinite(plan.poses).all()
+
+
+def test_noise_free_search_is_the_greedy_prior(tiny_model, tiny_batch):
+    hist = _history(tiny_batch)
+    cfg = DLPConfig(iterations=3, candidates=4, sigma0=0.0, gumbel=False, momentum=0.0)
+    plan = DiscreteLatentPlanner(tiny_model, cfg).plan(hist, Goal(position=[1.0, 0.0]))
+    with torch.inference_mode():
+        ctx = PlanningContext(tiny_model, hist, tiny_model.config.horizon)
+    assert np.array_equal(plan.pose_codes, ctx.prior.pose.codes[0].numpy())
+    assert np.array_equal(plan.action_codes, ctx.prior.action.codes[0].numpy())
+    # Every candidate is that same trajectory.
+    np.testing.assert_allclose(plan.candidate_poses, np.broadcast_to(ctx.prior_rollout.poses.numpy(),
+                                                                     plan.candidate_poses.shape), atol=1e-5)
+
+
+def test_top1_is_nearest_code(tiny_model, tiny_batch):
+    # With K = 1, Gumbel noise cannot move a code off the nearest one; Site 1 noise still varies intents.
+    hist = _history(tiny_batch)
+    planner = DiscreteLatentPlanner(tiny_model, DLPConfig(iterations=1, candidates=8, top_k=1, sigma0=0.0))
+    plan = planner.plan(hist, Goal(position=[1.0, 0.0]), generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        ctx = PlanningContext(tiny_model, hist, tiny_model.config.horizon)
+    assert np.array_equal(plan.pose_codes, ctx.prior.pose.codes[0].numpy())
+
+
+def test_gumbel_explores(tiny_model, tiny_batch):
+    cfg = DLPConfig(iterations=1, candidates=16, top_k=8, rho0=5.0, sigma0=0.0)
+    plan = DiscreteLatentPlanner(tiny_model, cfg).plan(_history(tiny_batch), Goal(position=[1.0, 0.0]),
+                                                       generator=torch.Generator().manual_seed(2))
+    assert len({tuple(np.round(p.reshape(-1), 5)) for p in plan.candidate_poses}) > 1
+
+
+def test_forbidden_codes_never_chosen(tiny_model, tiny_batch):
+    table = CodeMotionTable(tiny_model)
+    limit = float(table.pose_speed.median())
+    constraints = CodeConstraints(max_speed=max(limit, float(table.action_speed.median())))
+    fp, fa = table.forbidden(constraints)
+    assert fp.any()
+    planner = DiscreteLatentPlanner(tiny_model, DLPConfig(iterations=3, candidates=12, rho0=10.0, top_k=16),
+                                    motion=table)
+    for seed in range(3):
+        plan = planner.plan(_history(tiny_batch), Goal(position=[2.0, 0.0]), constraints=constraints,
+                            generator=torch.Generator().manual_seed(seed))
+        assert not fp[torch.from_numpy(plan.pose_codes)].any()
+        assert not fa[torch.from_numpy(plan.action_codes)].any()
+
+
+def test_tight_deadline_returns_partial_result(tiny_model, tiny_batch):
+    planner = DiscreteLatentPlanner(tiny_model, DLPConfig(iterations=50, candidates=6))
+    t0 = time.perf_counter()
+    plan = planner.plan(_history(tiny_batch), Goal(position=[1.0, 0.0]), deadline=Deadline(0.0))
+    elapsed = time.perf_counter() - t0
+    assert plan.iterations_done == 1 and plan.partial and plan.iterations_requested == 50
+    assert plan.actions.shape == (tiny_model.config.horizon, 2)
+    full = DiscreteLatentPlanner(tiny_model, DLPConfig(iterations=50, candidates=6))
+    t0 = time.perf_counter()
+    assert full.plan(_history(tiny_batch), Goal(position=[1.0, 0.0])).iterations_done == 50
+    assert elapsed < (time.perf_counter() - t0)  # bounded: far less than the full search
+
+
+def test_image_goal_cost_only_when_visible(tiny_model, tiny_batch):
+    hist = _history(tiny_batch)
+    lat = tiny_batch["fut_latents"][0, -1]
+    cfg = DLPConfig(iterations=1, candidates=4, weights=KPCWeights(img=1.0))
+    seen = DiscreteLatentPlanner(tiny_model, cfg).plan(hist, Goal(latent=lat, visible=True))
+    unseen = DiscreteLatentPlanner(tiny_model, cfg).plan(hist, Goal(latent=lat, visible=False))
+    assert seen.cost_terms["img"] > 0 and unseen.cost_terms["img"] == 0.0
+    assert seen.cost_terms["geo"] == 0.0  # no goal position: no geometric term
+
+
+def test_config_validation(tiny_model):
+    with pytest.raises(ValueError, match="dlp.candidates=0"):
+        DLPConfig(candidates=0)
+    with pytest.raises(ValueError, match="dlp.horizon=99"):
+        DiscreteLatentPlanner(tiny_model, DLPConfig(horizon=99))

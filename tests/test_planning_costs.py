@@ -1,0 +1,102 @@
+import math
+
+import pytest
+import torch
+
+from hydra_server.planning.costs import (KPCWeights, discount, geometric_goal_cost, kpc_cost, prior_nll,
+                                         visual_entropy, visual_goal_cost, visual_quantisation_error)
+from hydra_server.planning.motion import CodeConstraints, CodeMotionTable
+from hydra_server.planning.noise import (ema_smooth, gumbel_smoothing, gumbel_temperature, topk_gumbel_max,
+                                         topk_mask)
+from hydra_server.planning.types import Deadline
+
+
+def test_discount():
+    torch.testing.assert_close(discount(0.5, 3), torch.tensor([0.5, 0.25, 0.125]))
+
+
+def test_kpc_against_hand_computed_values():
+    w = KPCWeights(img=2.0, prior=0.5, ent=0.1, vq=3.0, gamma=0.5)
+    c_geo = torch.tensor([1.0, 2.0])
+    c_img = torch.tensor([[1.0, 1.0], [0.0, 2.0]])
+    c_prior = torch.tensor([[2.0, 0.0], [1.0, 1.0]])
+    c_ent = torch.tensor([[10.0, 10.0], [0.0, 0.0]])
+    c_vq = torch.tensor([[0.1, 0.2], [0.0, 0.4]])
+    t = kpc_cost(c_geo=c_geo, c_img=c_img, c_prior=c_prior, c_ent=c_ent, c_vq=c_vq, weights=w)
+    # candidate 0: 1 + 2*(.5*1 + .25*1) + .5*(.5*2) + .1*(.5*10 + .25*10) + 3*(.5*.1 + .25*.2)
+    assert float(t["total"][0]) == pytest.approx(1 + 1.5 + 0.5 + 0.75 + 0.3)
+    # candidate 1: 2 + 2*(.25*2) + .5*(.5 + .25) + 0 + 3*(.25*.4)
+    assert float(t["total"][1]) == pytest.approx(2 + 1.0 + 0.375 + 0.3)
+    assert float(t["img"][1]) == pytest.approx(1.0) and float(t["vq"][0]) == pytest.approx(0.3)
+    torch.testing.assert_close(t["geo"] + t["img"] + t["prior"] + t["ent"] + t["vq"], t["total"])
+
+
+def test_term_functions():
+    poses = torch.tensor([[[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]]])
+    assert float(geometric_goal_cost(poses, torch.tensor([0.0, 0.0]))) == pytest.approx(5.0)
+    assert float(geometric_goal_cost(poses, None)) == 0.0
+    pred = torch.ones(1, 2, 4, 2, 2)
+    goal = torch.zeros(4, 2, 2)
+    torch.testing.assert_close(visual_goal_cost(pred, goal, visible=True), torch.ones(1, 2))
+    # C_img is off when the goal is not visible.
+    torch.testing.assert_close(visual_goal_cost(pred, goal, visible=False), torch.zeros(1, 2))
+    logits = torch.log(torch.tensor([[[0.5, 0.25, 0.25]]]))  # (1, T=1, V=3)
+    torch.testing.assert_close(prior_nll(logits, torch.tensor([[1]])), torch.tensor([[math.log(4)]]))
+    # Uniform over 4 codes: entropy log 4 in every slot.
+    torch.testing.assert_close(visual_entropy(torch.zeros(2, 3, 5, 4)), torch.full((2, 3), math.log(4)))
+    torch.testing.assert_close(visual_quantisation_error(torch.tensor([[[0.1, 0.3]]])), torch.tensor([[0.2]]))
+
+
+def test_weights_validation():
+    with pytest.raises(ValueError, match="weights.gamma"):
+        KPCWeights(gamma=1.0)
+    with pytest.raises(ValueError, match="weights.vq"):
+        KPCWeights(vq=-1.0)
+
+
+def test_ema_smooth_and_schedules():
+    e = torch.tensor([[1.0, 0.0, 0.0]])
+    torch.testing.assert_close(ema_smooth(e, 0.5), torch.tensor([[1.0, 0.5, 0.25]]))
+    torch.testing.assert_close(ema_smooth(e, 1.0), e)
+    assert gumbel_temperature(2.0, 2) == pytest.approx(0.02)
+    assert [gumbel_smoothing(i) for i in range(6)] == pytest.approx([0.4, 0.55, 0.7, 0.85, 1.0, 1.0])
+
+
+def test_topk_gumbel_never_leaves_the_topk():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(64, 12, 32, generator=g)
+    top = logits.topk(3, dim=-1).indices
+    for _ in range(5):
+        noise = 50 * torch.randn(64, 12, 32, generator=g)  # overwhelming noise
+        codes = topk_gumbel_max(logits, 3, 1.0, noise)
+        assert (top == codes[..., None]).any(-1).all()
+    assert torch.equal(topk_gumbel_max(logits, 3, 1.0, None), logits.argmax(-1))
+    assert (topk_mask(logits, 3) == 0).sum(-1).eq(3).all()
+    masked = logits.clone()
+    masked[..., 0] = float("-inf")
+    assert (topk_gumbel_max(masked, 40, 1.0, noise) != 0).all()  # forbidden stays forbidden
+
+
+def test_code_motion_table(tiny_model):
+    table = CodeMotionTable(tiny_model)
+    V = tiny_model.config.pose_codebook_size
+    assert table.pose_speed.shape == (V,) and table.pose_yaw_rate.shape == (V,)
+    assert table.forbidden(None) == (None, None)
+    limit = float(table.pose_speed.median())
+    fp, fa = table.forbidden(CodeConstraints(max_speed=limit))
+    assert torch.equal(fp, table.pose_speed > limit)
+    fp, _ = table.forbidden(CodeConstraints(no_left_turns=True, turn_threshold=0.0))
+    assert torch.equal(fp, table.pose_yaw_rate > 0)  # left = counter-clockwise = positive yaw rate
+    fp, _ = table.forbidden(CodeConstraints(no_right_turns=True, turn_threshold=0.0))
+    assert torch.equal(fp, table.pose_yaw_rate < 0)
+    with pytest.raises(ValueError, match="every pose code"):
+        table.forbidden(CodeConstraints(max_speed=float(table.pose_speed.min()) / 2))
+
+
+def test_deadline():
+    assert not Deadline(None).expired() and Deadline(None).allows(1e9)
+    d = Deadline(10.0)
+    assert d.allows(1.0) and not d.allows(20.0)
+    assert Deadline(0.0).expired()
+    with pytest.raises(ValueError, match="deadline"):
+        Deadline(float("nan"))
