@@ -1,0 +1,139 @@
+"""Classifier-Free Guidance path following (Sec. "Path Following via Global Guidance";
+App. "Classifier-Free Guidance for Navigation Trajectory Generation").
+
+Two variants, both scored by the geometric tracking cost to the subgoal (Eq. subgoal):
+
+- ``vocabulary`` (App. cfg, the default): Eq. candidates -- the expert default, pure codebook
+  maneuvers and convex mixes toward them -- every one re-quantised and decoded by the
+  deterministic pose head; the argmin of J_track wins. Its actions come from inverse
+  kinodynamics (the action codes the model predicts for the winner's poses). The executed poses
+  are the very decode that was scored, so selection and execution are identical.
+- ``extrapolation`` (Sec. path following): z~_g = z_0 + omega (z_g - z_0), z_0 the unconditional
+  prior's intent and z_g the intent of a decoder pass whose query carries the reference path as
+  intended future poses; applied to the pose and the action intents (CFG "in kinodynamic space"),
+  re-quantised and decoded deterministically. Cheap, but at large omega z~_g can leave the
+  codebook's manifold (the "manifold deviation" the vocabulary variant avoids).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .base import Planner
+from .candidates import decode_vocabulary_candidates
+from .context import PlanningContext
+from .costs import subgoal_tracking_cost
+from .types import Deadline, Goal, Plan
+
+__all__ = ["CFGConfig", "CFGPathFollower", "guided_intent", "resample_path"]
+
+VARIANTS = ("vocabulary", "extrapolation")
+
+
+@dataclass(frozen=True)
+class CFGConfig:
+    # None = the model's horizon H (12 steps = 3 s in the paper, Table global_planning's length).
+    horizon: int | None = None
+    # 1 expert default + 16 pure maneuvers + 16 mixes: a quarter of the paper's 64-entry pose
+    # vocabulary as pure codes per request, as many mixes near the prior; all snapped and decoded
+    # with the linear head (no decoder pass), so N costs microseconds.
+    num_candidates: int = 33
+    # App. cfg's vocabulary candidates by default: extrapolation risks manifold deviation on
+    # long routes (Sec. path-following experiments, Long Distance).
+    variant: str = "vocabulary"
+    # Extrapolation only: omega = 1 decodes the path-conditioned intent itself; 0 = the prior.
+    omega: float = 1.0
+    # Vocabulary only: no perturbation by default -- deterministic decode of fixed candidates is
+    # reproducible; > 0 adds App. cfg's smoothed per-candidate, per-step Gaussian noise (unit-sphere scale).
+    noise_scale: float = 0.0
+    # EMA coefficient of that noise over time, as Site 1's alpha_sm (low = smooth perturbations).
+    noise_alpha: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.horizon is not None and not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ValueError(f"cfg.horizon={self.horizon!r} is invalid: expected an integer >= 1 or None")
+        if not (isinstance(self.num_candidates, int) and self.num_candidates >= 1):
+            raise ValueError(f"cfg.num_candidates={self.num_candidates!r} is invalid: expected an integer >= 1")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"cfg.variant={self.variant!r} is invalid: expected one of {', '.join(VARIANTS)}")
+        if not (math.isfinite(self.omega) and self.omega >= 0):
+            raise ValueError(f"cfg.omega={self.omega!r} is invalid: expected a finite guidance scale >= 0")
+        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"cfg.noise_scale={self.noise_scale!r} is invalid: expected a finite number >= 0")
+        if not 0 < self.noise_alpha <= 1:
+            raise ValueError(f"cfg.noise_alpha={self.noise_alpha!r} is invalid: expected a number in (0, 1]")
+
+
+def guided_intent(z_uncond: torch.Tensor, z_cond: torch.Tensor, omega: float) -> torch.Tensor:
+    """Sec. path following: z~_g = z_0 + omega (z_g - z_0). Any matching shapes."""
+    return z_uncond + omega * (z_cond - z_uncond)
+
+
+def resample_path(path: torch.Tensor, steps: int) -> torch.Tensor:
+    """The reference path as intended future poses: the polyline robot (origin) -> r_1 .. r_S
+    resampled at arc lengths L k / steps, k = 1..steps (evenly by arc length; k = 0 is the robot
+    itself, not a future step), yaw along the segment each point lies on. (S, 2) -> (steps, 3),
+    robot frame. A path of zero length gives poses at the origin with yaw 0."""
+    pts = torch.cat([path.new_zeros(1, 2), path.float()])  # (S+1, 2): start from where the robot is
+    seg = torch.diff(pts, dim=0)  # (S, 2)
+    seg_len = torch.linalg.vector_norm(seg, dim=-1)  # (S,)
+    cum = torch.cat([seg_len.new_zeros(1), torch.cumsum(seg_len, 0)])  # (S+1,) arc length at each vertex
+    s = cum[-1] * torch.arange(1, steps + 1, dtype=cum.dtype, device=cum.device) / steps  # (steps,)
+    # First vertex at or past s: for s > 0 the segment before it has positive length.
+    end = torch.searchsorted(cum, s).clamp(1, pts.shape[0] - 1)  # (steps,)
+    frac = ((s - cum[end - 1]) / seg_len[end - 1].clamp_min(1e-9)).clamp(0, 1)
+    xy = pts[end - 1] + frac[:, None] * seg[end - 1]  # (steps, 2)
+    yaw = torch.atan2(seg[end - 1, 1], seg[end - 1, 0])  # (steps,) atan2(0, 0) = 0 for a null path
+    return torch.cat([xy, yaw[:, None]], dim=-1)
+
+
+class CFGPathFollower(Planner):
+    name = "cfg"
+
+    def __init__(self, model, config: CFGConfig | None = None, motion=None):
+        super().__init__(model, motion)
+        self.config = config or CFGConfig()
+        H = model.config.horizon
+        self.horizon = self.config.horizon or H
+        if self.horizon > H:
+            raise ValueError(f"cfg.horizon={self.horizon} is invalid: the model predicts at most {H} steps")
+
+    def search(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,
+               generator: torch.Generator | None) -> Plan:
+        # A single pass: nothing to cut short, so the deadline never truncates it.
+        cfg = self.config
+        subgoal = goal.subgoal().to(ctx.device)
+        t0 = time.perf_counter()
+        if cfg.variant == "vocabulary":
+            pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
+                                                             cfg.noise_scale, cfg.noise_alpha)
+            costs = subgoal_tracking_cost(poses, subgoal)  # (B,)
+            b = int(costs.argmin())
+            t1 = time.perf_counter()
+            action_codes, actions = ctx.actions_for_poses(poses[b:b + 1])  # inverse kinodynamics
+        else:
+            pose_codes, action_codes = self._extrapolated_codes(ctx, goal)
+            roll = ctx.rollout(pose_codes, action_codes)
+            poses, actions = roll.poses, roll.actions
+            costs = subgoal_tracking_cost(poses, subgoal)
+            b = 0
+            t1 = time.perf_counter()
+        t2 = time.perf_counter()
+        return self._result(
+            actions=actions[0], poses=poses[b], cost_terms={"track": costs[b], "total": costs[b]},
+            candidate_poses=poses, candidate_costs=costs, pose_codes=pose_codes[b], action_codes=action_codes[0],
+            iterations_done=1, iterations_requested=1, timing={"search": t1 - t0, "decode": t2 - t1})
+
+    def _extrapolated_codes(self, ctx: PlanningContext, goal: Goal) -> tuple[torch.Tensor, torch.Tensor]:
+        """z~_g for the pose and action intents, re-quantised with the request's masks -> codes (1, h) each."""
+        m = self.model
+        intended = resample_path(goal.reference_path(), self.horizon).to(ctx.device)  # (h, 3)
+        cond = ctx.decode(m.intent_queries(poses=intended[None]))  # z_g: the path unmasked as the pose condition
+        w = self.config.omega
+        pose_z = guided_intent(ctx.prior.pose.z, cond.pose.z, w)  # (1, h, D)
+        action_z = guided_intent(ctx.prior.action.z, cond.action.z, w)  # (1, h, D)
+        return ctx.decode_pose_intents(pose_z), m.action_codebook(action_z, ctx.forbidden_action).codes

@@ -1,0 +1,269 @@
+"""Path following: the shared vocabulary candidates (Eq. candidates), CFG (vocabulary and
+extrapolation) scored by Eq. subgoal, and Sampling scored by Eq. chamfer / Eq. pathcost."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from hydra_server.planning.candidates import candidate_split, decode_vocabulary_candidates, vocabulary_candidates
+from hydra_server.planning.cfg import CFGConfig, CFGPathFollower, resample_path
+from hydra_server.planning.context import PlanningContext
+from hydra_server.planning.costs import chamfer_path_cost, path_cost, prior_deviation, subgoal_tracking_cost
+from hydra_server.planning.motion import CodeConstraints, CodeMotionTable
+from hydra_server.planning.sampling import SamplingConfig, SamplingPathFollower
+from hydra_server.planning.types import Deadline, Goal, History
+
+H = 4  # the tiny preset's horizon
+GOAL = Goal(position=[1.0, 0.5])
+
+
+@pytest.fixture
+def history(tiny_batch):
+    b = tiny_batch
+    return History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=b["hist_latents"][0])
+
+
+def _ctx(model, history, forbidden=(None, None)):
+    with torch.inference_mode():
+        return PlanningContext(model, history, H, *forbidden)
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def _mix_target(mix, z_bar, codebook, allowed):
+    """The code c whose span{z_bar_t, e_c} holds every step of a (normalised) mix, and lambda."""
+    best = None
+    for c in allowed.nonzero().squeeze(-1).tolist():
+        A = torch.stack([z_bar, codebook[c].expand_as(z_bar)], dim=-1)  # (h, D, 2)
+        coef = torch.linalg.lstsq(A, mix[..., None]).solution  # (h, 2, 1)
+        res = (A @ coef - mix[..., None]).norm(dim=(-2, -1)).max()
+        if best is None or res < best[0]:
+            lam = coef[:, 1, 0] / coef[:, :, 0].sum(-1)  # b / (a + b): the mix before normalising
+            best = (float(res), c, lam)
+    return best
+
+
+def test_candidate_split():
+    assert candidate_split(33, 64) == (16, 16)
+    assert candidate_split(33, 5) == (5, 27)  # each allowed code once; the rest become mixes
+    assert candidate_split(4, 64) == (2, 1)
+    assert candidate_split(1, 64) == (0, 0)
+
+
+def test_vocabulary_candidates_structure(tiny_model, history):
+    ctx = _ctx(tiny_model, history)
+    z_bar, book = ctx.prior.pose.z, tiny_model.pose_codebook.codebook()
+    V = book.shape[0]
+    allowed = torch.zeros(V, dtype=torch.bool)
+    allowed[[1, 4, 6, 9, 13]] = True
+    for n, allow in ((33, None), (33, allowed), (9, None)):
+        mask = torch.ones(V, dtype=torch.bool) if allow is None else allow
+        cand = vocabulary_candidates(z_bar, book, n, allow, _gen())
+        n_pure, n_mix = candidate_split(n, int(mask.sum()))
+        assert cand.shape == (n, H, book.shape[1])
+        torch.testing.assert_close(cand.norm(dim=-1), torch.ones(n, H))
+        assert torch.equal(cand[0], z_bar[0])  # the expert default, untouched
+        pure = cand[1:1 + n_pure]
+        assert torch.equal(pure, pure[:, :1].expand_as(pure))  # constant over the horizon
+        codes = (pure[:, 0] @ book.t()).argmax(-1)
+        torch.testing.assert_close(pure[:, 0], book[codes])  # exactly codebook entries
+        assert len(set(codes.tolist())) == n_pure  # without replacement
+        assert mask[codes].all()
+        for mix in cand[1 + n_pure:]:
+            res, c, lam = _mix_target(mix, z_bar[0], book, mask)
+            assert res < 1e-4 and mask[c]  # a mix only ever moves toward an allowed code
+            assert float(lam.min()) >= 0.25 - 1e-3 and float(lam.max()) <= 1 + 1e-3
+    # Budget below the vocabulary: a random subset, different per seed.
+    subsets = {tuple((vocabulary_candidates(z_bar, book, 9, None, _gen(s))[1:5, 0] @ book.t()).argmax(-1).tolist())
+               for s in range(4)}
+    assert len(subsets) > 1
+
+
+def test_vocabulary_candidate_noise(tiny_model, history):
+    ctx = _ctx(tiny_model, history)
+    z_bar, book = ctx.prior.pose.z, tiny_model.pose_codebook.codebook()
+    clean = vocabulary_candidates(z_bar, book, 9, None, _gen())
+    noisy = vocabulary_candidates(z_bar, book, 9, None, _gen(), noise_scale=0.3)
+    assert torch.equal(noisy[0], z_bar[0])  # never on the expert default
+    torch.testing.assert_close(noisy.norm(dim=-1), torch.ones(9, H))
+    assert (noisy[1:] - clean[1:]).abs().amax(dim=(1, 2)).min() > 1e-3  # every other one perturbed
+    with pytest.raises(ValueError, match="noise_alpha"):
+        vocabulary_candidates(z_bar, book, 9, None, _gen(), noise_scale=0.3, noise_alpha=0.0)
+    with pytest.raises(ValueError, match="allowed"):
+        vocabulary_candidates(z_bar, book, 9, torch.zeros(book.shape[0], dtype=torch.bool))
+
+
+def test_cfg_extrapolation_omega_zero_is_the_prior(tiny_model, history):
+    ctx = _ctx(tiny_model, history)
+    plan = CFGPathFollower(tiny_model, CFGConfig(variant="extrapolation", omega=0.0)).plan(history, GOAL)
+    np.testing.assert_array_equal(plan.pose_codes, ctx.prior.pose.codes[0].numpy())
+    np.testing.assert_array_equal(plan.action_codes, ctx.prior.action.codes[0].numpy())
+    np.testing.assert_allclose(plan.poses, ctx.prior_rollout.poses[0].numpy(), atol=1e-6)
+    np.testing.assert_allclose(plan.actions, ctx.prior_rollout.actions[0].numpy(), atol=1e-6)
+    assert plan.candidate_poses.shape == (1, H, 3) and plan.cost_terms["track"] == plan.cost_terms["total"]
+    # A strong guidance scale moves the plan away from the prior (on this seeded model).
+    strong = CFGPathFollower(tiny_model, CFGConfig(variant="extrapolation", omega=3.0)).plan(history, GOAL)
+    assert (strong.pose_codes != plan.pose_codes).any()
+    assert strong.planner == "cfg" and strong.iterations_done == strong.iterations_requested == 1
+
+
+def test_resample_path_is_even_in_arc_length():
+    poses = resample_path(torch.tensor([[1.0, 0.0], [1.0, 1.0]]), 4)  # an L of length 2 from the robot
+    torch.testing.assert_close(poses[:, :2], torch.tensor([[0.5, 0.0], [1.0, 0.0], [1.0, 0.5], [1.0, 1.0]]))
+    torch.testing.assert_close(poses[:, 2], torch.tensor([0.0, 0.0, np.pi / 2, np.pi / 2]))
+    assert torch.equal(resample_path(torch.zeros(1, 2), 3), torch.zeros(3, 3))  # null path: stay put
+
+
+def test_cfg_vocabulary_requantises_every_candidate_and_picks_the_argmin(tiny_model, history):
+    n = 33
+    plan = CFGPathFollower(tiny_model, CFGConfig(num_candidates=n)).plan(history, GOAL, generator=_gen())
+    ctx = _ctx(tiny_model, history)
+    book = tiny_model.pose_codebook.codebook()
+    z = vocabulary_candidates(ctx.prior.pose.z, book, n, None, _gen())  # the planner's candidates, same seed
+    codes = (F.normalize(z, dim=-1) @ book.t()).argmax(-1)  # (n, h) nearest code of every intent
+    assert codes.min() >= 0 and codes.max() < book.shape[0]
+    with torch.inference_mode():
+        snapped = ctx.rollout(codes, ctx.prior.action.codes.expand(n, -1)).poses
+    np.testing.assert_allclose(plan.candidate_poses, snapped.numpy(), atol=1e-5)
+    # Candidate 0 is the prior; the pure maneuvers are constant-code plans.
+    np.testing.assert_allclose(plan.candidate_poses[0], ctx.prior_rollout.poses[0].numpy(), atol=1e-6)
+    n_pure, _ = candidate_split(n, book.shape[0])
+    assert torch.equal(codes[1:1 + n_pure], codes[1:1 + n_pure, :1].expand(-1, H))
+    # Scored by Eq. subgoal; the winner is the argmin and is executed exactly as it was scored.
+    expected = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), GOAL.subgoal()).numpy()
+    np.testing.assert_allclose(plan.candidate_costs, expected, rtol=1e-5)
+    b = int(plan.candidate_costs.argmin())
+    np.testing.assert_array_equal(plan.poses, plan.candidate_poses[b])
+    np.testing.assert_array_equal(plan.pose_codes, codes[b].numpy())
+    assert plan.cost_terms["total"] == pytest.approx(float(plan.candidate_costs.min()))
+    # Actions by inverse kinodynamics on the winner's poses.
+    with torch.inference_mode():
+        action_codes, actions = ctx.actions_for_poses(torch.as_tensor(plan.poses)[None])
+    np.testing.assert_array_equal(plan.action_codes, action_codes[0].numpy())
+    np.testing.assert_allclose(plan.actions, actions[0].numpy(), atol=1e-6)
+    assert set(plan.timing) >= {"search", "decode", "total"}
+
+
+def _forbidding_constraints(motion, chosen):
+    """Constraints that forbid at least one of the pose codes the planner chooses unconstrained,
+    so the test fails if the mask is ignored."""
+    tries = [CodeConstraints(no_left_turns=True), CodeConstraints(no_right_turns=True),
+             CodeConstraints(max_speed=float(motion.pose_speed.median())),
+             CodeConstraints(max_speed=float(motion.pose_speed[chosen].min()) - 1e-3)]
+    for c in tries:
+        try:
+            fp, fa = motion.forbidden(c)
+        except ValueError:  # forbids every code
+            continue
+        if fp[chosen].any():
+            return c, fp, fa
+    pytest.fail("no constraint forbids a chosen pose code of the tiny model")
+
+
+@pytest.mark.parametrize("planner", ["cfg", "cfg-extrapolation", "sampling"])
+def test_forbidden_codes_are_never_chosen(tiny_model, history, planner):
+    motion = CodeMotionTable(tiny_model)
+    p = {"cfg": lambda: CFGPathFollower(tiny_model, motion=motion),
+         "cfg-extrapolation": lambda: CFGPathFollower(tiny_model, CFGConfig(variant="extrapolation", omega=2.0),
+                                                      motion=motion),
+         "sampling": lambda: SamplingPathFollower(tiny_model, motion=motion)}[planner]()
+    goal = Goal(position=[0.5, 1.5], path=[[0.3, 0.3], [0.5, 1.5]])
+    free = p.plan(history, goal, generator=_gen())
+    constraints, fp, fa = _forbidding_constraints(motion, torch.as_tensor(free.pose_codes))
+    for seed in range(3):
+        plan = p.plan(history, goal, constraints=constraints, generator=_gen(seed))
+        assert not fp[torch.as_tensor(plan.pose_codes)].any()
+        assert not fa[torch.as_tensor(plan.action_codes)].any()
+    if planner != "cfg-extrapolation":  # no candidate at all, not just the winner, uses a forbidden code
+        ctx = _ctx(tiny_model, history, (fp, fa))
+        with torch.inference_mode():
+            codes, _ = decode_vocabulary_candidates(ctx, 33, _gen())
+        assert not fp[codes].any()
+
+
+def test_masked_vocabulary_uses_allowed_codes_only(tiny_model, history):
+    # Forbid the prior's own codes and half the vocabulary: the expert default must snap elsewhere,
+    # and the pure maneuvers are exactly the allowed codes (none is spent on a forbidden one).
+    free = _ctx(tiny_model, history)
+    V = tiny_model.config.pose_codebook_size
+    fp = torch.zeros(V, dtype=torch.bool)
+    fp[::2] = True
+    fp[free.prior.pose.codes[0]] = True
+    ctx = _ctx(tiny_model, history, (fp, None))
+    with torch.inference_mode():
+        codes, poses = decode_vocabulary_candidates(ctx, 33, _gen())
+    assert not fp[codes].any()
+    assert torch.equal(codes[0], ctx.prior.pose.codes[0])  # the masked prior's greedy codes
+    n_pure = int((~fp).sum())
+    assert torch.equal(codes[1:1 + n_pure, 0], (~fp).nonzero().squeeze(-1))
+    assert torch.equal(codes[1:1 + n_pure], codes[1:1 + n_pure, :1].expand(-1, H))
+    assert poses.shape == (33, H, 3)
+
+
+def test_chamfer_ignores_speed_and_rewards_progress():
+    path = torch.stack([torch.linspace(0, 3, 31), torch.zeros(31)], dim=-1)  # a 3 m straight line
+    t = torch.arange(1, H + 1, dtype=torch.float32)
+    fast = torch.stack([0.25 * t, torch.zeros(H), torch.zeros(H)], dim=-1)
+    slow = fast.clone()
+    slow[:, 0] *= 0.5  # the same line at half the speed
+    both = torch.stack([fast, slow])
+    near = chamfer_path_cost(both, path, progress_weight=0.0)
+    torch.testing.assert_close(near[0], near[1])  # the nearest-point term is blind to speed
+    cost = chamfer_path_cost(both, path, progress_weight=1.0)
+    assert cost[0] < cost[1]  # further along = lower
+    torch.testing.assert_close(near - cost, torch.tensor([10 / 30, 5 / 30]))  # rho = argmin index / (S - 1)
+
+
+def test_path_cost_clamp():
+    d, dev = torch.tensor([0.3, -0.2]), torch.tensor([5.0, 100.0])
+    torch.testing.assert_close(path_cost(d, dev, 1.5), 1.5 * d)  # omega > 1: the prior term has zero weight
+    torch.testing.assert_close(path_cost(d, dev, 1.0), d)
+    torch.testing.assert_close(path_cost(d, dev, 0.25), 0.25 * d + 0.75 * dev)
+
+
+@pytest.mark.parametrize("omega", [0.5, 1.0, 2.0])
+def test_sampling_picks_the_minimal_path_cost(tiny_model, history, omega):
+    cfg = SamplingConfig(omega=omega, progress_weight=1.0)
+    goal = Goal(path=[[0.25, 0.0], [0.5, 0.1], [0.75, 0.25], [1.0, 0.4]])
+    plan = SamplingPathFollower(tiny_model, cfg).plan(history, goal, generator=_gen())
+    ctx = _ctx(tiny_model, history)
+    poses = torch.as_tensor(plan.candidate_poses)
+    d_path = chamfer_path_cost(poses, goal.reference_path(), cfg.progress_weight)
+    dev = prior_deviation(poses, ctx.prior_rollout.poses)
+    np.testing.assert_allclose(plan.candidate_costs, path_cost(d_path, dev, omega).numpy(), rtol=1e-5, atol=1e-6)
+    b = int(plan.candidate_costs.argmin())
+    np.testing.assert_array_equal(plan.poses, plan.candidate_poses[b])
+    t = plan.cost_terms
+    assert t["total"] == pytest.approx(float(plan.candidate_costs.min()), abs=1e-6)
+    assert t["path"] + t["prior"] == pytest.approx(t["total"], abs=1e-6)
+    if omega >= 1:
+        assert t["prior"] == 0.0
+    np.testing.assert_allclose(plan.candidate_poses[0], ctx.prior_rollout.poses[0].numpy(), atol=1e-6)
+    assert plan.planner == "sampling" and plan.iterations_done == 1
+
+
+def test_single_pass_honours_any_deadline(tiny_model, history):
+    for p in (CFGPathFollower(tiny_model, CFGConfig(num_candidates=1)), SamplingPathFollower(tiny_model)):
+        plan = p.plan(history, GOAL, deadline=Deadline(0.0))
+        assert not plan.partial and plan.actions.shape == (H, 2) and plan.poses.shape == (H, 3)
+
+
+def test_configs_name_the_bad_field(tiny_model):
+    for kwargs, field in (({"variant": "linear"}, "cfg.variant"), ({"omega": -1.0}, "cfg.omega"),
+                          ({"num_candidates": 0}, "cfg.num_candidates"), ({"noise_scale": -0.1}, "cfg.noise_scale"),
+                          ({"noise_alpha": 1.5}, "cfg.noise_alpha"), ({"horizon": 0}, "cfg.horizon")):
+        with pytest.raises(ValueError, match=field):
+            CFGConfig(**kwargs)
+    for kwargs, field in (({"omega": -0.5}, "sampling.omega"), ({"omega": float("nan")}, "sampling.omega"),
+                          ({"progress_weight": -1.0}, "sampling.progress_weight"),
+                          ({"num_candidates": 2.5}, "sampling.num_candidates")):
+        with pytest.raises(ValueError, match=field):
+            SamplingConfig(**kwargs)
+    assert SamplingConfig(omega=3.0).omega == 3.0  # omega > 1 is permitted
+    with pytest.raises(ValueError, match="cfg.horizon=5"):
+        CFGPathFollower(tiny_model, CFGConfig(horizon=5))
+    with pytest.raises(ValueError, match="sampling.horizon=5"):
+        SamplingPathFollower(tiny_model, SamplingConfig(horizon=5))
