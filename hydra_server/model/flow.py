@@ -63,6 +63,13 @@ class TimestepEmbedder(nn.Module):
         return self.mlp(sinusoidal_encoding_1d(s * 1000.0, self.freq_dim).to(s.dtype))
 
 
+def _source_noise(shape, generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+    """psi_0 ~ N(0, I), drawn on the generator's device (CPU by default) and moved to ``like``'s:
+    one seeded CPU generator then reproduces the same samples on any device."""
+    dev = generator.device if generator is not None else like.device
+    return torch.randn(shape, generator=generator, device=dev).to(device=like.device, dtype=like.dtype)
+
+
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     return x * (1 + scale) + shift
 
@@ -150,7 +157,7 @@ class PointwiseFlowHead(nn.Module):
 
     def sample(self, code: torch.Tensor, nfe: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Integrate from psi_0 ~ N(0, I) to a sample (N, data_dim) given codes (N, code_dim)."""
-        x0 = torch.randn(code.shape[0], self.data_dim, generator=generator, device=code.device, dtype=code.dtype)
+        x0 = _source_noise((code.shape[0], self.data_dim), generator, code)
         return euler_integrate(lambda x, s: self(x, s, code), x0, nfe)
 
 
@@ -184,5 +191,5 @@ class VisualFlowHead(nn.Module):
 
     def sample(self, codes: torch.Tensor, nfe: int, generator: torch.Generator | None = None) -> torch.Tensor:
         N, P, _ = codes.shape
-        x0 = torch.randn(N, P, self.patch_dim, generator=generator, device=codes.device, dtype=codes.dtype)
+        x0 = _source_noise((N, P, self.patch_dim), generator, codes)
         return euler_integrate(lambda x, s: self(x, s, codes), x0, nfe)

@@ -5,8 +5,16 @@
 """
 
 from .base import Planner
+from .cem import CEMConfig, CEMPlanner
+from .cfg import CFGConfig, CFGPathFollower
 from .costs import KPCWeights
+from .dlp import DiscreteLatentPlanner, DLPConfig
+from .imagine import ImaginedFrame, imagine
 from .motion import CodeConstraints, CodeMotionTable
+from .mppi import MPPIConfig, MPPIPlanner
+from .sampling import SamplingConfig, SamplingPathFollower
 from .types import Deadline, Goal, History, Plan
 
-__all__ = ["Planner", "KPCWeights", "CodeConstraints", "CodeMotionTable", "Deadline", "Goal", "History", "Plan"]
+__all__ = ["Planner", "DiscreteLatentPlanner", "DLPConfig", "CFGPathFollower", "CFGConfig", "SamplingPathFollower",
+           "SamplingConfig", "CEMPlanner", "CEMConfig", "MPPIPlanner", "MPPIConfig", "imagine", "ImaginedFrame",
+           "KPCWeights", "CodeConstraints", "CodeMotionTable", "Deadline", "Goal", "History", "Plan"]

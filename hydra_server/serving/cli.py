@@ -1,0 +1,165 @@
+"""``hydra-server``: serve a Hydra model over gRPC (hydra.v1.HydraPlanner).
+
+    hydra-server --checkpoint model.safetensors [--device auto] [--host 127.0.0.1] [--port 50051]
+    hydra-server --checkpoint preset:small       # random weights: plumbing tests only (untrained)
+    hydra-server --checkpoint demo               # the demo checkpoint shipped in the package
+
+SIGTERM/SIGINT drain (health NOT_SERVING, calls in flight get ``--grace`` seconds) and exit 0.
+Logs go to stderr. Nothing is fetched from the network: a checkpoint is a local file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["main", "load_model", "LoadedModel", "resolve_device", "DEMO_CHECKPOINT"]
+
+log = logging.getLogger("hydra_server")
+
+DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "demo.safetensors"
+# Checkpoint metadata not echoed in ModelInfo: the configs are large JSON the other fields already
+# describe.
+_METADATA_HIDDEN = ("model_config", "vae_config")
+
+
+class ModelLoadError(Exception):
+    """The --checkpoint/--device arguments do not give a usable model (message says why)."""
+
+
+@dataclass
+class LoadedModel:
+    model: object  # HydraModel, on its device, eval mode
+    trained: bool
+    source: str  # what was loaded, for logs
+    device: str
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+def resolve_device(name: str) -> str:
+    """``auto`` -> ``cuda`` when available else ``cpu``; ``cuda`` without CUDA is an error."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ModelLoadError(f"--device {name}: CUDA is not available on this machine (use --device cpu)")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise ModelLoadError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
+    return name
+
+
+def load_model(spec: str, device: str = "auto", *, seed: int = 0) -> LoadedModel:
+    """``--checkpoint`` -> a model ready to serve.
+
+    - ``preset:NAME``: a randomly initialised preset (seeded, so runs are reproducible); reported
+      as untrained everywhere (ModelInfo.trained false, a WARNING here).
+    - ``demo``: the checkpoint shipped at ``hydra_server/assets/demo.safetensors``.
+    - anything else: a ``.safetensors`` checkpoint file (never a pickle; see model.checkpoint).
+    """
+    if spec == "demo" and not DEMO_CHECKPOINT.is_file():  # checked first: no torch import to say so
+        raise ModelLoadError(f"--checkpoint demo: the demo checkpoint is not shipped yet ({DEMO_CHECKPOINT} "
+                             f"does not exist); use --checkpoint preset:small for an untrained model, or a "
+                             f".safetensors file")
+    import torch
+
+    from ..model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
+    from ..model.config import get_preset
+    from ..model.hydra import HydraModel
+
+    dev = resolve_device(device)
+    if spec.startswith("preset:"):
+        name = spec[len("preset:"):]
+        try:
+            config = get_preset(name)
+        except ValueError as e:
+            raise ModelLoadError(f"--checkpoint {spec}: {e}") from None
+        torch.manual_seed(seed)
+        model = HydraModel(config).to(dev).eval()
+        log.warning("serving preset %r with RANDOM weights: plans are meaningless (untrained model)", name)
+        return LoadedModel(model, False, spec, dev, {"source": spec, "trained": "false"})
+    path = DEMO_CHECKPOINT if spec == "demo" else Path(spec)
+    try:
+        metadata = read_checkpoint_metadata(path)
+        model = load_checkpoint(path, device=dev)
+    except CheckpointError as e:
+        raise ModelLoadError(str(e)) from None
+    shown = {k: v for k, v in metadata.items() if k not in _METADATA_HIDDEN}
+    # A checkpoint is trained unless its producer said otherwise.
+    trained = metadata.get("trained", "true").lower() not in ("false", "0", "no")
+    if not trained:
+        log.warning("checkpoint %s says it is untrained (metadata trained=%s)", path, metadata.get("trained"))
+    return LoadedModel(model, trained, str(path), dev, shown)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hydra-server", description="Serve a Hydra navigation model over gRPC.")
+    ap.add_argument("--checkpoint", required=True, metavar="FILE|preset:NAME|demo",
+                    help="a .safetensors checkpoint, preset:NAME (random weights), or demo")
+    ap.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
+    ap.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 for all)")
+    ap.add_argument("--port", type=int, default=50051, help="gRPC port (default 50051; 0 = any free port)")
+    ap.add_argument("--metrics-port", type=int, default=9100,
+                    help="Prometheus /metrics port (default 9100; 0 = off)")
+    ap.add_argument("--metrics-host", default=None, help="metrics listen address (default: --host)")
+    ap.add_argument("--max-queue", type=int, default=8, help="requests waiting for the model (default 8)")
+    ap.add_argument("--max-message-mb", type=float, default=16, help="largest message in MiB (default 16)")
+    ap.add_argument("--latency-budget-ms", type=float, default=1000,
+                    help="plans slower than this count as budget violations (default 1000)")
+    ap.add_argument("--grace", type=float, default=5.0, help="seconds calls in flight get on shutdown (default 5)")
+    ap.add_argument("--no-reflection", action="store_true", help="do not serve grpc.reflection")
+    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return ap
+
+
+async def _serve(args, loaded: LoadedModel) -> None:
+    from .server import HydraServer
+
+    server = HydraServer(loaded.model, host=args.host, port=args.port, max_queue=args.max_queue,
+                         max_message_mb=args.max_message_mb, latency_budget_ms=args.latency_budget_ms,
+                         reflection=not args.no_reflection, metrics_port=args.metrics_port or None,
+                         metrics_host=args.metrics_host, trained=loaded.trained,
+                         checkpoint_metadata=loaded.metadata, device=loaded.device)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    await server.start()
+    log.info("hydra-server ready: %s on %s (%s), port %d", loaded.source, loaded.device,
+             "trained" if loaded.trained else "UNTRAINED", server.port)
+    await stop.wait()
+    log.info("signal received: draining for up to %.1f s", args.grace)
+    await server.stop(grace=args.grace)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(stream=sys.stderr, level=getattr(logging, args.log_level),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    for name, v in (("--max-queue", args.max_queue), ("--max-message-mb", args.max_message_mb),
+                    ("--latency-budget-ms", args.latency_budget_ms)):
+        if not v > 0:
+            log.error("%s=%s is invalid: expected > 0", name, v)
+            return 2
+    if args.grace < 0:
+        log.error("--grace=%s is invalid: expected >= 0", args.grace)
+        return 2
+    try:
+        loaded = load_model(args.checkpoint, args.device)
+        asyncio.run(_serve(args, loaded))
+    except (ModelLoadError, OSError) as e:
+        log.error("%s", e)
+        return 1
+    except KeyboardInterrupt:  # Ctrl-C before the server (and its signal handlers) started
+        log.info("interrupted before serving")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

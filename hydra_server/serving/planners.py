@@ -1,0 +1,155 @@
+"""Request options -> a configured planner: which planner, its N/B/horizon/weights, code
+constraints and seed (proto ``PlanOptions``, ``FollowMode``, ``omega``).
+
+Zero/unset option fields keep each planner's defaults (the paper's N=3, B=18, H). Limits are
+checked here, in the handler, so a bad request is INVALID_ARGUMENT before it takes a queue slot.
+Which options apply to which planner:
+
+- DLP: iterations, candidates, horizon, weights (Eq. kpc), constraints, seed.
+- CEM / MPPI baselines: iterations, candidates, horizon, constraints, seed (their costs have no
+  KPC weights: the baselines are measured as published, so ``weights`` is ignored).
+- CFG / SAMPLING path following: candidates, horizon, constraints, seed, omega; a single pass, so
+  ``iterations`` and ``weights`` do not apply.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from hydra_client._proto import hydra_pb2
+
+from ..planning.base import Planner
+from ..planning.costs import KPCWeights
+from ..planning.motion import CodeConstraints, CodeMotionTable
+from .wire import WireError, check_enum
+
+__all__ = ["PlannerFactory", "PlannerChoice", "PLANNERS", "FOLLOW_MODES", "MAX_ITERATIONS", "MAX_CANDIDATES"]
+
+PLANNERS = ("dlp", "cem", "mppi")
+FOLLOW_MODES = ("cfg", "sampling")
+# Request-size limits: far above the paper's 3 x 18 (DLP) and 33 (path following), low enough
+# that one request cannot hold the model worker for minutes or exhaust device memory.
+MAX_ITERATIONS = 64
+MAX_CANDIDATES = 512
+
+
+@dataclass
+class PlannerChoice:
+    """What one request runs: the planner, its constraints, and its seeded generator (or None)."""
+
+    planner: Planner
+    constraints: CodeConstraints | None
+    generator: torch.Generator | None
+    budget_s: float | None  # options.budget_ms in seconds; None = no planner budget requested
+
+
+def _generator(seed: int) -> torch.Generator | None:
+    # CPU generator: the planners draw on CPU and move, so a seed reproduces on any device.
+    return None if seed == 0 else torch.Generator().manual_seed(int(seed))
+
+
+class PlannerFactory:
+    """Builds a planner per request. Planner objects are cheap (they hold a config); the model
+    and the per-model code motion table are shared by all of them."""
+
+    def __init__(self, model, motion: CodeMotionTable | None = None):
+        self.model = model
+        self.motion = motion if motion is not None else CodeMotionTable(model)
+        self.horizon = model.config.horizon
+
+    # --- shared option parsing ---------------------------------------------------------------
+    def _common(self, o: hydra_pb2.PlanOptions, field: str) -> dict:
+        if o.iterations > MAX_ITERATIONS:
+            raise WireError(f"{field}.iterations", f"{o.iterations} exceeds the limit of {MAX_ITERATIONS}")
+        if o.candidates > MAX_CANDIDATES:
+            raise WireError(f"{field}.candidates", f"{o.candidates} exceeds the limit of {MAX_CANDIDATES}")
+        if o.horizon > self.horizon:
+            raise WireError(f"{field}.horizon", f"{o.horizon} exceeds the model's horizon H={self.horizon}")
+        budget = None
+        if o.budget_ms != 0:
+            if not (math.isfinite(o.budget_ms) and o.budget_ms > 0):
+                raise WireError(f"{field}.budget_ms", f"expected a finite time > 0 ms (0 = none), got {o.budget_ms}")
+            budget = o.budget_ms / 1000.0
+        return {"iterations": o.iterations or None, "candidates": o.candidates or None,
+                "horizon": o.horizon or None, "budget_s": budget,
+                "constraints": self._constraints(o, f"{field}.constraints"), "generator": _generator(o.seed)}
+
+    def _constraints(self, o: hydra_pb2.PlanOptions, field: str) -> CodeConstraints | None:
+        if not o.HasField("constraints"):
+            return None
+        c = o.constraints
+        max_speed = None
+        if c.HasField("max_speed"):
+            if not (math.isfinite(c.max_speed) and c.max_speed >= 0):
+                raise WireError(f"{field}.max_speed", f"expected a finite speed >= 0 m/s, got {c.max_speed}")
+            max_speed = float(c.max_speed)
+        cc = CodeConstraints(max_speed=max_speed, no_left_turns=c.no_left_turns, no_right_turns=c.no_right_turns)
+        if not cc.active:
+            return None
+        # Checked here on the CPU motion table so "nothing left to choose" is the client's error,
+        # not a failure inside the worker.
+        m = self.motion
+        if not bool(cc.allows(m.pose_speed, m.pose_yaw_rate).any()):
+            raise WireError(field, "these constraints forbid every pose code: relax max_speed or the turn limits")
+        if not bool(cc.allows(m.action_speed, m.action_yaw_rate).any()):
+            raise WireError(field, "these constraints forbid every action code: relax max_speed or the turn limits")
+        return cc
+
+    @staticmethod
+    def _weights(o: hydra_pb2.PlanOptions, field: str) -> KPCWeights:
+        w, kw = o.weights, {}
+        for name in ("img", "prior", "ent", "vq", "gamma"):
+            if o.HasField("weights") and w.HasField(name):
+                kw[name] = float(getattr(w, name))
+        try:
+            return KPCWeights(**kw)
+        except ValueError as e:
+            raise WireError(field, str(e)) from None
+
+    @staticmethod
+    def _build(cls, config_cls, model, motion, field: str, **kw):
+        try:
+            return cls(model, config_cls(**{k: v for k, v in kw.items() if v is not None}), motion)
+        except ValueError as e:  # the planner configs name their own field (e.g. "dlp.horizon=...")
+            raise WireError(field, str(e)) from None
+
+    # --- public ----------------------------------------------------------------------------
+    def for_plan(self, options: hydra_pb2.PlanOptions, field: str = "options") -> PlannerChoice:
+        """Plan RPC: PLANNER_DLP (also for UNSPECIFIED), PLANNER_CEM or PLANNER_MPPI."""
+        kind = check_enum(f"{field}.planner", options.planner, hydra_pb2.PlannerKind)
+        c = self._common(options, field)
+        args = dict(iterations=c["iterations"], candidates=c["candidates"], horizon=c["horizon"])
+        if kind == hydra_pb2.PLANNER_CEM:
+            from ..planning.cem import CEMConfig, CEMPlanner
+            if args["candidates"] is not None:  # keep the default elite fraction valid for small B
+                args["elites"] = max(1, min(CEMConfig.elites, args["candidates"] // 2 or 1))
+            planner = self._build(CEMPlanner, CEMConfig, self.model, self.motion, field, **args)
+        elif kind == hydra_pb2.PLANNER_MPPI:
+            from ..planning.mppi import MPPIConfig, MPPIPlanner
+            planner = self._build(MPPIPlanner, MPPIConfig, self.model, self.motion, field, **args)
+        else:
+            from ..planning.dlp import DLPConfig, DiscreteLatentPlanner
+            planner = self._build(DiscreteLatentPlanner, DLPConfig, self.model, self.motion, field,
+                                  weights=self._weights(options, f"{field}.weights"), **args)
+        return PlannerChoice(planner, c["constraints"], c["generator"], c["budget_s"])
+
+    def for_follow(self, mode: int, omega: float, options: hydra_pb2.PlanOptions, *, mode_field: str = "mode",
+                   omega_field: str = "omega", field: str = "options") -> PlannerChoice:
+        """FollowPath: FOLLOW_MODE_SAMPLING (also for UNSPECIFIED) or FOLLOW_MODE_CFG; ``omega``
+        0 = the server default 1.0, > 1 allowed."""
+        kind = check_enum(mode_field, mode, hydra_pb2.FollowMode)
+        if omega != 0 and not (math.isfinite(omega) and omega > 0):
+            raise WireError(omega_field, f"expected a finite guidance scale > 0 (0 = default 1.0), got {omega}")
+        c = self._common(options, field)
+        args = dict(num_candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
+        if kind == hydra_pb2.FOLLOW_MODE_CFG:
+            from ..planning.cfg import CFGConfig, CFGPathFollower
+            planner = self._build(CFGPathFollower, CFGConfig, self.model, self.motion, field, **args)
+        else:
+            from ..planning.sampling import SamplingConfig, SamplingPathFollower
+            planner = self._build(SamplingPathFollower, SamplingConfig, self.model, self.motion,
+                                  field, **args)
+        return PlannerChoice(planner, c["constraints"], c["generator"], c["budget_s"])

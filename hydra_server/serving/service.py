@@ -1,0 +1,500 @@
+"""The ``hydra.v1.HydraPlanner`` servicer (grpc.aio): Plan, FollowPath, Imagine, Drive, GetModelInfo.
+
+How a request flows: the handler validates and decodes it (images on a small CPU thread pool, so
+the event loop never waits on a JPEG decoder), builds the planner for its options, and submits
+one function to the :class:`~.worker.ModelWorker`, which owns the model; the handler awaits the
+result and packs the reply. Nothing on the event loop touches the model or blocks.
+
+Status codes (proto/hydra/v1/hydra.proto):
+
+- INVALID_ARGUMENT ``"field: message"`` for anything wrong in the request (the field is named);
+- RESOURCE_EXHAUSTED when the worker queue is full (gRPC itself answers it for over-size messages);
+- DEADLINE_EXCEEDED when the call's deadline passed while it waited for the worker;
+- UNAVAILABLE while the server drains;
+- INTERNAL ``"internal error (request id X)"`` for anything unexpected; the traceback is logged
+  server-side with the same id. A success always carries a plan (never an empty reply).
+
+Time budget of a plan: ``min(options.budget_ms from receipt, the call's deadline)``, less a small
+reserve (10 % of the call's time, at most 50 ms) for the winner's flow decode and the reply. The
+planner stops at an iteration boundary near it and returns its best plan so far
+(``iterations_done < iterations_requested``).
+
+Drive (latest observation wins): the session keeps the last K observations; whenever the worker
+is free for this session and an observation newer than the last planned one is held, it plans
+on the newest. An observation superseded before a plan started is dropped (counted in every
+DriveResponse and in ``hydra_observations_dropped_total``) but stays in the K-window as
+context. A plan never reuses an observation as its newest, so ``observation_stamp`` strictly
+increases along a session. FRAME_ROBOT goals and paths are anchored at the pose of the newest
+observation held when they arrive (or the first one after) and re-expressed for every later
+plan, so a goal stays put in the world as the robot drives; without odometry poses they stay
+relative to the robot. When the client half-closes, a pending observation is still planned on,
+then the stream ends with OK. When the server drains, a session ends with UNAVAILABLE after its
+current plan.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+import uuid
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import numpy as np
+import torch
+
+from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
+
+from ..planning.types import Deadline
+from . import wire
+from .metrics import ServerMetrics
+from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
+from .wire import WireError
+from .worker import DeadlineExpired, ModelWorker, QueueFull, WorkerStopped
+
+__all__ = ["HydraPlannerService", "MAX_IMAGINE_STEPS", "MAX_IMAGINE_NFE", "PROTO_VERSION"]
+
+log = logging.getLogger(__name__)
+
+PROTO_VERSION = "hydra.v1"
+# Imagine limits: 64 frames = 16 s of rollout at 4 Hz, already past where a world model's frames
+# mean much; 200 Euler steps = 4x the paper's visual NFE.
+MAX_IMAGINE_STEPS = 64
+MAX_IMAGINE_NFE = 200
+# Reserve of the call's time for the winner's decode and the reply: 10 %, at most 50 ms.
+_RESERVE_FRACTION, _RESERVE_MAX_S = 0.1, 0.05
+_ROBOT_ID_MAX = 64
+
+
+class Draining(Exception):
+    """The server is shutting down and takes no new calls."""
+
+
+@contextlib.contextmanager
+def _validation():
+    """Request validation: any ValueError raised here is the client's (INVALID_ARGUMENT); the same
+    exception from inside the worker would be a server bug (INTERNAL)."""
+    try:
+        yield
+    except WireError:
+        raise
+    except ValueError as e:
+        raise WireError("request", str(e)) from e
+
+
+def _robot(robot_id: str) -> str:
+    return repr(robot_id[:_ROBOT_ID_MAX]) if robot_id else "-"
+
+
+def _call_deadline(context) -> float | None:
+    """The call's deadline on the monotonic clock, or None without one."""
+    remaining = context.time_remaining()
+    if remaining is None or not math.isfinite(remaining) or remaining > 1e8:
+        return None
+    return time.monotonic() + remaining
+
+
+def _planner_deadline(received: float, call_deadline: float | None, budget_s: float | None) -> Deadline:
+    """The planner's anytime deadline (monotonic): the request's budget from receipt, bounded by the
+    call's deadline less the reply reserve."""
+    ends = []
+    if budget_s is not None:
+        ends.append(received + budget_s)
+    if call_deadline is not None:
+        ends.append(call_deadline - min(_RESERVE_MAX_S, _RESERVE_FRACTION * max(0.0, call_deadline - received)))
+    return Deadline(None) if not ends else Deadline(at=min(ends))
+
+
+class _DriveSession:
+    """State of one Drive stream, shared by its reader task and its planning loop (both on the
+    event loop)."""
+
+    def __init__(self, context_length: int):
+        self.window: deque[wire.ObservationEntry] = deque(maxlen=context_length)
+        self.received_at = 0.0  # perf_counter() when the newest observation arrived
+        self.received_mono = 0.0  # the same instant on the monotonic clock (deadlines)
+        self.has_new = False  # an observation newer than the last planned one is held
+        self.received = 0
+        self.dropped = 0
+        self.options = hydra_pb2.PlanOptions()
+        self.robot_id = ""
+        self.spec: wire.TargetSpec | None = None  # the goal or path
+        self.anchored = True  # False: a FRAME_ROBOT target still waiting for a pose to anchor at
+        self.follow: tuple[int, float] | None = None  # (mode, omega) for a path; None = a goal
+        self.choice: PlannerChoice | None = None
+        self.closed = False
+        self.error: BaseException | None = None
+        self.wake = asyncio.Event()
+
+    def newest_pose(self) -> np.ndarray | None:
+        return self.window[-1].pose if self.window else None
+
+    def set_target(self, spec: wire.TargetSpec, follow: tuple[int, float] | None) -> None:
+        # Anchor a FRAME_ROBOT target at the newest pose held now, or at the next plan's.
+        pose = self.newest_pose()
+        self.spec = spec.anchored(pose)
+        self.anchored = pose is not None or spec.frame != hydra_pb2.FRAME_ROBOT
+        self.follow = follow
+
+
+class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
+    """Args:
+        model: a HydraModel in eval mode on its device (owned by ``worker`` from now on).
+        worker: the model worker every model call goes through.
+        metrics: this server's metrics.
+        trained, checkpoint_metadata, device: reported by GetModelInfo.
+        decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
+    """
+
+    def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics, *, trained: bool = True,
+                 checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
+                 decode_threads: int = 2):
+        self.model = model
+        self.config = model.config
+        self.worker = worker
+        self.metrics = metrics
+        self.factory = PlannerFactory(model)
+        self.draining = False
+        self._sessions: set[_DriveSession] = set()
+        self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="hydra-decode")
+        c = self.config
+        self.device = device or str(next(model.parameters()).device)
+        self.model_info = hydra_pb2.ModelInfo(
+            preset=c.name, trainable_parameters=int(model.trainable_parameters()), rate_hz=1.0 / c.dt, dt=c.dt,
+            context_length=c.context_length, horizon=c.horizon, image_size=c.image_size,
+            image_codebook_size=c.image_codebook_size, pose_codebook_size=c.pose_codebook_size,
+            action_codebook_size=c.action_codebook_size, planners=list(PLANNERS), follow_modes=list(FOLLOW_MODES),
+            trained=bool(trained), proto_version=PROTO_VERSION, device=self.device,
+            checkpoint_metadata=dict(checkpoint_metadata or {}))
+        metrics.set_model_info({"preset": c.name, "device": self.device, "trained": str(bool(trained)).lower(),
+                                "proto_version": PROTO_VERSION, "context_length": c.context_length,
+                                "horizon": c.horizon, "image_size": c.image_size, "dt": c.dt,
+                                "trainable_parameters": self.model_info.trainable_parameters})
+
+    def begin_drain(self) -> None:
+        """New calls get UNAVAILABLE; open Drive sessions end (UNAVAILABLE) after their current
+        plan, so robots reconnect elsewhere at once instead of at the end of the grace period."""
+        self.draining = True
+        for session in self._sessions:
+            session.wake.set()
+
+    def close(self) -> None:
+        self._decode_pool.shutdown(wait=False, cancel_futures=True)
+
+    # --- plumbing --------------------------------------------------------------------------------
+    async def _decode(self, fn, *args):
+        """Run a decoding/validation function on the CPU pool (off the event loop)."""
+        with _validation():
+            return await asyncio.get_running_loop().run_in_executor(self._decode_pool, fn, *args)
+
+    def _status(self, e: BaseException, rpc: str, rid: str) -> tuple[grpc.StatusCode, str]:
+        if isinstance(e, WireError):
+            log.info("%s %s: invalid argument: %s", rpc, rid, e)
+            return grpc.StatusCode.INVALID_ARGUMENT, str(e)
+        if isinstance(e, QueueFull):
+            log.warning("%s %s: %s", rpc, rid, e)
+            return grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)
+        if isinstance(e, DeadlineExpired):
+            return grpc.StatusCode.DEADLINE_EXCEEDED, str(e)
+        if isinstance(e, (Draining, WorkerStopped)):
+            return grpc.StatusCode.UNAVAILABLE, "server is draining (shutting down); retry on another server"
+        log.error("%s %s: internal error", rpc, rid, exc_info=e)
+        return grpc.StatusCode.INTERNAL, f"internal error (request id {rid})"
+
+    @contextlib.asynccontextmanager
+    async def _rpc(self, rpc: str, context):
+        """Per-RPC bookkeeping: request id, in-flight gauge, status mapping, duration metric."""
+        t0 = time.perf_counter()
+        rid = uuid.uuid4().hex[:12]
+        code = grpc.StatusCode.OK
+        gauge = self.metrics.in_flight.labels(rpc=rpc)
+        gauge.inc()
+        try:
+            if self.draining:
+                raise Draining()
+            yield rid
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            raise
+        except grpc.aio.AbortError:
+            raise
+        except Exception as e:  # noqa: BLE001 -- every failure becomes a status, never a crash
+            code, message = self._status(e, rpc, rid)
+            await context.abort(code, message)
+        finally:
+            gauge.dec()
+            self.metrics.observe_request(rpc, code.name, time.perf_counter() - t0)
+
+    def _timing_ms(self, plan, *, queue_s: float, decode_s: float, received: float) -> dict[str, float]:
+        t = plan.timing
+        return {"queue": queue_s * 1e3, "image_decode": decode_s * 1e3, "vae": t.get("vae", 0.0) * 1e3,
+                "encode": t.get("encode", 0.0) * 1e3, "search": t.get("search", 0.0) * 1e3,
+                "decode": t.get("decode", 0.0) * 1e3, "total": (time.perf_counter() - received) * 1e3}
+
+    async def _run_plan(self, rpc: str | None, choice: PlannerChoice, entries: list[wire.ObservationEntry],
+                        goal, *, received: float, received_mono: float, call_deadline: float | None,
+                        decode_s: float, rid: str, omit_candidates: bool) -> hydra_pb2.PlanResponse:
+        """Plan on the worker and pack the reply (shared by Plan, FollowPath, Drive and the warm-up,
+        whose ``rpc`` None keeps it out of the metrics)."""
+        c = self.config
+        deadline = _planner_deadline(received_mono, call_deadline, choice.budget_s)
+
+        def work(job):
+            history = wire.build_history(entries, c.image_size, c.context_length)
+            return choice.planner.plan(history, goal, constraints=choice.constraints, deadline=deadline,
+                                       generator=choice.generator)
+
+        done = await self.worker.submit(work, deadline=call_deadline)
+        plan = done.value
+        timing = self._timing_ms(plan, queue_s=done.queue_seconds, decode_s=decode_s, received=received)
+        resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=rid, timing_ms=timing,
+                                  omit_candidates=omit_candidates)
+        if rpc is not None:
+            self.metrics.observe_plan(rpc, plan, {k: v / 1e3 for k, v in timing.items()}, timing["total"] / 1e3)
+        return resp
+
+    def _decode_plan_request(self, request: hydra_pb2.PlanRequest):
+        t0 = time.perf_counter()
+        c = self.config
+        entries = wire.decode_history(request.history, c.image_size, c.context_length)
+        if not request.HasField("goal"):
+            raise WireError("goal", "expected a goal pose, a goal image, or both")
+        goal = wire.goal_spec(request.goal, c.image_size).resolve(entries[-1].pose)
+        return entries, goal, time.perf_counter() - t0
+
+    def _decode_follow_request(self, request: hydra_pb2.FollowPathRequest):
+        t0 = time.perf_counter()
+        c = self.config
+        entries = wire.decode_history(request.history, c.image_size, c.context_length)
+        spec = wire.path_spec(request.path, request.subgoal if request.HasField("subgoal") else None, request.frame)
+        return entries, spec.resolve(entries[-1].pose), time.perf_counter() - t0
+
+    # --- unary RPCs ------------------------------------------------------------------------------
+    async def Plan(self, request: hydra_pb2.PlanRequest, context) -> hydra_pb2.PlanResponse:
+        received, received_mono = time.perf_counter(), time.monotonic()
+        async with self._rpc("Plan", context) as rid:
+            call_deadline = _call_deadline(context)
+            with _validation():
+                choice = self.factory.for_plan(request.options)
+            entries, goal, decode_s = await self._decode(self._decode_plan_request, request)
+            resp = await self._run_plan("Plan", choice, entries, goal, received=received, received_mono=received_mono,
+                                        call_deadline=call_deadline, decode_s=decode_s, rid=rid,
+                                        omit_candidates=request.options.omit_candidates)
+            log.debug("Plan %s robot=%s planner=%s %.1f ms", rid, _robot(request.robot_id), resp.planner,
+                      resp.timing.total_ms)
+            return resp
+
+    async def FollowPath(self, request: hydra_pb2.FollowPathRequest, context) -> hydra_pb2.PlanResponse:
+        received, received_mono = time.perf_counter(), time.monotonic()
+        async with self._rpc("FollowPath", context) as rid:
+            call_deadline = _call_deadline(context)
+            with _validation():
+                choice = self.factory.for_follow(request.mode, request.omega, request.options)
+            entries, goal, decode_s = await self._decode(self._decode_follow_request, request)
+            resp = await self._run_plan("FollowPath", choice, entries, goal, received=received,
+                                        received_mono=received_mono, call_deadline=call_deadline, decode_s=decode_s,
+                                        rid=rid, omit_candidates=request.options.omit_candidates)
+            log.debug("FollowPath %s robot=%s mode=%s %.1f ms", rid, _robot(request.robot_id), resp.planner,
+                      resp.timing.total_ms)
+            return resp
+
+    async def GetModelInfo(self, request: hydra_pb2.GetModelInfoRequest, context) -> hydra_pb2.ModelInfo:
+        async with self._rpc("GetModelInfo", context):
+            return self.model_info
+
+    # --- Imagine (server streaming) ----------------------------------------------------------------
+    def _decode_imagine_request(self, request: hydra_pb2.ImagineRequest):
+        c = self.config
+        entries = wire.decode_history(request.history, c.image_size, c.context_length)
+        n = len(request.actions)
+        if n == 0:
+            raise WireError("actions", "expected at least one commanded action")
+        steps = request.steps or n
+        if steps > n:
+            raise WireError("steps", f"{steps} frames requested but only {n} actions given")
+        if steps > MAX_IMAGINE_STEPS:
+            raise WireError("steps", f"{steps} exceeds the limit of {MAX_IMAGINE_STEPS} frames")
+        if request.nfe > MAX_IMAGINE_NFE:
+            raise WireError("nfe", f"{request.nfe} exceeds the limit of {MAX_IMAGINE_NFE}")
+        wire.check_enum("format", request.format, hydra_pb2.ImageFormat)
+        actions = torch.tensor([[wire.finite(f"actions[{i}].v", a.v), wire.finite(f"actions[{i}].w", a.w)]
+                                for i, a in enumerate(request.actions[:steps])], dtype=torch.float32)
+        return entries, actions
+
+    async def Imagine(self, request: hydra_pb2.ImagineRequest, context):
+        async with self._rpc("Imagine", context) as rid:
+            async with contextlib.aclosing(self._imagine(request, context, rid)) as frames:
+                async for frame in frames:
+                    yield frame
+
+    async def _imagine(self, request: hydra_pb2.ImagineRequest, context, rid: str):
+        from ..planning.imagine import imagine  # lazily: the planning package may still grow
+
+        c, model = self.config, self.model
+        call_deadline = _call_deadline(context)
+        entries, actions = await self._decode(self._decode_imagine_request, request)
+        nfe, fmt = request.nfe or None, request.format
+        generator = torch.Generator().manual_seed(int(request.seed)) if request.seed else None
+        stamp0 = entries[-1].stamp
+        frames: asyncio.Queue = asyncio.Queue()
+
+        def work(job):
+            history = wire.build_history(entries, c.image_size, c.context_length)
+            sent = 0
+            for f in imagine(model, history, actions, nfe=nfe, generator=generator):
+                pose = f.pose.detach().double().cpu().tolist()
+                msg = hydra_pb2.ImaginedFrame(
+                    step=f.step, stamp=stamp0 + f.step * c.dt, image=wire.encode_image(f.image, fmt),
+                    pose=hydra_pb2.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]), c_vq=f.c_vq, c_ent=f.c_ent)
+                # Each frame goes out as soon as it exists, not when the rollout ends.
+                job.loop.call_soon_threadsafe(frames.put_nowait, msg)
+                sent += 1
+                if job.cancelled() or job.remaining() <= 0:
+                    break  # nobody is listening any more: free the model
+            return sent
+
+        fut = self.worker.submit(work, deadline=call_deadline)
+        try:
+            while True:
+                if not frames.empty():
+                    yield frames.get_nowait()
+                    continue
+                if fut.done():
+                    fut.result()  # raises the worker's exception, if any
+                    # Frames are posted before the result, so the queue holds them all by now.
+                    while not frames.empty():
+                        yield frames.get_nowait()
+                    return
+                getter = asyncio.ensure_future(frames.get())
+                await asyncio.wait({getter, fut}, return_when=asyncio.FIRST_COMPLETED)
+                if getter.done():
+                    yield getter.result()
+                else:
+                    getter.cancel()
+        finally:
+            if not fut.done():
+                fut.cancel()  # the worker sees job.cancelled() and stops after the current frame
+
+    # --- Drive (bidirectional) -----------------------------------------------------------------------
+    async def Drive(self, request_iterator, context):
+        async with self._rpc("Drive", context) as rid:
+            self.metrics.drive_sessions.inc()
+            try:
+                async with contextlib.aclosing(self._drive(request_iterator, context, rid)) as responses:
+                    async for resp in responses:
+                        yield resp
+            finally:
+                self.metrics.drive_sessions.dec()
+
+    def _drive_choice(self, s: _DriveSession) -> PlannerChoice:
+        """The planner for the session's options and target kind (validates the options)."""
+        with _validation():
+            if s.follow is not None:
+                mode, omega = s.follow
+                return self.factory.for_follow(mode, omega, s.options, mode_field="path.mode",
+                                               omega_field="path.omega", field="config.options")
+            return self.factory.for_plan(s.options, field="config.options")
+
+    async def _drive_reader(self, request_iterator, s: _DriveSession) -> None:
+        c = self.config
+        try:
+            async for req in request_iterator:
+                kind = req.WhichOneof("update")
+                if kind == "observation":
+                    entry = await self._decode(wire.decode_observation, req.observation, c.image_size, "observation")
+                    if s.window and not entry.stamp > s.window[-1].stamp:
+                        raise WireError("observation.stamp", f"stamps must strictly increase within a session: "
+                                                             f"{entry.stamp} follows {s.window[-1].stamp}")
+                    s.window.append(entry)
+                    s.received += 1
+                    self.metrics.observations_received.inc()
+                    if s.has_new:  # the previous one was never planned on: superseded
+                        s.dropped += 1
+                        self.metrics.observations_dropped.inc()
+                    s.has_new, s.received_at, s.received_mono = True, time.perf_counter(), time.monotonic()
+                elif kind == "config":
+                    s.options, s.robot_id = req.config.options, req.config.robot_id
+                    s.choice = self._drive_choice(s)  # validates now, not at the next plan
+                elif kind == "goal":
+                    spec = await self._decode(wire.goal_spec, req.goal, c.image_size)
+                    s.set_target(spec, None)
+                    s.choice = self._drive_choice(s)
+                elif kind == "path":
+                    p = req.path
+                    with _validation():
+                        spec = wire.path_spec(p.path, None, p.frame, field="path.path", frame_field="path.frame")
+                    s.set_target(spec, (p.mode, p.omega))
+                    s.choice = self._drive_choice(s)
+                else:
+                    raise WireError("update", "expected an observation, goal, path or config")
+                s.wake.set()
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001 -- handed to the planning loop, which ends the call with it
+            s.error = e
+        finally:
+            s.closed = True
+            s.wake.set()
+
+    async def _drive(self, request_iterator, context, rid: str):
+        c = self.config
+        s = _DriveSession(c.context_length)
+        reader = asyncio.create_task(self._drive_reader(request_iterator, s))
+        call_deadline = _call_deadline(context)
+        plans = 0
+        self._sessions.add(s)
+        log.info("Drive %s: session opened", rid)
+        try:
+            while True:
+                await s.wake.wait()
+                s.wake.clear()
+                if s.error is not None:
+                    raise s.error
+                if self.draining:
+                    raise Draining()
+                if s.has_new and s.spec is not None:
+                    entries = list(s.window)  # snapshot: later arrivals do not change this plan
+                    newest = entries[-1]
+                    s.has_new = False  # this observation is now planned on, never again
+                    if not s.anchored and newest.pose is not None:
+                        s.spec, s.anchored = s.spec.anchored(newest.pose), True
+                    with _validation():
+                        goal = s.spec.resolve(newest.pose)
+                    rid_plan = f"{rid}-{plans}"
+                    plan = await self._run_plan(
+                        "Drive", s.choice, entries, goal, received=s.received_at, received_mono=s.received_mono,
+                        call_deadline=call_deadline, decode_s=newest.decode_seconds, rid=rid_plan,
+                        omit_candidates=s.options.omit_candidates)
+                    plans += 1
+                    yield hydra_pb2.DriveResponse(plan=plan, observations_received=s.received,
+                                                  observations_dropped=s.dropped)
+                    s.wake.set()  # re-check at once: observations may have arrived meanwhile
+                    continue
+                if s.closed:
+                    if s.error is not None:
+                        raise s.error
+                    break
+        finally:
+            self._sessions.discard(s)
+            reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await reader
+            log.info("Drive %s robot=%s: session closed after %d plans, %d observations (%d dropped)", rid,
+                     _robot(s.robot_id), plans, s.received, s.dropped)
+
+    # --- warm-up -----------------------------------------------------------------------------------
+    async def warm_up(self) -> float:
+        """One tiny plan through the whole path (worker, planner, packing): the first call pays for
+        lazy initialisation (kernels, allocator) here instead of on a robot's first request.
+        Returns its duration in seconds."""
+        t0 = time.perf_counter()
+        choice = self.factory.for_plan(hydra_pb2.PlanOptions(iterations=1, candidates=2))
+        entries = [wire.ObservationEntry(0.0, None, np.zeros(3), None)]
+        goal = wire.TargetSpec(np.array([[1.0, 0.0]]), False, hydra_pb2.FRAME_ROBOT).resolve(np.zeros(3))
+        await self._run_plan(None, choice, entries, goal, received=t0, received_mono=time.monotonic(),
+                             call_deadline=None, decode_s=0.0, rid="warmup", omit_candidates=True)
+        return time.perf_counter() - t0

@@ -1,0 +1,186 @@
+"""The model worker: one thread owns the model and its device; RPC handlers hand it work.
+
+Why one thread: a GPU runs one model pass at a time anyway, torch calls block, and a single owner
+means no locking around the model and no contention between requests for device memory. The
+asyncio event loop stays free to accept, decode and answer while the worker computes.
+
+- :meth:`ModelWorker.submit` enqueues ``fn`` and returns an asyncio future for its result. At
+  most ``max_queue`` jobs wait (the running one not counted); one more raises :class:`QueueFull`
+  (the servicer's RESOURCE_EXHAUSTED).
+- A job whose caller went away (its future was cancelled, e.g. the RPC was cancelled) or whose
+  deadline passed while it waited is skipped, never run: its answer could not be delivered.
+- ``fn(job)`` runs on the worker thread with a :class:`Job`: ``job.remaining()`` is the time left
+  (seconds, ``inf`` without a deadline), ``job.cancelled()`` lets long work (Imagine) stop early.
+- The result is a :class:`Done` with the value and the measured queue and run times.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+__all__ = ["ModelWorker", "Job", "Done", "QueueFull", "WorkerStopped", "DeadlineExpired"]
+
+log = logging.getLogger(__name__)
+
+
+class QueueFull(Exception):
+    """The worker's queue holds ``max_queue`` jobs already."""
+
+
+class WorkerStopped(Exception):
+    """The worker is stopping or stopped: no new work is accepted (the servicer's UNAVAILABLE)."""
+
+
+class DeadlineExpired(Exception):
+    """The job's deadline passed before the worker could start it."""
+
+
+@dataclass
+class Done:
+    value: Any
+    queue_seconds: float  # submit -> start on the worker
+    run_seconds: float  # start -> end of fn
+
+
+@dataclass
+class Job:
+    fn: Callable[["Job"], Any]
+    deadline: float | None  # time.monotonic() seconds; None = none
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future
+    submitted: float = field(default_factory=time.perf_counter)
+    _cancel: threading.Event = field(default_factory=threading.Event)
+
+    def remaining(self) -> float:
+        """Seconds until the deadline (``inf`` without one; <= 0 once passed)."""
+        return math.inf if self.deadline is None else self.deadline - time.monotonic()
+
+    def cancelled(self) -> bool:
+        """Whether the caller has gone away (set from the event loop, read here thread-safely)."""
+        return self._cancel.is_set()
+
+
+def _resolve(fut: asyncio.Future, value=None, exc: BaseException | None = None) -> None:
+    # Runs on the loop thread; the caller may have been cancelled in the meantime.
+    if fut.done():
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(value)
+
+
+class ModelWorker:
+    """A single thread executing submitted functions in FIFO order.
+
+    Args:
+        max_queue: jobs allowed to wait (>= 1).
+        on_depth: optional callback ``(waiting_jobs: int)``, called from either thread whenever
+            the depth changes (a Prometheus gauge is thread-safe).
+    """
+
+    def __init__(self, max_queue: int = 8, *, on_depth: Callable[[int], None] | None = None,
+                 name: str = "hydra-model-worker"):
+        if not (isinstance(max_queue, int) and max_queue >= 1):
+            raise ValueError(f"max_queue={max_queue!r} is invalid: expected an integer >= 1")
+        self.max_queue = max_queue
+        self._on_depth = on_depth
+        self._q: queue.Queue[Job | None] = queue.Queue()
+        self._lock = threading.Lock()
+        self._waiting = 0
+        self._accepting = True
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def depth(self) -> int:
+        """Jobs waiting (not counting the one running)."""
+        return self._waiting
+
+    def _depth_changed(self, delta: int) -> None:
+        with self._lock:
+            self._waiting += delta
+            n = self._waiting
+        if self._on_depth is not None:
+            self._on_depth(n)
+
+    def submit(self, fn: Callable[[Job], Any], *, deadline: float | None = None) -> asyncio.Future:
+        """Queue ``fn``; must be called from a running event loop. ``deadline``: absolute
+        ``time.monotonic()`` seconds after which the job is skipped if it has not started.
+        Returns an awaitable resolving to :class:`Done` (or raising fn's exception,
+        :class:`DeadlineExpired`, :class:`WorkerStopped`). Raises :class:`QueueFull` and
+        :class:`WorkerStopped` immediately."""
+        loop = asyncio.get_running_loop()
+        with self._lock:
+            if not self._accepting:
+                raise WorkerStopped("the model worker is stopping")
+            if self._waiting >= self.max_queue:
+                raise QueueFull(f"the model worker's queue is full ({self.max_queue} requests waiting)")
+            self._waiting += 1
+            n = self._waiting
+        if self._on_depth is not None:
+            self._on_depth(n)
+        fut = loop.create_future()
+        job = Job(fn, deadline, loop, fut)
+        fut.add_done_callback(lambda f: job._cancel.set() if f.cancelled() else None)
+        self._q.put(job)
+        return fut
+
+    def _run(self) -> None:
+        while True:
+            job = self._q.get()
+            if job is None:
+                return
+            self._depth_changed(-1)
+            start = time.perf_counter()
+            waited = start - job.submitted
+            if job.cancelled():
+                continue
+            if job.remaining() <= 0:
+                self._post(job, exc=DeadlineExpired(f"deadline passed after {waited * 1e3:.0f} ms in the queue"))
+                continue
+            try:
+                value = job.fn(job)
+            except BaseException as e:  # delivered to the awaiting handler, which maps it to a status
+                self._post(job, exc=e)
+            else:
+                self._post(job, value=Done(value, waited, time.perf_counter() - start))
+
+    @staticmethod
+    def _post(job: Job, value=None, exc: BaseException | None = None) -> None:
+        try:
+            job.loop.call_soon_threadsafe(_resolve, job.future, value, exc)
+        except RuntimeError:  # the loop is closed: nobody is waiting any more
+            pass
+
+    async def stop(self, timeout: float | None = None, *, drain: bool = True) -> None:
+        """Stop accepting work; with ``drain`` finish what is queued, else fail it with
+        WorkerStopped; then end the thread (waited for without blocking the loop)."""
+        with self._lock:
+            self._accepting = False
+        if not drain:
+            while True:
+                try:
+                    job = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if job is not None:
+                    self._depth_changed(-1)
+                    self._post(job, exc=WorkerStopped("the server is shutting down"))
+        self._q.put(None)
+        await asyncio.to_thread(self._thread.join, timeout)
+        if self._thread.is_alive():
+            log.warning("model worker still busy after %.1f s; leaving it (daemon thread)", timeout or 0)
+
+    def stop_nowait(self) -> None:
+        """Synchronous variant for tear-down paths without a loop: no new work, thread ends after the queue."""
+        with self._lock:
+            self._accepting = False
+        self._q.put(None)
