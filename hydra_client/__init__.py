@@ -1,1 +1,52 @@
-"""hydra-nav robot-side thin client; never imports torch."""
+"""hydra-nav robot-side thin client; never imports torch.
+
+A robot talks to a ``hydra-server`` (the GPU workstation holding the Hydra navigation World Action
+Model) over gRPC (``hydra.v1``). This package depends only on grpcio, protobuf, numpy and
+opencv-python-headless, and never imports torch or hydra_server, directly or indirectly (a test
+checks ``sys.modules``).
+
+- :class:`HydraClient`: ``plan``, ``follow_path``, ``imagine``, ``model_info``, ``drive``.
+- :class:`DriveSession`: background Drive stream; ``send_observation`` never blocks the control
+  loop; ``command(now)`` gives a safe (v, w) at any rate (blending + deadman); reconnects.
+- :func:`ensemble` / :class:`ChunkBlender`: ACT temporal ensembling of action chunks.
+- :class:`Deadman`: bounded-deceleration stop on plan expiry or link loss.
+- :func:`observation`, :func:`encode_image`: message helpers; :class:`Plan`,
+  :class:`ImaginedFrame`, :class:`ModelInfo`: replies as numpy.
+
+Units SI (m, rad, s); stamps on the robot's clock; plans in the robot frame of the newest
+observation.
+"""
+from hydra_client.blending import Chunk, ChunkBlender, ensemble
+from hydra_client.client import HydraClient
+from hydra_client.deadman import Deadman
+from hydra_client.errors import HydraError
+from hydra_client.messages import (
+    ImaginedFrame,
+    ModelInfo,
+    Plan,
+    decode_image,
+    encode_image,
+    observation,
+    pack_array,
+    unpack_array,
+)
+from hydra_client.session import DriveSession, SessionStats
+
+__all__ = [
+    "HydraClient",
+    "HydraError",
+    "Plan",
+    "ImaginedFrame",
+    "ModelInfo",
+    "DriveSession",
+    "SessionStats",
+    "ChunkBlender",
+    "Chunk",
+    "ensemble",
+    "Deadman",
+    "observation",
+    "encode_image",
+    "decode_image",
+    "pack_array",
+    "unpack_array",
+]

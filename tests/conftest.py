@@ -1,23 +1,30 @@
 import pytest
-import torch
 
-from hydra_server.model.config import get_preset
-from hydra_server.model.hydra import HydraModel
+# torch and the server are imported lazily, so that the client's tests collect on a client-only
+# install (no torch) too.
 
 
 @pytest.fixture
 def tiny_config():
+    from hydra_server.model.config import get_preset
+
     return get_preset("tiny")
 
 
 @pytest.fixture
 def tiny_model(tiny_config):
+    import torch
+
+    from hydra_server.model.hydra import HydraModel
+
     torch.manual_seed(0)
     return HydraModel(tiny_config).eval()
 
 
 def make_batch(config, batch_size=2, seed=0):
     """A synthetic batch with the layout of hydra_server.model.training (metric, robot frame)."""
+    import torch
+
     g = torch.Generator().manual_seed(seed)
     B, K, H = batch_size, config.context_length, config.horizon
     C, L = config.latent_channels, config.latent_size

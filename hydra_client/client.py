@@ -1,0 +1,296 @@
+"""HydraClient: the robot's handle on a hydra-server (unary calls, Imagine stream, Drive sessions).
+
+Mirrors a local planner's interface (openpi-client style): numpy in, numpy out; the wire format
+stays inside. Every unary/streaming call carries a gRPC deadline (``timeout`` seconds, default
+from the constructor); for Plan/FollowPath that deadline is also the planner's time budget (near
+it the server returns its best plan so far). Failures raise :class:`HydraError` with the status
+code, details and request id.
+
+Frames: history poses are (x, y, yaw) in the robot's odometry frame; plan poses and actions come
+back in the robot frame of the newest observation. Stamps are robot-clock seconds.
+"""
+from __future__ import annotations
+
+import threading
+import weakref
+from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
+
+import grpc
+
+from hydra_client._proto import hydra_pb2 as pb
+from hydra_client._proto import hydra_pb2_grpc as pb_grpc
+from hydra_client.errors import HydraError, from_rpc_error
+from hydra_client.messages import (
+    ImaginedFrame,
+    ModelInfo,
+    Plan,
+    history_to_proto,
+    imagined_frame_from_proto,
+    model_info_from_proto,
+    plan_from_proto,
+)
+from hydra_client import requests as rq
+
+__all__ = ["HydraClient", "DEFAULT_CHANNEL_OPTIONS"]
+
+# gRPC's own reconnect backoff defaults to 1 s growing to 120 s: after a server restart the channel
+# could sit in TRANSIENT_FAILURE for minutes. Keep it short; DriveSession adds its own jittered
+# backoff on top, so a dead server is still not hammered.
+DEFAULT_CHANNEL_OPTIONS = (
+    ("grpc.initial_reconnect_backoff_ms", 100),
+    ("grpc.min_reconnect_backoff_ms", 100),
+    ("grpc.max_reconnect_backoff_ms", 2000),
+    # Room for raw images and candidate sets (the default 4 MiB is tight for raw 224^2 histories).
+    ("grpc.max_receive_message_length", 32 * 1024 * 1024),
+    ("grpc.max_send_message_length", 32 * 1024 * 1024),
+)
+
+
+def _merge_options(user: Optional[Sequence[tuple]]) -> list:
+    merged = dict(DEFAULT_CHANNEL_OPTIONS)
+    for key, value in user or ():
+        merged[key] = value  # the caller's value wins
+    return list(merged.items())
+
+
+def _check_timeout(timeout: Any, name: str = "timeout") -> float:
+    try:
+        t = float(timeout)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected seconds > 0, got {timeout!r}") from None
+    if not t > 0 or t != t or t == float("inf"):
+        raise ValueError(f"{name}: expected finite seconds > 0, got {timeout!r}")
+    return t
+
+
+class HydraClient:
+    """Client for ``hydra.v1.HydraPlanner``.
+
+    Args:
+        target: "host:port" of the hydra-server.
+        timeout: default deadline of every call, seconds.
+        credentials: ``grpc.ChannelCredentials`` for a TLS channel; None = insecure channel (a
+            trusted robot network).
+        options: extra gRPC channel options ``[(key, value), ...]``; they override
+            :data:`DEFAULT_CHANNEL_OPTIONS`.
+        robot_id: free text sent with each request for the server's logs.
+
+    Usable as a context manager; :meth:`close` also closes Drive sessions it started.
+    """
+
+    def __init__(self, target: str, timeout: float = 2.0, credentials: Optional[grpc.ChannelCredentials] = None,
+                 options: Optional[Sequence[tuple]] = None, robot_id: str = ""):
+        if not isinstance(target, str) or not target:
+            raise ValueError(f"target: expected 'host:port', got {target!r}")
+        self.target = target
+        self.timeout = _check_timeout(timeout)
+        self.robot_id = str(robot_id)
+        opts = _merge_options(options)
+        if credentials is None:
+            self._channel = grpc.insecure_channel(target, options=opts)
+        else:
+            self._channel = grpc.secure_channel(target, credentials, options=opts)
+        self._stub = pb_grpc.HydraPlannerStub(self._channel)
+        self._sessions: "weakref.WeakSet" = weakref.WeakSet()
+        self._lock = threading.Lock()
+        self._closed = False
+
+    # ----------------------------------------------------------------------------------------
+    def _deadline(self, timeout: Optional[float]) -> float:
+        if self._closed:
+            raise HydraError(grpc.StatusCode.CANCELLED, "client is closed")
+        return self.timeout if timeout is None else _check_timeout(timeout)
+
+    def _unary(self, method: Callable, request: Any, timeout: Optional[float]) -> Any:
+        t = self._deadline(timeout)
+        try:
+            return method(request, timeout=t)
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+
+    # ----------------------------------------------------------------------------------------
+    def plan(
+        self,
+        history: Sequence[Any],
+        goal_xy: Optional[Sequence[float]] = None,
+        goal_image: Optional[Any] = None,
+        goal_visible: bool = False,
+        planner: str = "dlp",
+        iterations: Optional[int] = None,
+        candidates: Optional[int] = None,
+        horizon: Optional[int] = None,
+        weights: Optional[Mapping[str, float]] = None,
+        constraints: Optional[Mapping[str, Any]] = None,
+        budget_ms: Optional[float] = None,
+        seed: Optional[int] = None,
+        timeout: Optional[float] = None,
+        *,
+        goal_frame: str = "robot",
+        omit_candidates: bool = False,
+    ) -> Plan:
+        """Plan toward a goal (Discrete Latent Planning, or the CEM/MPPI baselines).
+
+        Args:
+            history: observations oldest first, strictly increasing stamps; the last one is "now"
+                (``observation()`` results or dicts stamp/image/pose/last_action).
+            goal_xy: (x, y[, yaw]) metres/radians in ``goal_frame`` ("robot" = robot frame at the
+                newest observation, "odom" = odometry frame).
+            goal_image: goal view (uint8 RGB (H, W, 3), JPEG/PNG bytes); C_img only if goal_visible.
+            planner: "dlp", "cem" or "mppi".
+            iterations, candidates, horizon, weights, constraints, budget_ms, seed: see
+                :func:`hydra_client.requests.options_proto`; None = server default.
+            timeout: deadline in seconds (default: the client's); it also bounds the search.
+        """
+        req = pb.PlanRequest(
+            history=history_to_proto(history),
+            goal=rq.goal_proto(goal_xy, goal_image, goal_visible, goal_frame),
+            options=rq.options_proto(planner, iterations, candidates, horizon, weights, constraints,
+                                     budget_ms, seed, omit_candidates),
+            robot_id=self.robot_id,
+        )
+        return plan_from_proto(self._unary(self._stub.Plan, req, timeout))
+
+    def follow_path(
+        self,
+        history: Sequence[Any],
+        path: Optional[Any] = None,
+        subgoal: Optional[Sequence[float]] = None,
+        frame: str = "robot",
+        mode: str = "sampling",
+        omega: Optional[float] = None,
+        horizon: Optional[int] = None,
+        candidates: Optional[int] = None,
+        constraints: Optional[Mapping[str, Any]] = None,
+        budget_ms: Optional[float] = None,
+        seed: Optional[int] = None,
+        timeout: Optional[float] = None,
+        *,
+        omit_candidates: bool = False,
+    ) -> Plan:
+        """Local path following of an external global planner's path (or one lookahead subgoal).
+
+        Args:
+            path: (N, 2) waypoints in metres, nearest first, in ``frame``; or None with ``subgoal``.
+            subgoal: (x, y) metres in ``frame`` (used when ``path`` is None).
+            frame: "robot" (robot frame at the newest observation) or "odom".
+            mode: "sampling" (prior candidates, truncated Chamfer cost) or "cfg"
+                (classifier-free guidance toward the subgoal).
+            omega: guidance scale (> 0; > 1 allowed); None = server default (1.0).
+        """
+        if (path is None) == (subgoal is None):
+            raise ValueError("path: give exactly one of path (N, 2) or subgoal (x, y)")
+        req = pb.FollowPathRequest(
+            history=history_to_proto(history),
+            frame=rq.frame_enum(frame),
+            mode=rq.follow_mode_enum(mode),
+            omega=rq.omega_value(omega),
+            options=rq.options_proto(None, None, candidates, horizon, None, constraints, budget_ms, seed,
+                                     omit_candidates),
+            robot_id=self.robot_id,
+        )
+        if path is not None:
+            req.path.extend(rq.path_points(path, "path"))
+        else:
+            x, y = rq._finite_vector(subgoal, 2, "subgoal", "(x, y) in metres")
+            req.subgoal.CopyFrom(pb.Point2D(x=x, y=y))
+        return plan_from_proto(self._unary(self._stub.FollowPath, req, timeout))
+
+    def imagine(
+        self,
+        history: Sequence[Any],
+        actions: Any,
+        steps: Optional[int] = None,
+        nfe: Optional[int] = None,
+        format: str = "jpeg",
+        timeout: Optional[float] = None,
+        *,
+        seed: Optional[int] = None,
+    ) -> Iterator[ImaginedFrame]:
+        """World-model rollout for commanded actions; yields one :class:`ImaginedFrame` per step
+        as the server computes it.
+
+        Args:
+            actions: (S, 2) commands (v m/s, w rad/s), a_t first.
+            steps: frames to predict (1..S); None = S.
+            nfe: visual flow-head Euler steps; None = server default (50).
+            format: image format of the frames: "jpeg", "png" or "raw".
+            timeout: deadline of the WHOLE stream, seconds (rollouts take longer than plans;
+                pass a larger one).
+
+        The arguments are checked and the call is started before the first ``next()``; breaking
+        out of the loop cancels the stream.
+        """
+        vels = rq.velocities(actions, "actions")
+        req = pb.ImagineRequest(history=history_to_proto(history), actions=vels,
+                                format=rq.image_format_enum(format))
+        if steps is not None:
+            req.steps = rq._positive_int(steps, "steps", len(vels))
+        if nfe is not None:
+            req.nfe = rq._positive_int(nfe, "nfe")
+        if seed is not None and seed != 0:
+            req.seed = rq._positive_int(seed, "seed", rq._UINT64_MAX)
+        t = self._deadline(timeout)
+        try:
+            call = self._stub.Imagine(req, timeout=t)
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        return self._frames(call)
+
+    @staticmethod
+    def _frames(call) -> Iterator[ImaginedFrame]:
+        try:
+            for msg in call:
+                yield imagined_frame_from_proto(msg)
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        finally:
+            call.cancel()  # no-op when the stream already finished; stops it when abandoned
+
+    def model_info(self, timeout: Optional[float] = None) -> ModelInfo:
+        """What the served model is (preset, dt, K, H, image size, codebooks, planners, device)."""
+        return model_info_from_proto(self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(), timeout))
+
+    # ----------------------------------------------------------------------------------------
+    def drive(self, **kwargs: Any) -> "DriveSession":
+        """Start a :class:`hydra_client.DriveSession` (background bidirectional Drive stream).
+
+        Keyword arguments are those of :class:`DriveSession` (goal/path, planner options,
+        blending, deadman, reconnect backoff, clock).
+        """
+        from hydra_client.session import DriveSession  # session imports this module
+
+        if self._closed:
+            raise HydraError(grpc.StatusCode.CANCELLED, "client is closed")
+        kwargs.setdefault("robot_id", self.robot_id)
+        session = DriveSession(self._stub, **kwargs)
+        with self._lock:
+            self._sessions.add(session)
+        return session
+
+    def wait_ready(self, timeout: Optional[float] = None) -> None:
+        """Block until the channel is connected (raises HydraError DEADLINE_EXCEEDED otherwise)."""
+        t = self._deadline(timeout)
+        try:
+            grpc.channel_ready_future(self._channel).result(timeout=t)
+        except grpc.FutureTimeoutError:
+            raise HydraError(grpc.StatusCode.DEADLINE_EXCEEDED, f"channel to {self.target} not ready after {t} s") from None
+
+    def close(self) -> None:
+        """Close Drive sessions started here, then the channel. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            sessions = list(self._sessions)
+        for s in sessions:
+            s.close()
+        self._channel.close()
+
+    def __enter__(self) -> "HydraClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"HydraClient({self.target!r}, timeout={self.timeout})"

@@ -1,0 +1,507 @@
+"""DriveSession: the robot's side of the bidirectional Drive stream.
+
+The robot's control loop calls :meth:`DriveSession.send_observation` (never blocks on the network:
+a latest-wins slot, the newest observation replaces one not yet sent) and
+:meth:`DriveSession.command` at its own control rate; a background thread runs the gRPC stream.
+
+::
+
+    session = client.drive(goal_xy=(5.0, 0.0), goal_frame="odom")
+    while running:
+        session.send_observation(observation(stamp=now(), image=rgb, pose=odom, last_action=cmd))
+        cmd = session.command(now())          # (v m/s, w rad/s), safe at any time
+        robot.send(cmd)
+    session.close()
+
+Safety chain, every :meth:`command` call:
+
+1. Plans are ACT-ensembled (:mod:`hydra_client.blending`) on their observation stamps.
+2. A plan whose observation_stamp is older than one already accepted is ignored (a reordered or
+   replayed reply never rolls the robot back onto an older plan); a plan that arrives at or after
+   its valid_until is ignored.
+3. When the newest accepted plan has expired, or no message came from the server for
+   ``link_timeout``, the :class:`hydra_client.Deadman` ramps to zero with bounded deceleration.
+
+Reconnects: when the stream breaks (server restart, network loss, drain) the thread reopens it
+after an exponential backoff with jitter (``backoff_initial`` doubling up to ``backoff_max``,
+each delay drawn uniformly from [d/2, d]; reset once a new stream delivers a reply) and re-sends
+the session config, the current goal or path, and the last ``replay`` observations (so the server
+has its K-frame context at once). The stream has no overall deadline (it is meant to run for the
+whole mission); liveness is the link timeout, and a stream that stays silent for ``stall_timeout``
+seconds while observations are flowing is torn down and reopened (covers half-open TCP links).
+
+Clocks: stamps, ``now`` and ``clock()`` must all be the ROBOT clock (default ``time.monotonic``);
+the server only copies stamps, so no clock synchronisation with the server is needed. Backoff and
+stall timers use ``time.monotonic`` (real time).
+
+Goals and paths default to the ODOMETRY frame here: a session lives while the robot moves, and a
+robot-frame goal would be re-interpreted relative to each new observation (and again on a
+reconnect).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import random
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import grpc
+
+from hydra_client._proto import hydra_pb2 as pb
+from hydra_client.blending import DEFAULT_M, DEFAULT_MAX_CHUNKS, ChunkBlender
+from hydra_client.deadman import Deadman
+from hydra_client.errors import from_rpc_error
+from hydra_client.messages import Plan, _observation_like, plan_from_proto
+from hydra_client import requests as rq
+
+__all__ = ["DriveSession", "SessionStats"]
+
+
+@dataclass(frozen=True)
+class SessionStats:
+    """Counters of a DriveSession (ages in seconds on the session clock; None = never)."""
+
+    plans_received: int            # DriveResponses with a plan, all of them
+    plans_accepted: int            # handed to the blender
+    plans_ignored_stale: int       # observation_stamp older than an accepted plan's
+    plans_ignored_late: int        # arrived at or after valid_until
+    plans_invalid: int             # malformed replies, or stamped after any observation sent (dropped)
+    reconnects: int                # streams reopened after the first
+    deadman_stops: int             # stop ramps started from a moving command
+    observations_sent: int         # handed to the stream
+    observations_superseded: int   # replaced in the latest-wins slot before being sent
+    server_observations_received: int  # as reported by the server, current stream
+    server_observations_dropped: int   # superseded on the server before being planned on
+    last_plan_age: Optional[float]     # now - observation_stamp of the newest accepted plan
+    last_message_age: Optional[float]  # now - arrival of the last server message
+    connected: bool                # the current stream has delivered a reply
+    last_error: Optional[str]      # why the last stream ended (or the last bad reply)
+
+
+class _Conn:
+    """Per-stream state."""
+
+    def __init__(self):
+        self.started = time.monotonic()
+        self.done = threading.Event()
+        self.call = None
+        self.replied = False
+        self.obs_sent = False
+        self.last_reply_mono: Optional[float] = None
+        self.stall_reason: Optional[str] = None  # set by the watchdog when it cancels the stream
+
+
+class DriveSession:
+    """A Drive stream with blending, deadman and reconnection. Created by :meth:`HydraClient.drive`.
+
+    Args:
+        stub: a ``HydraPlannerStub``.
+        goal_xy, goal_image, goal_visible, goal_frame: initial goal (see :meth:`set_goal`).
+        path, path_frame, mode, omega: initial reference path instead (see :meth:`set_path`).
+        planner, iterations, candidates, horizon, weights, constraints, budget_ms, seed,
+        omit_candidates: PlanOptions of the session (sent in the DriveConfig). Candidates are
+            omitted by default: a control loop does not need the branch tree.
+        robot_id: free text for the server's logs.
+        m, max_chunks: temporal-ensembling exponent and chunk bound (:class:`ChunkBlender`).
+        deadman: a :class:`Deadman` (default: 1 m/s^2, 2 rad/s^2, 0.5 s link timeout).
+        clock: robot clock, seconds; the clock of the stamps and of ``command(now)``.
+        backoff_initial, backoff_max: reconnect backoff, seconds.
+        replay: observations re-sent after a reconnect (the model's context K = 8).
+        stall_timeout: seconds of server silence (while observations flow) after which the
+            stream is reopened; None disables.
+        start: start the background thread now.
+    """
+
+    def __init__(
+        self,
+        stub: Any,
+        *,
+        goal_xy: Optional[Sequence[float]] = None,
+        goal_image: Optional[Any] = None,
+        goal_visible: bool = False,
+        goal_frame: str = "odom",
+        path: Optional[Any] = None,
+        path_frame: str = "odom",
+        mode: str = "sampling",
+        omega: Optional[float] = None,
+        planner: str = "dlp",
+        iterations: Optional[int] = None,
+        candidates: Optional[int] = None,
+        horizon: Optional[int] = None,
+        weights: Optional[Mapping[str, float]] = None,
+        constraints: Optional[Mapping[str, Any]] = None,
+        budget_ms: Optional[float] = None,
+        seed: Optional[int] = None,
+        omit_candidates: bool = True,
+        robot_id: str = "",
+        m: float = DEFAULT_M,
+        max_chunks: int = DEFAULT_MAX_CHUNKS,
+        deadman: Optional[Deadman] = None,
+        clock: Callable[[], float] = time.monotonic,
+        backoff_initial: float = 0.1,
+        backoff_max: float = 2.0,
+        replay: int = 8,
+        stall_timeout: Optional[float] = 5.0,
+        start: bool = True,
+    ):
+        if not (backoff_initial > 0 and backoff_max >= backoff_initial):
+            raise ValueError(f"backoff_initial/backoff_max: need 0 < backoff_initial <= backoff_max, "
+                             f"got {backoff_initial}, {backoff_max}")
+        if int(replay) < 0:
+            raise ValueError(f"replay: must be >= 0, got {replay}")
+        if stall_timeout is not None and not stall_timeout > 0:
+            raise ValueError(f"stall_timeout: must be > 0 seconds or None, got {stall_timeout}")
+        if path is not None and (goal_xy is not None or goal_image is not None):
+            raise ValueError("path: give either a goal (goal_xy/goal_image) or a path, not both")
+        self._stub = stub
+        self._config = pb.DriveConfig(
+            options=rq.options_proto(planner, iterations, candidates, horizon, weights, constraints,
+                                     budget_ms, seed, omit_candidates),
+            robot_id=str(robot_id),
+        )
+        self._clock = clock
+        self._blender = ChunkBlender(m=m, max_chunks=max_chunks)
+        self.deadman = deadman if deadman is not None else Deadman()
+        self._backoff_initial = float(backoff_initial)
+        self._backoff_max = float(backoff_max)
+        self._stall_timeout = stall_timeout
+        self._rng = random.Random()
+
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._closed = threading.Event()
+        self._target: Optional[pb.DriveRequest] = None  # the current goal or path, re-sent on reconnect
+        self._target_anchor: Optional[tuple] = None  # odometry pose when a robot-frame target was set
+        self._last_given_pose: Optional[tuple] = None
+        self._pending_target = False
+        self._pending_obs: Optional[pb.Observation] = None
+        self._last_given_stamp: Optional[float] = None
+        self._sent = collections.deque(maxlen=int(replay))  # replayed after a reconnect
+        self._conn: Optional[_Conn] = None
+        self._first_conn: Optional[_Conn] = None
+
+        self._newest_stamp: Optional[float] = None
+        self._latest_plan: Optional[Plan] = None
+        self._last_message_at: Optional[float] = None
+        self._n = collections.Counter()
+        self._server_received = 0
+        self._server_dropped = 0
+        self._last_error: Optional[str] = None
+
+        if goal_xy is not None or goal_image is not None:
+            self._target = pb.DriveRequest(goal=rq.goal_proto(goal_xy, goal_image, goal_visible, goal_frame))
+        elif path is not None:
+            self._target = pb.DriveRequest(path=rq.path_update(path, path_frame, mode, omega))
+
+        self._thread = threading.Thread(target=self._run, name="hydra-drive", daemon=True)
+        self._watchdog_thread = threading.Thread(target=self._watchdog, name="hydra-drive-watchdog", daemon=True)
+        if start:
+            self.start()
+
+    # ---------------------------------------------------------------------------------------
+    # Robot-facing API (any thread; never blocks on the network)
+
+    def start(self) -> None:
+        """Start the background threads (done by the constructor unless ``start=False``)."""
+        if not self._thread.is_alive() and not self._closed.is_set():
+            self._thread.start()
+            if self._stall_timeout is not None:
+                self._watchdog_thread.start()
+
+    def send_observation(self, obs: Any) -> None:
+        """Queue the newest observation (``observation()`` result or dict); returns at once.
+
+        Latest wins: an observation not yet sent is replaced (counted as superseded), so a slow
+        link never builds a backlog. Stamps must be strictly increasing (robot clock, seconds).
+        """
+        msg = _observation_like(obs, "obs")
+        with self._cond:
+            if self._last_given_stamp is not None and not msg.stamp > self._last_given_stamp:
+                raise ValueError(f"obs.stamp: must be strictly increasing ({self._last_given_stamp} then {msg.stamp})")
+            self._last_given_stamp = msg.stamp
+            if msg.HasField("pose"):
+                self._last_given_pose = (msg.pose.x, msg.pose.y, msg.pose.yaw)
+            if self._pending_obs is not None:
+                self._n["observations_superseded"] += 1
+            self._pending_obs = msg
+            self._cond.notify_all()
+
+    def set_goal(self, goal_xy: Optional[Sequence[float]] = None, frame: str = "odom",
+                 image: Optional[Any] = None, visible: bool = False, flush: bool = False) -> None:
+        """Set/replace the goal: (x, y[, yaw]) metres/radians in ``frame`` and/or a goal image.
+
+        ``flush=True`` drops the kept plans (toward the old goal) at once; the deadman then ramps
+        down until a plan for the new goal arrives. Otherwise old plans fade out by blending.
+        """
+        req = pb.DriveRequest(goal=rq.goal_proto(goal_xy, image, visible, frame))
+        self._set_target(req, flush)
+
+    def set_path(self, path: Any, frame: str = "odom", mode: str = "sampling",
+                 omega: Optional[float] = None, flush: bool = False) -> None:
+        """Set/replace a reference path ((N, 2) metres, nearest first, in ``frame``): path
+        following ("sampling" or "cfg" mode) instead of a goal."""
+        req = pb.DriveRequest(path=rq.path_update(path, frame, mode, omega))
+        self._set_target(req, flush)
+
+    def _set_target(self, req: pb.DriveRequest, flush: bool) -> None:
+        with self._cond:
+            self._target = req
+            self._target_anchor = self._last_given_pose
+            self._pending_target = True
+            if flush:
+                self._blender.clear()
+            self._cond.notify_all()
+
+    def command(self, now: Optional[float] = None) -> tuple:
+        """The (v m/s, w rad/s) to send at robot-clock time ``now`` (default ``clock()``).
+
+        Blended from valid chunks while the newest plan is valid and the link is alive; otherwise
+        the deadman's bounded-deceleration ramp to zero. Cheap; call it at the control rate.
+        """
+        with self._lock:
+            now = self._clock() if now is None else float(now)
+            link_ok = not self._closed.is_set() and self.deadman.link_alive(now, self._last_message_at)
+            newest = self._blender.newest
+            blended = None
+            # Only while the NEWEST plan is valid: an older chunk with a longer horizon must not
+            # keep the robot going after the latest plan expired.
+            if newest is not None and newest.valid_until > now:
+                blended = self._blender.command(now)
+            return self.deadman.step(now, blended, link_ok)
+
+    @property
+    def latest_plan(self) -> Optional[Plan]:
+        """The newest accepted plan (for visualisation; do not execute it directly)."""
+        with self._lock:
+            return self._latest_plan
+
+    @property
+    def chunks(self) -> tuple:
+        """The chunks the blender holds now, oldest first (for visualisation and checks)."""
+        with self._lock:
+            return self._blender.chunks
+
+    @property
+    def blender_m(self) -> float:
+        """The temporal-ensembling exponent m in use."""
+        return self._blender.m
+
+    def wait_for_plan(self, timeout: float, after: Optional[float] = None) -> Optional[Plan]:
+        """Block (not for the control loop) until a plan is accepted whose observation_stamp is
+        greater than ``after`` (default: any); returns it, or None after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                p = self._latest_plan
+                if p is not None and (after is None or p.observation_stamp > after):
+                    return p
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed.is_set():
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def stats(self, now: Optional[float] = None) -> SessionStats:
+        with self._lock:
+            now = self._clock() if now is None else float(now)
+            conn = self._conn
+            return SessionStats(
+                plans_received=self._n["plans_received"],
+                plans_accepted=self._n["plans_accepted"],
+                plans_ignored_stale=self._n["plans_ignored_stale"],
+                plans_ignored_late=self._n["plans_ignored_late"],
+                plans_invalid=self._n["plans_invalid"],
+                reconnects=self._n["reconnects"],
+                deadman_stops=self.deadman.stops,
+                observations_sent=self._n["observations_sent"],
+                observations_superseded=self._n["observations_superseded"],
+                server_observations_received=self._server_received,
+                server_observations_dropped=self._server_dropped,
+                last_plan_age=None if self._latest_plan is None else now - self._latest_plan.observation_stamp,
+                last_message_age=None if self._last_message_at is None else now - self._last_message_at,
+                connected=bool(conn is not None and conn.replied and not conn.done.is_set()),
+                last_error=self._last_error,
+            )
+
+    @property
+    def closed(self) -> bool:
+        return self._closed.is_set()
+
+    def close(self, timeout: float = 2.0) -> None:
+        """Stop the stream and the thread. :meth:`command` then ramps to zero. Idempotent."""
+        with self._cond:
+            self._closed.set()
+            conn = self._conn
+            self._cond.notify_all()
+        if conn is not None and conn.call is not None:
+            conn.call.cancel()
+        for t in (self._thread, self._watchdog_thread):
+            if t.is_alive() and threading.current_thread() is not t:
+                t.join(timeout)
+
+    def __enter__(self) -> "DriveSession":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------------------------------
+    # Background thread
+
+    def _backoff(self, attempt: int) -> float:
+        d = min(self._backoff_max, self._backoff_initial * (2.0 ** attempt))
+        return d / 2 + self._rng.uniform(0, d / 2)  # jitter: reconnecting robots do not synchronise
+
+    def _run(self) -> None:
+        attempt = 0
+        opened = 0
+        while not self._closed.is_set():
+            conn = _Conn()
+            with self._lock:
+                if self._first_conn is None:
+                    self._first_conn = conn
+                if opened:
+                    self._n["reconnects"] += 1
+                opened += 1
+                self._conn = conn
+                self._server_received = self._server_dropped = 0
+            error: Optional[str] = None
+            try:
+                conn.call = self._stub.Drive(self._requests(conn))
+                if self._closed.is_set():
+                    conn.call.cancel()
+                for resp in conn.call:
+                    if self._on_response(resp, conn):
+                        attempt = 0  # this stream works: the next break starts the backoff afresh
+                error = "stream ended by the server"
+            except grpc.RpcError as e:
+                error = str(from_rpc_error(e))
+            except Exception as e:  # never let the thread die silently; the deadman stops the robot
+                error = f"{type(e).__name__}: {e}"
+                if conn.call is not None:
+                    conn.call.cancel()
+            finally:
+                with self._cond:
+                    conn.done.set()
+                    self._cond.notify_all()
+            if self._closed.is_set():
+                break
+            with self._lock:
+                self._last_error = conn.stall_reason or error
+            self._closed.wait(self._backoff(attempt))
+            attempt += 1
+
+    def _requests(self, conn: _Conn):
+        """Request iterator of one stream (consumed by a gRPC thread)."""
+        with self._lock:
+            first = [pb.DriveRequest(config=self._config)]
+            if self._target is not None:
+                first.append(self._target if conn is self._first_conn else self._resend_target())
+            self._pending_target = False  # the current target is in `first`
+            first += [pb.DriveRequest(observation=o) for o in self._sent]
+            conn.obs_sent = bool(self._sent)
+        for r in first:
+            yield r
+        while True:
+            item = None
+            with self._cond:
+                while True:
+                    if self._closed.is_set() or conn.done.is_set():
+                        return
+                    if self._pending_target:
+                        self._pending_target = False
+                        item = self._target
+                        break
+                    if self._pending_obs is not None:
+                        obs, self._pending_obs = self._pending_obs, None
+                        self._sent.append(obs)
+                        self._n["observations_sent"] += 1
+                        conn.obs_sent = True
+                        item = pb.DriveRequest(observation=obs)
+                        break
+                    self._cond.wait(0.1)  # bounded: notice conn.done even without a notify
+            yield item
+
+    def _resend_target(self) -> pb.DriveRequest:
+        """The current target for a NEW stream. The server anchors a robot-frame target at the
+        robot's pose when it receives it; re-sent after a reconnect it would be re-anchored at the
+        robot's current pose, i.e. moved. So re-send it in the odometry frame, anchored at the pose
+        of the newest observation when it was set (unchanged when that pose is unknown)."""
+        req, anchor = self._target, self._target_anchor
+        which = req.WhichOneof("update")
+        inner = req.goal if which == "goal" else req.path
+        if inner.frame != pb.FRAME_ROBOT or anchor is None:
+            return req
+        ax, ay, ayaw = anchor
+        c, s = math.cos(ayaw), math.sin(ayaw)
+        out = pb.DriveRequest()
+        out.CopyFrom(req)
+        if which == "goal":
+            g = out.goal
+            g.frame = pb.FRAME_ODOM
+            if g.HasField("pose"):
+                x, y = g.pose.x, g.pose.y
+                g.pose.x, g.pose.y, g.pose.yaw = ax + c * x - s * y, ay + s * x + c * y, g.pose.yaw + ayaw
+        else:
+            out.path.frame = pb.FRAME_ODOM
+            for p in out.path.path:
+                p.x, p.y = ax + c * p.x - s * p.y, ay + s * p.x + c * p.y
+        return out
+
+    def _stalled(self, conn: _Conn) -> bool:
+        # Called with the lock held. Measured in real time from the stream start or last reply.
+        if self._stall_timeout is None or not conn.obs_sent or conn.done.is_set():
+            return False
+        since = conn.started if conn.last_reply_mono is None else conn.last_reply_mono
+        return time.monotonic() - since > self._stall_timeout
+
+    def _watchdog(self) -> None:
+        """Reopen a stream that stays silent while observations flow. Its own thread, because a
+        half-open link can leave both the response iterator and gRPC's request sender blocked."""
+        while not self._closed.wait(0.1):
+            with self._lock:
+                conn = self._conn
+                stalled = conn is not None and self._stalled(conn)
+                if stalled:
+                    conn.stall_reason = f"no reply for {self._stall_timeout} s; stream reopened"
+            if stalled and conn.call is not None:
+                conn.call.cancel()
+                conn.done.wait(1.0)  # one cancel per stream
+
+    def _on_response(self, resp: pb.DriveResponse, conn: _Conn) -> bool:
+        """Handle one DriveResponse; returns True when it carried a well-formed plan."""
+        now = self._clock()
+        try:
+            plan = plan_from_proto(resp.plan)
+        except ValueError as e:
+            plan, error = None, f"malformed plan: {e}"
+        with self._cond:
+            self._last_message_at = now
+            conn.last_reply_mono = time.monotonic()
+            conn.replied = True
+            self._server_received = int(resp.observations_received)
+            self._server_dropped = int(resp.observations_dropped)
+            self._n["plans_received"] += 1
+            if plan is None:
+                self._n["plans_invalid"] += 1
+                self._last_error = error
+                return False
+            if self._last_given_stamp is None or plan.observation_stamp > self._last_given_stamp:
+                # Not planned from any observation of ours (a server or clock bug). Accepting it
+                # would make every genuine later plan look stale, so it is dropped as malformed.
+                self._n["plans_invalid"] += 1
+                self._last_error = (f"plan observation_stamp {plan.observation_stamp} is newer than any "
+                                    f"observation sent ({self._last_given_stamp})")
+            elif self._newest_stamp is not None and plan.observation_stamp < self._newest_stamp:
+                self._n["plans_ignored_stale"] += 1
+            elif plan.valid_until <= now:
+                self._n["plans_ignored_late"] += 1
+            else:
+                self._newest_stamp = plan.observation_stamp
+                self._blender.add(plan)
+                self._latest_plan = plan
+                self._n["plans_accepted"] += 1
+            self._cond.notify_all()
+            return True
