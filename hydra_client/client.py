@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import weakref
-from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import grpc
 
@@ -30,6 +30,9 @@ from hydra_client.messages import (
     plan_from_proto,
 )
 from hydra_client import requests as rq
+
+if TYPE_CHECKING:
+    from hydra_client.session import DriveSession
 
 __all__ = ["HydraClient", "DEFAULT_CHANNEL_OPTIONS"]
 

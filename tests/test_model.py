@@ -12,7 +12,7 @@ def _ctx(model, batch, n=1):
 @torch.no_grad()
 def test_public_shapes(tiny_model, tiny_batch):
     c = tiny_model.config
-    B, K, H, P, d, D = 2, c.context_length, c.horizon, c.tokens_per_frame, c.d_model, c.code_dim
+    B, H, P, d, D = 2, c.horizon, c.tokens_per_frame, c.d_model, c.code_dim
     ctx = _ctx(tiny_model, tiny_batch, B)
     assert ctx.shape == (B, H * P, d)
     q = tiny_model.intent_queries(tiny_batch["fut_poses"], tiny_batch["fut_actions"])

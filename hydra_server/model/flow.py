@@ -11,7 +11,6 @@ as the identity and the head starts by predicting zero velocity.
 
 from __future__ import annotations
 
-import math
 from typing import Callable
 
 import torch

@@ -24,7 +24,6 @@ action codes' envelope (:class:`ActionBox`).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -32,6 +31,7 @@ import torch
 
 from .action_box import ActionBox
 from .base import Planner
+from .checks import config_error, is_finite as _finite, is_int as _is_int, number_pair
 from .context import PlanningContext
 from .costs import geometric_goal_cost
 from .types import Deadline, Goal, Plan
@@ -40,25 +40,11 @@ __all__ = ["CEMConfig", "CEMPlanner"]
 
 
 def _bad(field: str, value, expected: str) -> ValueError:
-    return ValueError(f"cem.{field}={value!r} is invalid: expected {expected}")
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return config_error("cem", field, value, expected)
 
 
 def _pair(field: str, value, positive: bool) -> tuple[float, float]:
-    try:
-        a, b = (float(x) for x in value)
-    except (TypeError, ValueError):
-        raise _bad(field, value, "a pair of numbers (v, w)") from None
-    if not (math.isfinite(a) and math.isfinite(b)) or (positive and not (a > 0 and b > 0)):
-        raise _bad(field, value, "a pair of finite numbers" + (" > 0" if positive else ""))
-    return a, b
+    return number_pair("cem", field, value, positive)
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ import torch
 
 from .action_box import ActionBox
 from .base import Planner
+from .checks import config_error, is_finite as _finite, is_int as _is_int, number_pair
 from .context import PlanningContext
 from .costs import geometric_goal_cost, visual_goal_cost
 from .types import Deadline, Goal, Plan
@@ -39,15 +40,11 @@ __all__ = ["MPPIConfig", "MPPIPlanner"]
 
 
 def _bad(field: str, value, expected: str) -> ValueError:
-    return ValueError(f"mppi.{field}={value!r} is invalid: expected {expected}")
+    return config_error("mppi", field, value, expected)
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+def _pair(field: str, value, positive: bool) -> tuple[float, float]:
+    return number_pair("mppi", field, value, positive)
 
 
 @dataclass(frozen=True)
