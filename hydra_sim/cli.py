@@ -1,0 +1,87 @@
+"""``hydra-sim``: the simulator's command line.
+
+- ``hydra-sim record --out DIR --episodes N --seed S [--families F ...] [--image-size 64]
+  [--workers 1]``: expert demonstrations in the GNM layout (see :mod:`hydra_sim.record`), with a
+  summary (kept/discarded per family, frames, time).
+- ``hydra-sim eval``: reserved for the closed-loop evaluation against a ``hydra-server`` (the
+  paper's unobstructed / obstructed / corner trials, 5 start headings, success within 0.5 m in
+  3 minutes without collision). It comes next and is not implemented yet.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hydra_sim.scene import ALL_FAMILIES
+
+
+def _families(values) -> list[str]:
+    out = []
+    for v in values:
+        out += [f for f in v.split(",") if f]
+    bad = [f for f in out if f not in ALL_FAMILIES]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown families {bad}; choose from {', '.join(ALL_FAMILIES)}")
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hydra-sim", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record", help="record expert demonstrations in the GNM layout")
+    rec.add_argument("--out", required=True, help="output folder (one sub-folder per trajectory)")
+    rec.add_argument("--episodes", type=int, required=True, help="number of trajectories to record")
+    rec.add_argument("--seed", type=int, default=0, help="base seed (the output is a function of it)")
+    rec.add_argument("--families", nargs="+", default=["training"],
+                     help=f"scenario families, round-robin over episodes ({', '.join(ALL_FAMILIES)}); "
+                          "default: training (a mix of all layouts plus free roaming)")
+    rec.add_argument("--image-size", type=int, default=64, help="square image side in pixels")
+    rec.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    rec.add_argument("--max-attempts", type=int, default=5,
+                     help="attempts per episode before giving it up (failed attempts are discarded)")
+    rec.add_argument("--supersample", type=int, default=2, help="render at k x size and downsample")
+    rec.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
+    rec.add_argument("--quiet", action="store_true")
+    ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server (coming next)")
+    ev.add_argument("rest", nargs=argparse.REMAINDER)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command == "eval":
+        raise SystemExit("hydra-sim eval: closed-loop evaluation (HydraClient against a hydra-server on the "
+                         "unobstructed / obstructed / corner scenarios) is not implemented yet; it comes next. "
+                         "Use `hydra-sim record` for demonstrations.")
+    try:
+        families = _families(args.families)
+    except argparse.ArgumentTypeError as e:
+        raise SystemExit(f"hydra-sim record: {e}")
+    if args.episodes < 1 or args.image_size < 8 or args.workers < 1 or args.max_attempts < 1:
+        raise SystemExit("hydra-sim record: --episodes, --workers, --max-attempts must be >= 1 and "
+                         "--image-size >= 8")
+    from hydra_sim.record import record_dataset
+
+    def progress(r, done, total):
+        if not args.quiet:
+            state = f"kept {r.name} ({r.frames} frames)" if r.kept else "FAILED (all attempts discarded)"
+            disc = f", discarded {dict(r.discarded)}" if r.discarded else ""
+            print(f"[{done}/{total}] episode {r.index} {r.family}: {state}{disc} in {r.seconds:.2f}s", flush=True)
+
+    try:
+        s = record_dataset(args.out, args.episodes, args.seed, families, args.image_size, args.workers,
+                           args.max_attempts, args.supersample, args.overwrite, progress)
+    except (FileExistsError, ValueError) as e:
+        raise SystemExit(f"hydra-sim record: {e}")
+    print(f"recorded into {s['out']}: kept {s['kept']}/{s['episodes_requested']} episodes, "
+          f"discarded {s['discarded']} attempts, {s['frames']} frames in {s['seconds']:.1f}s "
+          f"({s['frames_per_second']:.0f} frames/s, {args.workers} worker(s))")
+    for f, v in s["per_family"].items():
+        print(f"  {f}: kept {v['kept']}, discarded {v['discarded']} ({100 * v['discard_rate']:.1f}%)"
+              + (f" {v['discarded_by_reason']}" if v["discarded"] else "")
+              + (f", gave up on episodes {v['failed_indices']}" if v["failed_indices"] else ""))
+    return 0 if s["kept"] == s["episodes_requested"] else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
