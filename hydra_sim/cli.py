@@ -3,9 +3,9 @@
 - ``hydra-sim record --out DIR --episodes N --seed S [--families F ...] [--image-size 64]
   [--workers 1]``: expert demonstrations in the GNM layout (see :mod:`hydra_sim.record`), with a
   summary (kept/discarded per family, frames, time).
-- ``hydra-sim eval``: reserved for the closed-loop evaluation against a ``hydra-server`` (the
-  paper's unobstructed / obstructed / corner trials, 5 start headings, success within 0.5 m in
-  3 minutes without collision). It comes next and is not implemented yet.
+- ``hydra-sim eval --server HOST:PORT --planner dlp|cem|mppi --scenario unobstructed|obstructed|corner
+  --trials 10 --seed S [--ablate prior|vq|ent|img] [--json FILE]``: the closed-loop evaluation
+  against a running ``hydra-server`` through ``hydra_client`` (see :mod:`hydra_sim.evaluate`).
 """
 from __future__ import annotations
 
@@ -42,17 +42,60 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--supersample", type=int, default=2, help="render at k x size and downsample")
     rec.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     rec.add_argument("--quiet", action="store_true")
-    ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server (coming next)")
-    ev.add_argument("rest", nargs=argparse.REMAINDER)
+    ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server")
+    ev.add_argument("--server", required=True, help="HOST:PORT of a running hydra-server")
+    ev.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi"))
+    ev.add_argument("--scenario", default="obstructed", choices=("unobstructed", "obstructed", "corner"))
+    ev.add_argument("--trials", type=int, default=10)
+    ev.add_argument("--seed", type=int, default=0, help="first scene seed (5 headings per scene)")
+    ev.add_argument("--ablate", choices=("prior", "vq", "ent", "img"), help="zero one KPC weight")
+    ev.add_argument("--max-time", type=float, default=180.0, help="simulated seconds per trial")
+    ev.add_argument("--timeout", type=float, default=300.0, help="deadline of each Plan call, seconds")
+    ev.add_argument("--json", help="write the summary and per-trial results here")
+    ev.add_argument("--quiet", action="store_true")
     return ap
+
+
+def _eval(args) -> int:
+    import json
+
+    from hydra_client import HydraClient, HydraError
+    from hydra_sim.evaluate import evaluate
+
+    if args.trials < 1 or args.max_time <= 0:
+        raise SystemExit("hydra-sim eval: --trials must be >= 1 and --max-time > 0")
+    client = HydraClient(args.server, timeout=args.timeout)
+    try:
+        info = client.model_info()
+
+        def progress(i, r):
+            if not args.quiet:
+                status = "success" if r.success else ("collision" if r.collided else "timeout")
+                print(f"[{i + 1}/{args.trials}] seed {r.scene_seed} yaw {r.start_yaw_offset_deg:+.0f} deg: {status} "
+                      f"in {r.time_s:.1f} s, {r.plans} plans, final distance {r.final_distance_m:.2f} m", flush=True)
+
+        summary = evaluate(client, family=args.scenario, planner=args.planner, trials=args.trials, seed=args.seed,
+                           ablate=args.ablate, image_size=info.image_size, context_length=info.context_length,
+                           max_time=args.max_time, progress=progress)
+    except HydraError as e:
+        raise SystemExit(f"hydra-sim eval: {e}")
+    finally:
+        client.close()
+    summary["model"] = {"preset": info.preset, "trained": info.trained}
+    t = summary["traversal_time_s"]
+    print(f"{args.planner} on {args.scenario} (ablate={args.ablate}): success {summary['successes']}/{args.trials}, "
+          f"collisions {summary['collisions']}, time {'-' if t is None else f'{t:.1f} s'}, plan time p50 "
+          f"{summary['plan_time_p50_ms']:.0f} ms p95 {summary['plan_time_p95_ms']:.0f} ms")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=2)
+    return 0
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "eval":
-        raise SystemExit("hydra-sim eval: closed-loop evaluation (HydraClient against a hydra-server on the "
-                         "unobstructed / obstructed / corner scenarios) is not implemented yet; it comes next. "
-                         "Use `hydra-sim record` for demonstrations.")
+        return _eval(args)
     try:
         families = _families(args.families)
     except argparse.ArgumentTypeError as e:

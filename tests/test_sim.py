@@ -229,11 +229,11 @@ def test_record_gnm_layout(tmp_path, capsys):
         assert generate_scenario(meta["family"], meta["seed"]).goal == tuple(meta["goal_world"])
 
 
-def test_cli_eval_is_a_placeholder():
+def test_cli_eval_needs_a_server():
     from hydra_sim.cli import main
 
-    with pytest.raises(SystemExit, match="not implemented yet"):
-        main(["eval"])
+    with pytest.raises(SystemExit):
+        main(["eval"])  # --server is required
 
 
 def test_sim_does_not_import_torch():
