@@ -61,8 +61,10 @@ def _weights(ablate: str | None) -> dict[str, float] | None:
 def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: float, *, planner: str = "dlp",
               ablate: str | None = None, image_size: int = 64, context_length: int = 8,
               max_time: float = MAX_TIME, max_plans: int | None = None, control_hz: float = 20.0,
-              use_goal_image: bool = True, seed: int = 0, timeout: float = 120.0) -> TrialResult:
-    """One closed-loop trial; ``max_plans`` bounds the number of plan calls (smoke tests)."""
+              use_goal_image: bool = True, seed: int = 0, timeout: float = 120.0,
+              on_plan=None) -> TrialResult:
+    """One closed-loop trial; ``max_plans`` bounds the number of plan calls (smoke tests).
+    ``on_plan(world, history, plan)`` is called after each plan arrives (before it is executed)."""
     scenario = generate_scenario(family, scene_seed, start_yaw_offset=yaw_offset)
     world = SimWorld(scenario, image_size=image_size)
     world.reset()
@@ -105,6 +107,8 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         res.iterations_done.append(plan.iterations_done)
         wx, wy, _ = world.world_pose()
         res.path.append((float(wx), float(wy)))
+        if on_plan is not None:
+            on_plan(world, list(history), plan)
         # The robot keeps executing its previous chunks while the server plans.
         if drive(min(latency, max_time - world.time)):
             res.collided = True

@@ -1,0 +1,173 @@
+"""``hydra-demo``: one command from checkpoint to picture.
+
+Starts a ``hydra-server`` on the demo checkpoint (or ``--checkpoint``) on a loopback port, drives
+one obstructed scenario through ``hydra_client`` exactly as ``hydra-sim eval`` does, prints the
+summary and writes a PNG with three panels:
+
+- the top-down map (occupancy, start, goal) with the executed path;
+- the candidate branch tree of one plan (cf. App. "RViz Branch Trees"): every evaluated candidate
+  in green, the elite in purple, drawn in the world frame from the robot's pose at that plan;
+- a strip of the robot's ego frames after that plan above the model's imagined frames for the
+  commands actually executed (server-streamed Imagine).
+
+The server side needs the ``[server]`` extra (torch); it is imported only here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import sys
+import threading
+
+import cv2
+import numpy as np
+
+from hydra_client import HydraClient
+from hydra_sim.evaluate import run_trial
+from hydra_sim.scene import PAPER_START_YAW_OFFSETS
+
+__all__ = ["main", "render_panels"]
+
+GREEN, PURPLE, BLUE, RED, GREY = (60, 170, 60), (150, 40, 160), (40, 90, 220), (220, 50, 50), (90, 90, 90)
+
+
+def _to_px(x, y, bounds, scale, height):
+    xmin, ymin = bounds[0], bounds[1]
+    return int(round((x - xmin) * scale)), int(round(height - 1 - (y - ymin) * scale))
+
+
+def _robot_to_world(poses: np.ndarray, origin) -> np.ndarray:
+    """Robot-frame (x, y) rows at world pose ``origin`` (x, y, yaw) -> world (x, y)."""
+    ox, oy, oyaw = origin
+    c, s = math.cos(oyaw), math.sin(oyaw)
+    return np.stack([ox + c * poses[..., 0] - s * poses[..., 1], oy + s * poses[..., 0] + c * poses[..., 1]], -1)
+
+
+def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int = 420) -> np.ndarray:
+    """Compose the PNG (RGB uint8). ``tree`` = (origin world pose, candidate poses (M, h, 3),
+    candidate costs (M,), elite poses (h, 3)) or None."""
+    grid = scenario.occupancy()
+    xmin, ymin, xmax, ymax = scenario.bounds
+    scale = size / max(xmax - xmin, ymax - ymin)
+    H = int(math.ceil((ymax - ymin) * scale)) + 1
+    W = int(math.ceil((xmax - xmin) * scale)) + 1
+
+    def base():
+        img = np.full((H, W, 3), 255, np.uint8)
+        ys, xs = np.mgrid[0:H, 0:W]
+        wx = xmin + (xs + 0.5) / scale
+        wy = ymin + (H - 1 - ys + 0.5) / scale
+        img[grid.occupied(wx, wy)] = (40, 40, 40)
+        sx, sy, _ = scenario.start
+        cv2.circle(img, _to_px(sx, sy, scenario.bounds, scale, H), 5, BLUE, -1)
+        gx, gy = scenario.goal
+        cv2.circle(img, _to_px(gx, gy, scenario.bounds, scale, H), int(0.5 * scale), RED, 2)
+        return img
+
+    top = base()
+    pts = [_to_px(x, y, scenario.bounds, scale, H) for x, y in path]
+    for a, b in zip(pts, pts[1:]):
+        cv2.line(top, a, b, BLUE, 2)
+    branch = base()
+    if tree is not None:
+        origin, cand, costs, elite = tree
+        for poses in _robot_to_world(cand[..., :2], origin):
+            q = [_to_px(x, y, scenario.bounds, scale, H) for x, y in poses]
+            q.insert(0, _to_px(origin[0], origin[1], scenario.bounds, scale, H))
+            cv2.polylines(branch, [np.array(q, np.int32)], False, GREEN, 1)
+        q = [_to_px(x, y, scenario.bounds, scale, H) for x, y in _robot_to_world(elite[..., :2], origin)]
+        q.insert(0, _to_px(origin[0], origin[1], scenario.bounds, scale, H))
+        cv2.polylines(branch, [np.array(q, np.int32)], False, PURPLE, 2)
+    maps = np.concatenate([top, np.full((H, 8, 3), 255, np.uint8), branch], axis=1)
+    n = max(len(real_frames), len(imagined_frames), 1)
+    tile = max(32, min(96, maps.shape[1] // n))
+
+    def strip(frames):
+        row = np.full((tile, n * tile, 3), 255, np.uint8)
+        for i, f in enumerate(frames):
+            row[:, i * tile:(i + 1) * tile] = cv2.resize(f, (tile, tile), interpolation=cv2.INTER_NEAREST)
+        return row
+
+    strips = np.concatenate([strip(real_frames), np.full((4, n * tile, 3), 255, np.uint8), strip(imagined_frames)], 0)
+    width = max(maps.shape[1], strips.shape[1])
+
+    def pad(img):
+        return np.pad(img, ((0, 0), (0, width - img.shape[1]), (0, 0)), constant_values=255)
+
+    return np.concatenate([pad(maps), np.full((8, width, 3), 255, np.uint8), pad(strips)], 0)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hydra-demo", description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default="demo", help="FILE, preset:NAME or demo (the shipped checkpoint)")
+    ap.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi"))
+    ap.add_argument("--seed", type=int, default=7, help="obstructed scene seed")
+    ap.add_argument("--out", default="hydra-demo.png")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--tree-plan", type=int, default=2, help="which plan's branch tree and imagination to draw")
+    args = ap.parse_args(argv)
+
+    try:
+        from hydra_server.serving.cli import ModelLoadError, load_model
+        from hydra_server.serving.server import create_server
+    except ImportError as e:  # pragma: no cover - needs the [server] extra
+        raise SystemExit(f"hydra-demo needs the server extra (pip install 'hydra-nav[server]'): {e}")
+    try:
+        loaded = load_model(args.checkpoint, args.device)
+    except ModelLoadError as e:
+        raise SystemExit(f"hydra-demo: {e}")
+    loop = asyncio.new_event_loop()
+    threading.Thread(target=loop.run_forever, daemon=True).start()
+    server, port = asyncio.run_coroutine_threadsafe(
+        create_server(loaded.model, port=0, reflection=False, trained=loaded.trained,
+                      checkpoint_metadata=loaded.metadata), loop).result(300)
+    captured: dict = {}
+    frames: list[np.ndarray] = []
+    executed: list[tuple[float, float]] = []
+
+    def on_plan(world, history, plan):
+        frames.append(world.render())
+        if len(frames) > 1:
+            executed.append(tuple(world.velocity))
+        if len(frames) - 1 == args.tree_plan:
+            captured.update(origin=tuple(world.world_pose()), plan=plan, history=history,
+                            scenario=world.scenario)
+
+    try:
+        with HydraClient(f"127.0.0.1:{port}", timeout=300.0) as client:
+            info = client.model_info()
+            res = run_trial(client, "obstructed", args.seed, PAPER_START_YAW_OFFSETS[1], planner=args.planner,
+                            image_size=info.image_size, context_length=info.context_length, on_plan=on_plan)
+            status = "success" if res.success else ("collision" if res.collided else "timeout")
+            print(f"hydra-demo: {args.planner} on obstructed seed {args.seed} ({info.preset}, "
+                  f"{'trained' if info.trained else 'UNTRAINED'}): {status} in {res.time_s:.1f} s, {res.plans} plans, "
+                  f"final distance {res.final_distance_m:.2f} m, plan time p50 "
+                  f"{float(np.median(res.plan_time_ms)):.0f} ms")
+            tree, real, imagined = None, [], []
+            if captured:
+                plan = captured["plan"]
+                tree = (captured["origin"], plan.candidate_poses, plan.candidate_costs, plan.poses)
+                j = args.tree_plan
+                acts = np.array(executed[j:j + info.horizon] or [(0.0, 0.0)], np.float32)
+                real = frames[j + 1:j + 1 + len(acts)]
+                imagined = [f.image for f in client.imagine(captured["history"], acts, steps=len(real) or 1)]
+            scenario = captured.get("scenario") or _scenario(args.seed)
+    finally:
+        asyncio.run_coroutine_threadsafe(server.stop(grace=1.0), loop).result(60)
+        loop.call_soon_threadsafe(loop.stop)
+    png = render_panels(scenario, res.path, tree, real, imagined)
+    cv2.imwrite(args.out, cv2.cvtColor(png, cv2.COLOR_RGB2BGR))
+    print(f"hydra-demo: wrote {args.out}")
+    return 0
+
+
+def _scenario(seed):
+    from hydra_sim.scene import generate_scenario
+
+    return generate_scenario("obstructed", seed, start_yaw_offset=PAPER_START_YAW_OFFSETS[1])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
