@@ -107,6 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="hydra-demo.png")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--tree-plan", type=int, default=2, help="which plan's branch tree and imagination to draw")
+    ap.add_argument("--max-time", type=float, default=180.0, help="simulated seconds (paper: 3 minutes)")
     args = ap.parse_args(argv)
 
     try:
@@ -139,7 +140,8 @@ def main(argv=None) -> int:
         with HydraClient(f"127.0.0.1:{port}", timeout=300.0) as client:
             info = client.model_info()
             res = run_trial(client, "obstructed", args.seed, PAPER_START_YAW_OFFSETS[1], planner=args.planner,
-                            image_size=info.image_size, context_length=info.context_length, on_plan=on_plan)
+                            image_size=info.image_size, context_length=info.context_length, on_plan=on_plan,
+                            max_time=args.max_time)
             status = "success" if res.success else ("collision" if res.collided else "timeout")
             print(f"hydra-demo: {args.planner} on obstructed seed {args.seed} ({info.preset}, "
                   f"{'trained' if info.trained else 'UNTRAINED'}): {status} in {res.time_s:.1f} s, {res.plans} plans, "

@@ -53,3 +53,16 @@ def test_eval_cli_writes_json(server_port, tmp_path, capsys):
     assert len(summary["per_trial"]) == 2 and summary["ablate"] == "vq"
     assert summary["per_trial"][1]["start_yaw_offset_deg"] == pytest.approx(-20.0)
     assert "success" in capsys.readouterr().out
+
+
+def test_hydra_demo_writes_png(tmp_path, capsys):
+    import cv2
+
+    from hydra_sim.demo import main
+
+    out = tmp_path / "demo.png"
+    assert main(["--checkpoint", "preset:tiny", "--out", str(out), "--max-time", "3", "--tree-plan", "1"]) == 0
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] > 200 and img.shape[1] > 400
+    text = capsys.readouterr().out
+    assert "UNTRAINED" in text and "wrote" in text
