@@ -38,7 +38,7 @@ def test_losses_are_finite_and_sum_up(tiny_model, tiny_batch):
     out = compute_losses(tiny_model, tiny_batch, generator=torch.Generator().manual_seed(0))
     for k in ("loss", "flow_image", "flow_pose", "flow_action", "commitment", "det_pose", "det_action",
               "det_image"):
-        assert math.isfinite(float(out[k])), k
+        assert math.isfinite(float(out[k].detach())), k
     c = tiny_model.config
     expected = (out["flow_image"] + out["flow_pose"] + out["flow_action"] + out["commitment"]
                 + c.det_loss_weight * (out["det_pose"] + out["det_action"] + out["det_image"]))
@@ -73,7 +73,7 @@ def test_training_from_images_uses_the_vae(tiny_model, tiny_config):
     b["fut_images"] = torch.rand(2, H, 3, S, S)
     del b["hist_latents"], b["fut_latents"]
     tiny_model.train()
-    assert math.isfinite(float(compute_losses(tiny_model, b)["loss"]))
+    assert math.isfinite(float(compute_losses(tiny_model, b)["loss"].detach()))
 
 
 def test_overfits_one_batch(tiny_model, tiny_batch):

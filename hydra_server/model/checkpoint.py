@@ -178,9 +178,14 @@ def _check_same_vae(vae: VAEAdapter, folder: Path, config: HydraConfig) -> None:
 # --- reading --------------------------------------------------------------------------------
 def looks_like_torch_save(path: str | os.PathLike[str]) -> bool:
     """Whether a file starts like a ``torch.save`` file: a zip archive, or a raw pickle
-    (protocol >= 2, first byte 0x80) in the legacy format."""
+    (protocol >= 2, first byte 0x80) in the legacy format.
+
+    A safetensors file starts with an 8-byte little-endian header length followed by ``{``; its
+    first byte is the length's low byte and can be 0x80 too, so the JSON brace decides first."""
     with open(path, "rb") as f:
-        magic = f.read(4)
+        magic = f.read(9)
+    if len(magic) == 9 and magic[8:9] == b"{":
+        return False
     return magic.startswith(b"PK\x03\x04") or magic[:1] == b"\x80"
 
 

@@ -179,4 +179,4 @@ def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch:
     losses["loss"].backward()
     torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], model.config.grad_clip)
     optimizer.step()
-    return {k: float(v) for k, v in losses.items()}
+    return {k: float(v.detach()) for k, v in losses.items()}

@@ -1,0 +1,5 @@
+"""Training Hydra on GNM-format navigation data: the dataset loader (:mod:`.gnm`), the VAE fit
+for presets without a pretrained VAE (:mod:`.vae_fit`), the training loop with checkpoints and
+resume (:mod:`.trainer`), the ``hydra-train`` command (:mod:`.cli`), and small synthetic GNM
+datasets for tests and smoke runs (:mod:`.synthetic`).
+"""

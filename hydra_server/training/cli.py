@@ -1,0 +1,146 @@
+"""``hydra-train``: train a Hydra checkpoint on GNM-format datasets.
+
+    hydra-train --data DIR [DIR ...] --preset small --out FILE.safetensors (--minutes M | --steps S)
+                [--resume FILE] [--vae FILE|DIR] [--vae-steps N] [--batch-size B] [--seed S]
+                [--device auto|cpu|cuda] [--frame-step 1]
+
+``--steps`` counts this run's optimizer steps (a resumed run continues the step count); with both
+``--steps`` and ``--minutes`` the first limit reached ends the run. ``--vae`` takes the VAE from an
+existing hydra-nav checkpoint (or a local diffusers AutoencoderKL folder) instead of fitting one.
+Ctrl-C saves a checkpoint and exits with status 130. Any error is one line on stderr and exit
+status 2. See :mod:`hydra_server.training.trainer` for what is trained and recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from typing import Sequence
+
+from ..model.config import preset_names
+
+__all__ = ["main", "build_parser"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text}")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit status 2 (argparse's own status)
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hydra-train", description="Train a Hydra navigation World Action Model on GNM-format data "
+                                               "(one folder per trajectory: 0.jpg..T.jpg + traj_data.pkl).")
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="GNM dataset directories")
+    p.add_argument("--preset", choices=preset_names(), default=None,
+                   help="model preset (default: small; with --resume, the checkpoint's)")
+    p.add_argument("--out", required=True, metavar="FILE.safetensors", help="checkpoint to write")
+    p.add_argument("--minutes", type=_positive_float, help="wall-time budget of this run (VAE fit included)")
+    p.add_argument("--steps", type=_non_negative_int, help="optimizer steps of this run")
+    p.add_argument("--resume", metavar="FILE", help="continue from this checkpoint (and FILE.optim.safetensors)")
+    p.add_argument("--vae", metavar="FILE|DIR",
+                   help="take the VAE from this hydra-nav checkpoint (or a local diffusers folder) "
+                        "instead of fitting one")
+    p.add_argument("--vae-steps", type=_positive_int, help="VAE fit steps (default 2000, capped at 20%% of --minutes)")
+    p.add_argument("--vae-minutes", type=_positive_float, help="VAE fit wall-time budget")
+    p.add_argument("--vae-batch-size", type=_positive_int, default=32, help="VAE fit batch size (default 32)")
+    p.add_argument("--batch-size", type=_positive_int, help="training batch size (default: the preset's)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto (CUDA if present)")
+    p.add_argument("--frame-step", type=_positive_int, default=1,
+                   help="keep every k-th frame of a dataset recorded at k x 4 Hz (default 1)")
+    p.add_argument("--lr", type=_positive_float, help="peak learning rate (default: the preset's)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                   help="after warmup: constant (default) or cosine to 10%% at the last step (needs --steps)")
+    p.add_argument("--warmup-steps", type=_non_negative_int, default=100, help="linear lr warmup (default 100)")
+    p.add_argument("--val-every", type=_positive_int, default=200, help="validation period in steps (default 200)")
+    p.add_argument("--val-fraction", type=_fraction, default=0.1, help="held-out trajectory fraction (default 0.1)")
+    p.add_argument("--split-seed", type=_non_negative_int, default=0, help="seed of the train/val split hash")
+    p.add_argument("--checkpoint-minutes", type=_positive_float, default=10.0,
+                   help="save a checkpoint this often (default 10)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    prog = parser.prog
+    if args.minutes is None and args.steps is None:
+        parser.error("give --minutes or --steps")
+    if args.resume is not None and args.vae is not None:
+        parser.error("--vae cannot be combined with --resume (a resumed run keeps its checkpoint's VAE)")
+    if args.lr_schedule == "cosine" and args.steps is None:
+        parser.error("--lr-schedule cosine needs --steps")
+    logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s")
+    command = shlex.join([prog, *(sys.argv[1:] if argv is None else list(argv))])
+    try:
+        from .trainer import train
+
+        preset = args.preset if args.preset is not None else (None if args.resume else "small")
+        result = train(preset, args.data, args.out, minutes=args.minutes, steps=args.steps, resume=args.resume,
+                       vae=args.vae, seed=args.seed, device=args.device, batch_size=args.batch_size,
+                       val_every=args.val_every, checkpoint_minutes=args.checkpoint_minutes,
+                       vae_steps=args.vae_steps, vae_minutes=args.vae_minutes, vae_batch_size=args.vae_batch_size,
+                       frame_step=args.frame_step, val_fraction=args.val_fraction, split_seed=args.split_seed,
+                       schedule=args.lr_schedule, warmup_steps=args.warmup_steps, lr=args.lr,
+                       progress=not args.no_progress, command=command)
+    except (ValueError, OSError) as e:  # TrainError, GNMError, CheckpointError are ValueErrors
+        print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    val = result.val_losses["loss"] if result.val_losses else None
+    print(f"{prog}: wrote {result.checkpoint} (step {result.steps}, "
+          f"val loss {val:.4f})" if val is not None else f"{prog}: wrote {result.checkpoint} (step {result.steps})")
+    return 130 if result.interrupted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

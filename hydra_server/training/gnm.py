@@ -1,0 +1,672 @@
+"""GNM-format navigation datasets (the GNM / ViNT / NoMaD corpus layout) as Hydra training windows.
+
+Layout (DESIGN.md §2): a dataset directory holds one folder per trajectory::
+
+    DATASET/
+      some_trajectory/
+        0.jpg 1.jpg ... T.jpg     RGB frames at 4 Hz
+        traj_data.pkl             {"position": (T+1, 2), "yaw": (T+1,)} numpy arrays, odometry frame
+        actions.npy               optional (T+1, 2): (v m/s, w rad/s), the command executed after frame t
+
+A folder is a trajectory when it holds ``traj_data.pkl``; other entries are skipped. A directory
+given on the command line that itself holds ``traj_data.pkl`` is read as one trajectory.
+
+Reading ``traj_data.pkl`` safely
+--------------------------------
+The format forces pickle: the corpus ships its poses only as pickled dicts of numpy arrays, and a
+plain ``pickle.load`` of a downloaded file runs whatever code the file names. This module never
+does that. :func:`load_traj_data` reads the file with :class:`RestrictedUnpickler`, whose
+``find_class`` resolves exactly these globals and refuses every other one with an error naming the
+class and the file, *before* anything is called:
+
+==========================================================  ==========================================
+global (as the pickle names it)                             why a dict of numpy arrays needs it
+==========================================================  ==========================================
+``numpy._core.multiarray._reconstruct`` (numpy >= 2),       every ndarray pickled with protocol <= 4
+``numpy.core.multiarray._reconstruct`` (numpy 1.x)          starts as ``_reconstruct(ndarray, (0,), b'b')``
+``numpy.ndarray``                                           that call's first argument
+``numpy.dtype``                                             the arrays' element types
+``numpy._core.multiarray.scalar``, ``numpy.core...scalar``  numpy scalars (e.g. a ``np.float64`` value)
+``numpy._core.numeric._frombuffer``, ``numpy.core...``      ndarrays pickled with protocol 5
+``_codecs.encode``                                          raw array bytes in protocols 0-2 (py2-era
+                                                            files); latin-1 only
+==========================================================  ==========================================
+
+Dicts, lists, tuples, strings, numbers and bytes need no global at all. The allowed names are
+not handed to the pickle as they are: each resolves to a wrapper that checks its arguments, so
+the file cannot, for instance, call ``ndarray((10**12,))`` to allocate memory
+(``_reconstruct`` only builds the empty ``ndarray`` numpy itself writes, ``numpy.ndarray`` is a
+token only ``_reconstruct`` accepts, object dtypes — which would let the file embed arbitrary
+objects — are refused, ``_codecs.encode`` accepts the latin-1 codec only). Names are matched
+exactly, so dotted names (``numpy.ndarray.tofile``) and other numpy functions (``numpy.load``)
+are refused too. Out-of-band buffers and persistent ids are refused (the stdlib default). The file
+must be at most :data:`MAX_PKL_BYTES`; its arrays are then validated (shapes, lengths,
+finiteness) with errors naming the file and the field. ``actions.npy`` is read with
+``numpy.load(allow_pickle=False)``.
+
+Windows
+-------
+A window at time t (frame index in the trajectory, after optional ``frame_step`` subsampling of
+a faster dataset) holds the K = ``context_length`` history frames t-K+1..t and the H = ``horizon``
+future frames t+1..t+H, so t runs over K..T-H (t >= K because the history's first action
+a_{t-K} is the command executed after frame t-K). Poses are expressed in the robot frame of
+frame t (:func:`hydra_server.model.geometry.to_frame`): the newest history pose is the origin.
+History actions are a_{t-K}..a_{t-1}, future actions a_t..a_{t+H-1}; the batch keys are exactly
+those of :mod:`hydra_server.model.training`. As in GNM's data processing, a window in which the
+robot drives backwards (a future step's forward displacement below -0.05 m) is dropped; the
+dataset counts them (:attr:`GNMDataset.dropped_backward`).
+
+Actions come from ``actions.npy`` when present. Otherwise (real GNM data) they are derived from
+consecutive poses: w_t = wrap(yaw_{t+1} - yaw_t) / dt and v_t = dx_t / dt, where dx_t is the
+forward displacement of pose t+1 in the frame of pose t, times the unicycle arc correction
+theta / sin(theta) (theta = the yaw change; the factor makes a constant-(v, w) unicycle step
+invert exactly, is 1 for straight motion, 1.01 at 1 rad/s and is capped at pi/2 for implausible
+turns). The last frame's action, which no window uses, repeats the previous one. With
+``frame_step`` k > 1, frames, poses and yaws are taken every k-th frame, and given actions are
+averaged over each k-frame interval (the command applied on average between two kept frames).
+
+Images are read with OpenCV, converted to RGB, centre-cropped to at most a 4:3 aspect ratio (the
+server refuses wider images and asks the robot to crop toward square, so training sees what
+serving sees) and resized to the preset's S x S with ``cv2.INTER_AREA`` — the server's own resize
+(``hydra_server/serving/wire.py``) — as float in [0, 1], shape (3, S, S).
+
+Train/validation split: by trajectory, never by window (neighbouring windows share frames), from
+a seeded SHA-256 hash of the trajectory folder's name: the split is deterministic, independent of
+the order and location of the directories, and a trajectory keeps its side when others are added.
+
+Latent cache (:class:`LatentCache`): every frame is encoded once by the frozen VAE (batched,
+``no_grad``) and its latent kept in memory (float16 by default: 512 bytes a frame for the
+``small`` preset), so training never runs the VAE; windows then index into the cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import math
+import os
+import pickle
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from ..model.geometry import to_frame
+
+if TYPE_CHECKING:
+    from ..model.config import HydraConfig
+    from ..model.vae import VAEAdapter
+
+__all__ = [
+    "GNMError", "UnsafePickleError", "MAX_PKL_BYTES", "MAX_ASPECT", "BACKWARD_THRESHOLD_M", "RestrictedUnpickler",
+    "load_traj_data",
+    "Trajectory", "load_trajectory", "find_trajectories", "load_trajectories", "split_trajectories",
+    "split_fraction", "derive_actions", "load_image", "load_frames", "LatentCache", "GNMDataset",
+]
+
+log = logging.getLogger(__name__)
+
+# A traj_data.pkl holds 3 float64 numbers a frame (24 bytes): 16 MiB is ~700 000 frames, 48 hours
+# at 4 Hz, far beyond any GNM trajectory (minutes). A bigger file is not a trajectory.
+MAX_PKL_BYTES = 16 * 1024 * 1024
+# actions.npy: 2 float64 a frame; the same frame bound.
+MAX_ACTIONS_BYTES = 16 * 1024 * 1024
+# Widest aspect ratio kept; wider frames are centre-cropped to it (the server's limit, wire.py).
+MAX_ASPECT = 4.0 / 3.0
+# GNM's filter: a window is dropped when any future step moves backwards by more than 5 cm.
+BACKWARD_THRESHOLD_M = 0.05
+# Largest |yaw change| per step used in the arc correction (beyond it the factor is capped).
+_MAX_ARC_THETA = math.pi / 2
+
+
+class GNMError(ValueError):
+    """A GNM dataset file is missing, unsafe, corrupt or malformed (the message names the file)."""
+
+
+class UnsafePickleError(pickle.UnpicklingError):
+    """The pickle asks for something a dict of numeric numpy arrays does not need (refused unrun)."""
+
+
+# --- restricted unpickling -----------------------------------------------------------------------
+def _np_core_module(name: str):
+    """numpy's own ``_core.<name>`` (numpy >= 2) or ``core.<name>`` (numpy 1.x), imported normally."""
+    import importlib
+
+    for base in ("numpy._core", "numpy.core"):
+        try:
+            return importlib.import_module(f"{base}.{name}")
+        except ImportError:
+            continue
+    raise ImportError(f"numpy has no _core.{name} / core.{name}")
+
+
+class _NdarrayToken:
+    """Stands for ``numpy.ndarray`` inside a pickle: only :func:`_safe_reconstruct` accepts it, so
+    the file can never call the ndarray constructor itself (which allocates any shape it is given)."""
+
+    def __repr__(self) -> str:
+        return "numpy.ndarray"
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        raise UnsafePickleError("calling numpy.ndarray(...) directly is not allowed (it allocates any shape "
+                                     "it is given; numpy's own pickles only pass it to _reconstruct)")
+
+
+_NDARRAY = _NdarrayToken()
+
+
+def _check_dtype(dt: np.dtype) -> np.dtype:
+    if dt.hasobject:
+        raise UnsafePickleError(f"object dtype {dt} is not allowed (it would let the file embed arbitrary "
+                                     f"objects); traj_data.pkl holds numeric arrays only")
+    return dt
+
+
+def _safe_reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    # numpy writes exactly _reconstruct(ndarray, (0,), b'b') and fills the array with BUILD
+    # (ndarray.__setstate__, which checks the data length against the shape).
+    if subtype is not _NDARRAY:
+        raise UnsafePickleError(f"_reconstruct of {subtype!r} is not allowed (only numpy.ndarray)")
+    if not isinstance(shape, tuple) or not all(isinstance(s, int) for s in shape) or math.prod(shape) != 0:
+        raise UnsafePickleError(f"_reconstruct with shape {shape!r} is not allowed (numpy writes an empty "
+                                     f"array and fills it from its pickled state)")
+    return _np_core_module("multiarray")._reconstruct(np.ndarray, shape, dtype)
+
+
+def _safe_dtype(obj: Any, align: Any = False, copy: Any = False) -> np.dtype:
+    if not isinstance(obj, str) or not isinstance(align, bool) or not isinstance(copy, bool):
+        raise UnsafePickleError(f"numpy.dtype({obj!r}, {align!r}, {copy!r}) is not allowed (numpy pickles "
+                                     f"dtypes by their type string)")
+    return _check_dtype(np.dtype(obj, align, copy))
+
+
+def _safe_scalar(dtype: Any, data: Any = None) -> Any:
+    if not isinstance(dtype, np.dtype) or not isinstance(data, (bytes, bytearray)):
+        raise UnsafePickleError("numpy scalar: expected (dtype, bytes) arguments")
+    return _np_core_module("multiarray").scalar(_check_dtype(dtype), data)
+
+
+def _safe_frombuffer(buf: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
+    if not isinstance(buf, (bytes, bytearray, pickle.PickleBuffer)) or not isinstance(dtype, np.dtype):
+        raise UnsafePickleError("numpy _frombuffer: expected (buffer, dtype, shape, order) arguments")
+    # The buffer came from the (size-limited) file, and reshape checks that the shape fits it.
+    return _np_core_module("numeric")._frombuffer(buf, _check_dtype(dtype), shape, order)
+
+
+def _latin1_encode(text: Any, encoding: Any = "utf-8", errors: Any = "strict") -> bytes:
+    # Protocols 0-2 store bytes as _codecs.encode(str, 'latin1'); no other codec is needed.
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1", "iso-8859-1", "iso8859-1"):
+        raise UnsafePickleError(f"_codecs.encode with encoding {encoding!r} is not allowed (latin-1 only)")
+    return text.encode("latin-1", "strict")
+
+
+_ALLOWED_GLOBALS: dict[tuple[str, str], Callable[..., Any] | _NdarrayToken] = {}
+for _base in ("numpy._core", "numpy.core"):
+    _ALLOWED_GLOBALS[(f"{_base}.multiarray", "_reconstruct")] = _safe_reconstruct
+    _ALLOWED_GLOBALS[(f"{_base}.multiarray", "scalar")] = _safe_scalar
+    _ALLOWED_GLOBALS[(f"{_base}.numeric", "_frombuffer")] = _safe_frombuffer
+_ALLOWED_GLOBALS[("numpy", "ndarray")] = _NDARRAY
+_ALLOWED_GLOBALS[("numpy", "dtype")] = _safe_dtype
+_ALLOWED_GLOBALS[("_codecs", "encode")] = _latin1_encode
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """An unpickler that can build dicts of numeric numpy arrays and nothing else (see the module
+    docstring for the exact list of globals and why each is needed)."""
+
+    def __init__(self, file: io.BufferedIOBase, *, source: str = "<pickle>") -> None:
+        # latin1 is numpy's documented way to read arrays pickled by Python 2 (GNM's older data).
+        super().__init__(file, encoding="latin1")
+        self.source = source
+
+    def find_class(self, module: str, name: str) -> Any:
+        target = _ALLOWED_GLOBALS.get((module, name))
+        if target is None:
+            raise UnsafePickleError(
+                f"{self.source}: refusing to load global {module}.{name}: traj_data.pkl may only hold a dict of "
+                f"numpy arrays (allowed: {', '.join(sorted(f'{m}.{n}' for m, n in _ALLOWED_GLOBALS))})")
+        return target
+
+
+def _read_limited(path: Path, limit: int, what: str) -> bytes:
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise GNMError(f"{path}: cannot read {what}: {e.strerror or e}") from None
+    if size > limit:
+        raise GNMError(f"{path}: {what} is {size} bytes, over the {limit}-byte limit for one trajectory")
+    with open(path, "rb") as f:
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise GNMError(f"{path}: {what} is over the {limit}-byte limit for one trajectory")
+    return data
+
+
+def load_traj_data(path: str | os.PathLike[str], max_bytes: int = MAX_PKL_BYTES) -> dict[str, Any]:
+    """Read a ``traj_data.pkl`` with :class:`RestrictedUnpickler` (no code execution), without
+    validating its fields (:func:`load_trajectory` does). Raises GNMError naming the file."""
+    path = Path(path)
+    data = _read_limited(path, max_bytes, "traj_data.pkl")
+    try:
+        obj = RestrictedUnpickler(io.BytesIO(data), source=str(path)).load()
+    except UnsafePickleError as e:
+        msg = str(e)
+        if not msg.startswith(str(path)):
+            msg = f"{path}: refusing to load: {msg}"
+        raise GNMError(msg) from None
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, KeyError, AttributeError, MemoryError,
+            OverflowError, UnicodeDecodeError, RecursionError) as e:
+        raise GNMError(f"{path}: truncated or corrupt pickle ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict):
+        raise GNMError(f"{path}: expected a dict with 'position' and 'yaw', got {type(obj).__name__}")
+    return obj
+
+
+# --- trajectories ----------------------------------------------------------------------------------
+def _as_float_array(value: Any, path: Path, name: str) -> np.ndarray:
+    if not isinstance(value, np.ndarray):
+        raise GNMError(f"{path}: field {name!r}: expected a numpy array, got {type(value).__name__}")
+    if value.dtype.kind not in "fiu":
+        raise GNMError(f"{path}: field {name!r}: expected a numeric array, got dtype {value.dtype}")
+    arr = value.astype(np.float64)
+    if not np.isfinite(arr).all():
+        bad = int(np.argwhere(~np.isfinite(arr).reshape(len(arr), -1).all(axis=1))[0, 0]) if arr.ndim else 0
+        raise GNMError(f"{path}: field {name!r}: non-finite value at index {bad}")
+    return arr
+
+
+def derive_actions(positions: np.ndarray, yaw: np.ndarray, dt: float) -> np.ndarray:
+    """(v, w) commands from consecutive odometry poses (see the module docstring): (N, 2) float64."""
+    n = len(positions)
+    out = np.zeros((n, 2), np.float64)
+    if n < 2:
+        return out
+    d = positions[1:] - positions[:-1]
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    dx = c * d[:, 0] + s * d[:, 1]  # forward displacement in the frame of pose t
+    theta = np.arctan2(np.sin(yaw[1:] - yaw[:-1]), np.cos(yaw[1:] - yaw[:-1]))  # wrapped yaw change
+    th = np.minimum(np.abs(theta), _MAX_ARC_THETA)
+    arc = np.where(th > 1e-6, th / np.sin(np.maximum(th, 1e-6)), 1.0)
+    out[:-1, 0] = dx * arc / dt
+    out[:-1, 1] = theta / dt
+    out[-1] = out[-2]
+    return out
+
+
+@dataclass
+class Trajectory:
+    """One trajectory, after validation and optional subsampling."""
+
+    folder: Path
+    name: str  # the folder's name (what the split hashes)
+    positions: np.ndarray  # (N, 2) float64, odometry frame
+    yaw: np.ndarray  # (N,) float64
+    actions: np.ndarray  # (N, 2) float64: a_t, the command executed after frame t
+    actions_source: str  # "actions.npy" or "derived"
+    images: list[Path]  # N frame files
+
+    @property
+    def key(self) -> str:
+        return str(self.folder)
+
+    def __len__(self) -> int:
+        return len(self.yaw)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(N, 3) (x, y, yaw) in the odometry frame."""
+        return np.concatenate([self.positions, self.yaw[:, None]], axis=1)
+
+
+def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step: int = 1,
+                    max_pkl_bytes: int = MAX_PKL_BYTES) -> Trajectory:
+    """Read and validate one trajectory folder. Raises GNMError naming the file and field."""
+    folder = Path(folder)
+    if not isinstance(frame_step, int) or frame_step < 1:
+        raise GNMError(f"frame_step={frame_step!r} is invalid: expected an integer >= 1")
+    pkl = folder / "traj_data.pkl"
+    if not pkl.is_file():
+        raise GNMError(f"{folder}: no traj_data.pkl (not a GNM trajectory folder)")
+    data = load_traj_data(pkl, max_pkl_bytes)
+    for key in ("position", "yaw"):
+        if key not in data:
+            raise GNMError(f"{pkl}: field {key!r} is missing (found: {', '.join(map(repr, data)) or 'nothing'})")
+    pos = _as_float_array(data["position"], pkl, "position")
+    yaw = _as_float_array(data["yaw"], pkl, "yaw")
+    if pos.ndim != 2 or pos.shape[1] != 2:
+        raise GNMError(f"{pkl}: field 'position': expected shape (N, 2), got {pos.shape}")
+    if yaw.ndim == 2 and yaw.shape[1] == 1:  # some GNM converters store yaw as a column
+        yaw = yaw[:, 0]
+    if yaw.ndim != 1:
+        raise GNMError(f"{pkl}: field 'yaw': expected shape (N,), got {yaw.shape}")
+    n = len(pos)
+    if len(yaw) != n:
+        raise GNMError(f"{pkl}: field 'yaw' has {len(yaw)} entries but 'position' has {n}")
+    if n < 2:
+        raise GNMError(f"{pkl}: field 'position': a trajectory needs at least 2 poses, got {n}")
+
+    images = [folder / f"{i}.jpg" for i in range(n)]
+    missing = [p for p in images if not p.is_file()]
+    if missing:
+        raise GNMError(f"{missing[0]}: frame missing ({len(missing)} of the {n} frames 0.jpg..{n - 1}.jpg that "
+                       f"traj_data.pkl's {n} poses need are absent)")
+
+    actions_file = folder / "actions.npy"
+    given = None
+    if actions_file.exists():
+        raw = _read_limited(actions_file, MAX_ACTIONS_BYTES, "actions.npy")
+        try:
+            arr = np.load(io.BytesIO(raw), allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
+            raise GNMError(f"{actions_file}: not a readable .npy array without pickle ({e})") from None
+        given = _as_float_array(arr, actions_file, "actions")
+        if given.shape != (n, 2):
+            raise GNMError(f"{actions_file}: field 'actions': expected shape ({n}, 2) (one (v, w) per frame), "
+                           f"got {given.shape}")
+
+    k = frame_step
+    if k > 1:
+        keep = np.arange(0, n, k)
+        if given is not None:
+            sums = np.add.reduceat(given, keep, axis=0)
+            counts = np.diff(np.append(keep, n))[:, None]
+            given = sums / counts
+        pos, yaw, images = pos[keep], yaw[keep], [images[i] for i in keep]
+    if given is not None:
+        actions, source = given, "actions.npy"
+    else:
+        actions, source = derive_actions(pos, yaw, dt), "derived"
+    return Trajectory(folder=folder, name=folder.name, positions=pos, yaw=yaw, actions=actions,
+                      actions_source=source, images=images)
+
+
+def find_trajectories(data_dir: str | os.PathLike[str]) -> list[Path]:
+    """Trajectory folders in a dataset directory (sorted by name), or the directory itself when it
+    holds ``traj_data.pkl``."""
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise GNMError(f"dataset directory {str(root)!r} does not exist or is not a directory")
+    if (root / "traj_data.pkl").is_file():
+        return [root]
+    found = sorted((p for p in root.iterdir() if p.is_dir() and (p / "traj_data.pkl").is_file()),
+                   key=lambda p: p.name)
+    if not found:
+        raise GNMError(f"dataset directory {str(root)!r} holds no trajectory folder (a folder with traj_data.pkl "
+                       f"and 0.jpg..T.jpg)")
+    return found
+
+
+def load_trajectories(data_dirs: Sequence[str | os.PathLike[str]] | str | os.PathLike[str], dt: float = 0.25,
+                      frame_step: int = 1, max_pkl_bytes: int = MAX_PKL_BYTES) -> list[Trajectory]:
+    """Every trajectory of every dataset directory, validated."""
+    if isinstance(data_dirs, (str, os.PathLike)):
+        data_dirs = [data_dirs]
+    out: list[Trajectory] = []
+    seen: set[str] = set()
+    for d in data_dirs:
+        for folder in find_trajectories(d):
+            key = str(folder.resolve())
+            if key in seen:
+                continue
+            seen.add(key)
+            out.append(load_trajectory(folder, dt=dt, frame_step=frame_step, max_pkl_bytes=max_pkl_bytes))
+    return out
+
+
+def split_fraction(name: str, seed: int = 0) -> float:
+    """Position of a trajectory name in [0, 1), from SHA-256 of ``"{seed}:{name}"``."""
+    digest = hashlib.sha256(f"{seed}:{name}".encode("utf-8")).digest()
+    return int.from_bytes(digest[:8], "big") / 2.0 ** 64
+
+
+def split_trajectories(trajectories: Sequence[Trajectory], val_fraction: float = 0.1,
+                       seed: int = 0) -> tuple[list[Trajectory], list[Trajectory]]:
+    """(train, val) by a seeded hash of each folder name: a trajectory is validation when its hash
+    falls below ``val_fraction``. When that leaves no validation trajectory although
+    ``val_fraction > 0`` and there are at least two, the one with the smallest hash is held out,
+    so a small dataset still gets a validation loss."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction={val_fraction!r} is invalid: expected a float in [0, 1)")
+    scored = [(split_fraction(t.name, seed), t) for t in trajectories]
+    val = [t for f, t in scored if f < val_fraction]
+    if not val and val_fraction > 0 and len(scored) >= 2:
+        val = [min(scored, key=lambda ft: (ft[0], ft[1].key))[1]]
+    val_keys = {t.key for t in val}
+    return [t for t in trajectories if t.key not in val_keys], val
+
+
+# --- images --------------------------------------------------------------------------------------
+def load_image(path: str | os.PathLike[str], size: int) -> np.ndarray:
+    """A frame file -> uint8 (size, size, 3) RGB: centre-cropped to at most 4:3, INTER_AREA resize."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
+        raise GNMError(f"{path}: not a readable image (corrupt, truncated or not a JPEG)")
+    h, w = bgr.shape[:2]
+    if w > h * MAX_ASPECT:
+        cw = int(round(h * MAX_ASPECT))
+        x0 = (w - cw) // 2
+        bgr = bgr[:, x0:x0 + cw]
+    elif h > w * MAX_ASPECT:
+        ch = int(round(w * MAX_ASPECT))
+        y0 = (h - ch) // 2
+        bgr = bgr[y0:y0 + ch]
+    if bgr.shape[0] != size or bgr.shape[1] != size:
+        bgr = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+
+def load_frames(paths: Sequence[Path], size: int, workers: int = 2) -> np.ndarray:
+    """Many frame files -> uint8 (N, size, size, 3) (OpenCV releases the GIL, so threads help)."""
+    out = np.empty((len(paths), size, size, 3), np.uint8)
+    if not paths:
+        return out
+
+    def one(i: int) -> None:
+        out[i] = load_image(paths[i], size)
+
+    if workers <= 1 or len(paths) < 16:
+        for i in range(len(paths)):
+            one(i)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(one, range(len(paths))))
+    return out
+
+
+def _to_float_images(frames: np.ndarray) -> torch.Tensor:
+    """uint8 (..., S, S, 3) -> float32 (..., 3, S, S) in [0, 1]."""
+    t = torch.from_numpy(frames)
+    return t.movedim(-1, -3).to(torch.float32).div_(255.0)
+
+
+# --- latent cache --------------------------------------------------------------------------------
+@dataclass
+class LatentCache:
+    """Scaled VAE latents of every frame of some trajectories, kept in memory.
+
+    ``latents`` (F, C, h, w) on ``device``; ``offsets[trajectory.key]`` = index of its frame 0.
+    """
+
+    latents: torch.Tensor
+    offsets: dict[str, int] = field(default_factory=dict)
+    lengths: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, vae: "VAEAdapter", trajectories: Iterable[Trajectory], *, batch_size: int = 64,
+              device: str | torch.device | None = None, dtype: torch.dtype = torch.float16, workers: int = 2,
+              progress: Callable[[int, int], None] | None = None) -> "LatentCache":
+        """Encode every frame once with the frozen VAE (posterior mean x scaling factor)."""
+        trajectories = list(trajectories)
+        device = torch.device(device) if device is not None else next(vae.parameters()).device
+        paths: list[Path] = []
+        offsets, lengths = {}, {}
+        for t in trajectories:
+            if t.key in offsets:
+                continue
+            offsets[t.key], lengths[t.key] = len(paths), len(t)
+            paths.extend(t.images)
+        C, h, w = vae.latent_shape
+        latents = torch.empty((len(paths), C, h, w), dtype=dtype, device=device)
+        vae_device = next(vae.parameters()).device
+        for start in range(0, len(paths), batch_size):
+            chunk = paths[start:start + batch_size]
+            images = _to_float_images(load_frames(chunk, vae.image_size, workers)).to(vae_device)
+            latents[start:start + len(chunk)] = vae.encode(images).to(device=device, dtype=dtype)
+            if progress is not None:
+                progress(start + len(chunk), len(paths))
+        return cls(latents, offsets, lengths)
+
+    def __len__(self) -> int:
+        return self.latents.shape[0]
+
+    def indices(self, trajectory: Trajectory) -> np.ndarray:
+        if trajectory.key not in self.offsets:
+            raise KeyError(f"trajectory {trajectory.key!r} is not in the latent cache")
+        if self.lengths[trajectory.key] != len(trajectory):
+            raise ValueError(f"trajectory {trajectory.key!r}: cache holds {self.lengths[trajectory.key]} frames, "
+                             f"the trajectory has {len(trajectory)}")
+        return self.offsets[trajectory.key] + np.arange(len(trajectory))
+
+
+# --- the dataset ---------------------------------------------------------------------------------
+class GNMDataset(torch.utils.data.Dataset):
+    """Training windows over GNM trajectories (see the module docstring).
+
+    ``dataset[i]`` is one window without a batch dimension; :meth:`batch` gathers many at once
+    (vectorised, the trainer's path). Images come from disk (``hist_images``/``fut_images``, float
+    (K|H, 3, S, S) in [0, 1]) unless a :class:`LatentCache` is attached, then
+    ``hist_latents``/``fut_latents`` (float32) come from memory.
+    """
+
+    def __init__(self, trajectories: Sequence[Trajectory], config: "HydraConfig", *,
+                 backward_threshold: float = BACKWARD_THRESHOLD_M, latent_cache: LatentCache | None = None) -> None:
+        self.config = config
+        self.trajectories = list(trajectories)
+        K, H = config.context_length, config.horizon
+        self.K, self.H = K, H
+        poses, actions, paths, window_t = [], [], [], []
+        self.dropped_backward = 0
+        self.short_trajectories = 0
+        offset = 0
+        for traj in self.trajectories:
+            n = len(traj)
+            p = torch.from_numpy(traj.poses)  # float64 odometry poses
+            # Forward displacement of each step in the frame of its start pose.
+            fwd = to_frame(p[1:, None, :], p[:-1]).squeeze(-2)[:, 0].numpy() if n > 1 else np.zeros(0)
+            ts = np.arange(K, n - H)
+            if len(ts) == 0:
+                self.short_trajectories += 1
+            else:
+                # Window t's future steps are t..t+H-1 (step j goes from frame j to j+1).
+                steps = ts[:, None] + np.arange(H)[None, :]
+                backward = (fwd[steps] < -backward_threshold).any(axis=1)
+                self.dropped_backward += int(backward.sum())
+                window_t.append(offset + ts[~backward])
+            poses.append(p)
+            actions.append(torch.from_numpy(traj.actions))
+            paths.extend(traj.images)
+            offset += n
+        self._poses = torch.cat(poses) if poses else torch.zeros(0, 3, dtype=torch.float64)
+        self._actions = (torch.cat(actions) if actions else torch.zeros(0, 2, dtype=torch.float64)).float()
+        self._paths = paths
+        self._windows = (torch.from_numpy(np.concatenate(window_t)).long() if window_t
+                         else torch.zeros(0, dtype=torch.long))
+        self.num_frames = offset
+        self._cache: LatentCache | None = None
+        self._cache_index: torch.Tensor | None = None
+        if latent_cache is not None:
+            self.attach_latents(latent_cache)
+
+    # --- construction -------------------------------------------------------------------------
+    @classmethod
+    def from_dirs(cls, data_dirs: Sequence[str | os.PathLike[str]] | str, config: "HydraConfig", *,
+                  split: str = "all", val_fraction: float = 0.1, split_seed: int = 0, frame_step: int = 1,
+                  backward_threshold: float = BACKWARD_THRESHOLD_M) -> "GNMDataset":
+        """Load directories and keep the ``split`` ("train", "val" or "all") trajectories."""
+        trajectories = load_trajectories(data_dirs, dt=config.dt, frame_step=frame_step)
+        if split != "all":
+            train, val = split_trajectories(trajectories, val_fraction, split_seed)
+            if split == "train":
+                trajectories = train
+            elif split == "val":
+                trajectories = val
+            else:
+                raise ValueError(f"split={split!r} is invalid: expected 'train', 'val' or 'all'")
+        return cls(trajectories, config, backward_threshold=backward_threshold)
+
+    def attach_latents(self, cache: LatentCache) -> None:
+        """Serve latents from ``cache`` (which must hold every trajectory of this dataset)."""
+        index = [cache.indices(t) for t in self.trajectories]
+        self._cache = cache
+        self._cache_index = torch.from_numpy(np.concatenate(index) if index else np.zeros(0, np.int64)).long()
+
+    @property
+    def latent_cache(self) -> LatentCache | None:
+        return self._cache
+
+    # --- access -------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self._windows.numel())
+
+    @property
+    def frame_paths(self) -> list[Path]:
+        return list(self._paths)
+
+    def window_frames(self, i: int) -> tuple[Trajectory, int]:
+        """(trajectory, t) of window ``i``."""
+        g = int(self._windows[i])
+        for traj in self.trajectories:
+            if g < len(traj):
+                return traj, g
+            g -= len(traj)
+        raise IndexError(i)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"window {i} out of range (dataset has {len(self)})")
+        return {k: v[0] for k, v in self.batch([i % len(self)]).items()}
+
+    def batch(self, indices: Sequence[int] | torch.Tensor, device: str | torch.device | None = None
+              ) -> dict[str, torch.Tensor]:
+        """Windows ``indices`` as one batch in the layout of :mod:`hydra_server.model.training`."""
+        idx = torch.as_tensor(indices, dtype=torch.long)
+        K, H = self.K, self.H
+        g = self._windows[idx]  # (B,) global frame index of t
+        hist = g[:, None] + torch.arange(-K + 1, 1)  # frames t-K+1..t
+        fut = g[:, None] + torch.arange(1, H + 1)  # frames t+1..t+H
+        origin = self._poses[g]  # (B, 3)
+        out = {
+            "hist_poses": to_frame(self._poses[hist], origin).float(),
+            "hist_actions": self._actions[g[:, None] + torch.arange(-K, 0)],  # a_{t-K}..a_{t-1}
+            "fut_poses": to_frame(self._poses[fut], origin).float(),
+            "fut_actions": self._actions[g[:, None] + torch.arange(0, H)],  # a_t..a_{t+H-1}
+        }
+        if self._cache is not None:
+            lat = self._cache.latents
+            ci = self._cache_index.to(lat.device)
+            out["hist_latents"] = lat[ci[hist.to(lat.device)]].float()
+            out["fut_latents"] = lat[ci[fut.to(lat.device)]].float()
+        else:
+            S = self.config.image_size
+            frames = torch.cat([hist, fut], dim=1)  # (B, K+H)
+            imgs = load_frames([self._paths[j] for j in frames.reshape(-1).tolist()], S)
+            imgs = _to_float_images(imgs).reshape(len(idx), K + H, 3, S, S)
+            out["hist_images"], out["fut_images"] = imgs[:, :K], imgs[:, K:]
+        if device is not None:
+            out = {k: v.to(device, non_blocking=True) for k, v in out.items()}
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """Counts for logs and checkpoint metadata."""
+        sources: dict[str, int] = {}
+        for t in self.trajectories:
+            sources[t.actions_source] = sources.get(t.actions_source, 0) + 1
+        return {"trajectories": len(self.trajectories), "frames": self.num_frames, "windows": len(self),
+                "dropped_backward_windows": self.dropped_backward,
+                "trajectories_too_short": self.short_trajectories, "actions": sources}

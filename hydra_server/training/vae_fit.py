@@ -1,0 +1,214 @@
+"""Fit a small ``diffusers.AutoencoderKL`` on a dataset's own frames (presets without a pretrained VAE).
+
+The paper uses the frozen Stable Diffusion VAE at 224²; the small presets (64², 8x downsampling)
+need a VAE of their own, trained once on the same images and then frozen inside the model like
+SD's (DESIGN.md §3). The recipe is SD's autoencoder objective without the perceptual and GAN
+terms, which a CPU budget cannot afford:
+
+    loss = L1(x̂, x) + MSE(x̂, x) + kl_weight * KL(q(z|x) || N(0, I))
+
+with x in [-1, 1] (diffusers' convention), x̂ decoded from a *sample* of the posterior, the L1/MSE
+terms averaged over pixels and the KL summed over latent elements and averaged over the batch (the
+diffusers training scripts' convention; kl_weight 1e-6 as in SD), AdamW (lr 1e-3 with a short
+linear warmup, no weight decay: the model is small and the data plentiful).
+
+Augmentation: random translations by up to ``max_shift`` pixels (reflect padding). No horizontal
+flips: a mirrored frame swaps left and right, and navigation data attaches left/right meaning to
+the image (the obstacle is on the left, so turn right).
+
+Latent scale: after fitting, ``scaling_factor`` is set from the data as SD did, 1 / std of the
+posterior means over (up to ``scale_frames``) training frames, so the latents the model sees have
+about unit variance. It is stored in the returned adapter's ``VAEConfig`` (and therefore in every
+checkpoint's ``model_config``) and in ``autoencoder.config``.
+
+Quality is reported as reconstruction PSNR (dB, images in [0, 1], posterior mean decoded — what
+the model's VAE does) on validation frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..model.config import VAEConfig
+from ..model.vae import VAEAdapter
+
+__all__ = ["VAEFitReport", "fit_vae", "reconstruction_psnr", "latent_std"]
+
+
+@dataclass
+class VAEFitReport:
+    steps: int
+    seconds: float
+    train_frames: int
+    val_frames: int
+    batch_size: int
+    final_loss: float  # running mean of the last steps' training loss
+    val_psnr_db: float | None  # posterior-mean reconstruction PSNR on validation frames
+    train_psnr_db: float  # the same on (up to 256) training frames
+    scaling_factor: float
+    steps_per_second: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _frames_to_tensor(frames: np.ndarray, device: torch.device) -> torch.Tensor:
+    """uint8 (N, S, S, 3) -> float (N, 3, S, S) in [0, 1] on device."""
+    return torch.from_numpy(np.ascontiguousarray(frames)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def _shift(x: torch.Tensor, max_shift: int, generator: torch.Generator) -> torch.Tensor:
+    """Random per-batch translation by up to max_shift px with reflect padding (no flips)."""
+    if max_shift <= 0:
+        return x
+    dx, dy = (int(v) for v in torch.randint(-max_shift, max_shift + 1, (2,), generator=generator))
+    if dx == 0 and dy == 0:
+        return x
+    S = x.shape[-1]
+    p = max_shift
+    padded = F.pad(x, (p, p, p, p), mode="reflect")
+    return padded[..., p + dy:p + dy + S, p + dx:p + dx + S]
+
+
+@torch.no_grad()
+def reconstruction_psnr(vae: VAEAdapter, frames: np.ndarray, batch_size: int = 64) -> float:
+    """Mean per-image PSNR (dB) of ``vae.decode(vae.encode(x))`` on uint8 frames (N, S, S, 3)."""
+    if len(frames) == 0:
+        raise ValueError("reconstruction_psnr: no frames")
+    device = next(vae.parameters()).device
+    psnrs = []
+    for i in range(0, len(frames), batch_size):
+        x = _frames_to_tensor(frames[i:i + batch_size], device)
+        rec = vae.decode(vae.encode(x))
+        mse = ((rec - x) ** 2).flatten(1).mean(1).clamp_min(1e-10)
+        psnrs.append(10.0 * torch.log10(1.0 / mse))
+    return float(torch.cat(psnrs).mean())
+
+
+@torch.no_grad()
+def latent_std(autoencoder: torch.nn.Module, frames: np.ndarray, batch_size: int = 64) -> float:
+    """Std of the (unscaled) posterior means over frames — SD's scaling factor is its inverse."""
+    device = next(autoencoder.parameters()).device
+    was_training = autoencoder.training
+    autoencoder.eval()
+    total, total_sq, count = 0.0, 0.0, 0
+    for i in range(0, len(frames), batch_size):
+        x = _frames_to_tensor(frames[i:i + batch_size], device) * 2.0 - 1.0
+        mean = autoencoder.encode(x).latent_dist.mean.double()
+        total += float(mean.sum())
+        total_sq += float((mean ** 2).sum())
+        count += mean.numel()
+    autoencoder.train(was_training)
+    var = total_sq / count - (total / count) ** 2
+    return math.sqrt(max(var, 1e-12))
+
+
+def fit_vae(
+    train_frames: np.ndarray,
+    vae_config: VAEConfig,
+    image_size: int,
+    *,
+    val_frames: np.ndarray | None = None,
+    steps: int | None = None,
+    minutes: float | None = None,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    warmup_steps: int = 50,
+    kl_weight: float = 1e-6,
+    max_shift: int | None = None,
+    scale_frames: int = 2048,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    progress: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> tuple[VAEAdapter, VAEFitReport]:
+    """Train an AutoencoderKL of architecture ``vae_config`` on uint8 frames (N, S, S, 3).
+
+    Stops after ``steps`` updates or ``minutes`` of wall time, whichever comes first (at least one
+    must be given). ``max_shift`` defaults to S / 32 px. Returns the frozen :class:`VAEAdapter`
+    (its ``vae_config.scaling_factor`` set from the data, see the module docstring) and a report.
+    """
+    if steps is None and minutes is None:
+        raise ValueError("fit_vae: give steps or minutes")
+    if steps is not None and steps < 1:
+        raise ValueError(f"fit_vae: steps={steps!r} is invalid: expected an integer >= 1")
+    if minutes is not None and not minutes > 0:
+        raise ValueError(f"fit_vae: minutes={minutes!r} is invalid: expected a positive number")
+    if (train_frames.ndim != 4 or train_frames.shape[1:] != (image_size, image_size, 3)
+            or train_frames.dtype != np.uint8):
+        raise ValueError(f"fit_vae: train_frames: expected uint8 (N, {image_size}, {image_size}, 3), got "
+                         f"{train_frames.dtype} {train_frames.shape}")
+    if len(train_frames) == 0:
+        raise ValueError("fit_vae: no training frames")
+    from diffusers import AutoencoderKL
+
+    device = torch.device(device)
+    max_shift = image_size // 32 if max_shift is None else max_shift
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    ae = AutoencoderKL(**vae_config.diffusers_kwargs(image_size)).to(device)
+    ae.train()
+    optimizer = torch.optim.AdamW(ae.parameters(), lr=lr, weight_decay=0.0)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc="vae fit", unit="step", dynamic_ncols=True)
+    deadline = time.monotonic() + 60.0 * minutes if minutes is not None else math.inf
+    start = time.monotonic()
+    n, step, running = len(train_frames), 0, None
+    perm, pos = torch.randperm(n, generator=g), 0
+    while (steps is None or step < steps) and time.monotonic() < deadline:
+        if pos + batch_size > n:
+            perm, pos = torch.randperm(n, generator=g), 0
+        idx = perm[pos:pos + batch_size].numpy()
+        pos += batch_size
+        x = _shift(_frames_to_tensor(train_frames[np.sort(idx)], device), max_shift, g) * 2.0 - 1.0
+        for group in optimizer.param_groups:
+            group["lr"] = lr * min(1.0, (step + 1) / max(1, warmup_steps))
+        posterior = ae.encode(x).latent_dist
+        z = posterior.sample(generator=None)
+        rec = ae.decode(z).sample
+        loss = F.l1_loss(rec, x) + F.mse_loss(rec, x) + kl_weight * posterior.kl().mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(ae.parameters(), 1.0)
+        optimizer.step()
+        step += 1
+        value = float(loss.detach())
+        running = value if running is None else 0.95 * running + 0.05 * value
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{running:.4f}")
+    if bar is not None:
+        bar.close()
+    seconds = time.monotonic() - start
+    if step == 0:
+        raise ValueError("fit_vae: the time budget ended before the first step")
+
+    ae.eval()
+    scale_idx = np.linspace(0, n - 1, min(n, scale_frames)).astype(np.int64)
+    std = latent_std(ae, train_frames[scale_idx])
+    scaling_factor = float(f"{1.0 / std:.6g}")
+    ae.register_to_config(scaling_factor=scaling_factor)
+    config = dataclasses.replace(vae_config, scaling_factor=scaling_factor)
+    vae = VAEAdapter(config, image_size, autoencoder=ae)
+    train_psnr = reconstruction_psnr(vae, train_frames[np.linspace(0, n - 1, min(n, 256)).astype(np.int64)])
+    val_psnr = reconstruction_psnr(vae, val_frames) if val_frames is not None and len(val_frames) else None
+    report = VAEFitReport(steps=step, seconds=seconds, train_frames=n,
+                          val_frames=0 if val_frames is None else len(val_frames), batch_size=batch_size,
+                          final_loss=float(running), val_psnr_db=val_psnr, train_psnr_db=train_psnr,
+                          scaling_factor=scaling_factor, steps_per_second=step / max(seconds, 1e-9))
+    if log is not None:
+        val_text = f"{val_psnr:.2f} dB" if val_psnr is not None else "n/a (no validation frames)"
+        log(f"vae fit: {step} steps in {seconds:.1f} s ({report.steps_per_second:.2f} steps/s, batch {batch_size}); "
+            f"PSNR train {train_psnr:.2f} dB, val {val_text}; scaling_factor {scaling_factor}")
+    return vae, report

@@ -1,0 +1,184 @@
+"""Training smoke run (tiny preset, synthetic GNM data): the loss goes down, the checkpoint loads
+with its provenance, resume continues exactly, and hydra-train's command line."""
+
+import json
+
+import pytest
+import torch
+
+from hydra_server.model.checkpoint import load_checkpoint, read_checkpoint_metadata
+from hydra_server.training.synthetic import write_synthetic_gnm
+from hydra_server.training.trainer import (TrainError, lr_factor, load_optimizer_state, optimizer_path,
+                                           save_optimizer_state, train)
+
+STEPS = 150
+QUIET = dict(progress=False, log=lambda message: None)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("gnm_train")
+    write_synthetic_gnm(root, n_trajectories=8, length=40, seed=0)
+    return root
+
+
+@pytest.fixture(scope="module")
+def first_run(data_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "hydra.safetensors"
+    result = train("tiny", [data_dir], out, steps=STEPS, vae_steps=40, warmup_steps=5, val_every=50, seed=0, **QUIET)
+    return result
+
+
+def test_training_lowers_the_losses(first_run):
+    r = first_run
+    assert r.steps == STEPS and r.start_step == 0 and not r.interrupted
+    first_val, last_val = r.val_history[0], r.val_history[-1]
+    assert first_val["step"] == 0 and last_val["step"] == STEPS
+    assert last_val["losses"]["loss"] < 0.6 * first_val["losses"]["loss"], r.val_history
+    train_losses = [h["loss"] for h in r.train_history]
+    assert sum(train_losses[-20:]) / 20 < 0.6 * sum(train_losses[:20]) / 20
+    assert r.data["trajectories"] == 8 and r.data["val"]["trajectories"] >= 1
+    assert r.vae["source"] == "fitted" and r.vae["val_psnr_db"] > 10
+
+
+def test_checkpoint_loads_with_its_provenance(first_run):
+    path = first_run.checkpoint
+    model = load_checkpoint(path)
+    meta = read_checkpoint_metadata(path)
+    for key in ("trained", "command", "seed", "data", "val_losses", "steps", "wall_time_s", "reproduce",
+                "samples_seen", "vae", "optimizer", "train_losses"):
+        assert key in meta, key
+    assert meta["trained"] == "true" and meta["steps"] == str(STEPS) and meta["seed"] == "0"
+    data = json.loads(meta["data"])
+    for key in ("dirs", "trajectories", "windows", "frames", "dropped_backward_windows"):
+        assert key in data, key
+    assert data["frames"] == 320 and data["windows"] == 8 * (40 - 3 - 4)
+    val = json.loads(meta["val_losses"])
+    assert val["loss"] == pytest.approx(first_run.val_losses["loss"])
+    assert float(meta["wall_time_s"]) > 0
+    assert "--steps 150" in meta["reproduce"] and "--vae-steps 40" in meta["reproduce"]
+    assert "--preset tiny" in meta["reproduce"]
+    # The fitted VAE's data-derived scaling factor travels in the model config.
+    fitted = json.loads(meta["vae"])["scaling_factor"]
+    assert model.config.vae.scaling_factor == fitted != 0.18215
+    assert model.vae.scaling_factor == fitted
+    assert optimizer_path(path).exists()
+
+
+def test_resume_continues_exactly(first_run, data_dir, tmp_path):
+    # 150 steps + resume 20 == 170 uninterrupted: same batches, RNG and AdamW moments.
+    resumed = train(None, [data_dir], tmp_path / "resumed.safetensors", steps=20, resume=first_run.checkpoint,
+                    warmup_steps=5, val_every=50, **QUIET)
+    assert resumed.start_step == STEPS and resumed.steps == STEPS + 20 and resumed.optimizer_restored
+    meta = read_checkpoint_metadata(resumed.checkpoint)
+    assert meta["steps"] == str(STEPS + 20)
+    assert " && " in meta["reproduce"] and "--resume" in meta["reproduce"]
+    assert float(meta["wall_time_s"]) > float(read_checkpoint_metadata(first_run.checkpoint)["wall_time_s"])
+    straight = train("tiny", [data_dir], tmp_path / "straight.safetensors", steps=STEPS + 20, vae_steps=40,
+                     warmup_steps=5, val_every=50, seed=0, **QUIET)
+    a = load_checkpoint(resumed.checkpoint).state_dict()
+    b = load_checkpoint(straight.checkpoint).state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
+
+    # The optimizer file holds the AdamW state at step 170, tensors only.
+    model = load_checkpoint(resumed.checkpoint)
+    from hydra_server.model.training import build_optimizer
+
+    opt = build_optimizer(model)
+    ometa, extra = load_optimizer_state(opt, model, optimizer_path(resumed.checkpoint))
+    assert ometa["steps"] == str(STEPS + 20) and "rng.loss_generator" in extra
+    steps = {float(s["step"]) for s in opt.state_dict()["state"].values()}
+    assert steps == {float(STEPS + 20)}
+
+
+def test_resume_without_optimizer_file_starts_fresh(first_run, data_dir, tmp_path):
+    import shutil
+
+    ckpt = tmp_path / "copy.safetensors"
+    shutil.copy(first_run.checkpoint, ckpt)  # no copy.optim.safetensors beside it
+    r = train(None, [data_dir], tmp_path / "next.safetensors", steps=2, resume=ckpt, warmup_steps=0, **QUIET)
+    assert r.steps == STEPS + 2 and not r.optimizer_restored
+
+
+def test_optimizer_state_round_trip(tiny_model, tiny_batch, tmp_path):
+    from hydra_server.model.training import build_optimizer, optimizer_step
+
+    opt = build_optimizer(tiny_model)
+    optimizer_step(tiny_model, opt, tiny_batch, generator=torch.Generator().manual_seed(0))
+    path = save_optimizer_state(opt, tiny_model, tmp_path / "x.optim.safetensors", metadata={"steps": "1"})
+    assert path.read_bytes()[:1] != b"\x80"  # safetensors, not a pickle
+    fresh = build_optimizer(tiny_model)
+    meta, _ = load_optimizer_state(fresh, tiny_model, path)
+    assert meta["steps"] == "1"
+    a, b = opt.state_dict(), fresh.state_dict()
+    assert a["param_groups"] == b["param_groups"]
+    for i, entry in a["state"].items():
+        for k, v in entry.items():
+            torch.testing.assert_close(b["state"][i][k], v)
+    with pytest.raises(TrainError, match="not a readable safetensors"):
+        (tmp_path / "bad.safetensors").write_bytes(b"junk")
+        load_optimizer_state(fresh, tiny_model, tmp_path / "bad.safetensors")
+
+
+def test_lr_schedule():
+    assert lr_factor(0, warmup_steps=10, schedule="constant", total_steps=None) == pytest.approx(0.1)
+    assert lr_factor(50, warmup_steps=10, schedule="constant", total_steps=None) == 1.0
+    assert lr_factor(100, warmup_steps=0, schedule="cosine", total_steps=100) == pytest.approx(0.1)
+    assert lr_factor(50, warmup_steps=0, schedule="cosine", total_steps=100) == pytest.approx(0.55)
+
+
+def test_train_errors(data_dir, tmp_path):
+    with pytest.raises(TrainError, match="steps or minutes"):
+        train("tiny", [data_dir], tmp_path / "x.safetensors", **QUIET)
+    with pytest.raises(TrainError, match="expected a .safetensors"):
+        train("tiny", [data_dir], tmp_path / "x.pt", steps=1, **QUIET)
+    with pytest.raises(TrainError, match="cosine schedule needs steps"):
+        train("tiny", [data_dir], tmp_path / "x.safetensors", minutes=1, schedule="cosine", **QUIET)
+
+
+def test_cli_trains_takes_a_vae_and_reports_errors(first_run, data_dir, tmp_path, capsys):
+    from hydra_server.training.cli import main
+
+    out = tmp_path / "cli.safetensors"
+    rc = main(["--data", str(data_dir), "--preset", "tiny", "--out", str(out), "--steps", "3", "--vae",
+               str(first_run.checkpoint), "--warmup-steps", "0", "--no-progress"])
+    assert rc == 0 and out.exists()
+    meta = read_checkpoint_metadata(out)
+    assert meta["command"].startswith("hydra-train --data") and "--vae" in meta["reproduce"]
+    a, b = load_checkpoint(out).vae.state_dict(), load_checkpoint(first_run.checkpoint).vae.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    capsys.readouterr()
+
+    def error(argv):
+        with pytest.raises(SystemExit) as e:
+            rc = main(argv)
+            raise SystemExit(rc)
+        err = capsys.readouterr().err.strip()
+        return e.value.code, err
+
+    code, err = error(["--data", str(tmp_path / "missing"), "--preset", "tiny", "--out", str(out), "--steps", "1"])
+    assert code == 2 and len(err.splitlines()) == 1 and "does not exist" in err
+    assert err.startswith("hydra-train: error:")
+    code, err = error(["--data", str(data_dir), "--preset", "tiny", "--out", str(out)])
+    assert code == 2 and "--minutes or --steps" in err and len(err.splitlines()) == 1
+    code, err = error(["--data", str(data_dir), "--out", str(out), "--steps", "1", "--resume", str(out),
+                       "--vae", str(out)])
+    assert code == 2 and "--vae cannot be combined with --resume" in err
+
+
+def test_checkpoints_survive_the_0x80_header_length(tiny_model, tmp_path):
+    # A safetensors file starts with its little-endian header length; when its low byte is 0x80
+    # the file must still not be mistaken for a raw pickle (about 1 in 32 checkpoints).
+    from hydra_server.model.checkpoint import save_checkpoint
+
+    path = tmp_path / "m.safetensors"
+    for n in range(64):
+        meta = {"note": "x" * n}
+        save_checkpoint(tiny_model, path, meta)
+        if path.read_bytes()[:1] == b"\x80":
+            break
+    else:
+        pytest.skip("no metadata length gave a 0x80 header length")
+    assert read_checkpoint_metadata(path)["note"] == meta["note"]
+    load_checkpoint(path)
