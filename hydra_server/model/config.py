@@ -114,7 +114,12 @@ class HydraConfig:
     d_model: int = 768
     n_heads: int = 12
     ff_dim: int = 2048
+    # Residual and feed-forward dropout (paper: 0.1).
     dropout: float = 0.1
+    # Dropout on attention weights: off. It forces scaled_dot_product_attention onto its math
+    # path, which materialises an L x L mask per head; on the small preset that was 28 % of a CPU
+    # training step. The paper's 0.1 applies to the residual and feed-forward paths above.
+    attention_dropout: float = 0.0
     encoder_layers: int = 6
     decoder_layers: int = 6
     # Fourier feature mapping of pose/action scalars: frequencies log-spaced between these
@@ -198,7 +203,8 @@ class HydraConfig:
         _check(self.flow_hidden % self.visual_flow_heads == 0, "visual_flow_heads", self.visual_flow_heads,
                f"a divisor of flow_hidden={self.flow_hidden}")
         _check(self.image_codebook_size >= 2, "image_codebook_size", self.image_codebook_size, "at least 2")
-        for f in ("dropout", "history_pose_dropout", "history_action_dropout", "p_unconditional"):
+        for f in ("dropout", "attention_dropout", "history_pose_dropout", "history_action_dropout",
+                  "p_unconditional"):
             v = getattr(self, f)
             _check(0.0 <= v < 1.0, f, v, "a float in [0, 1)")
         for f in ("p_joint_start", "p_joint_end"):
@@ -295,6 +301,9 @@ PRESETS: dict[str, HydraConfig] = {
         d_model=192,
         n_heads=6,
         ff_dim=512,
+        # CPU runs see at most a few epochs, where regularisation is not the bottleneck, and the
+        # dropout masks' random numbers cost ~15 % of a CPU training step.
+        dropout=0.0,
         encoder_layers=4,
         decoder_layers=4,
         image_codebook_size=512,

@@ -70,8 +70,8 @@ class HydraModel(nn.Module):
         # H*P learnable prediction tokens (DESIGN.md §3): one per future step and spatial slot, so
         # each slot of the context can specialise. With these the paper preset lands on 143.2 M.
         self.prediction_tokens = nn.Parameter(torch.randn(c.horizon, c.tokens_per_frame, d) * 0.02)
-        self.encoder = HistoryEncoder(d, c.n_heads, c.ff_dim, c.encoder_layers, c.dropout)
-        self.decoder = IntentDecoder(d, c.n_heads, c.ff_dim, c.decoder_layers, c.dropout)
+        self.encoder = HistoryEncoder(d, c.n_heads, c.ff_dim, c.encoder_layers, c.dropout, c.attention_dropout)
+        self.decoder = IntentDecoder(d, c.n_heads, c.ff_dim, c.decoder_layers, c.dropout, c.attention_dropout)
         # Deterministic linear anchoring: one linear projection per modality before its codebook
         # (App. "Information Bottleneck and Posterior Collapse"; a deep projection lowers perplexity).
         self.image_projection = nn.Linear(d, D)

@@ -79,10 +79,10 @@ class FeedForward(nn.Module):
 
 
 class EncoderLayer(nn.Module):
-    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+    def __init__(self, d: int, heads: int, ff: int, dropout: float, attention_dropout: float = 0.0):
         super().__init__()
         self.norm_attn = nn.LayerNorm(d)
-        self.self_attn = SelfAttention(d, heads, dropout)
+        self.self_attn = SelfAttention(d, heads, attention_dropout)
         self.norm_ff = nn.LayerNorm(d)
         self.ff = FeedForward(d, ff, dropout)
         self.drop = nn.Dropout(dropout)
@@ -93,12 +93,12 @@ class EncoderLayer(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+    def __init__(self, d: int, heads: int, ff: int, dropout: float, attention_dropout: float = 0.0):
         super().__init__()
         self.norm_self = nn.LayerNorm(d)
-        self.self_attn = SelfAttention(d, heads, dropout)
+        self.self_attn = SelfAttention(d, heads, attention_dropout)
         self.norm_cross = nn.LayerNorm(d)
-        self.cross_attn = CrossAttention(d, heads, dropout)
+        self.cross_attn = CrossAttention(d, heads, attention_dropout)
         self.norm_ff = nn.LayerNorm(d)
         self.ff = FeedForward(d, ff, dropout)
         self.drop = nn.Dropout(dropout)
@@ -112,9 +112,9 @@ class DecoderLayer(nn.Module):
 class HistoryEncoder(nn.Module):
     """Encoder over K*P history tokens followed by H*P prediction tokens."""
 
-    def __init__(self, d: int, heads: int, ff: int, layers: int, dropout: float):
+    def __init__(self, d: int, heads: int, ff: int, layers: int, dropout: float, attention_dropout: float = 0.0):
         super().__init__()
-        self.layers = nn.ModuleList(EncoderLayer(d, heads, ff, dropout) for _ in range(layers))
+        self.layers = nn.ModuleList(EncoderLayer(d, heads, ff, dropout, attention_dropout) for _ in range(layers))
         self.final_norm = nn.LayerNorm(d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -126,9 +126,9 @@ class HistoryEncoder(nn.Module):
 class IntentDecoder(nn.Module):
     """Decoder: queries self-attend and cross-attend the context tokens -> intent tokens z_e."""
 
-    def __init__(self, d: int, heads: int, ff: int, layers: int, dropout: float):
+    def __init__(self, d: int, heads: int, ff: int, layers: int, dropout: float, attention_dropout: float = 0.0):
         super().__init__()
-        self.layers = nn.ModuleList(DecoderLayer(d, heads, ff, dropout) for _ in range(layers))
+        self.layers = nn.ModuleList(DecoderLayer(d, heads, ff, dropout, attention_dropout) for _ in range(layers))
         self.final_norm = nn.LayerNorm(d)
 
     def memory_kv(self, memory: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
