@@ -294,3 +294,21 @@ def test_convert_shape_mismatch_against_preset(model, tmp_path, capsys):
     assert convert_main([str(tmp_path / "model.pt"), "--preset", "small", "--out", out]) == 2
     assert "does not fit the model" in capsys.readouterr().err
     assert get_preset("small").d_model != model.config.d_model
+
+
+def test_half_precision_checkpoint_round_trip(tmp_path):
+    import torch
+
+    from hydra_server.model import HydraModel, get_preset, load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    model = HydraModel(get_preset("tiny")).eval()
+    full, half = tmp_path / "full.safetensors", tmp_path / "half.safetensors"
+    save_checkpoint(model, full)
+    save_checkpoint(model, half, dtype=torch.float16)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    back = load_checkpoint(half)
+    for (k, a), b in zip(model.state_dict().items(), back.state_dict().values()):
+        assert b.dtype == a.dtype, k  # cast back to the model's dtype
+        if a.is_floating_point():
+            torch.testing.assert_close(b, a.half().float(), msg=k)

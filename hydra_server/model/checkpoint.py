@@ -89,6 +89,7 @@ def save_checkpoint(
     extra_metadata: Mapping[str, str] | None = None,
     *,
     vae_folder: str | os.PathLike[str] | None = None,
+    dtype: torch.dtype | None = None,
 ) -> Path:
     """Write ``model`` to one ``.safetensors`` file, atomically (a reader never sees half a file).
 
@@ -97,6 +98,8 @@ def save_checkpoint(
         path: destination; must end in ``.safetensors``.
         extra_metadata: more string metadata (e.g. training step, dataset); the format's own keys
             are reserved.
+        dtype: store floating-point tensors in this dtype (e.g. ``torch.float16`` halves a shipped
+            checkpoint); loading casts back to the model's dtype.
         vae_folder: reference this local diffusers folder instead of embedding the VAE weights.
             The model's VAE must be that folder's VAE, weight for weight, or the checkpoint would
             load a different model than was saved.
@@ -140,7 +143,10 @@ def save_checkpoint(
                                   f"safetensors stores tensors only")
         # A private contiguous CPU copy: safetensors refuses tensors that share storage (tied
         # weights, views), and the copy cannot change while it is being written.
-        tensors[key] = value.detach().to("cpu", copy=True).contiguous()
+        value = value.detach().to("cpu", copy=True).contiguous()
+        if dtype is not None and value.is_floating_point():
+            value = value.to(dtype)
+        tensors[key] = value
 
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     # safetensors writes its files with mode 0600, which would hide the checkpoint from a server
