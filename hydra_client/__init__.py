@@ -30,6 +30,7 @@ from hydra_client.messages import (
     pack_array,
     unpack_array,
 )
+from hydra_client.metrics import ClientMetrics
 from hydra_client.session import DriveSession, SessionStats
 
 __all__ = [
@@ -44,6 +45,7 @@ __all__ = [
     "Chunk",
     "ensemble",
     "Deadman",
+    "ClientMetrics",
     "observation",
     "encode_image",
     "decode_image",

@@ -139,9 +139,11 @@ class ChunkBlender:
         max_chunks: at most this many chunks are kept; adding one more evicts the oldest (by stamp).
             8 covers 2 s of replanning at 4 Hz, where newer-favouring weights make older chunks
             negligible anyway, and bounds the per-tick cost.
+        metrics: optional :class:`hydra_client.ClientMetrics`; records each chunk's age when it
+            first contributes to a command.
     """
 
-    def __init__(self, m: float = DEFAULT_M, max_chunks: int = DEFAULT_MAX_CHUNKS):
+    def __init__(self, m: float = DEFAULT_M, max_chunks: int = DEFAULT_MAX_CHUNKS, metrics: Any = None):
         if not math.isfinite(m):
             raise ValueError(f"m: must be finite, got {m}")
         if int(max_chunks) < 1:
@@ -149,6 +151,8 @@ class ChunkBlender:
         self.m = float(m)
         self.max_chunks = int(max_chunks)
         self._chunks: list[Chunk] = []  # sorted by stamp, oldest first
+        self.metrics = metrics
+        self._executed: set = set()  # stamps of kept chunks already executed (bounded by max_chunks)
 
     def __len__(self) -> int:
         return len(self._chunks)
@@ -167,19 +171,33 @@ class ChunkBlender:
         from the same observation, e.g. after a goal change, supersedes the earlier one)."""
         c = _as_chunk(chunk)
         self._chunks = [k for k in self._chunks if k.stamp != c.stamp]
+        self._executed.discard(c.stamp)  # a replacement is a new plan: its first use counts again
         self._chunks.append(c)
         self._chunks.sort(key=lambda k: k.stamp)
         del self._chunks[:-self.max_chunks]  # evict the oldest beyond the bound
+        self._forget_gone()
         return c
+
+    def _forget_gone(self) -> None:
+        if self._executed:
+            self._executed &= {k.stamp for k in self._chunks}
 
     def prune(self, tau: float) -> None:
         """Drop chunks that have expired at robot-clock time ``tau``."""
         self._chunks = [k for k in self._chunks if k.valid_until > tau]
+        self._forget_gone()
 
     def clear(self) -> None:
         self._chunks = []
+        self._executed = set()
 
     def command(self, tau: float) -> Optional[np.ndarray]:
         """Blended (v, w) at robot-clock time ``tau``, or None when no kept chunk covers it."""
         self.prune(tau)
-        return ensemble(self._chunks, tau, self.m)
+        out = ensemble(self._chunks, tau, self.m)
+        if self.metrics is not None and out is not None:
+            for k in self._chunks:
+                if k.stamp not in self._executed and k.step_at(tau) is not None:
+                    self._executed.add(k.stamp)
+                    self.metrics.plan_age.observe(max(0.0, tau - k.stamp))
+        return out

@@ -12,6 +12,7 @@ back in the robot frame of the newest observation. Stamps are robot-clock second
 from __future__ import annotations
 
 import threading
+import time
 import weakref
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Optional, Sequence
 
@@ -76,18 +77,22 @@ class HydraClient:
             trusted robot network).
         options: extra gRPC channel options ``[(key, value), ...]``; they override
             :data:`DEFAULT_CHANNEL_OPTIONS`.
-        robot_id: free text sent with each request for the server's logs.
+        robot_id: sent with each request: the server's logs, and its ``robot`` metric label when
+            the server lists it in ``--robot-ids``.
+        metrics: optional :class:`hydra_client.ClientMetrics` (round-trip times, observation
+            bytes); Drive sessions started here report into it too.
 
     Usable as a context manager; :meth:`close` also closes Drive sessions it started.
     """
 
     def __init__(self, target: str, timeout: float = 2.0, credentials: Optional[grpc.ChannelCredentials] = None,
-                 options: Optional[Sequence[tuple]] = None, robot_id: str = ""):
+                 options: Optional[Sequence[tuple]] = None, robot_id: str = "", metrics: Any = None):
         if not isinstance(target, str) or not target:
             raise ValueError(f"target: expected 'host:port', got {target!r}")
         self.target = target
         self.timeout = _check_timeout(timeout)
         self.robot_id = str(robot_id)
+        self.metrics = metrics
         opts = _merge_options(options)
         if credentials is None:
             self._channel = grpc.insecure_channel(target, options=opts)
@@ -104,12 +109,21 @@ class HydraClient:
             raise HydraError(grpc.StatusCode.CANCELLED, "client is closed")
         return self.timeout if timeout is None else _check_timeout(timeout)
 
-    def _unary(self, method: Callable, request: Any, timeout: Optional[float]) -> Any:
+    def _unary(self, method: Callable, request: Any, timeout: Optional[float], rpc: str) -> Any:
         t = self._deadline(timeout)
+        t0 = time.perf_counter()
         try:
             return method(request, timeout=t)
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None
+        finally:
+            if self.metrics is not None:
+                self.metrics.rtt.labels(rpc=rpc).observe(time.perf_counter() - t0)
+
+    def _count_observations(self, history: Any) -> None:
+        if self.metrics is not None:
+            for h in history:
+                self.metrics.observation_bytes.observe(h.ByteSize())
 
     # ----------------------------------------------------------------------------------------
     def plan(
@@ -151,7 +165,8 @@ class HydraClient:
                                      budget_ms, seed, omit_candidates),
             robot_id=self.robot_id,
         )
-        return plan_from_proto(self._unary(self._stub.Plan, req, timeout))
+        self._count_observations(req.history)
+        return plan_from_proto(self._unary(self._stub.Plan, req, timeout, "Plan"))
 
     def follow_path(
         self,
@@ -196,7 +211,8 @@ class HydraClient:
         else:
             x, y = rq._finite_vector(subgoal, 2, "subgoal", "(x, y) in metres")
             req.subgoal.CopyFrom(pb.Point2D(x=x, y=y))
-        return plan_from_proto(self._unary(self._stub.FollowPath, req, timeout))
+        self._count_observations(req.history)
+        return plan_from_proto(self._unary(self._stub.FollowPath, req, timeout, "FollowPath"))
 
     def imagine(
         self,
@@ -233,16 +249,20 @@ class HydraClient:
         if seed is not None and seed != 0:
             req.seed = rq._positive_int(seed, "seed", rq._UINT64_MAX)
         t = self._deadline(timeout)
+        self._count_observations(req.history)
         try:
             call = self._stub.Imagine(req, timeout=t)
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None
-        return self._frames(call)
+        return self._frames(call, self.metrics)
 
     @staticmethod
-    def _frames(call) -> Iterator[ImaginedFrame]:
+    def _frames(call, metrics: Any = None) -> Iterator[ImaginedFrame]:
+        t0 = time.perf_counter()
         try:
             for msg in call:
+                if metrics is not None and msg.step == 1:  # Imagine's RTT: the first frame's arrival
+                    metrics.rtt.labels(rpc="Imagine").observe(time.perf_counter() - t0)
                 yield imagined_frame_from_proto(msg)
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None
@@ -251,7 +271,8 @@ class HydraClient:
 
     def model_info(self, timeout: Optional[float] = None) -> ModelInfo:
         """What the served model is (preset, dt, K, H, image size, codebooks, planners, device)."""
-        return model_info_from_proto(self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(), timeout))
+        return model_info_from_proto(self._unary(self._stub.GetModelInfo, pb.GetModelInfoRequest(), timeout,
+                                                 "GetModelInfo"))
 
     # ----------------------------------------------------------------------------------------
     def drive(self, **kwargs: Any) -> "DriveSession":
@@ -265,6 +286,7 @@ class HydraClient:
         if self._closed:
             raise HydraError(grpc.StatusCode.CANCELLED, "client is closed")
         kwargs.setdefault("robot_id", self.robot_id)
+        kwargs.setdefault("metrics", self.metrics)
         session = DriveSession(self._stub, **kwargs)
         with self._lock:
             self._sessions.add(session)

@@ -26,7 +26,7 @@ stamps). Pure Python; never imports torch.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 __all__ = ["Deadman"]
 
@@ -39,9 +39,11 @@ class Deadman:
         max_decel_w: angular deceleration bound while stopping, rad/s^2 (> 0).
         link_timeout: seconds without any message from the server after which the link counts as
             down (> 0). See :meth:`link_alive`.
+        metrics: optional :class:`hydra_client.ClientMetrics`: counts commands and stops.
     """
 
-    def __init__(self, max_decel_v: float = 1.0, max_decel_w: float = 2.0, link_timeout: float = 0.5):
+    def __init__(self, max_decel_v: float = 1.0, max_decel_w: float = 2.0, link_timeout: float = 0.5,
+                 metrics: Any = None):
         for name, val in (("max_decel_v", max_decel_v), ("max_decel_w", max_decel_w), ("link_timeout", link_timeout)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {val!r}")
@@ -52,6 +54,7 @@ class Deadman:
         self._last_time: Optional[float] = None
         self._ramp: Optional[tuple] = None  # (t0, v0, w0, T) while stopping
         self.stops = 0                      # ramps started from a moving command
+        self.metrics = metrics
 
     # ----------------------------------------------------------------------------------------
     def link_alive(self, now: float, last_message_at: Optional[float]) -> bool:
@@ -100,11 +103,15 @@ class Deadman:
                 self._ramp = (t0, v0, w0, T)
                 if T > 0:
                     self.stops += 1
+                    if self.metrics is not None:
+                        self.metrics.deadman_stops.labels(reason="stale" if link_ok else "link").inc()
             t0, v0, w0, T = self._ramp
             frac = 1.0 if T <= 0 else max(0.0, now - t0) / T
             s = 0.0 if frac >= 1.0 - 1e-9 else 1.0 - frac  # exactly zero at the bound despite rounding
             out = (v0 * s, w0 * s)
         self._last = out
+        if self.metrics is not None:
+            self.metrics.commands.inc()
         # Clock steps backwards are not elapsed time: keep the latest time seen.
         self._last_time = now if self._last_time is None else max(now, self._last_time)
         return out

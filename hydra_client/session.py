@@ -59,6 +59,8 @@ from hydra_client import requests as rq
 
 __all__ = ["DriveSession", "SessionStats"]
 
+_SENT_AT_MAX = 64  # send times kept for the round-trip metric (a plan older than this is stale anyway)
+
 
 @dataclass(frozen=True)
 class SessionStats:
@@ -113,6 +115,8 @@ class DriveSession:
         stall_timeout: seconds of server silence (while observations flow) after which the
             stream is reopened; None disables.
         start: start the background thread now.
+        metrics: optional :class:`hydra_client.ClientMetrics` (round trip, plan age, deadman
+            stops, reconnects, observation bytes, commands).
     """
 
     def __init__(
@@ -146,6 +150,7 @@ class DriveSession:
         replay: int = 8,
         stall_timeout: Optional[float] = 5.0,
         start: bool = True,
+        metrics: Any = None,
     ):
         if not (backoff_initial > 0 and backoff_max >= backoff_initial):
             raise ValueError(f"backoff_initial/backoff_max: need 0 < backoff_initial <= backoff_max, "
@@ -163,8 +168,9 @@ class DriveSession:
             robot_id=str(robot_id),
         )
         self._clock = clock
-        self._blender = ChunkBlender(m=m, max_chunks=max_chunks)
-        self.deadman = deadman if deadman is not None else Deadman()
+        self.metrics = metrics
+        self._blender = ChunkBlender(m=m, max_chunks=max_chunks, metrics=metrics)
+        self.deadman = deadman if deadman is not None else Deadman(metrics=metrics)
         self._backoff_initial = float(backoff_initial)
         self._backoff_max = float(backoff_max)
         self._stall_timeout = stall_timeout
@@ -180,6 +186,8 @@ class DriveSession:
         self._pending_obs: Optional[pb.Observation] = None
         self._last_given_stamp: Optional[float] = None
         self._sent = collections.deque(maxlen=int(replay))  # replayed after a reconnect
+        # stamp -> monotonic send time of the last few observations, for the Drive round trip.
+        self._sent_at: "collections.OrderedDict[float, float]" = collections.OrderedDict()
         self._conn: Optional[_Conn] = None
         self._first_conn: Optional[_Conn] = None
 
@@ -364,6 +372,8 @@ class DriveSession:
                     self._first_conn = conn
                 if opened:
                     self._n["reconnects"] += 1
+                    if self.metrics is not None:
+                        self.metrics.reconnects.inc()
                 opened += 1
                 self._conn = conn
                 self._server_received = self._server_dropped = 0
@@ -418,6 +428,11 @@ class DriveSession:
                         obs, self._pending_obs = self._pending_obs, None
                         self._sent.append(obs)
                         self._n["observations_sent"] += 1
+                        if self.metrics is not None:
+                            self.metrics.observation_bytes.observe(obs.ByteSize())
+                            self._sent_at[obs.stamp] = time.monotonic()
+                            while len(self._sent_at) > _SENT_AT_MAX:
+                                self._sent_at.popitem(last=False)
                         conn.obs_sent = True
                         item = pb.DriveRequest(observation=obs)
                         break
@@ -484,6 +499,10 @@ class DriveSession:
             self._server_received = int(resp.observations_received)
             self._server_dropped = int(resp.observations_dropped)
             self._n["plans_received"] += 1
+            if plan is not None and self.metrics is not None:
+                sent = self._sent_at.pop(plan.observation_stamp, None)
+                if sent is not None:
+                    self.metrics.rtt.labels(rpc="Drive").observe(conn.last_reply_mono - sent)
             if plan is None:
                 self._n["plans_invalid"] += 1
                 self._last_error = error

@@ -516,7 +516,8 @@ def test_metrics_http_endpoint_and_budget_violations():
         port = s.server.metrics_port
         body = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
         assert 'hydra_request_duration_seconds_count{code="OK",rpc="GetModelInfo"} 1.0' in body
-        assert 'hydra_latency_budget_violations_total{rpc="Plan"} 1.0' in body
+        assert 'hydra_latency_budget_violations_total{robot="other",rpc="Plan"} 1.0' in body
+        assert 'hydra_latency_budget_violations_total{robot="other",rpc="FollowPath"} 0.0' in body
         assert 'preset="tiny"' in body and 'trained="true"' in body
     finally:
         s.close()

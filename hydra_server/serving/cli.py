@@ -111,6 +111,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-message-mb", type=float, default=16, help="largest message in MiB (default 16)")
     ap.add_argument("--latency-budget-ms", type=float, default=1000,
                     help="plans slower than this count as budget violations (default 1000)")
+    ap.add_argument("--robot-ids", default="", metavar="ID[,ID...]",
+                    help="robot ids allowed as the 'robot' metric label (others: 'other'; default none)")
     ap.add_argument("--grace", type=float, default=5.0, help="seconds calls in flight get on shutdown (default 5)")
     ap.add_argument("--no-reflection", action="store_true", help="do not serve grpc.reflection")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -124,7 +126,8 @@ async def _serve(args, loaded: LoadedModel) -> None:
                          max_message_mb=args.max_message_mb, latency_budget_ms=args.latency_budget_ms,
                          reflection=not args.no_reflection, metrics_port=args.metrics_port or None,
                          metrics_host=args.metrics_host, trained=loaded.trained,
-                         checkpoint_metadata=loaded.metadata, device=loaded.device)
+                         checkpoint_metadata=loaded.metadata, device=loaded.device,
+                         robot_ids=tuple(r for r in args.robot_ids.split(",") if r))
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -148,6 +151,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if args.grace < 0:
         log.error("--grace=%s is invalid: expected >= 0", args.grace)
+        return 2
+    try:  # validated before the model loads, which can take a while
+        from .metrics import ServerMetrics
+
+        ServerMetrics(robot_ids=[r for r in args.robot_ids.split(",") if r])
+    except ValueError as e:
+        log.error("--robot-ids: %s", e)
         return 2
     try:
         loaded = load_model(args.checkpoint, args.device)

@@ -48,12 +48,14 @@ class HydraServer:
         metrics_port: serve Prometheus /metrics here (0 = any free port, None = off);
             ``metrics_host`` defaults to ``host``.
         trained, checkpoint_metadata, device: reported by GetModelInfo (device defaults to the model's).
+        robot_ids: robot ids allowed as a metric label (others are labelled ``other``).
     """
 
     def __init__(self, model, *, host: str = "127.0.0.1", port: int = 0, max_queue: int = 8,
                  max_message_mb: float = 16, latency_budget_ms: float = 1000, reflection: bool = True,
                  metrics_port: int | None = None, metrics_host: str | None = None, trained: bool = True,
-                 checkpoint_metadata: dict[str, str] | None = None, device: str | None = None):
+                 checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
+                 robot_ids: tuple[str, ...] = ()):
         if not max_message_mb > 0:
             raise ValueError(f"max_message_mb={max_message_mb!r} is invalid: expected > 0")
         if not latency_budget_ms > 0:
@@ -64,7 +66,8 @@ class HydraServer:
         self.reflection = reflection
         self.metrics_port_requested = metrics_port
         self.metrics_host = metrics_host if metrics_host is not None else host
-        self.metrics = ServerMetrics(latency_budget_s=latency_budget_ms / 1000.0)
+        self.metrics = ServerMetrics(latency_budget_s=latency_budget_ms / 1000.0, robot_ids=robot_ids,
+                                     queue_capacity=max_queue)
         self.worker = ModelWorker(max_queue, on_depth=self.metrics.queue_depth.set)
         self.service = HydraPlannerService(model, self.worker, self.metrics, trained=trained,
                                            checkpoint_metadata=checkpoint_metadata, device=device)
@@ -149,10 +152,12 @@ async def create_server(model, *, host: str = "127.0.0.1", port: int = 0, max_qu
                         max_message_mb: float = 16, latency_budget_ms: float = 1000, reflection: bool = True,
                         metrics_port: int | None = None, trained: bool = True,
                         checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
-                        warm_up: bool = True) -> tuple[HydraServer, int]:
+                        warm_up: bool = True, robot_ids: tuple[str, ...] = (),
+                        metrics_host: str | None = None) -> tuple[HydraServer, int]:
     """Build, start and (unless ``warm_up=False``) warm up a :class:`HydraServer`; returns it and its port."""
     server = HydraServer(model, host=host, port=port, max_queue=max_queue, max_message_mb=max_message_mb,
                          latency_budget_ms=latency_budget_ms, reflection=reflection, metrics_port=metrics_port,
-                         trained=trained, checkpoint_metadata=checkpoint_metadata, device=device)
+                         trained=trained, checkpoint_metadata=checkpoint_metadata, device=device,
+                         robot_ids=robot_ids, metrics_host=metrics_host)
     port = await server.start(warm_up=warm_up)
     return server, port

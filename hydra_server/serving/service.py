@@ -170,6 +170,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             action_codebook_size=c.action_codebook_size, planners=list(PLANNERS), follow_modes=list(FOLLOW_MODES),
             trained=bool(trained), proto_version=PROTO_VERSION, device=self.device,
             checkpoint_metadata=dict(checkpoint_metadata or {}))
+        metrics.set_device(self.device)
         metrics.set_model_info({"preset": c.name, "device": self.device, "trained": str(bool(trained)).lower(),
                                 "proto_version": PROTO_VERSION, "context_length": c.context_length,
                                 "horizon": c.horizon, "image_size": c.image_size, "dt": c.dt,
@@ -237,7 +238,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
     async def _run_plan(self, rpc: str | None, choice: PlannerChoice, entries: list[wire.ObservationEntry],
                         goal, *, received: float, received_mono: float, call_deadline: float | None,
-                        decode_s: float, rid: str, omit_candidates: bool) -> hydra_pb2.PlanResponse:
+                        decode_s: float, rid: str, omit_candidates: bool,
+                        robot_id: str = "") -> hydra_pb2.PlanResponse:
         """Plan on the worker and pack the reply (shared by Plan, FollowPath, Drive and the warm-up,
         whose ``rpc`` None keeps it out of the metrics)."""
         c = self.config
@@ -254,7 +256,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=rid, timing_ms=timing,
                                   omit_candidates=omit_candidates)
         if rpc is not None:
-            self.metrics.observe_plan(rpc, plan, {k: v / 1e3 for k, v in timing.items()}, timing["total"] / 1e3)
+            self.metrics.observe_plan(rpc, plan, {k: v / 1e3 for k, v in timing.items()}, timing["total"] / 1e3,
+                                      robot_id=robot_id)
         return resp
 
     def _decode_plan_request(self, request: hydra_pb2.PlanRequest):
@@ -283,7 +286,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             entries, goal, decode_s = await self._decode(self._decode_plan_request, request)
             resp = await self._run_plan("Plan", choice, entries, goal, received=received, received_mono=received_mono,
                                         call_deadline=call_deadline, decode_s=decode_s, rid=rid,
-                                        omit_candidates=request.options.omit_candidates)
+                                        omit_candidates=request.options.omit_candidates, robot_id=request.robot_id)
             log.debug("Plan %s robot=%s planner=%s %.1f ms", rid, _robot(request.robot_id), resp.planner,
                       resp.timing.total_ms)
             return resp
@@ -297,7 +300,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             entries, goal, decode_s = await self._decode(self._decode_follow_request, request)
             resp = await self._run_plan("FollowPath", choice, entries, goal, received=received,
                                         received_mono=received_mono, call_deadline=call_deadline, decode_s=decode_s,
-                                        rid=rid, omit_candidates=request.options.omit_candidates)
+                                        rid=rid, omit_candidates=request.options.omit_candidates,
+                                        robot_id=request.robot_id)
             log.debug("FollowPath %s robot=%s mode=%s %.1f ms", rid, _robot(request.robot_id), resp.planner,
                       resp.timing.total_ms)
             return resp
@@ -468,7 +472,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
                     plan = await self._run_plan(
                         "Drive", s.choice, entries, goal, received=s.received_at, received_mono=s.received_mono,
                         call_deadline=call_deadline, decode_s=newest.decode_seconds, rid=rid_plan,
-                        omit_candidates=s.options.omit_candidates)
+                        omit_candidates=s.options.omit_candidates, robot_id=s.robot_id)
                     plans += 1
                     yield hydra_pb2.DriveResponse(plan=plan, observations_received=s.received,
                                                   observations_dropped=s.dropped)
