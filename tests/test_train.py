@@ -36,7 +36,9 @@ def test_training_lowers_the_losses(first_run):
     assert first_val["step"] == 0 and last_val["step"] == STEPS
     assert last_val["losses"]["loss"] < 0.6 * first_val["losses"]["loss"], r.val_history
     train_losses = [h["loss"] for h in r.train_history]
-    assert sum(train_losses[-20:]) / 20 < 0.6 * sum(train_losses[:20]) / 20
+    # Standardised pose/action flow losses have a floor near 1 each, so the total falls by less
+    # than the validation loss (measured: 0.63 of the start at 150 steps).
+    assert sum(train_losses[-20:]) / 20 < 0.75 * sum(train_losses[:20]) / 20
     assert r.data["trajectories"] == 8 and r.data["val"]["trajectories"] >= 1
     assert r.vae["source"] == "fitted" and r.vae["val_psnr_db"] > 10
 
@@ -182,3 +184,34 @@ def test_checkpoints_survive_the_0x80_header_length(tiny_model, tmp_path):
         pytest.skip("no metadata length gave a 0x80 header length")
     assert read_checkpoint_metadata(path)["note"] == meta["note"]
     load_checkpoint(path)
+
+
+def test_targets_are_standardised_on_the_data(first_run, data_dir):
+    """The pose/action heads work in standardised units fit on the training data; decoded in
+    physical units, and saved with the checkpoint."""
+    model = load_checkpoint(first_run.checkpoint)
+    stats = json.loads(read_checkpoint_metadata(first_run.checkpoint)["target_statistics"])
+    assert stats["pose_deltas"]["std"] == pytest.approx(model.pose_target.std.tolist(), rel=1e-4)
+    assert stats["actions"]["mean"] == pytest.approx(model.action_target.mean.tolist(), rel=1e-4, abs=1e-6)
+    # Not the identity: the synthetic robot moves ~0.1-0.3 m per step, far from N(0, 1).
+    assert 0.0 < model.pose_target.std[0] < 0.5 and model.action_target.mean[0] > 0.05
+    codes = model.pose_codebook.lookup(torch.arange(4)[None])  # (1, 4, D)
+    with torch.no_grad():
+        raw = model.pose_det_head(codes)
+        det = model.decode_deterministic(codes, model.action_codebook.lookup(torch.arange(4)[None])).pose_deltas
+    assert torch.allclose(det, raw * model.pose_target.std + model.pose_target.mean)
+
+
+@pytest.mark.slow
+def test_pose_codes_span_the_demonstrated_motions(data_dir, tmp_path):
+    """Codebook collapse guard: after a few hundred steps the pose codes decode to distinct
+    motions, not one "straight ahead" (raw-unit targets gave a yaw spread of 2% of the data's after
+    400 steps of the small preset; standardised ones reach ~26% here at 600 tiny steps)."""
+    r = train("tiny", [data_dir], tmp_path / "long.safetensors", steps=600, vae_steps=40, warmup_steps=5,
+              val_every=600, seed=0, **QUIET)
+    model = load_checkpoint(r.checkpoint)
+    with torch.no_grad():
+        deltas = model.pose_det(model.pose_codebook.codebook())  # (V, 3)
+    spread = deltas.std(0) / model.pose_target.std
+    assert spread[2] > 0.15, spread  # yaw: the codes cover part of the data's turning range
+    assert r.val_history[-1]["losses"]["det_pose"] < 0.8 * r.val_history[0]["losses"]["det_pose"]

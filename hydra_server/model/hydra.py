@@ -27,6 +27,7 @@ from torch import nn
 
 from .config import HydraConfig
 from .flow import PointwiseFlowHead, VisualFlowHead
+from .normalizer import TargetNormalizer
 from .tokenizer import EarlyFusionTokenizer, patchify, unpatchify
 from .transformer import HistoryEncoder, IntentDecoder
 from .vae import VAEAdapter
@@ -82,7 +83,10 @@ class HydraModel(nn.Module):
         self.image_codebook = VectorQuantizer(c.image_codebook_size, D, **vq)
         self.pose_codebook = VectorQuantizer(c.pose_codebook_size, D, **vq)
         self.action_codebook = VectorQuantizer(c.action_codebook_size, D, **vq)
-        # Deterministic heads: quantised code -> signal, trained with MSE (weight 0.1).
+        # Deterministic heads: quantised code -> signal, trained with MSE (weight 0.1). The pose
+        # and action heads (deterministic and flow) work in standardised units (see .normalizer).
+        self.pose_target = TargetNormalizer(3)
+        self.action_target = TargetNormalizer(2)
         self.pose_det_head = nn.Linear(D, 3)
         self.action_det_head = nn.Linear(D, 2)
         self.image_det_head = nn.Linear(D, c.patch_dim)
@@ -192,15 +196,22 @@ class HydraModel(nn.Module):
         lat = None
         if image_code_vectors is not None:
             lat = unpatchify(self.image_det_head(image_code_vectors), c.patch_size, c.latent_channels)
-        return DeterministicDecode(self.pose_det_head(pose_code_vectors), self.action_det_head(action_code_vectors),
-                                   lat)
+        return DeterministicDecode(self.pose_det(pose_code_vectors), self.action_det(action_code_vectors), lat)
+
+    def pose_det(self, pose_code_vectors: torch.Tensor) -> torch.Tensor:
+        """Deterministic pose head in physical units: codes (..., D) -> body-frame deltas (..., 3)."""
+        return self.pose_target.denormalize(self.pose_det_head(pose_code_vectors))
+
+    def action_det(self, action_code_vectors: torch.Tensor) -> torch.Tensor:
+        """Deterministic action head in physical units: codes (..., D) -> (v, w) (..., 2)."""
+        return self.action_target.denormalize(self.action_det_head(action_code_vectors))
 
     def flow_decode_pose(self, pose_code_vectors: torch.Tensor, nfe: int | None = None,
                          generator: torch.Generator | None = None) -> torch.Tensor:
         """Pose flow head: codes (B, h, D) -> sampled deltas (B, h, 3), ``nfe`` Euler steps (default 10)."""
         B, h, D = pose_code_vectors.shape
         out = self.pose_flow_head.sample(pose_code_vectors.reshape(B * h, D), nfe or self.config.nfe_pose, generator)
-        return out.reshape(B, h, 3)
+        return self.pose_target.denormalize(out.reshape(B, h, 3))
 
     def flow_decode_action(self, action_code_vectors: torch.Tensor, nfe: int | None = None,
                            generator: torch.Generator | None = None) -> torch.Tensor:
@@ -208,7 +219,7 @@ class HydraModel(nn.Module):
         B, h, D = action_code_vectors.shape
         out = self.action_flow_head.sample(action_code_vectors.reshape(B * h, D), nfe or self.config.nfe_action,
                                            generator)
-        return out.reshape(B, h, 2)
+        return self.action_target.denormalize(out.reshape(B, h, 2))
 
     def flow_decode_image(self, image_code_vectors: torch.Tensor, nfe: int | None = None,
                           generator: torch.Generator | None = None) -> torch.Tensor:

@@ -113,15 +113,15 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
                                    action_given[:, None].expand(B, h))  # (B, h, d)
     intents = model.decode_intents(ctx, queries)
 
-    # Targets.
-    deltas = poses_to_deltas(fut_poses)  # (B, h, 3)
+    # Targets; pose deltas and actions standardised (see .normalizer).
+    deltas = model.pose_target.normalize(poses_to_deltas(fut_poses))  # (B, h, 3)
+    fut_actions_n = model.action_target.normalize(fut_actions)  # (B, h, 2)
     patches = patchify(fut_lat[:, :h], c.patch_size)  # (B, h, P, patch_dim)
     P, D = c.tokens_per_frame, c.code_dim
 
     # Deterministic anchoring heads on the (straight-through) quantised codes.
-    det = model.decode_deterministic(intents.pose.quantized, intents.action.quantized)
-    det_pose = F.mse_loss(det.pose_deltas, deltas)
-    det_action = F.mse_loss(det.actions, fut_actions)
+    det_pose = F.mse_loss(model.pose_det_head(intents.pose.quantized), deltas)
+    det_action = F.mse_loss(model.action_det_head(intents.action.quantized), fut_actions_n)
     det_image = F.mse_loss(model.image_det_head(intents.image.quantized), patches)
 
     # Rectified-flow losses, conditioned on each step's (slot's) quantised code.
@@ -132,7 +132,7 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
     flow_pose = flow_matching_loss(
         model.pose_flow_head(flow_path(x0, x1, s[:, None]), s, intents.pose.quantized.reshape(n, D)), x0, x1)
     s = _rand((n,), generator, device)
-    x1 = fut_actions.reshape(n, 2)
+    x1 = fut_actions_n.reshape(n, 2)
     x0 = _randn((n, 2), generator, device)
     flow_action = flow_matching_loss(
         model.action_flow_head(flow_path(x0, x1, s[:, None]), s, intents.action.quantized.reshape(n, D)), x0, x1)

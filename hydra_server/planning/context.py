@@ -100,7 +100,7 @@ class PlanningContext:
         action codes' deterministic decode -> (action codes (B, h), actions (B, h, 2))."""
         q = self.model.intent_queries(poses=poses)
         it = self.decode(q)
-        return it.action.codes, self.model.action_det_head(it.action.quantized)
+        return it.action.codes, self.model.action_det(it.action.quantized)
 
     def rollout_actions(self, actions: torch.Tensor) -> Intents:
         """Forward kinodynamics: decode with actions (B, h, 2) given and poses masked."""

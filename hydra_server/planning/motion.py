@@ -55,8 +55,8 @@ class CodeMotionTable:
         with torch.no_grad():
             pose_codes = model.pose_codebook.codebook()
             action_codes = model.action_codebook.codebook()
-            deltas = model.pose_det_head(pose_codes).float().cpu()  # (Vp, 3) body-frame step
-            actions = model.action_det_head(action_codes).float().cpu()  # (Va, 2)
+            deltas = model.pose_det(pose_codes).float().cpu()  # (Vp, 3) body-frame step
+            actions = model.action_det(action_codes).float().cpu()  # (Va, 2)
         self.pose_delta = deltas
         self.pose_speed = torch.linalg.vector_norm(deltas[:, :2], dim=-1) / dt  # m/s
         self.pose_yaw_rate = deltas[:, 2] / dt  # rad/s, + = left

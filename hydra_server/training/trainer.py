@@ -70,6 +70,7 @@ import torch
 
 from ..model.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from ..model.config import PRESETS, HydraConfig, get_preset
+from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
 from ..model.training import build_optimizer, compute_losses, optimizer_step
 from ..model.vae import VAEAdapter
@@ -491,7 +492,8 @@ def train(
     config = config.replace(vae=adapter.vae_config)
 
     # --- model, cache, optimizer ---------------------------------------------------------------
-    if model is None:
+    fresh = model is None
+    if fresh:
         torch.manual_seed(seed)
         model = HydraModel(config, adapter)
     model = model.to(dev)
@@ -501,6 +503,11 @@ def train(
     val_set.attach_latents(cache)
     emit(f"latent cache: {len(cache)} frames encoded in {time.monotonic() - t_cache:.1f} s "
          f"({cache.latents.numel() * cache.latents.element_size() / 2**20:.1f} MiB on {dev})")
+    if fresh:  # a resumed model keeps the statistics it trained with
+        fit_target_statistics(model, train_set)
+    target_stats = {name: {"mean": [round(v, 6) for v in t.mean.tolist()], "std": [round(v, 6) for v in t.std.tolist()]}
+                    for name, t in (("pose_deltas", model.pose_target), ("actions", model.action_target))}
+    emit(f"target statistics: {json.dumps(target_stats)}")
 
     optimizer = build_optimizer(model)
     base_lr = lr if lr is not None else config.learning_rate
@@ -565,6 +572,7 @@ def train(
             "epochs": f"{samples_seen / len(train_set):.6g}",
             "wall_time_s": f"{prev_wall + run_wall:.3f}", "run_wall_time_s": f"{run_wall:.3f}",
             "vae": json.dumps(vae_info, sort_keys=True),
+            "target_statistics": json.dumps(target_stats, sort_keys=True),
             "optimizer": json.dumps({"name": "AdamW", "lr": base_lr, "weight_decay": config.weight_decay,
                                      "schedule": schedule, "warmup_steps": warmup_steps,
                                      "total_steps": total_steps, "batch_size": B, "grad_accum_steps": accum,
@@ -653,6 +661,21 @@ def train(
                        train_history=train_history, optimizer_restored=optimizer_restored, interrupted=interrupted,
                        wall_time_s=time.monotonic() - t_start, data=data_summary, vae=vae_info,
                        steps_per_second=sps, metadata=meta)
+
+
+def fit_target_statistics(model: HydraModel, dataset: GNMDataset, max_windows: int = 20000) -> None:
+    """Fit the model's pose-delta and action standardisation (see ``model.normalizer``) on up
+    to ``max_windows`` evenly spaced training windows' future steps."""
+    if len(dataset) == 0:
+        raise TrainError("no training windows to fit the target statistics on")
+    idx = torch.linspace(0, len(dataset) - 1, min(len(dataset), max_windows)).round().long()
+    deltas, actions = [], []
+    for chunk in idx.split(4096):
+        b = dataset.batch(chunk)
+        deltas.append(poses_to_deltas(b["fut_poses"]).reshape(-1, 3))  # (n*H, 3)
+        actions.append(b["fut_actions"].reshape(-1, 2))  # (n*H, 2)
+    model.pose_target.fit(torch.cat(deltas))
+    model.action_target.fit(torch.cat(actions))
 
 
 def _accumulated_step(model: HydraModel, optimizer: torch.optim.Optimizer, dataset: GNMDataset, sampler: _Sampler,

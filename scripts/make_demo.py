@@ -1,0 +1,71 @@
+"""Turn a ``hydra-train`` checkpoint into the shipped demo checkpoint
+(``hydra_server/assets/demo.safetensors``, resolved by ``--checkpoint demo``).
+
+Stores the weights in float16 (half the size; the server casts back to float32 on load) and adds
+to the training metadata how the data was recorded, so ``reproduce`` rebuilds the demo from
+nothing: ``hydra-sim record ... && hydra-train ... && python scripts/make_demo.py ...``.
+
+    python scripts/make_demo.py --checkpoint run.safetensors --data DATA_DIR [--eval eval_results/table.md]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "hydra_server" / "assets" / "demo.safetensors"
+MAX_MB = 40  # shipped inside the wheel: keep it small
+
+
+def record_command(dataset_json: dict) -> str:
+    """The ``hydra-sim record`` invocation that rebuilds the dataset ``dataset.json`` describes."""
+    d = dataset_json
+    args = ["hydra-sim", "record", "--out", "DATA", "--episodes", str(d["episodes_requested"]), "--seed", str(d["seed"]),
+            "--families", *d["families"], "--image-size", str(d["image_size"]), "--max-attempts",
+            str(d["max_attempts"]), "--supersample", str(d["supersample"])]
+    return shlex.join(args)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", required=True, help="the hydra-train output")
+    ap.add_argument("--data", required=True, help="the dataset folder it was trained on (holds dataset.json)")
+    ap.add_argument("--eval", help="a Markdown evaluation table to store in the metadata (eval_table.py output)")
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from hydra_server.model.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
+
+    meta = read_checkpoint_metadata(args.checkpoint)
+    if meta.get("trained") != "true":
+        raise SystemExit(f"{args.checkpoint}: not a trained checkpoint (metadata trained={meta.get('trained')!r})")
+    dataset = json.loads((Path(args.data) / "dataset.json").read_text())
+    record = record_command(dataset)
+    train = meta["reproduce"].replace(str(Path(args.data).resolve()), "DATA").replace(args.data, "DATA")
+    extra = {k: v for k, v in meta.items()
+             if k not in ("format", "format_version", "model_config", "vae_config", "vae_source")}
+    extra.update({
+        "data_recipe": record,
+        "reproduce": f"{record} && {train} && python scripts/make_demo.py --checkpoint OUT --data DATA",
+        "stored_dtype": "float16",
+    })
+    if args.eval:
+        extra["closed_loop_eval"] = Path(args.eval).read_text()
+    model = load_checkpoint(args.checkpoint)
+    out = save_checkpoint(model, args.out, extra, dtype=torch.float16)
+    mb = out.stat().st_size / 2**20
+    print(f"wrote {out} ({mb:.1f} MiB)")
+    print(f"reproduce: {extra['reproduce']}")
+    if mb > MAX_MB:
+        print(f"warning: {mb:.1f} MiB is over the {MAX_MB} MiB the package should carry", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
