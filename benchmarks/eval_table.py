@@ -62,7 +62,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=100, help="first scene seed (5 headings per scene)")
     ap.add_argument("--max-time", type=float, default=MAX_TIME)
     ap.add_argument("--out", default="eval_results", help="folder for one JSON per row and table.md")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's); 1 lets two evaluations share two cores")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     from hydra_server.serving.cli import load_model
     from hydra_server.serving.server import create_server
@@ -93,6 +99,7 @@ def main(argv=None) -> int:
                              max_time=args.max_time, progress=progress)
                 s["model"] = {"preset": info.preset, "trained": info.trained, "checkpoint": args.checkpoint}
                 s["wall_s"] = time.perf_counter() - t0
+                s["max_time_s"] = args.max_time
                 name = f"{planner}_{scenario}" + (f"_no-{ablate}" if ablate else "")
                 (out / f"{name}.json").write_text(json.dumps(s, indent=2))
                 done.append(s)

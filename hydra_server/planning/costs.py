@@ -22,8 +22,12 @@ class KPCWeights:
 
     # Visual goal: latent MSE ~ 1 for unrelated views, so 0.2 per step ~ 1.3 m over the horizon.
     img: float = 0.2
-    # Kinodynamic prior: NLL in nats of pose + action codes, ~1-4 per step for 64-entry codebooks.
-    prior: float = 0.05
+    # Kinodynamic prior: NLL in nats of pose + action codes: ~1-4 per step for the prior's own
+    # codes, but ~9 for a sharp turn (cosine logits at temperature 0.1). At 0.05 the prior, which
+    # does not know the goal, outweighed C_geo and no plan turned toward a goal 40 deg off the
+    # heading; 0.01 (tuned on unobstructed scene seed 100 of the sim, not an evaluation seed) lets
+    # the search turn while an implausible maneuver still costs ~1 m of C_geo.
+    prior: float = 0.01
     # Predictive entropy of the visual codes, nats per slot (log 2048 = 7.6 at most).
     ent: float = 0.05
     # Manifold rejection: cosine quantisation error in [0, 2], usually 0.05-0.5.

@@ -4,9 +4,11 @@ Per request: encode the history once; decode the unbiased expert prior (future c
 masked) and keep its logits for C_prior; then N iterations, each one batched decoder pass over B
 candidate queries:
 
-- Site 1: q_b = intent + sigma_i * e~_b with e~ Gaussian noise EMA-smoothed over the horizon
-  (alpha_sm) and sigma_i shrinking geometrically; candidate 0 is unperturbed, so the current
-  intent itself is always scored.
+- Site 1: the continuous intent (a trajectory of per-step deltas, starting at the prior's
+  rollout) is perturbed, delta_b = intent + sigma_i * std * e~_b with e~ Gaussian noise
+  EMA-smoothed over the horizon (alpha_sm), std the training data's per-step delta std and
+  sigma_i shrinking geometrically, and carried into the decoder as the query's intended poses;
+  candidate 0 is unperturbed, so the current intent itself is always scored.
 - Site 2: pose and action codes by top-K Gumbel-max over the cosine logits, the Gumbel noise
   EMA-smoothed over time with alpha_gum_i = min(0.4 + 0.15 i, 1) and temperature
   rho_i = rho_0 0.1^i; candidate 0 decodes greedily. Visual codes are the nearest codes: the
@@ -25,6 +27,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..model.geometry import integrate_deltas, poses_to_deltas
 from .base import Planner
 from .context import PlanningContext
 from .costs import (KPCWeights, geometric_goal_cost, kpc_cost, prior_nll, visual_entropy, visual_goal_cost,
@@ -50,8 +53,11 @@ class DLPConfig:
     rho0: float = 1.0
     # Site 2 on/off (off + sigma0 0 = greedy decoding of the intent).
     gumbel: bool = True
-    # Site 1 scale relative to the prior query's RMS, so it transfers across model sizes.
-    sigma0: float = 0.5
+    # Site 1 scale in units of the training data's per-step pose-delta std (the model's
+    # pose_target.std), so it transfers across robots and datasets. Before the EMA smoothing
+    # (alpha_sm 0.3 leaves ~0.42 of it): ~0.8 std per step, i.e. turns of about +-0.2 rad/s
+    # sustained over the horizon on the demo data.
+    sigma0: float = 2.0
     # Geometric shrink per iteration: coarse-to-fine, CEM-like.
     sigma_decay: float = 0.5
     # Site 1 EMA coefficient alpha_sm (fixed, not annealed): low = smooth alternate paths.
@@ -99,8 +105,15 @@ class DiscreteLatentPlanner(Planner):
         use_img = goal.visible and cfg.weights.img > 0
         goal_lat = ctx.goal_latent(goal) if use_img else None
         prior = ctx.prior
-        intent = ctx.prior_query  # (1, h, d) continuous intent query, starts at the expert prior
-        scale = float(intent.pow(2).mean().sqrt())
+        # The continuous intent is a kinodynamic trajectory, held as per-step body-frame deltas
+        # (1, h, 3) and turned into a decoder query by the tokenizer; it starts at the expert
+        # prior's rollout. Site 1 perturbs it there, in units of the training data's per-step
+        # delta std: the decoder reads pose-carrying queries (that is what it was trained on), so
+        # the perturbation reaches the decoded codes, whereas noise added to the query vector
+        # itself decodes back to the prior (measured: lateral spread of 18 candidates' end points
+        # 0.06 m either way, against a demonstrated turning range of +-0.5 rad/s).
+        intent = poses_to_deltas(ctx.prior_rollout.poses)  # (1, h, 3)
+        delta_std = m.pose_target.std.to(dev)  # (3,)
 
         best: dict | None = None
         cand_poses, cand_costs = [], []
@@ -110,11 +123,11 @@ class DiscreteLatentPlanner(Planner):
             if i > 0 and not deadline.allows(last_iter):
                 break
             t_it = time.perf_counter()
-            # Site 1: smoothed Gaussian noise on the continuous query; candidate 0 unperturbed.
-            eps = ema_smooth(torch.randn(B, h, d, generator=generator), cfg.alpha_sm).to(dev)  # (B, h, d)
+            # Site 1: smoothed Gaussian noise on the continuous intent; candidate 0 unperturbed.
+            eps = ema_smooth(torch.randn(B, h, 3, generator=generator), cfg.alpha_sm).to(dev)  # (B, h, 3)
             eps[0] = 0
-            sigma = cfg.sigma0 * scale * cfg.sigma_decay ** i
-            queries = intent + sigma * eps  # (B, h, d)
+            sigma = cfg.sigma0 * cfg.sigma_decay ** i
+            queries = m.intent_queries(poses=integrate_deltas(intent + sigma * delta_std * eps))  # (B, h, d)
             it = ctx.decode(queries)  # one batched decoder pass for all B candidates
             # Site 2: top-K Gumbel-max with temporally smoothed Gumbel noise; candidate 0 greedy.
             rho, a_gum = gumbel_temperature(cfg.rho0, i), gumbel_smoothing(i)
@@ -147,8 +160,7 @@ class DiscreteLatentPlanner(Planner):
                         "pose_codes": codes["pose"][b:b + 1], "action_codes": codes["action"][b:b + 1],
                         "iteration": i}
             # Momentum update of the intent toward the elite's predicted trajectory.
-            target = m.intent_queries(poses=roll.poses[b:b + 1])  # (1, h, d)
-            intent = intent + cfg.momentum * (target - intent)
+            intent = intent + cfg.momentum * (poses_to_deltas(roll.poses[b:b + 1]) - intent)
             done += 1
             last_iter = time.perf_counter() - t_it
         t_decode = time.perf_counter()
