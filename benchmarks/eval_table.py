@@ -62,9 +62,15 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=100, help="first scene seed (5 headings per scene)")
     ap.add_argument("--max-time", type=float, default=MAX_TIME)
     ap.add_argument("--out", default="eval_results", help="folder for one JSON per row and table.md")
+    ap.add_argument("--weights", default="", metavar="TERM=V[,TERM=V...]",
+                    help="KPC weights for every row (e.g. prior=0.02); an ablation still zeroes its term")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's); 1 lets two evaluations share two cores")
     args = ap.parse_args(argv)
+    try:
+        weights = {k: float(v) for k, v in (kv.split("=") for kv in args.weights.split(",") if kv)}
+    except ValueError:
+        ap.error(f"--weights {args.weights!r}: expected TERM=NUMBER[,TERM=NUMBER...]")
     if args.threads is not None:
         import torch
 
@@ -96,7 +102,7 @@ def main(argv=None) -> int:
 
                 s = evaluate(client, family=scenario, planner=planner, trials=args.trials, seed=args.seed,
                              ablate=ablate, image_size=info.image_size, context_length=info.context_length,
-                             max_time=args.max_time, progress=progress)
+                             max_time=args.max_time, progress=progress, weights=weights or None)
                 s["model"] = {"preset": info.preset, "trained": info.trained, "checkpoint": args.checkpoint}
                 s["wall_s"] = time.perf_counter() - t0
                 s["max_time_s"] = args.max_time

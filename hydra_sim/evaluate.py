@@ -62,7 +62,7 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
               ablate: str | None = None, image_size: int = 64, context_length: int = 8,
               max_time: float = MAX_TIME, max_plans: int | None = None, control_hz: float = 20.0,
               use_goal_image: bool = True, seed: int = 0, timeout: float = 120.0,
-              on_plan=None) -> TrialResult:
+              on_plan=None, weights: dict[str, float] | None = None) -> TrialResult:
     """One closed-loop trial; ``max_plans`` bounds the number of plan calls (smoke tests).
     ``on_plan(world, history, plan)`` is called after each plan arrives (before it is executed)."""
     scenario = generate_scenario(family, scene_seed, start_yaw_offset=yaw_offset)
@@ -76,11 +76,13 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         gx, gy = scenario.goal
         sx, sy, _ = world.world_pose()
         goal_image = world.render_at(gx, gy, math.atan2(gy - sy, gx - sx))
-    weights = _weights(ablate)
+    weights = {**(weights or {}), **(_weights(ablate) or {})} or None  # the ablation wins
     res = TrialResult(family, scene_seed, math.degrees(yaw_offset), False, False, 0.0, world.distance_to_goal(), 0)
 
-    def drive(seconds: float) -> bool:
-        """Execute the blended, deadman-guarded command for ``seconds``; True on collision."""
+    def drive(seconds: float) -> str | None:
+        """Execute the blended, deadman-guarded command for ``seconds``, checking the goal and
+        contacts every control tick (a robot that passes within the radius has arrived, even if
+        its plan would carry it on); "collision", "goal" or None."""
         tick = 1.0 / control_hz
         left = seconds
         while left > 1e-9:
@@ -88,9 +90,18 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
             now = world.time
             v, w = deadman.step(now, blender.command(now), link_ok=True)
             if world.advance(piece, v, w).collided:
-                return True
+                return "collision"
+            if world.distance_to_goal() <= SUCCESS_RADIUS:
+                return "goal"
             left -= piece
-        return False
+        return None
+
+    def finish(event: str | None) -> bool:
+        if event == "collision":
+            res.collided = True
+        elif event == "goal":
+            res.success = True
+        return event is not None
 
     last_action = (0.0, 0.0)
     while world.time < max_time and (max_plans is None or res.plans < max_plans):
@@ -110,17 +121,12 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         if on_plan is not None:
             on_plan(world, list(history), plan)
         # The robot keeps executing its previous chunks while the server plans.
-        if drive(min(latency, max_time - world.time)):
-            res.collided = True
+        if finish(drive(min(latency, max_time - world.time))):
             break
         blender.add(plan)
-        if drive(dt):
-            res.collided = True
+        if finish(drive(dt)):
             break
         last_action = tuple(world.velocity)
-        if world.distance_to_goal() <= SUCCESS_RADIUS:
-            res.success = True
-            break
     res.time_s = world.time
     res.final_distance_m = world.distance_to_goal()
     return res
@@ -133,20 +139,22 @@ def _percentile(xs: list[float], q: float) -> float:
 
 
 def evaluate(client: HydraClient, *, family: str, planner: str, trials: int, seed: int, ablate: str | None = None,
-             image_size: int = 64, context_length: int = 8, max_time: float = MAX_TIME, progress=None) -> dict:
+             image_size: int = 64, context_length: int = 8, max_time: float = MAX_TIME, progress=None,
+             weights: dict[str, float] | None = None) -> dict:
     """``trials`` trials of one family; the summary the CLI prints and writes as JSON."""
     results = []
     for i in range(trials):
         r = run_trial(client, family, seed + i // len(PAPER_START_YAW_OFFSETS),
                       PAPER_START_YAW_OFFSETS[i % len(PAPER_START_YAW_OFFSETS)], planner=planner, ablate=ablate,
-                      image_size=image_size, context_length=context_length, max_time=max_time, seed=seed)
+                      image_size=image_size, context_length=context_length, max_time=max_time, seed=seed,
+                      weights=weights)
         results.append(r)
         if progress:
             progress(i, r)
     times = [t for r in results for t in r.plan_time_ms]
     ok = [r for r in results if r.success]
     return {
-        "scenario": family, "planner": planner, "ablate": ablate, "seed": seed, "trials": trials,
+        "scenario": family, "planner": planner, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
         "success_rate": len(ok) / max(trials, 1),
         "successes": len(ok),
         "collisions": sum(r.collided for r in results),

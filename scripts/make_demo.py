@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -47,6 +48,17 @@ def main(argv=None) -> int:
     dataset = json.loads((Path(args.data) / "dataset.json").read_text())
     record = record_command(dataset)
     train = meta["reproduce"].replace(str(Path(args.data).resolve()), "DATA").replace(args.data, "DATA")
+    train = train.replace(str(Path(args.checkpoint).resolve()), "OUT").replace(args.checkpoint, "OUT")
+    # A VAE taken from another checkpoint (--vae FILE): rebuild that one first.
+    vae_source = json.loads(meta.get("vae", "{}")).get("source", "")
+    if vae_source.startswith("checkpoint "):
+        vae_path = vae_source[len("checkpoint "):]
+        vae_meta = read_checkpoint_metadata(vae_path)
+        fit = vae_meta.get("vae_fit_reproduce") or vae_meta.get("reproduce")
+        if fit:
+            fit = fit.replace(str(Path(args.data).resolve()), "DATA").replace(args.data, "DATA")
+            fit = re.sub(r"--out \S+", "--out VAE.safetensors", fit)
+            train = f"{fit} && {train.replace(vae_path, 'VAE.safetensors')}"
     extra = {k: v for k, v in meta.items()
              if k not in ("format", "format_version", "model_config", "vae_config", "vae_source")}
     extra.update({
@@ -57,6 +69,7 @@ def main(argv=None) -> int:
     if args.eval:
         extra["closed_loop_eval"] = Path(args.eval).read_text()
     model = load_checkpoint(args.checkpoint)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     out = save_checkpoint(model, args.out, extra, dtype=torch.float16)
     mb = out.stat().st_size / 2**20
     print(f"wrote {out} ({mb:.1f} MiB)")
