@@ -99,7 +99,7 @@ class DiscreteLatentPlanner(Planner):
     def search(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,
                generator: torch.Generator | None) -> Plan:
         cfg, m, dev = self.config, self.model, ctx.device
-        B, h, d = cfg.candidates, self.horizon, m.config.d_model
+        B, h = cfg.candidates, self.horizon
         t_search = time.perf_counter()
         goal_xy = None if goal.position is None else goal.position.to(dev)
         use_img = goal.visible and cfg.weights.img > 0
@@ -113,7 +113,7 @@ class DiscreteLatentPlanner(Planner):
         # itself decodes back to the prior (measured: lateral spread of 18 candidates' end points
         # 0.06 m either way, against a demonstrated turning range of +-0.5 rad/s).
         intent = poses_to_deltas(ctx.prior_rollout.poses)  # (1, h, 3)
-        delta_std = m.pose_target.std.to(dev)  # (3,)
+        delta_std = m.pose_target.std  # (3,), a buffer: already on the model's device
 
         best: dict | None = None
         cand_poses, cand_costs = [], []

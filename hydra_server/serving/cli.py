@@ -127,7 +127,7 @@ async def _serve(args, loaded: LoadedModel) -> None:
                          reflection=not args.no_reflection, metrics_port=args.metrics_port or None,
                          metrics_host=args.metrics_host, trained=loaded.trained,
                          checkpoint_metadata=loaded.metadata, device=loaded.device,
-                         robot_ids=tuple(r for r in args.robot_ids.split(",") if r))
+                         robot_ids=args.robot_ids)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -153,9 +153,9 @@ def main(argv: list[str] | None = None) -> int:
         log.error("--grace=%s is invalid: expected >= 0", args.grace)
         return 2
     try:  # validated before the model loads, which can take a while
-        from .metrics import ServerMetrics
+        from .metrics import validate_robot_ids
 
-        ServerMetrics(robot_ids=[r for r in args.robot_ids.split(",") if r])
+        args.robot_ids = validate_robot_ids(r for r in args.robot_ids.split(",") if r)
     except ValueError as e:
         log.error("--robot-ids: %s", e)
         return 2

@@ -41,7 +41,7 @@ from collections.abc import Iterable
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest, start_http_server
 from prometheus_client.core import GaugeMetricFamily
 
-__all__ = ["ServerMetrics", "STAGES", "RPCS", "PLAN_RPCS", "OTHER_ROBOT", "MAX_ROBOT_IDS"]
+__all__ = ["ServerMetrics", "validate_robot_ids", "STAGES", "RPCS", "PLAN_RPCS", "OTHER_ROBOT", "MAX_ROBOT_IDS"]
 
 STAGES = ("queue", "image_decode", "vae", "encode", "search", "decode")
 RPCS = ("Plan", "FollowPath", "Imagine", "Drive", "GetModelInfo")
@@ -59,6 +59,19 @@ def _buckets_around(budget_s: float) -> tuple[float, ...]:
     """REQUEST_BUCKETS plus edges at 0.5x, 0.8x, 1x and 1.2x the budget, so "p95 over budget"
     and the violation ratio are read off a bucket edge rather than interpolated across one."""
     return tuple(sorted(set(REQUEST_BUCKETS) | {round(budget_s * f, 6) for f in (0.5, 0.8, 1.0, 1.2)}))
+
+
+def validate_robot_ids(robot_ids: Iterable[str]) -> tuple[str, ...]:
+    """The distinct robot ids allowed as label values; ValueError naming what is wrong."""
+    robots = tuple(dict.fromkeys(str(r) for r in robot_ids))
+    if len(robots) > MAX_ROBOT_IDS:
+        raise ValueError(f"robot_ids: {len(robots)} ids given, expected at most {MAX_ROBOT_IDS} "
+                         "(each one multiplies the plan-time series)")
+    bad = [r for r in robots if not r or len(r) > 64 or r == OTHER_ROBOT]
+    if bad:
+        raise ValueError(f"robot_ids: {bad!r} invalid: expected non-empty ids of at most 64 characters, "
+                         f"not {OTHER_ROBOT!r}")
+    return robots
 
 
 class _DeviceMemoryCollector:
@@ -99,15 +112,7 @@ class ServerMetrics:
 
     def __init__(self, latency_budget_s: float = 1.0, registry: CollectorRegistry | None = None, *,
                  robot_ids: Iterable[str] = (), queue_capacity: int | None = None):
-        robots = tuple(dict.fromkeys(str(r) for r in robot_ids))
-        if len(robots) > MAX_ROBOT_IDS:
-            raise ValueError(f"robot_ids: {len(robots)} ids given, expected at most {MAX_ROBOT_IDS} "
-                             "(each one multiplies the plan-time series)")
-        bad = [r for r in robots if not r or len(r) > 64 or r == OTHER_ROBOT]
-        if bad:
-            raise ValueError(f"robot_ids: {bad!r} invalid: expected non-empty ids of at most 64 characters, "
-                             f"not {OTHER_ROBOT!r}")
-        self.robot_ids = frozenset(robots)
+        self.robot_ids = frozenset(validate_robot_ids(robot_ids))
         self.registry = registry if registry is not None else CollectorRegistry()
         self.latency_budget_s = latency_budget_s
         r = self.registry

@@ -632,21 +632,31 @@ class GNMDataset(torch.utils.data.Dataset):
             raise IndexError(f"window {i} out of range (dataset has {len(self)})")
         return {k: v[0] for k, v in self.batch([i % len(self)]).items()}
 
+    def _frame_indices(self, indices) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Global frame indices of windows ``indices``: t (B,), history t-K+1..t (B, K), future
+        t+1..t+H (B, H)."""
+        g = self._windows[torch.as_tensor(indices, dtype=torch.long)]  # (B,)
+        return g, g[:, None] + torch.arange(-self.K + 1, 1), g[:, None] + torch.arange(1, self.H + 1)
+
+    def kinematics(self, indices: Sequence[int] | torch.Tensor) -> dict[str, torch.Tensor]:
+        """The poses and actions of windows ``indices`` (no images): hist_poses (B, K, 3),
+        hist_actions (B, K, 2), fut_poses (B, H, 3), fut_actions (B, H, 2), poses in the robot
+        frame at t."""
+        g, hist, fut = self._frame_indices(indices)
+        origin = self._poses[g]  # (B, 3)
+        return {
+            "hist_poses": to_frame(self._poses[hist], origin).float(),
+            "hist_actions": self._actions[g[:, None] + torch.arange(-self.K, 0)],  # a_{t-K}..a_{t-1}
+            "fut_poses": to_frame(self._poses[fut], origin).float(),
+            "fut_actions": self._actions[g[:, None] + torch.arange(0, self.H)],  # a_t..a_{t+H-1}
+        }
+
     def batch(self, indices: Sequence[int] | torch.Tensor, device: str | torch.device | None = None
               ) -> dict[str, torch.Tensor]:
         """Windows ``indices`` as one batch in the layout of :mod:`hydra_server.model.training`."""
-        idx = torch.as_tensor(indices, dtype=torch.long)
         K, H = self.K, self.H
-        g = self._windows[idx]  # (B,) global frame index of t
-        hist = g[:, None] + torch.arange(-K + 1, 1)  # frames t-K+1..t
-        fut = g[:, None] + torch.arange(1, H + 1)  # frames t+1..t+H
-        origin = self._poses[g]  # (B, 3)
-        out = {
-            "hist_poses": to_frame(self._poses[hist], origin).float(),
-            "hist_actions": self._actions[g[:, None] + torch.arange(-K, 0)],  # a_{t-K}..a_{t-1}
-            "fut_poses": to_frame(self._poses[fut], origin).float(),
-            "fut_actions": self._actions[g[:, None] + torch.arange(0, H)],  # a_t..a_{t+H-1}
-        }
+        g, hist, fut = self._frame_indices(indices)
+        out = self.kinematics(indices)
         if self._cache is not None:
             lat = self._cache.latents
             ci = self._cache_index.to(lat.device)
@@ -656,7 +666,7 @@ class GNMDataset(torch.utils.data.Dataset):
             S = self.config.image_size
             frames = torch.cat([hist, fut], dim=1)  # (B, K+H)
             imgs = load_frames([self._paths[j] for j in frames.reshape(-1).tolist()], S)
-            imgs = _to_float_images(imgs).reshape(len(idx), K + H, 3, S, S)
+            imgs = _to_float_images(imgs).reshape(len(g), K + H, 3, S, S)
             out["hist_images"], out["fut_images"] = imgs[:, :K], imgs[:, K:]
         if device is not None:
             out = {k: v.to(device, non_blocking=True) for k, v in out.items()}

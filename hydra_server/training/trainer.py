@@ -669,13 +669,9 @@ def fit_target_statistics(model: HydraModel, dataset: GNMDataset, max_windows: i
     if len(dataset) == 0:
         raise TrainError("no training windows to fit the target statistics on")
     idx = torch.linspace(0, len(dataset) - 1, min(len(dataset), max_windows)).round().long()
-    deltas, actions = [], []
-    for chunk in idx.split(4096):
-        b = dataset.batch(chunk)
-        deltas.append(poses_to_deltas(b["fut_poses"]).reshape(-1, 3))  # (n*H, 3)
-        actions.append(b["fut_actions"].reshape(-1, 2))  # (n*H, 2)
-    model.pose_target.fit(torch.cat(deltas))
-    model.action_target.fit(torch.cat(actions))
+    k = dataset.kinematics(idx)  # poses/actions only: no latents gathered
+    model.pose_target.fit(poses_to_deltas(k["fut_poses"]).reshape(-1, 3))  # (n*H, 3)
+    model.action_target.fit(k["fut_actions"].reshape(-1, 2))  # (n*H, 2)
 
 
 def _accumulated_step(model: HydraModel, optimizer: torch.optim.Optimizer, dataset: GNMDataset, sampler: _Sampler,
