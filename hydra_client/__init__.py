@@ -10,12 +10,14 @@ checks ``sys.modules``).
   loop; ``command(now)`` gives a safe (v, w) at any rate (blending + deadman); reconnects.
 - :func:`ensemble` / :class:`ChunkBlender`: ACT temporal ensembling of action chunks.
 - :class:`Deadman`: bounded-deceleration stop on plan expiry or link loss.
+- :func:`tls_credentials`: TLS / mutual-TLS credentials; ``HydraClient(token=...)`` for bearer tokens.
 - :func:`observation`, :func:`encode_image`: message helpers; :class:`Plan`,
   :class:`ImaginedFrame`, :class:`ModelInfo`: replies as numpy.
 
 Units SI (m, rad, s); stamps on the robot's clock; plans in the robot frame of the newest
 observation.
 """
+from hydra_client.auth import tls_credentials
 from hydra_client.blending import Chunk, ChunkBlender, ensemble
 from hydra_client.client import HydraClient
 from hydra_client.deadman import Deadman
@@ -36,6 +38,7 @@ from hydra_client.session import DriveSession, SessionStats
 __all__ = [
     "HydraClient",
     "HydraError",
+    "tls_credentials",
     "Plan",
     "ImaginedFrame",
     "ModelInfo",

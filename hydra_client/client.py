@@ -20,6 +20,7 @@ import grpc
 
 from hydra_client._proto import hydra_pb2 as pb
 from hydra_client._proto import hydra_pb2_grpc as pb_grpc
+from hydra_client.auth import with_token
 from hydra_client.errors import HydraError, from_rpc_error
 from hydra_client.messages import (
     ImaginedFrame,
@@ -73,8 +74,11 @@ class HydraClient:
     Args:
         target: "host:port" of the hydra-server.
         timeout: default deadline of every call, seconds.
-        credentials: ``grpc.ChannelCredentials`` for a TLS channel; None = insecure channel (a
-            trusted robot network).
+        credentials: ``grpc.ChannelCredentials`` for a TLS channel (see
+            :func:`hydra_client.tls_credentials`, mutual TLS included); None = insecure channel (a
+            trusted robot network, or loopback).
+        token: this robot's bearer token when the server checks tokens (``--tokens``); sent as
+            ``authorization: Bearer`` metadata on every call. Never logged.
         options: extra gRPC channel options ``[(key, value), ...]``; they override
             :data:`DEFAULT_CHANNEL_OPTIONS`.
         robot_id: sent with each request: the server's logs, and its ``robot`` metric label when
@@ -86,7 +90,8 @@ class HydraClient:
     """
 
     def __init__(self, target: str, timeout: float = 2.0, credentials: Optional[grpc.ChannelCredentials] = None,
-                 options: Optional[Sequence[tuple]] = None, robot_id: str = "", metrics: Any = None):
+                 options: Optional[Sequence[tuple]] = None, robot_id: str = "", metrics: Any = None,
+                 token: Optional[str] = None):
         if not isinstance(target, str) or not target:
             raise ValueError(f"target: expected 'host:port', got {target!r}")
         self.target = target
@@ -98,7 +103,8 @@ class HydraClient:
             self._channel = grpc.insecure_channel(target, options=opts)
         else:
             self._channel = grpc.secure_channel(target, credentials, options=opts)
-        self._stub = pb_grpc.HydraPlannerStub(self._channel)
+        # The interceptor wraps the stub's channel only; readiness and close use the raw channel.
+        self._stub = pb_grpc.HydraPlannerStub(with_token(self._channel, token))
         self._sessions: "weakref.WeakSet" = weakref.WeakSet()
         self._lock = threading.Lock()
         self._closed = False

@@ -71,6 +71,13 @@ def test_json_round_trip_and_unknown_field():
         HydraConfig.from_dict(d)
 
 
+def test_config_without_centering_field_loads_as_trained_without_it():
+    d = get_preset("small").to_dict()
+    assert d["image_vq_centering"] is True
+    del d["image_vq_centering"]  # a checkpoint written before the field existed
+    assert HydraConfig.from_dict(d).image_vq_centering is False
+
+
 def test_unknown_preset():
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
         get_preset("huge")

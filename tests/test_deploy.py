@@ -49,6 +49,7 @@ SERVER_METRICS = {
     "hydra_drive_sessions_active": ("gauge", set()),
     "hydra_observations_received_total": ("counter", set()),
     "hydra_observations_dropped_total": ("counter", set()),
+    "hydra_auth_denied_total": ("counter", {"rpc"}),
     "hydra_plan_iterations_requested_total": ("counter", {"planner"}),
     "hydra_plan_iterations_completed_total": ("counter", {"planner"}),
     "hydra_plan_anytime_cutoffs_total": ("counter", {"planner"}),

@@ -118,3 +118,47 @@ def test_forbidden_codes_and_perplexity():
     vq.usage.zero_()
     vq.usage[:4] = 1.0
     assert abs(float(vq.perplexity()) - 4.0) < 1e-3
+
+
+def _offset_intents(n=512, dim=16, offset=16.0, spread=1.0, seed=1):
+    """Intents that share a large common component (as a trained model's image intents do)."""
+    common = F.normalize(torch.randn(dim, generator=torch.Generator().manual_seed(0)), dim=0) * offset
+    return common + spread * torch.randn(n, dim, generator=torch.Generator().manual_seed(seed))
+
+
+def _mean_pairwise_cos(book):
+    s = book @ book.t()
+    return float((s.sum() - s.diagonal().sum()) / (s.numel() - s.shape[0]))
+
+
+def test_centring_keeps_codes_apart_when_intents_share_an_offset():
+    plain, centred = _vq(num=32, dim=16), _vq(num=32, dim=16, centre=True)
+    for vq in (plain, centred):
+        vq.train()
+        for seed in range(20):
+            vq(_offset_intents(seed=seed))
+    # Uncentred cosine matching sees one direction: every code collapses onto the offset.
+    assert _mean_pairwise_cos(plain.codebook()) > 0.95
+    assert _mean_pairwise_cos(centred.codebook()) < 0.2
+    torch.testing.assert_close(centred.intent_mean.norm(), torch.tensor(16.0), atol=1.0, rtol=0)
+    # ... so the uncentred quantisation error (C_vq's term) is near zero for every intent: it
+    # cannot tell an unusual intent from a usual one; the centred one keeps a usable range.
+    z = _offset_intents(seed=99)
+    centred.eval(), plain.eval()
+    assert float(plain(z).error.mean()) < 0.05
+    assert float(centred(z).error.mean()) > 0.2 and float(centred(z).error.std()) > 0.05
+
+
+def test_centre_is_frozen_at_inference_and_the_first_batch_sets_it():
+    vq = _vq(num=8, dim=4, centre=True).train()
+    z = torch.randn(64, 4) + 5.0
+    vq(z)
+    torch.testing.assert_close(vq.intent_mean, z.mean(0))  # set outright, not averaged in from zero
+    vq.eval()
+    before = vq.intent_mean.clone()
+    z2 = torch.randn(64, 4) - 7.0
+    out = vq(z2)
+    torch.testing.assert_close(vq.intent_mean, before)
+    # The planner's logits and the forward pass match the same centred vectors.
+    torch.testing.assert_close(out.z, F.normalize(z2 - before, dim=-1))
+    torch.testing.assert_close(vq.logits(z2), out.logits)

@@ -141,6 +141,10 @@ class HydraConfig:
     vq_temperature: float = 0.1
     # A code whose EMA usage count falls below this is restarted on a recent encoder output.
     dead_code_threshold: float = 1e-2
+    # Match image intents after subtracting their running mean (see .vq): without it the image
+    # codebook of a trained small model collapsed onto the intents' common direction. Checkpoints
+    # whose config predates the field load with False (they were trained without it).
+    image_vq_centering: bool = True
 
     # --- heads ----------------------------------------------------------------------------
     # Flow-matching heads' hidden width (paper: 512).
@@ -203,6 +207,8 @@ class HydraConfig:
         _check(self.flow_hidden % self.visual_flow_heads == 0, "visual_flow_heads", self.visual_flow_heads,
                f"a divisor of flow_hidden={self.flow_hidden}")
         _check(self.image_codebook_size >= 2, "image_codebook_size", self.image_codebook_size, "at least 2")
+        _check(isinstance(self.image_vq_centering, bool), "image_vq_centering", self.image_vq_centering,
+               "true or false")
         for f in ("dropout", "attention_dropout", "history_pose_dropout", "history_action_dropout",
                   "p_unconditional"):
             v = getattr(self, f)
@@ -265,6 +271,7 @@ class HydraConfig:
         if unknown:
             raise ValueError(f"unknown model config field(s): {', '.join(unknown)}")
         d = dict(d)
+        d.setdefault("image_vq_centering", False)  # configs written before the field existed
         if "vae" in d:
             v = d["vae"]
             if not isinstance(v, dict):

@@ -80,7 +80,7 @@ class HydraModel(nn.Module):
         self.action_projection = nn.Linear(d, D)
         vq = dict(decay=c.ema_decay, commitment=c.commitment, temperature=c.vq_temperature,
                   dead_threshold=c.dead_code_threshold)
-        self.image_codebook = VectorQuantizer(c.image_codebook_size, D, **vq)
+        self.image_codebook = VectorQuantizer(c.image_codebook_size, D, centre=c.image_vq_centering, **vq)
         self.pose_codebook = VectorQuantizer(c.pose_codebook_size, D, **vq)
         self.action_codebook = VectorQuantizer(c.action_codebook_size, D, **vq)
         # Deterministic heads: quantised code -> signal, trained with MSE (weight 0.1). The pose

@@ -7,6 +7,15 @@ quantisation error that Manifold Rejection scores is the cosine distance ``1 - m
 intents assigned to them (van den Oord et al. 2017, App. A.1) and used normalised; a code whose
 EMA usage falls below a threshold is restarted on a random intent of the current batch, which
 also initialises the codebook from data on the first training step (usage starts at zero).
+
+Centring (``centre=True``): intents are matched after subtracting an EMA of their batch mean.
+Cosine matching only sees directions, and when the intents share a large common component the
+whole codebook collapses onto that one direction: a trained ``small`` model's image intents had a
+mean of squared norm 255 against a spread (total variance) of 21, so its 512 image codes had a mean
+pairwise cosine of 0.997, a quantisation error of 0.000 for every candidate and a det-head MSE equal
+to the data variance. Subtracting the running mean puts the spread, not the offset, on the sphere
+(centred intents of the same model: mean pairwise cosine 0.04). The mean is a buffer, frozen at
+inference, so planning sees the same matching as training.
 """
 
 from __future__ import annotations
@@ -44,8 +53,9 @@ class VQOutput:
 
 class VectorQuantizer(nn.Module):
     def __init__(self, num_codes: int, dim: int, *, decay: float, commitment: float, temperature: float,
-                 dead_threshold: float, eps: float = 1e-5):
+                 dead_threshold: float, centre: bool = False, eps: float = 1e-5):
         super().__init__()
+        self.centre = centre
         self.num_codes, self.dim = num_codes, dim
         self.decay, self.beta, self.temperature = decay, commitment, temperature
         self.dead_threshold, self.eps = dead_threshold, eps
@@ -55,6 +65,11 @@ class VectorQuantizer(nn.Module):
         self.register_buffer("embedding", F.normalize(torch.randn(num_codes, dim), dim=-1))
         self.register_buffer("embedding_sum", torch.zeros(num_codes, dim))
         self.register_buffer("usage", torch.zeros(num_codes))
+        if centre:
+            # EMA of the raw intents' mean; ``centre_ready`` (0/1) marks it fitted: the first
+            # training batch sets it outright instead of averaging it in from zero.
+            self.register_buffer("intent_mean", torch.zeros(dim))
+            self.register_buffer("centre_ready", torch.zeros(()))
 
     def codebook(self) -> torch.Tensor:
         """Unit-normalised codes (V, D)."""
@@ -64,13 +79,21 @@ class VectorQuantizer(nn.Module):
         """Code indices (...) -> unit code vectors (..., D)."""
         return self.codebook()[codes]
 
+    def unit(self, z: torch.Tensor) -> torch.Tensor:
+        """Raw intents (..., D) -> the unit vectors that are matched (centred first if enabled)."""
+        if self.centre:
+            z = z - self.intent_mean.to(z.dtype)
+        return F.normalize(z, dim=-1)
+
     def logits(self, z: torch.Tensor) -> torch.Tensor:
-        return cosine_logits(F.normalize(z, dim=-1), self.codebook(), self.temperature)
+        return cosine_logits(self.unit(z), self.codebook(), self.temperature)
 
     def forward(self, z: torch.Tensor, forbidden: torch.Tensor | None = None) -> VQOutput:
         """Quantise intents z (..., D). ``forbidden`` (V,) bool marks codes never to choose
         (code masking, App. "Emergent Physical Grounding"); they get -inf logits."""
-        z_unit = F.normalize(z, dim=-1)
+        if self.centre and self.training and torch.is_grad_enabled():
+            self._update_mean(z.detach().reshape(-1, self.dim))
+        z_unit = self.unit(z)
         book = self.codebook()
         sim = z_unit @ book.t()  # (..., V)
         if forbidden is not None:
@@ -83,6 +106,17 @@ class VectorQuantizer(nn.Module):
             self._ema_update(z_unit.detach().reshape(-1, self.dim), codes.reshape(-1))
         return VQOutput(z=z_unit, logits=sim / self.temperature, codes=codes, quantized=quantized,
                         error=1.0 - best, commitment=commit)
+
+    @torch.no_grad()
+    def _update_mean(self, flat: torch.Tensor) -> None:
+        if flat.shape[0] == 0:
+            return
+        batch_mean = flat.float().mean(0)
+        if float(self.centre_ready) == 0.0:
+            self.intent_mean.copy_(batch_mean)
+            self.centre_ready.fill_(1.0)
+        else:
+            self.intent_mean.mul_(self.decay).add_(batch_mean, alpha=1 - self.decay)
 
     @torch.no_grad()
     def _ema_update(self, flat: torch.Tensor, codes: torch.Tensor) -> None:

@@ -4,6 +4,11 @@
     hydra-server --checkpoint preset:small       # random weights: plumbing tests only (untrained)
     hydra-server --checkpoint demo               # the demo checkpoint shipped in the package
 
+    hydra-server --checkpoint demo --host 0.0.0.0 --tls-cert server.pem --tls-key server.key \
+                 [--tls-client-ca robots-ca.pem] [--tokens tokens.txt]
+
+A non-loopback --host needs TLS (--tls-cert/--tls-key; --tls-client-ca adds mutual TLS) or
+--tokens (per-robot bearer tokens, see .auth), or an explicit --insecure.
 SIGTERM/SIGINT drain (health NOT_SERVING, calls in flight get ``--grace`` seconds) and exit 0.
 Logs go to stderr. Nothing is fetched from the network: a checkpoint is a local file.
 """
@@ -115,6 +120,21 @@ def _parser() -> argparse.ArgumentParser:
                     help="robot ids allowed as the 'robot' metric label (others: 'other'; default none)")
     ap.add_argument("--grace", type=float, default=5.0, help="seconds calls in flight get on shutdown (default 5)")
     ap.add_argument("--no-reflection", action="store_true", help="do not serve grpc.reflection")
+    sec = ap.add_argument_group("security")
+    sec.add_argument("--tls-cert", metavar="PEM", help="server certificate chain (enables TLS)")
+    sec.add_argument("--tls-key", metavar="PEM", help="server private key")
+    sec.add_argument("--tls-client-ca", metavar="PEM",
+                     help="CA that signs robot certificates: mutual TLS, clients without one are refused")
+    sec.add_argument("--tokens", metavar="FILE",
+                     help="per-robot bearer tokens, one 'ROBOT_ID TOKEN' per line (health checks stay open)")
+    sec.add_argument("--insecure", action="store_true",
+                     help="allow a non-loopback --host with neither TLS nor tokens (a network you trust)")
+    lim = ap.add_argument_group("limits")
+    lim.add_argument("--max-streams-per-client", type=int, default=8,
+                     help="open Imagine/Drive streams per robot token or client address (default 8)")
+    lim.add_argument("--max-streams", type=int, default=64, help="open streams over all clients (default 64)")
+    lim.add_argument("--max-observation-hz", type=float, default=20.0,
+                     help="Drive observations per second per session (default 20)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return ap
 
@@ -127,7 +147,8 @@ async def _serve(args, loaded: LoadedModel) -> None:
                          reflection=not args.no_reflection, metrics_port=args.metrics_port or None,
                          metrics_host=args.metrics_host, trained=loaded.trained,
                          checkpoint_metadata=loaded.metadata, device=loaded.device,
-                         robot_ids=args.robot_ids)
+                         robot_ids=args.robot_ids, credentials=args.credentials, tokens=args.token_table,
+                         limits=args.limits)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -158,6 +179,24 @@ def main(argv: list[str] | None = None) -> int:
         args.robot_ids = validate_robot_ids(r for r in args.robot_ids.split(",") if r)
     except ValueError as e:
         log.error("--robot-ids: %s", e)
+        return 2
+    try:  # security and limits, also before the model loads
+        from .auth import AuthError, check_listen_policy, load_tokens, server_credentials
+        from .limits import ServingLimits
+
+        if (args.tls_cert is None) != (args.tls_key is None):
+            raise AuthError("--tls-cert and --tls-key go together")
+        if args.tls_client_ca is not None and args.tls_cert is None:
+            raise AuthError("--tls-client-ca needs --tls-cert/--tls-key (mutual TLS is TLS first)")
+        args.credentials = (server_credentials(args.tls_cert, args.tls_key, args.tls_client_ca)
+                            if args.tls_cert is not None else None)
+        args.token_table = load_tokens(args.tokens) if args.tokens is not None else None
+        check_listen_policy(args.host, tls=args.credentials is not None, tokens=args.token_table is not None,
+                            insecure=args.insecure)
+        args.limits = ServingLimits(max_streams_per_client=args.max_streams_per_client, max_streams=args.max_streams,
+                                    max_observation_hz=args.max_observation_hz)
+    except ValueError as e:  # AuthError is a ValueError
+        log.error("%s", e)
         return 2
     try:
         loaded = load_model(args.checkpoint, args.device)

@@ -147,6 +147,8 @@ class ServerMetrics:
                                        ("planner",), registry=r)
         self.candidates = Counter("hydra_candidates_evaluated", "Candidate trajectories scored", ("planner",),
                                   registry=r)
+        self.auth_denied = Counter("hydra_auth_denied", "Calls refused for a missing or unknown bearer token",
+                                   ("rpc",), registry=r)
         self.elite_cost = Gauge("hydra_plan_elite_cost", "Cost terms of the last plan's elite", ("planner", "term"),
                                 registry=r)
         self.model_info = Info("hydra_model", "The loaded model", registry=r)
@@ -166,6 +168,11 @@ class ServerMetrics:
     def robot_label(self, robot_id: str) -> str:
         """The label value for a client's robot id: itself if configured, else ``other``."""
         return robot_id if robot_id in self.robot_ids else OTHER_ROBOT
+
+    def observe_auth_denied(self, method: str) -> None:
+        """A call the token interceptor refused; ``method`` is the full gRPC method path (only
+        this service's and gRPC's own methods reach here, so the label set stays bounded)."""
+        self.auth_denied.labels(rpc=method.rsplit("/", 1)[-1][:64]).inc()
 
     def observe_request(self, rpc: str, code: str, seconds: float) -> None:
         self.request_duration.labels(rpc=rpc, code=code).observe(seconds)

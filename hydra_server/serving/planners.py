@@ -26,7 +26,8 @@ from ..planning.costs import KPCWeights
 from ..planning.motion import CodeConstraints, CodeMotionTable
 from .wire import WireError, check_enum
 
-__all__ = ["PlannerFactory", "PlannerChoice", "PLANNERS", "FOLLOW_MODES", "MAX_ITERATIONS", "MAX_CANDIDATES"]
+__all__ = ["PlannerFactory", "PlannerChoice", "PLANNERS", "FOLLOW_MODES", "MAX_ITERATIONS", "MAX_CANDIDATES",
+           "MAX_CANDIDATE_EVALUATIONS"]
 
 PLANNERS = ("dlp", "cem", "mppi")
 FOLLOW_MODES = ("cfg", "sampling")
@@ -34,6 +35,9 @@ FOLLOW_MODES = ("cfg", "sampling")
 # that one request cannot hold the model worker for minutes or exhaust device memory.
 MAX_ITERATIONS = 64
 MAX_CANDIDATES = 512
+# ... and on their product, the candidate decodes one request may ask for (the paper: 3 x 18 = 54):
+# 64 x 512 would hold the worker for thousands of decoder passes.
+MAX_CANDIDATE_EVALUATIONS = 4096
 
 
 @dataclass
@@ -66,6 +70,9 @@ class PlannerFactory:
             raise WireError(f"{field}.iterations", f"{o.iterations} exceeds the limit of {MAX_ITERATIONS}")
         if o.candidates > MAX_CANDIDATES:
             raise WireError(f"{field}.candidates", f"{o.candidates} exceeds the limit of {MAX_CANDIDATES}")
+        if o.iterations * o.candidates > MAX_CANDIDATE_EVALUATIONS:
+            raise WireError(f"{field}.candidates", f"iterations x candidates = {o.iterations} x {o.candidates} "
+                                                   f"exceeds the limit of {MAX_CANDIDATE_EVALUATIONS}")
         if o.horizon > self.horizon:
             raise WireError(f"{field}.horizon", f"{o.horizon} exceeds the model's horizon H={self.horizon}")
         budget = None

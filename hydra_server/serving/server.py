@@ -23,6 +23,8 @@ from grpc_health.v1.health import aio as health_aio
 
 from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
 
+from .auth import TokenAuthInterceptor, TokenTable
+from .limits import ServingLimits
 from .metrics import ServerMetrics
 from .service import HydraPlannerService
 from .worker import ModelWorker
@@ -49,13 +51,18 @@ class HydraServer:
             ``metrics_host`` defaults to ``host``.
         trained, checkpoint_metadata, device: reported by GetModelInfo (device defaults to the model's).
         robot_ids: robot ids allowed as a metric label (others are labelled ``other``).
+        credentials: ``grpc.ServerCredentials`` (TLS or mutual TLS, see .auth.server_credentials);
+            None = a plaintext port. The listen policy is the CLI's (.auth.check_listen_policy).
+        tokens: per-robot bearer tokens (.auth.TokenTable); None = no authentication.
+        limits: stream and Drive observation-rate limits (.limits.ServingLimits).
     """
 
     def __init__(self, model, *, host: str = "127.0.0.1", port: int = 0, max_queue: int = 8,
                  max_message_mb: float = 16, latency_budget_ms: float = 1000, reflection: bool = True,
                  metrics_port: int | None = None, metrics_host: str | None = None, trained: bool = True,
                  checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
-                 robot_ids: tuple[str, ...] = ()):
+                 robot_ids: tuple[str, ...] = (), credentials: grpc.ServerCredentials | None = None,
+                 tokens: TokenTable | None = None, limits: ServingLimits | None = None):
         if not max_message_mb > 0:
             raise ValueError(f"max_message_mb={max_message_mb!r} is invalid: expected > 0")
         if not latency_budget_ms > 0:
@@ -70,7 +77,9 @@ class HydraServer:
                                      queue_capacity=max_queue)
         self.worker = ModelWorker(max_queue, on_depth=self.metrics.queue_depth.set)
         self.service = HydraPlannerService(model, self.worker, self.metrics, trained=trained,
-                                           checkpoint_metadata=checkpoint_metadata, device=device)
+                                           checkpoint_metadata=checkpoint_metadata, device=device,
+                                           tokens=tokens, limits=limits)
+        self.credentials, self.tokens = credentials, tokens
         self.health = health_aio.HealthServicer()
         self.port: int | None = None
         self.metrics_port: int | None = None
@@ -86,7 +95,9 @@ class HydraServer:
         ``warm_up=False`` leaves it NOT_SERVING until :meth:`warm_up` is awaited. Returns the port."""
         options = [("grpc.max_receive_message_length", self.max_message_bytes),
                    ("grpc.max_send_message_length", self.max_message_bytes)]
-        server = grpc.aio.server(options=options)
+        interceptors = [TokenAuthInterceptor(self.tokens, on_denied=self.metrics.observe_auth_denied)] \
+            if self.tokens is not None else []
+        server = grpc.aio.server(options=options, interceptors=interceptors)
         hydra_pb2_grpc.add_HydraPlannerServicer_to_server(self.service, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -97,7 +108,8 @@ class HydraServer:
                 server)
         address = f"{self.host}:{self.requested_port}"
         try:
-            port = server.add_insecure_port(address)
+            port = (server.add_secure_port(address, self.credentials) if self.credentials is not None
+                    else server.add_insecure_port(address))
         except RuntimeError as e:
             raise OSError(f"cannot listen on {address}: {e}") from None
         if port == 0:
@@ -106,7 +118,8 @@ class HydraServer:
         self._server, self.port = server, port
         if self.metrics_port_requested is not None:
             self.metrics_port = self.metrics.start_http(self.metrics_port_requested, self.metrics_host)
-        log.info("listening on %s:%d%s", self.host, port,
+        log.info("listening on %s:%d (%s%s)%s", self.host, port, "TLS" if self.credentials is not None else "plaintext",
+                 f", {len(self.tokens)} robot tokens" if self.tokens is not None else "",
                  f", metrics on http://{self.metrics_host}:{self.metrics_port}/metrics" if self.metrics_port else "")
         if warm_up:
             try:
@@ -153,11 +166,14 @@ async def create_server(model, *, host: str = "127.0.0.1", port: int = 0, max_qu
                         metrics_port: int | None = None, trained: bool = True,
                         checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
                         warm_up: bool = True, robot_ids: tuple[str, ...] = (),
-                        metrics_host: str | None = None) -> tuple[HydraServer, int]:
+                        metrics_host: str | None = None, credentials: grpc.ServerCredentials | None = None,
+                        tokens: TokenTable | None = None,
+                        limits: ServingLimits | None = None) -> tuple[HydraServer, int]:
     """Build, start and (unless ``warm_up=False``) warm up a :class:`HydraServer`; returns it and its port."""
     server = HydraServer(model, host=host, port=port, max_queue=max_queue, max_message_mb=max_message_mb,
                          latency_budget_ms=latency_budget_ms, reflection=reflection, metrics_port=metrics_port,
                          trained=trained, checkpoint_metadata=checkpoint_metadata, device=device,
-                         robot_ids=robot_ids, metrics_host=metrics_host)
+                         robot_ids=robot_ids, metrics_host=metrics_host, credentials=credentials,
+                         tokens=tokens, limits=limits)
     port = await server.start(warm_up=warm_up)
     return server, port

@@ -8,11 +8,18 @@ result and packs the reply. Nothing on the event loop touches the model or block
 Status codes (proto/hydra/v1/hydra.proto):
 
 - INVALID_ARGUMENT ``"field: message"`` for anything wrong in the request (the field is named);
-- RESOURCE_EXHAUSTED when the worker queue is full (gRPC itself answers it for over-size messages);
+- RESOURCE_EXHAUSTED when the worker queue is full, a serving limit is reached (open streams per
+  client, Drive observation rate; see .limits) or the device ran out of memory for this request
+  (gRPC itself answers it for over-size messages);
+- UNAUTHENTICATED without a known bearer token when the server has tokens (interceptor, .auth);
+  PERMISSION_DENIED when a request's robot_id is not its token's robot;
 - DEADLINE_EXCEEDED when the call's deadline passed while it waited for the worker;
 - UNAVAILABLE while the server drains;
 - INTERNAL ``"internal error (request id X)"`` for anything unexpected; the traceback is logged
   server-side with the same id. A success always carries a plan (never an empty reply).
+
+Every call, whatever its status, carries its request id in the trailing metadata
+(``hydra-request-id``); tracebacks and internal details stay in the server log.
 
 Time budget of a plan: ``min(options.budget_ms from receipt, the call's deadline)``, less a small
 reserve (10 % of the call's time, at most 50 ms) for the winner's flow decode and the reply. The
@@ -51,6 +58,8 @@ from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
 
 from ..planning.types import Deadline
 from . import wire
+from .auth import TokenTable, authenticated_robot
+from .limits import LimitExceeded, RateLimiter, ServingLimits, StreamSlots
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
 from .wire import WireError
@@ -72,6 +81,18 @@ _ROBOT_ID_MAX = 64
 
 class Draining(Exception):
     """The server is shutting down and takes no new calls."""
+
+
+class PermissionDenied(Exception):
+    """An authenticated client asked to act as another robot."""
+
+
+def _is_out_of_memory(e: BaseException) -> bool:
+    """A device (CUDA) or host allocation failure: that request was too big for what is free now,
+    not a server bug; the next, smaller or later, request can succeed."""
+    if isinstance(e, torch.OutOfMemoryError):
+        return True
+    return isinstance(e, RuntimeError) and ("out of memory" in str(e) or "can't allocate memory" in str(e))
 
 
 @contextlib.contextmanager
@@ -113,8 +134,9 @@ class _DriveSession:
     """State of one Drive stream, shared by its reader task and its planning loop (both on the
     event loop)."""
 
-    def __init__(self, context_length: int):
+    def __init__(self, context_length: int, rate: RateLimiter):
         self.window: deque[wire.ObservationEntry] = deque(maxlen=context_length)
+        self.rate = rate
         self.received_at = 0.0  # perf_counter() when the newest observation arrived
         self.received_mono = 0.0  # the same instant on the monotonic clock (deadlines)
         self.has_new = False  # an observation newer than the last planned one is held
@@ -148,12 +170,19 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         metrics: this server's metrics.
         trained, checkpoint_metadata, device: reported by GetModelInfo.
         decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
+        tokens: the bearer tokens the interceptor checks (None = no authentication); here they
+            tie a request's robot_id to its token.
+        limits: stream and observation-rate limits (.limits).
     """
 
     def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics, *, trained: bool = True,
                  checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
-                 decode_threads: int = 2):
+                 decode_threads: int = 2, tokens: TokenTable | None = None,
+                 limits: ServingLimits | None = None):
         self.model = model
+        self.tokens = tokens
+        self.limits = limits or ServingLimits()
+        self._slots = StreamSlots(self.limits)
         self.config = model.config
         self.worker = worker
         self.metrics = metrics
@@ -196,9 +225,19 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         if isinstance(e, WireError):
             log.info("%s %s: invalid argument: %s", rpc, rid, e)
             return grpc.StatusCode.INVALID_ARGUMENT, str(e)
-        if isinstance(e, QueueFull):
+        if isinstance(e, (QueueFull, LimitExceeded)):
             log.warning("%s %s: %s", rpc, rid, e)
             return grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)
+        if isinstance(e, PermissionDenied):
+            log.warning("%s %s: %s", rpc, rid, e)
+            return grpc.StatusCode.PERMISSION_DENIED, str(e)
+        if _is_out_of_memory(e):
+            log.error("%s %s: out of memory: %s", rpc, rid, e)
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()  # give the cached blocks back before the next request
+            return (grpc.StatusCode.RESOURCE_EXHAUSTED,
+                    f"out of memory on the server's device for this request (request id {rid}); "
+                    f"retry later or with fewer candidates/iterations")
         if isinstance(e, DeadlineExpired):
             return grpc.StatusCode.DEADLINE_EXCEEDED, str(e)
         if isinstance(e, (Draining, WorkerStopped)):
@@ -214,6 +253,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         code = grpc.StatusCode.OK
         gauge = self.metrics.in_flight.labels(rpc=rpc)
         gauge.inc()
+        with contextlib.suppress(Exception):  # a call already cancelled cannot take metadata
+            context.set_trailing_metadata((("hydra-request-id", rid),))
         try:
             if self.draining:
                 raise Draining()
@@ -229,6 +270,35 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         finally:
             gauge.dec()
             self.metrics.observe_request(rpc, code.name, time.perf_counter() - t0)
+
+    def _robot(self, claimed: str, context, field: str = "robot_id") -> str:
+        """The robot a request acts for: with tokens, its token's robot (a different non-empty
+        ``claimed`` id is PERMISSION_DENIED); without, what it claims."""
+        if self.tokens is None:
+            return claimed
+        robot = authenticated_robot(self.tokens, context)
+        if robot is None:  # the interceptor lets no such call through; never trust a claim
+            raise PermissionDenied("authorization: no valid bearer token")
+        if claimed and claimed != robot:
+            raise PermissionDenied(f"{field}: {claimed[:_ROBOT_ID_MAX]!r} is not the robot this token belongs to")
+        return robot
+
+    def _client_key(self, context) -> str:
+        """Whom a stream counts against: the token's robot, else the peer's address (no port)."""
+        robot = authenticated_robot(self.tokens, context)
+        if robot is not None:
+            return "robot:" + robot
+        peer = context.peer() or "?"
+        return "peer:" + peer.rsplit(":", 1)[0]
+
+    @contextlib.asynccontextmanager
+    async def _stream_slot(self, context):
+        key = self._client_key(context)
+        self._slots.acquire(key)
+        try:
+            yield
+        finally:
+            self._slots.release(key)
 
     def _timing_ms(self, plan, *, queue_s: float, decode_s: float, received: float) -> dict[str, float]:
         t = plan.timing
@@ -280,20 +350,22 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
     async def Plan(self, request: hydra_pb2.PlanRequest, context) -> hydra_pb2.PlanResponse:
         received, received_mono = time.perf_counter(), time.monotonic()
         async with self._rpc("Plan", context) as rid:
+            robot = self._robot(request.robot_id, context)
             call_deadline = _call_deadline(context)
             with _validation():
                 choice = self.factory.for_plan(request.options)
             entries, goal, decode_s = await self._decode(self._decode_plan_request, request)
             resp = await self._run_plan("Plan", choice, entries, goal, received=received, received_mono=received_mono,
                                         call_deadline=call_deadline, decode_s=decode_s, rid=rid,
-                                        omit_candidates=request.options.omit_candidates, robot_id=request.robot_id)
-            log.debug("Plan %s robot=%s planner=%s %.1f ms", rid, _robot(request.robot_id), resp.planner,
+                                        omit_candidates=request.options.omit_candidates, robot_id=robot)
+            log.debug("Plan %s robot=%s planner=%s %.1f ms", rid, _robot(robot), resp.planner,
                       resp.timing.total_ms)
             return resp
 
     async def FollowPath(self, request: hydra_pb2.FollowPathRequest, context) -> hydra_pb2.PlanResponse:
         received, received_mono = time.perf_counter(), time.monotonic()
         async with self._rpc("FollowPath", context) as rid:
+            robot = self._robot(request.robot_id, context)
             call_deadline = _call_deadline(context)
             with _validation():
                 choice = self.factory.for_follow(request.mode, request.omega, request.options)
@@ -301,8 +373,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             resp = await self._run_plan("FollowPath", choice, entries, goal, received=received,
                                         received_mono=received_mono, call_deadline=call_deadline, decode_s=decode_s,
                                         rid=rid, omit_candidates=request.options.omit_candidates,
-                                        robot_id=request.robot_id)
-            log.debug("FollowPath %s robot=%s mode=%s %.1f ms", rid, _robot(request.robot_id), resp.planner,
+                                        robot_id=robot)
+            log.debug("FollowPath %s robot=%s mode=%s %.1f ms", rid, _robot(robot), resp.planner,
                       resp.timing.total_ms)
             return resp
 
@@ -330,7 +402,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         return entries, actions
 
     async def Imagine(self, request: hydra_pb2.ImagineRequest, context):
-        async with self._rpc("Imagine", context) as rid:
+        async with self._rpc("Imagine", context) as rid, self._stream_slot(context):
             async with contextlib.aclosing(self._imagine(request, context, rid)) as frames:
                 async for frame in frames:
                     yield frame
@@ -385,7 +457,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
     # --- Drive (bidirectional) -----------------------------------------------------------------------
     async def Drive(self, request_iterator, context):
-        async with self._rpc("Drive", context) as rid:
+        async with self._rpc("Drive", context) as rid, self._stream_slot(context):
             self.metrics.drive_sessions.inc()
             try:
                 async with contextlib.aclosing(self._drive(request_iterator, context, rid)) as responses:
@@ -403,12 +475,17 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
                                                omega_field="path.omega", field="config.options")
             return self.factory.for_plan(s.options, field="config.options")
 
-    async def _drive_reader(self, request_iterator, s: _DriveSession) -> None:
+    async def _drive_reader(self, request_iterator, s: _DriveSession, context) -> None:
         c = self.config
         try:
             async for req in request_iterator:
                 kind = req.WhichOneof("update")
                 if kind == "observation":
+                    if not s.rate.allow():  # before decoding: refusing must stay cheap
+                        lim = self.limits
+                        raise LimitExceeded(f"observation: more than {lim.max_observation_hz:g} observations/s "
+                                            f"(burst {lim.observation_burst}) in this Drive session; send at "
+                                            f"most that rate (the model plans at {1.0 / c.dt:g} Hz)")
                     entry = await self._decode(wire.decode_observation, req.observation, c.image_size, "observation")
                     if s.window and not entry.stamp > s.window[-1].stamp:
                         raise WireError("observation.stamp", f"stamps must strictly increase within a session: "
@@ -421,7 +498,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
                         self.metrics.observations_dropped.inc()
                     s.has_new, s.received_at, s.received_mono = True, time.perf_counter(), time.monotonic()
                 elif kind == "config":
-                    s.options, s.robot_id = req.config.options, req.config.robot_id
+                    s.options = req.config.options
+                    s.robot_id = self._robot(req.config.robot_id, context, field="config.robot_id")
                     s.choice = self._drive_choice(s)  # validates now, not at the next plan
                 elif kind == "goal":
                     spec = await self._decode(wire.goal_spec, req.goal, c.image_size)
@@ -446,8 +524,9 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
     async def _drive(self, request_iterator, context, rid: str):
         c = self.config
-        s = _DriveSession(c.context_length)
-        reader = asyncio.create_task(self._drive_reader(request_iterator, s))
+        s = _DriveSession(c.context_length, RateLimiter(self.limits.max_observation_hz, self.limits.observation_burst))
+        s.robot_id = self._robot("", context)
+        reader = asyncio.create_task(self._drive_reader(request_iterator, s, context))
         call_deadline = _call_deadline(context)
         plans = 0
         self._sessions.add(s)

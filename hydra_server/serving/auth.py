@@ -1,0 +1,226 @@
+"""Who may call: per-robot bearer tokens, TLS / mutual-TLS credentials, and the listen policy.
+
+Tokens file (``--tokens FILE``): one robot per line, ``ROBOT_ID TOKEN``; blank lines and ``#``
+comments are ignored. A token is at least :data:`MIN_TOKEN_CHARS` characters of printable ASCII
+without spaces (``python -c "import secrets; print(secrets.token_urlsafe(32))"`` makes one); robot
+ids and tokens are unique. Clients send ``authorization: Bearer TOKEN`` metadata on every call.
+
+- Checked by :class:`TokenAuthInterceptor` before any handler runs: a missing or unknown token
+  ends the call with UNAUTHENTICATED. The comparison runs :func:`hmac.compare_digest` against
+  every known token (no early exit), so its time does not tell how much of a guess was right.
+- Tokens are never logged: log lines name the robot id a token belongs to, or "unknown token".
+- ``grpc.health.v1.Health`` stays open without a token, so an orchestrator's probes work.
+- A request's ``robot_id`` must be empty or equal to its token's robot id (PERMISSION_DENIED
+  otherwise), so one robot cannot speak, or be counted in metrics, as another.
+
+Listen policy (:func:`check_listen_policy`): a non-loopback address needs TLS or tokens, or an
+explicit ``--insecure``; tokens without TLS cross the network in clear text, which is logged as a
+warning.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import logging
+import os
+import stat
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+
+from hydra_client.auth import read_pem
+
+__all__ = ["TokenTable", "TokenAuthInterceptor", "AuthError", "load_tokens", "server_credentials",
+           "check_listen_policy", "is_loopback", "MIN_TOKEN_CHARS", "OPEN_METHOD_PREFIXES",
+           "authenticated_robot"]
+
+log = logging.getLogger(__name__)
+
+MIN_TOKEN_CHARS = 16  # ~96 bits from token_urlsafe: guessing is hopeless, typing mistakes are caught
+MAX_TOKENS_FILE_BYTES = 1 << 20  # a fleet's tokens fit in far less
+# Reachable without a token: health probes come from the orchestrator, not a robot.
+OPEN_METHOD_PREFIXES = ("/grpc.health.v1.Health/",)
+_METADATA_KEY = "authorization"
+_SCHEME = "bearer "
+
+
+class AuthError(ValueError):
+    """A tokens file or TLS file that cannot be used; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class TokenTable:
+    """Known tokens (bytes) and the robot id each belongs to."""
+
+    entries: tuple[tuple[bytes, str], ...]
+
+    def robot_for(self, token: bytes) -> str | None:
+        """The robot id of ``token``, or None. Constant time in the token's content: every entry
+        is compared, whatever matched."""
+        found = None
+        for known, robot in self.entries:
+            if hmac.compare_digest(known, token):
+                found = robot
+        return found
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __repr__(self) -> str:  # never print the tokens themselves
+        return f"TokenTable({len(self.entries)} robots)"
+
+
+def load_tokens(path: str | os.PathLike[str]) -> TokenTable:
+    """Read a tokens file (module docstring); AuthError names the line of a bad entry (never its token)."""
+    p = Path(path)
+    try:
+        if p.stat().st_size > MAX_TOKENS_FILE_BYTES:
+            raise AuthError(f"tokens file {str(p)!r} is larger than {MAX_TOKENS_FILE_BYTES} bytes")
+        text = p.read_text(encoding="utf-8")
+        mode = p.stat().st_mode
+    except OSError as e:
+        raise AuthError(f"tokens file {str(p)!r}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise AuthError(f"tokens file {str(p)!r} is not UTF-8 text") from None
+    if mode & (stat.S_IRGRP | stat.S_IROTH):
+        log.warning("tokens file %s is readable by other users (mode %o): chmod 600 it", p, stat.S_IMODE(mode))
+    entries: list[tuple[bytes, str]] = []
+    robots: set[str] = set()
+    tokens: set[bytes] = set()
+    for n, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        where = f"tokens file {str(p)!r} line {n}"
+        if len(parts) != 2:
+            raise AuthError(f"{where}: expected 'ROBOT_ID TOKEN' (two fields), got {len(parts)} fields")
+        robot, token = parts
+        if len(robot) > 64:
+            raise AuthError(f"{where}: robot id is longer than 64 characters")
+        if len(token) < MIN_TOKEN_CHARS or not token.isascii() or not token.isprintable():
+            raise AuthError(f"{where} (robot {robot!r}): token must be at least {MIN_TOKEN_CHARS} printable "
+                            f"ASCII characters")
+        tb = token.encode("ascii")
+        if robot in robots:
+            raise AuthError(f"{where}: robot id {robot!r} appears twice")
+        if tb in tokens:
+            raise AuthError(f"{where} (robot {robot!r}): token already given to another robot")
+        robots.add(robot)
+        tokens.add(tb)
+        entries.append((tb, robot))
+    if not entries:
+        raise AuthError(f"tokens file {str(p)!r} has no 'ROBOT_ID TOKEN' lines")
+    return TokenTable(tuple(entries))
+
+
+def _bearer(metadata) -> bytes | None:
+    for key, value in metadata or ():
+        if key == _METADATA_KEY:
+            text = value.decode("latin-1") if isinstance(value, bytes) else str(value)
+            if text[:len(_SCHEME)].lower() == _SCHEME:
+                return text[len(_SCHEME):].strip().encode("latin-1", "replace")
+            return b""
+    return None
+
+
+def authenticated_robot(tokens: TokenTable | None, context) -> str | None:
+    """The robot id of the call's bearer token (None when tokens are off or it is unknown). The
+    servicer re-reads it from the call's metadata: an aio interceptor cannot pass values on."""
+    if tokens is None:
+        return None
+    token = _bearer(context.invocation_metadata())
+    return tokens.robot_for(token) if token else None
+
+
+def _deny(handler: grpc.RpcMethodHandler, code: grpc.StatusCode, message: str) -> grpc.RpcMethodHandler:
+    """A handler of the same kind as ``handler`` that ends the call with ``code``."""
+
+    async def unary(request, context):
+        await context.abort(code, message)
+
+    async def streaming(request_or_iterator, context):
+        await context.abort(code, message)
+        yield  # pragma: no cover -- makes this an async generator; abort raises first
+
+    kw = dict(request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer)
+    if handler.unary_unary:
+        return grpc.unary_unary_rpc_method_handler(unary, **kw)
+    if handler.unary_stream:
+        return grpc.unary_stream_rpc_method_handler(streaming, **kw)
+    if handler.stream_unary:
+        return grpc.stream_unary_rpc_method_handler(unary, **kw)
+    return grpc.stream_stream_rpc_method_handler(streaming, **kw)
+
+
+class TokenAuthInterceptor(grpc.aio.ServerInterceptor):
+    """UNAUTHENTICATED for a call without a known bearer token (health probes excepted).
+
+    ``on_denied(method)`` is called for each refused call (metrics)."""
+
+    def __init__(self, tokens: TokenTable, on_denied=None):
+        self.tokens = tokens
+        self.on_denied = on_denied
+
+    async def intercept_service(self, continuation, handler_call_details):
+        method = handler_call_details.method
+        if method.startswith(OPEN_METHOD_PREFIXES):
+            return await continuation(handler_call_details)
+        token = _bearer(handler_call_details.invocation_metadata)
+        robot = self.tokens.robot_for(token) if token else None
+        if robot is None:
+            handler = await continuation(handler_call_details)
+            if handler is None:  # unknown method: let gRPC answer UNIMPLEMENTED
+                return None
+            why = "no bearer token" if token is None else "unknown bearer token"
+            log.warning("refused %s: %s", method, why)
+            if self.on_denied is not None:
+                self.on_denied(method)
+            return _deny(handler, grpc.StatusCode.UNAUTHENTICATED,
+                         f"authorization: {why}; send metadata 'authorization: Bearer TOKEN' "
+                         f"with a token this server knows")
+        return await continuation(handler_call_details)
+
+
+def _read(path: str | os.PathLike[str], what: str) -> bytes:
+    try:
+        return read_pem(path, what)
+    except ValueError as e:
+        raise AuthError(str(e)) from None
+
+
+def server_credentials(cert: str | os.PathLike[str], key: str | os.PathLike[str],
+                       client_ca: str | os.PathLike[str] | None = None) -> grpc.ServerCredentials:
+    """TLS credentials from PEM files; with ``client_ca``, mutual TLS: a client must present a
+    certificate signed by that CA or the handshake fails."""
+    chain, private = _read(cert, "--tls-cert"), _read(key, "--tls-key")
+    ca = _read(client_ca, "--tls-client-ca") if client_ca is not None else None
+    return grpc.ssl_server_credentials([(private, chain)], root_certificates=ca, require_client_auth=ca is not None)
+
+
+def is_loopback(host: str) -> bool:
+    """True for localhost and loopback addresses (127.0.0.0/8, ::1); a wildcard is not loopback."""
+    h = host.strip("[]")
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False
+
+
+def check_listen_policy(host: str, *, tls: bool, tokens: bool, insecure: bool) -> None:
+    """Refuse (AuthError, saying why) to serve a non-loopback address with neither TLS nor
+    tokens unless ``insecure``; warn when tokens would travel in clear text."""
+    if is_loopback(host):
+        return
+    if not (tls or tokens or insecure):
+        raise AuthError(f"refusing to listen on {host!r} without TLS or tokens: any host that can reach it "
+                        f"could drive the robots. Give --tls-cert/--tls-key (and --tls-client-ca for mutual "
+                        f"TLS) and/or --tokens FILE, or --insecure on a network you trust")
+    if insecure and not (tls or tokens):
+        log.warning("--insecure: serving %s with no TLS and no tokens; anyone on the network can call it", host)
+    elif tokens and not tls:
+        log.warning("tokens without TLS on %s: bearer tokens cross the network in clear text", host)
