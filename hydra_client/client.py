@@ -45,6 +45,14 @@ DEFAULT_CHANNEL_OPTIONS = (
     ("grpc.initial_reconnect_backoff_ms", 100),
     ("grpc.min_reconnect_backoff_ms", 100),
     ("grpc.max_reconnect_backoff_ms", 2000),
+    # HTTP/2 keepalive: on a half-open link (Wi-Fi roam, NAT timeout) TCP never reports the loss,
+    # and a Drive stream reopened by the stall watchdog would go over the same dead connection
+    # forever. A ping unanswered for 2 s closes it, so the reopen dials anew; 2 s, not less, so a
+    # merely slow link (RTT up to 2 s, where the deadman already holds the robot) is not torn
+    # down. The server allows pings this frequent (hydra_server.serving.server).
+    ("grpc.keepalive_time_ms", 1000),
+    ("grpc.http2.ping_timeout_ms", 2000),
+    ("grpc.keepalive_timeout_ms", 2000),
     # Room for raw images and candidate sets (the default 4 MiB is tight for raw 224^2 histories).
     ("grpc.max_receive_message_length", 32 * 1024 * 1024),
     ("grpc.max_send_message_length", 32 * 1024 * 1024),

@@ -16,9 +16,10 @@ a latest-wins slot, the newest observation replaces one not yet sent) and
 Safety chain, every :meth:`command` call:
 
 1. Plans are ACT-ensembled (:mod:`hydra_client.blending`) on their observation stamps.
-2. A plan whose observation_stamp is older than one already accepted is ignored (a reordered or
-   replayed reply never rolls the robot back onto an older plan); a plan that arrives at or after
-   its valid_until is ignored.
+2. A plan whose observation_stamp is not newer than one already accepted is ignored (a reordered
+   or replayed reply never rolls the robot back onto an older plan, nor re-plans an observation
+   already planned on, e.g. a context observation re-sent after a reconnect); a plan that arrives
+   at or after its valid_until is ignored.
 3. When the newest accepted plan has expired, or no message came from the server for
    ``link_timeout``, the :class:`hydra_client.Deadman` ramps to zero with bounded deceleration.
 
@@ -68,7 +69,7 @@ class SessionStats:
 
     plans_received: int            # DriveResponses with a plan, all of them
     plans_accepted: int            # handed to the blender
-    plans_ignored_stale: int       # observation_stamp older than an accepted plan's
+    plans_ignored_stale: int       # observation_stamp older than an accepted plan's, or equal (a replay)
     plans_ignored_late: int        # arrived at or after valid_until
     plans_invalid: int             # malformed replies, or stamped after any observation sent (dropped)
     reconnects: int                # streams reopened after the first
@@ -517,6 +518,12 @@ class DriveSession:
                 self._n["plans_ignored_stale"] += 1
             elif plan.valid_until <= now:
                 self._n["plans_ignored_late"] += 1
+            elif plan.observation_stamp == self._newest_stamp:
+                # An equal stamp is a replay, not a newer plan: the server plans each observation once
+                # per stream, but after a reconnect the re-sent context observations are planned
+                # again, and accepting that replan would swap the executing chunk for another plan
+                # from the same old observation (tests/test_link_faults.py, drop + reconnect).
+                self._n["plans_ignored_stale"] += 1
             else:
                 self._newest_stamp = plan.observation_stamp
                 self._blender.add(plan)

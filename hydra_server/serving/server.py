@@ -94,7 +94,12 @@ class HydraServer:
         """Bind and start serving (health NOT_SERVING), then warm up and flip to SERVING.
         ``warm_up=False`` leaves it NOT_SERVING until :meth:`warm_up` is awaited. Returns the port."""
         options = [("grpc.max_receive_message_length", self.max_message_bytes),
-                   ("grpc.max_send_message_length", self.max_message_bytes)]
+                   ("grpc.max_send_message_length", self.max_message_bytes),
+                   # Robots ping every second to detect half-open links (hydra_client's channel
+                   # options); gRPC's default policy would answer that with GOAWAY "too many pings".
+                   ("grpc.http2.min_recv_ping_interval_without_data_ms", 500),
+                   ("grpc.http2.max_ping_strikes", 0),
+                   ("grpc.keepalive_permit_without_calls", 1)]
         interceptors = [TokenAuthInterceptor(self.tokens, on_denied=self.metrics.observe_auth_denied)] \
             if self.tokens is not None else []
         server = grpc.aio.server(options=options, interceptors=interceptors)

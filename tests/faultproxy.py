@@ -1,0 +1,424 @@
+"""Link-fault injection between a hydra client and a hydra-server, on loopback (test helper).
+
+Two proxies, both run in background threads and are controlled from the test's thread:
+
+:class:`FaultProxy` -- a TCP proxy (asyncio on its own thread) listening on 127.0.0.1:<free port>
+and forwarding every accepted connection to ``upstream``. Faults, switchable at runtime:
+
+- ``delay(seconds)``: every forwarded chunk leaves ``seconds`` after it arrived, in both directions
+  (a latency, not a throughput limit: chunks are pipelined, so the delay does not accumulate).
+- ``drop()``: reset (RST) every open connection at once; new connections are still accepted.
+- ``stall()`` / ``unstall()``: stop forwarding bytes in both directions without closing anything
+  (a half-open link: no FIN, no RST, the kernel buffers fill and the peers just wait).
+- ``refuse(True/False)``: accept new connections and reset them at once (existing ones live on).
+
+:class:`ReorderProxy` -- TCP never reorders, so reordering is done one level up: a gRPC server
+with a generic handler for the Drive RPC only (bytes in, bytes out: identity serializers) that
+forwards each stream to the real server and, while ``reorder`` is True, holds every response until
+the next one has arrived and releases the two swapped, so the client sees replies pairwise out of
+order (1 0 3 2 ...). Other RPCs are UNIMPLEMENTED through it.
+
+:class:`ServerThread` -- a real hydra-server on its own event loop thread (as in production), for
+tests and benchmarks that need one (torch and hydra_server are imported only when it is used).
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+import struct
+import threading
+import time
+from concurrent import futures
+from typing import Optional
+
+import grpc
+
+__all__ = ["FaultProxy", "ReorderProxy", "ServerThread", "Robot", "ReplyTap", "wait_until", "DRIVE_METHOD"]
+
+DRIVE_METHOD = "/hydra.v1.HydraPlanner/Drive"
+_CHUNK = 64 * 1024
+
+
+def _reset(writer: asyncio.StreamWriter) -> None:
+    """Close abruptly: SO_LINGER 0 makes the close send RST instead of FIN."""
+    sock = writer.get_extra_info("socket")
+    if sock is not None:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+    writer.transport.abort()
+
+
+class FaultProxy:
+    """TCP proxy 127.0.0.1:``port`` -> ``upstream`` with runtime faults (see the module docstring).
+
+    ``upstream`` is (host, port), looked up at every new connection, so the server behind it may be
+    restarted on the same port. Use as a context manager or call :meth:`close`.
+    """
+
+    def __init__(self, upstream_port: int, upstream_host: str = "127.0.0.1"):
+        self.upstream = (upstream_host, int(upstream_port))
+        self._delay = 0.0
+        self._refuse = False
+        self._links: set = set()  # (client writer, upstream writer, tasks, flowing event) per open connection
+        self.accepted = 0  # connections accepted (refused ones included)
+        self.dropped = 0   # connections reset by drop()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="faultproxy", daemon=True)
+        self._thread.start()
+        self._stall_new = False
+        self._server = self._call(asyncio.start_server(self._handle, "127.0.0.1", 0))
+        self.port = self._server.sockets[0].getsockname()[1]
+
+    def _call(self, coro, timeout: float = 10.0):
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
+
+    def _run(self, fn):
+        """Run ``fn()`` on the proxy's loop and wait: a fault is in effect when its call returns."""
+        async def _do():
+            return fn()
+        return self._call(_do())
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    # --- faults (any thread) -------------------------------------------------------------------
+    def delay(self, seconds: float) -> None:
+        """Latency added to every chunk forwarded from now on (0 = none)."""
+        self._delay = max(0.0, float(seconds))
+
+    def stall(self, new_connections: bool = True) -> None:
+        """Stop forwarding bytes on every open connection (they stay open). With
+        ``new_connections`` (default) connections accepted from now on are stalled too (the whole
+        link is frozen); without, only the existing ones are: a half-open TCP connection whose
+        peer is gone while a fresh connection would work."""
+        def _stall():
+            self._stall_new = bool(new_connections)
+            for link in self._links:
+                link[3].clear()
+        self._run(_stall)
+
+    def unstall(self) -> None:
+        def _unstall():
+            self._stall_new = False
+            for link in self._links:
+                link[3].set()
+        self._run(_unstall)
+
+    def refuse(self, on: bool = True) -> None:
+        """Reset new connections right after accepting them (while ``on``)."""
+        self._refuse = bool(on)
+
+    def drop(self) -> int:
+        """Reset every open connection now; returns how many."""
+        async def _drop():
+            links, self._links = list(self._links), set()
+            for cw, uw, tasks, _ in links:
+                for t in tasks:
+                    t.cancel()
+                _reset(cw)
+                _reset(uw)
+            self.dropped += len(links)
+            return len(links)
+        return self._call(_drop())
+
+    def heal(self) -> None:
+        """Clear every fault (delay 0, flowing, accepting)."""
+        self.delay(0.0)
+        self.refuse(False)
+        self.unstall()
+
+    @property
+    def open_connections(self) -> int:
+        return len(self._links)
+
+    # --- forwarding (proxy thread) -------------------------------------------------------------
+    async def _handle(self, cr: asyncio.StreamReader, cw: asyncio.StreamWriter) -> None:
+        self.accepted += 1
+        if self._refuse:
+            _reset(cw)
+            return
+        try:
+            ur, uw = await asyncio.open_connection(*self.upstream)
+        except OSError:  # nothing listens upstream (server down): the client sees a reset
+            _reset(cw)
+            return
+        flowing = asyncio.Event()
+        if not self._stall_new:
+            flowing.set()
+        tasks = (asyncio.ensure_future(self._pump(cr, uw, flowing)), asyncio.ensure_future(self._pump(ur, cw, flowing)))
+        link = (cw, uw, tasks, flowing)
+        self._links.add(link)
+        try:
+            await asyncio.gather(*tasks)
+        except (asyncio.CancelledError, OSError):
+            pass
+        finally:
+            if link in self._links:  # ended by a peer, not by drop(): pass the close on
+                self._links.discard(link)
+                for t in tasks:
+                    t.cancel()
+                for w in (cw, uw):
+                    w.transport.abort()
+
+    async def _pump(self, src: asyncio.StreamReader, dst: asyncio.StreamWriter, flowing: asyncio.Event) -> None:
+        """One direction: a reader that timestamps chunks and a writer that sends each at
+        arrival + delay (pipelined), both pausing while stalled."""
+        q: asyncio.Queue = asyncio.Queue()
+
+        async def read():
+            try:
+                while True:
+                    await flowing.wait()
+                    data = await src.read(_CHUNK)
+                    q.put_nowait((self._loop.time() + self._delay, data))
+                    if not data:
+                        return
+            except OSError:  # reset by the source: tell the writer, which ends the link
+                q.put_nowait((0.0, None))
+
+        reader = asyncio.ensure_future(read())
+        try:
+            while True:
+                due, data = await q.get()
+                wait = due - self._loop.time()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                await flowing.wait()
+                if data is None:
+                    raise ConnectionResetError("source reset")
+                if not data:  # EOF from the source: half-close toward the destination
+                    with contextlib.suppress(OSError):
+                        dst.write_eof()
+                    return
+                dst.write(data)
+                await dst.drain()
+        finally:
+            reader.cancel()
+
+    def close(self) -> None:
+        if self._loop.is_closed():
+            return
+        with contextlib.suppress(Exception):
+            self.drop()
+        self._server.close()
+        with contextlib.suppress(Exception):
+            self._call(self._server.wait_closed(), timeout=2.0)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5)
+        if not self._thread.is_alive():
+            self._loop.close()
+
+    def __enter__(self) -> "FaultProxy":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class ReorderProxy:
+    """gRPC proxy for Drive only, 127.0.0.1:``port`` -> ``upstream`` ("host:port"). While
+    ``reorder`` is True each response is held and released right after the next one (pairs
+    swapped); a response still held when the upstream stream ends is released then."""
+
+    def __init__(self, upstream: str, reorder: bool = False):
+        self.reorder = bool(reorder)
+        self.forwarded = 0  # responses passed to clients
+        self.swapped = 0    # responses released after their successor
+        unlimited = [("grpc.max_receive_message_length", -1), ("grpc.max_send_message_length", -1)]
+        self._channel = grpc.insecure_channel(upstream, options=unlimited)
+        self._drive = self._channel.stream_stream(DRIVE_METHOD)  # no (de)serializers: raw bytes
+        self._server = grpc.server(futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="reorderproxy"),
+                                   options=unlimited)
+        handler = grpc.stream_stream_rpc_method_handler(self._forward)  # no (de)serializers either
+
+        class _Generic(grpc.GenericRpcHandler):
+            def service(self, details):
+                return handler if details.method == DRIVE_METHOD else None
+
+        self._server.add_generic_rpc_handlers((_Generic(),))
+        self.port = self._server.add_insecure_port("127.0.0.1:0")
+        self._server.start()
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def _forward(self, request_iterator, context):
+        md = [(k, v) for k, v in context.invocation_metadata() if not k.startswith((":", "grpc-")) and k != "user-agent"]
+        call = self._drive(request_iterator, metadata=md)
+        context.add_callback(call.cancel)  # client gone -> upstream stream cancelled
+        held: Optional[bytes] = None
+        try:
+            for resp in call:
+                if held is None and self.reorder:
+                    held = resp
+                    continue
+                self.forwarded += 1
+                yield resp
+                if held is not None:
+                    self.forwarded += 1
+                    self.swapped += 1
+                    yield held
+                    held = None
+        except grpc.RpcError as e:
+            if held is not None:
+                yield held
+            with contextlib.suppress(Exception):
+                context.set_trailing_metadata(e.trailing_metadata() or ())
+            context.abort(e.code(), e.details() or "")
+        if held is not None:
+            yield held
+
+    def close(self) -> None:
+        self._server.stop(0).wait(5)
+        self._channel.close()
+
+    def __enter__(self) -> "ReorderProxy":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class ServerThread:
+    """A real hydra-server (``create_server``) on its own event loop thread. ``stop()`` kills it
+    mid-call like a crash would (grace 0); ``port`` binds a given port (e.g. to restart on it)."""
+
+    def __init__(self, model, port: int = 0, **kwargs):
+        from hydra_server.serving.server import create_server
+
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="hydra-server", daemon=True)
+        self.thread.start()
+        kwargs.setdefault("reflection", False)
+        self.server, self.port = self._call(create_server(model, port=port, **kwargs))
+        self.stopped = False
+
+    def _call(self, coro, timeout: float = 60.0):
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    def stop(self, grace: float = 0.0) -> None:
+        if self.stopped:
+            return
+        self.stopped = True
+        with contextlib.suppress(Exception):
+            self._call(self.server.stop(grace=grace))
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+
+
+def wait_until(pred, timeout: float, poll: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())
+
+
+# --- a simulated robot and a reply tap, shared by tests/test_link_faults.py and benchmarks ----------
+class Robot:
+    """A robot control loop in a thread: ``command()`` at ``rate`` Hz, an observation every
+    ``send_every`` ticks (40 Hz / 10 = the model's 4 Hz), all on ``time.monotonic`` (the session's
+    clock). Records the commands, the stamps sent and the stamps of every chunk the blender held
+    at a command (a plan that never shows up there was never executed)."""
+
+    def __init__(self, session, size: int = 16, rate: float = 40.0, send_every: int = 10, seed: int = 1):
+        import numpy as np
+
+        self._np = np
+        self.session, self.size, self.period, self.send_every = session, size, 1.0 / rate, send_every
+        self.trace: list = []          # (t, v, w, stopping): stopping = the deadman, not a plan, gave it
+        self.sent: list = []           # observation stamps, in order
+        self.executed: set = set()     # stamps of chunks held by the blender at some command
+        self.rng = np.random.default_rng(seed)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.thread = threading.Thread(target=self._loop, name="robot", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        from hydra_client import observation
+
+        i, x, cmd = 0, 0.0, (0.0, 0.0)
+        nxt = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if i % self.send_every == 0:
+                img = self.rng.integers(0, 255, (self.size, self.size, 3), dtype=self._np.uint8)
+                self.session.send_observation(observation(now, img, (x, 0.0, 0.0), cmd))
+                with self._lock:
+                    self.sent.append(now)
+            cmd = self.session.command(now)
+            stopping = self.session.deadman.stopping  # only this thread calls command()
+            held = {c.stamp for c in self.session.chunks}
+            x += cmd[0] * self.period
+            with self._lock:
+                self.trace.append((now, cmd[0], cmd[1], stopping))
+                self.executed |= held
+            i += 1
+            nxt += self.period
+            time.sleep(max(0.0, nxt - time.monotonic()))
+
+    def since(self, t: float) -> list:
+        with self._lock:
+            return [r for r in self.trace if r[0] >= t]
+
+    def first_zero_after(self, t: float) -> Optional[float]:
+        """Time of the first command at or after ``t`` from which the command stays exactly zero
+        (up to the newest record), or None."""
+        rows = self.since(t)
+        t0 = None
+        for r in rows:
+            if r[1] == 0.0 and r[2] == 0.0:
+                t0 = r[0] if t0 is None else t0
+            else:
+                t0 = None
+        return t0
+
+    def first_moving_after(self, t: float) -> Optional[float]:
+        for r in self.since(t):
+            if r[1] != 0.0 or r[2] != 0.0:
+                return r[0]
+        return None
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(5)
+
+
+class ReplyTap:
+    """Records every Drive reply a DriveSession handles: (arrival, observation_stamp, valid_until,
+    outcome), outcome one of accepted / stale / late / invalid (from the session's counters).
+    Install on a session created with ``start=False``, then call ``session.start()``."""
+
+    OUTCOMES = (("plans_accepted", "accepted"), ("plans_ignored_stale", "stale"),
+                ("plans_ignored_late", "late"), ("plans_invalid", "invalid"))
+
+    def __init__(self, session):
+        self.replies: list = []
+        self._lock = threading.Lock()
+        orig = session._on_response  # called only from the session's stream thread
+
+        def tapped(resp, conn):
+            before = session.stats()
+            out = orig(resp, conn)
+            t = session._clock()  # just after the session read its clock: late means t >= valid_until
+            after = session.stats()
+            kind = next((name for field, name in self.OUTCOMES
+                         if getattr(after, field) > getattr(before, field)), "other")
+            with self._lock:
+                self.replies.append((t, resp.plan.observation_stamp, resp.plan.valid_until, kind))
+            return out
+
+        session._on_response = tapped
+
+    def of(self, kind: str, since: float = float("-inf")) -> list:
+        with self._lock:
+            return [r for r in self.replies if r[3] == kind and r[0] >= since]
