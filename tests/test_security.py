@@ -356,3 +356,31 @@ def test_device_out_of_memory_fails_that_call_only(model):
         assert health.Check(health_pb2.HealthCheckRequest(), timeout=5).status == health_pb2.HealthCheckResponse.SERVING
     finally:
         s.close()
+
+
+def test_out_of_range_and_undecodable_requests_name_the_field(model):
+    s = ServerThread(model)
+    try:
+        hist = history()
+        hist[0].last_action.v = 1e25  # finite, but overflows the model's float32 inputs
+        cases = [
+            (pb.PlanRequest(history=hist, goal=goal(), options=FAST), "history[0].last_action.v: 1e+25 is beyond"),
+            (pb.PlanRequest(history=history(), goal=goal(), options=pb.PlanOptions(weights=pb.CostWeights(img=1e39))),
+             "options.weights: weights.img=1e+39 is invalid"),
+        ]
+        far = history()
+        far[0].pose.x = 5000.0
+        cases.append((pb.PlanRequest(history=far, goal=goal(), options=FAST), "history[0].pose: is 5000 m from"))
+        for req, prefix in cases:
+            with pytest.raises(grpc.RpcError) as e:
+                s.stub.Plan(req, timeout=TIMEOUT)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and e.value.details().startswith(prefix), \
+                e.value.details()
+        raw = s.channel.unary_unary("/hydra.v1.HydraPlanner/Plan")  # identity (de)serializers: raw bytes
+        with pytest.raises(grpc.RpcError) as e:
+            raw(b"\x00", timeout=TIMEOUT)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert e.value.details() == "request: not a valid hydra.v1.PlanRequest message (corrupt or truncated protobuf bytes)"
+        assert s.stub.Plan(_plan(), timeout=TIMEOUT).actions.shape
+    finally:
+        s.close()

@@ -14,6 +14,10 @@ __all__ = ["KPCWeights", "discount", "geometric_goal_cost", "visual_goal_cost", 
            "prior_deviation", "path_cost"]
 
 
+# Largest accepted KPC weight: six orders of magnitude above the defaults, far below float32's range.
+MAX_WEIGHT = 1e6
+
+
 @dataclass(frozen=True)
 class KPCWeights:
     """Weights of Eq. kpc. The paper gives no values; these defaults put each term on the scale of
@@ -38,8 +42,9 @@ class KPCWeights:
     def __post_init__(self) -> None:
         for f in ("img", "prior", "ent", "vq"):
             v = getattr(self, f)
-            if not (v >= 0 and v < float("inf")):
-                raise ValueError(f"weights.{f}={v!r} is invalid: expected a finite number >= 0")
+            # Bounded, not just finite: the costs are float32, where 1e39 is already inf.
+            if not (v >= 0 and v <= MAX_WEIGHT):
+                raise ValueError(f"weights.{f}={v!r} is invalid: expected a number in [0, {MAX_WEIGHT:g}]")
         if not 0 < self.gamma < 1:
             raise ValueError(f"weights.gamma={self.gamma!r} is invalid: expected a number in (0, 1)")
 

@@ -38,6 +38,8 @@ MAX_CANDIDATES = 512
 # ... and on their product, the candidate decodes one request may ask for (the paper: 3 x 18 = 54):
 # 64 x 512 would hold the worker for thousands of decoder passes.
 MAX_CANDIDATE_EVALUATIONS = 4096
+# Guidance scale: the paper uses ~1; 100 is far past useful, and float32 costs stay finite.
+MAX_OMEGA = 100.0
 
 
 @dataclass
@@ -148,8 +150,9 @@ class PlannerFactory:
         """FollowPath: FOLLOW_MODE_SAMPLING (also for UNSPECIFIED) or FOLLOW_MODE_CFG; ``omega``
         0 = the server default 1.0, > 1 allowed."""
         kind = check_enum(mode_field, mode, hydra_pb2.FollowMode)
-        if omega != 0 and not (math.isfinite(omega) and omega > 0):
-            raise WireError(omega_field, f"expected a finite guidance scale > 0 (0 = default 1.0), got {omega}")
+        if omega != 0 and not (math.isfinite(omega) and 0 < omega <= MAX_OMEGA):
+            raise WireError(omega_field, f"expected a guidance scale in (0, {MAX_OMEGA:g}] (0 = default 1.0), "
+                                         f"got {omega}")
         c = self._common(options, field)
         args = dict(num_candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
         if kind == hydra_pb2.FOLLOW_MODE_CFG:

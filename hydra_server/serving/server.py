@@ -21,12 +21,14 @@ import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 
-from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
+from google.protobuf import message_factory
+
+from hydra_client._proto import hydra_pb2
 
 from .auth import TokenAuthInterceptor, TokenTable
 from .limits import ServingLimits
 from .metrics import ServerMetrics
-from .service import HydraPlannerService
+from .service import HydraPlannerService, Undecodable
 from .worker import ModelWorker
 
 __all__ = ["HydraServer", "create_server", "SERVICE_NAME"]
@@ -35,6 +37,39 @@ log = logging.getLogger(__name__)
 
 SERVICE_NAME = hydra_pb2.DESCRIPTOR.services_by_name["HydraPlanner"].full_name  # "hydra.v1.HydraPlanner"
 _HEALTH_NAMES = ("", SERVICE_NAME)
+
+
+def _safe_deserializer(cls):
+    """``cls.FromString`` that returns :class:`Undecodable` instead of raising: gRPC answers a
+    deserializer's exception with UNKNOWN before any handler runs; the servicer turns this into
+    INVALID_ARGUMENT naming the message type."""
+    name = cls.DESCRIPTOR.full_name
+
+    def deserialize(data: bytes):
+        try:
+            return cls.FromString(data)
+        except Exception:  # noqa: BLE001 -- DecodeError, or invalid UTF-8 in a string field
+            return Undecodable(name)
+    return deserialize
+
+
+def add_planner_service(servicer: HydraPlannerService, server) -> None:
+    """Register ``hydra.v1.HydraPlanner`` like the generated ``add_HydraPlannerServicer_to_server``,
+    from the same descriptor, but with request deserializers that never raise."""
+    service = hydra_pb2.DESCRIPTOR.services_by_name["HydraPlanner"]
+    handlers = {}
+    for method in service.methods:
+        request_cls = message_factory.GetMessageClass(method.input_type)
+        response_cls = message_factory.GetMessageClass(method.output_type)
+        make = {(False, False): grpc.unary_unary_rpc_method_handler,
+                (False, True): grpc.unary_stream_rpc_method_handler,
+                (True, False): grpc.stream_unary_rpc_method_handler,
+                (True, True): grpc.stream_stream_rpc_method_handler}[(method.client_streaming, method.server_streaming)]
+        handlers[method.name] = make(getattr(servicer, method.name),
+                                     request_deserializer=_safe_deserializer(request_cls),
+                                     response_serializer=response_cls.SerializeToString)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name, handlers),))
+    server.add_registered_method_handlers(service.full_name, handlers)
 
 
 class HydraServer:
@@ -103,7 +138,7 @@ class HydraServer:
         interceptors = [TokenAuthInterceptor(self.tokens, on_denied=self.metrics.observe_auth_denied)] \
             if self.tokens is not None else []
         server = grpc.aio.server(options=options, interceptors=interceptors)
-        hydra_pb2_grpc.add_HydraPlannerServicer_to_server(self.service, server)
+        add_planner_service(self.service, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
         if self.reflection:

@@ -83,6 +83,28 @@ class Draining(Exception):
     """The server is shutting down and takes no new calls."""
 
 
+class Undecodable:
+    """What the server's request deserializer hands over for bytes that are not a valid message
+    of the method's type (see server.add_planner_service): INVALID_ARGUMENT, not UNKNOWN."""
+
+    def __init__(self, type_name: str):
+        self.type_name = type_name
+
+    def error(self) -> WireError:
+        return WireError("request", f"not a valid {self.type_name} message (corrupt or truncated protobuf bytes)")
+
+
+def _decoded(request):
+    """``request``, or the WireError for an :class:`Undecodable`."""
+    if isinstance(request, Undecodable):
+        raise request.error()
+    return request
+
+
+class NonFinitePlan(RuntimeError):
+    """A planner produced NaN/inf: never sent to a robot as a plan (INTERNAL, logged)."""
+
+
 class PermissionDenied(Exception):
     """An authenticated client asked to act as another robot."""
 
@@ -105,6 +127,16 @@ def _validation():
         raise
     except ValueError as e:
         raise WireError("request", str(e)) from e
+
+
+def _check_finite_plan(plan) -> None:
+    """Last line of defence: a plan with NaN/inf actions, poses or total cost never leaves the
+    server (the request fails with INTERNAL and the traceback is logged)."""
+    bad = [name for name, a in (("actions", plan.actions), ("poses", plan.poses)) if not np.isfinite(a).all()]
+    if not all(math.isfinite(float(v)) for v in plan.cost_terms.values()):
+        bad.append("cost terms")
+    if bad:
+        raise NonFinitePlan(f"planner {plan.planner!r} produced non-finite {', '.join(bad)}")
 
 
 def _robot(robot_id: str) -> str:
@@ -322,6 +354,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
         done = await self.worker.submit(work, deadline=call_deadline)
         plan = done.value
+        _check_finite_plan(plan)
         timing = self._timing_ms(plan, queue_s=done.queue_seconds, decode_s=decode_s, received=received)
         resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=rid, timing_ms=timing,
                                   omit_candidates=omit_candidates)
@@ -350,6 +383,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
     async def Plan(self, request: hydra_pb2.PlanRequest, context) -> hydra_pb2.PlanResponse:
         received, received_mono = time.perf_counter(), time.monotonic()
         async with self._rpc("Plan", context) as rid:
+            request = _decoded(request)
             robot = self._robot(request.robot_id, context)
             call_deadline = _call_deadline(context)
             with _validation():
@@ -365,6 +399,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
     async def FollowPath(self, request: hydra_pb2.FollowPathRequest, context) -> hydra_pb2.PlanResponse:
         received, received_mono = time.perf_counter(), time.monotonic()
         async with self._rpc("FollowPath", context) as rid:
+            request = _decoded(request)
             robot = self._robot(request.robot_id, context)
             call_deadline = _call_deadline(context)
             with _validation():
@@ -380,6 +415,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
     async def GetModelInfo(self, request: hydra_pb2.GetModelInfoRequest, context) -> hydra_pb2.ModelInfo:
         async with self._rpc("GetModelInfo", context):
+            _decoded(request)
             return self.model_info
 
     # --- Imagine (server streaming) ----------------------------------------------------------------
@@ -397,12 +433,14 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         if request.nfe > MAX_IMAGINE_NFE:
             raise WireError("nfe", f"{request.nfe} exceeds the limit of {MAX_IMAGINE_NFE}")
         wire.check_enum("format", request.format, hydra_pb2.ImageFormat)
-        actions = torch.tensor([[wire.finite(f"actions[{i}].v", a.v), wire.finite(f"actions[{i}].w", a.w)]
+        actions = torch.tensor([[wire.finite(f"actions[{i}].v", a.v, wire.MAX_SPEED, " m/s"),
+                                 wire.finite(f"actions[{i}].w", a.w, wire.MAX_SPEED, " rad/s")]
                                 for i, a in enumerate(request.actions[:steps])], dtype=torch.float32)
         return entries, actions
 
     async def Imagine(self, request: hydra_pb2.ImagineRequest, context):
         async with self._rpc("Imagine", context) as rid, self._stream_slot(context):
+            request = _decoded(request)
             async with contextlib.aclosing(self._imagine(request, context, rid)) as frames:
                 async for frame in frames:
                     yield frame
@@ -423,6 +461,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             sent = 0
             for f in imagine(model, history, actions, nfe=nfe, generator=generator):
                 pose = f.pose.detach().double().cpu().tolist()
+                if not all(math.isfinite(v) for v in (*pose, float(f.c_vq), float(f.c_ent))):
+                    raise NonFinitePlan(f"imagined frame {f.step} is not finite")
                 msg = hydra_pb2.ImaginedFrame(
                     step=f.step, stamp=stamp0 + f.step * c.dt, image=wire.encode_image(f.image, fmt),
                     pose=hydra_pb2.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]), c_vq=f.c_vq, c_ent=f.c_ent)
@@ -479,7 +519,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         c = self.config
         try:
             async for req in request_iterator:
-                kind = req.WhichOneof("update")
+                kind = _decoded(req).WhichOneof("update")
                 if kind == "observation":
                     if not s.rate.allow():  # before decoding: refusing must stay cheap
                         lim = self.limits

@@ -41,6 +41,7 @@ from ..planning.types import Goal, History, Plan
 
 __all__ = [
     "WireError", "MAX_IMAGE_SIDE", "MAX_ASPECT", "MAX_PATH_POINTS", "MAX_COORDINATE_M",
+    "MAX_ODOMETRY", "MAX_SPEED",
     "ObservationEntry", "decode_image", "encode_image", "decode_observation", "decode_history",
     "build_history", "TargetSpec", "goal_spec", "path_spec", "float_array", "plan_response", "check_enum",
     "finite",
@@ -54,8 +55,15 @@ MAX_ASPECT = 4.0 / 3.0
 # A reference path of more than 1000 waypoints is not a local path (at 4 Hz and H = 12 the planner
 # sees 3 s of it); it also bounds the O(T*S) Chamfer cost.
 MAX_PATH_POINTS = 1000
-# Any goal or waypoint coordinate farther than 1 km from the robot is a unit or frame mistake.
+# Any goal or waypoint coordinate farther than 1 km from the robot is a unit or frame mistake; so
+# is a history pose that far from the newest one (the history spans K/4 Hz = 2 s).
 MAX_COORDINATE_M = 1000.0
+# Odometry coordinates and yaw (unwrapped yaw accumulates): 1000 km / 1e6 rad. Beyond, float64
+# odometry minus float32 model inputs lose the metres; it is a broken odometry source.
+MAX_ODOMETRY = 1e6
+# Speeds: 50 m/s and 50 rad/s are beyond any ground robot. Bounding them (not only finiteness)
+# keeps the float32 model inputs far from overflow, where a "finite" 1e25 made NaN plans.
+MAX_SPEED = 50.0
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOI = b"\xff\xd8\xff"
@@ -72,11 +80,14 @@ class WireError(ValueError):
         self.message = message
 
 
-def finite(field: str, value: float) -> float:
-    """``value`` as a float, or WireError when it is NaN or infinite."""
+def finite(field: str, value: float, bound: float | None = None, unit: str = "") -> float:
+    """``value`` as a float, or WireError when it is NaN, infinite, or (with ``bound``) beyond
+    +-bound."""
     v = float(value)
     if not math.isfinite(v):
         raise WireError(field, f"expected a finite number, got {v}")
+    if bound is not None and abs(v) > bound:
+        raise WireError(field, f"{v:g} is beyond the limit of +-{bound:g}{unit}")
     return v
 
 
@@ -167,7 +178,8 @@ def decode_image(msg: hydra_pb2.Image, size: int, field: str) -> torch.Tensor:
         raise WireError(field, "expected encoded bytes or a raw image, got neither")
     if rgb.shape[0] != size or rgb.shape[1] != size:
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255.0)
+    # np.require copies a read-only (frombuffer) array: torch warns on non-writable memory.
+    return torch.from_numpy(np.require(rgb, requirements=("C", "W"))).permute(2, 0, 1).float().div_(255.0)
 
 
 def encode_image(image: torch.Tensor, fmt: int, *, jpeg_quality: int = 90) -> hydra_pb2.Image:
@@ -207,12 +219,13 @@ def decode_observation(obs: hydra_pb2.Observation, image_size: int, field: str) 
     pose = action = image = None
     if obs.HasField("pose"):
         p = obs.pose
-        pose = np.array([finite(f"{field}.pose.x", p.x), finite(f"{field}.pose.y", p.y),
-                         finite(f"{field}.pose.yaw", p.yaw)], dtype=np.float64)
+        pose = np.array([finite(f"{field}.pose.x", p.x, MAX_ODOMETRY, " m"),
+                         finite(f"{field}.pose.y", p.y, MAX_ODOMETRY, " m"),
+                         finite(f"{field}.pose.yaw", p.yaw, MAX_ODOMETRY, " rad")], dtype=np.float64)
     if obs.HasField("last_action"):
         a = obs.last_action
-        action = np.array([finite(f"{field}.last_action.v", a.v), finite(f"{field}.last_action.w", a.w)],
-                          dtype=np.float64)
+        action = np.array([finite(f"{field}.last_action.v", a.v, MAX_SPEED, " m/s"),
+                           finite(f"{field}.last_action.w", a.w, MAX_SPEED, " rad/s")], dtype=np.float64)
     if obs.HasField("image"):
         image = decode_image(obs.image, image_size, f"{field}.image")
     return ObservationEntry(stamp, image, pose, action, time.perf_counter() - t0)
@@ -233,6 +246,13 @@ def decode_history(observations, image_size: int, context_length: int,
             raise WireError(f"{field}[{i}].stamp", f"stamps must strictly increase (oldest first): "
                                                   f"{e.stamp} follows {entries[-1].stamp}")
         entries.append(e)
+    newest = entries[-1].pose
+    if newest is not None:
+        for i, e in enumerate(entries[:-1]):
+            if e.pose is not None and math.hypot(*(e.pose[:2] - newest[:2])) > MAX_COORDINATE_M:
+                raise WireError(f"{field}[{i}].pose", f"is {math.hypot(*(e.pose[:2] - newest[:2])):.0f} m from the "
+                                                      f"newest pose, beyond {MAX_COORDINATE_M:.0f} m: a history spans "
+                                                      f"seconds (odometry reset or wrong frame?)")
     return entries
 
 
@@ -256,7 +276,10 @@ def build_history(entries: list[ObservationEntry], image_size: int, context_leng
         k = pad + j
         if e.image is not None:
             images[k], image_valid[k] = e.image, True
-        if e.pose is not None and newest is not None:
+        # A pose implausibly far from the newest one (an odometry reset inside a Drive window)
+        # is treated as missing rather than fed to the model as a kilometre-long history.
+        if e.pose is not None and newest is not None and \
+                math.hypot(*(e.pose[:2] - newest[:2])) <= MAX_COORDINATE_M:
             poses[k], pose_valid[k] = torch.from_numpy(e.pose), True
         if e.action is not None:
             actions[k], action_valid[k] = torch.from_numpy(e.action).float(), True
