@@ -323,7 +323,9 @@ def test_bench_reports_times_and_ratios(tmp_path, capsys):
     from hydra_server.bench import main
 
     out = tmp_path / "bench.json"
-    assert main(["--preset", "tiny", "--repeats", "2", "--warmup", "0", "--json", str(out)]) == 0
+    # The plan-time section only (tests/test_bench.py runs every section); one thread: see there.
+    assert main(["--preset", "tiny", "--repeats", "2", "--warmup", "0", "--sections", "planners", "--threads", "1",
+                 "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["preset"] == "tiny" and rep["device"] == "cpu"
     assert set(rep["plan_time_ms_p50"]) == set(rep["plan_time_ms_p95"]) == {"dlp", "cem", "mppi"}

@@ -1,0 +1,10 @@
+"""The ``hydra-bench`` harness, split by what each part measures (the CLI is :mod:`hydra_server.bench`):
+
+- :mod:`.flops`: the analytic matmul-FLOP count of one DLP plan from the model's shapes, a
+  ``FlopCounterMode`` cross-check that also counts the CPU attention kernel, and the measured
+  matrix-multiply throughput that turns FLOPs into a roofline time.
+- :mod:`.probe`: per-call timing (and FLOP counting) of the model methods a planner calls, from
+  outside the planner, and the DLP stage breakdown built from those calls.
+- :mod:`.serving`: a loopback gRPC server in a background thread, the Plan-over-gRPC overhead, R
+  concurrent robots, and the robot-side cost of building a request.
+"""

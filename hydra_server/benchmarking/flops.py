@@ -1,0 +1,198 @@
+"""FLOPs of one Discrete Latent Planning request, counted two ways, and the hardware's matmul rate.
+
+Analytic count (:func:`dlp_plan_flops`): matrix-multiply FLOPs only (2*m*n*k per product, the
+convention of ``torch.utils.flop_counter``; bias adds, norms, softmax and elementwise work are
+not counted), from the shapes in :mod:`hydra_server.model` (K history steps, H the model's
+horizon, h <= H the plan's, P tokens per frame, d model width, D code width, ff feed-forward
+width, F Fourier bands, V_* codebook sizes):
+
+- ``encode_history``: patch embedding of K*P latent patches, pose/action Fourier embeddings of
+  the K steps, then every encoder layer over L = (K+H)*P tokens (the encoder always carries all
+  H*P prediction tokens, whatever h the plan uses): QKV 2L*d*3d, scores and weighted sum
+  2*2*L*L*d (over all heads), output 2L*d*d, feed-forward 2*2L*d*ff; then ``memory_kv``: the
+  cross-attention K/V projection of the H*P context tokens per decoder layer (once per request).
+- each decoder pass (the prior: 1 query; each search iteration: B candidate queries of h steps):
+  the pose-query embedding, per decoder layer self-attention over h*P query tokens, cross-attention
+  of the h*P query tokens to the H*P context tokens, feed-forward; then the three projections to
+  code space and the cosine logits against each codebook (image per slot, pose/action per step).
+- the deterministic heads of every rollout (pose/action per step; the image head per slot when a
+  visible goal view makes C_img score predicted latents).
+- the winner's pose and action flow heads: NFE Euler steps of the pointwise AdaLN MLP over h rows.
+- the VAE encode of the K history frames: convolutions, taken from ``FlopCounterMode`` on the
+  model's VAE (the brief allows it; an analytic conv count would only restate diffusers' layers).
+
+Counted (:func:`counting` / :func:`count_flops`): ``torch.utils.flop_counter.FlopCounterMode``
+with one addition. On CPU, ``F.scaled_dot_product_attention`` reaches the counter as
+``aten.scaled_dot_product_attention`` (under inference mode) or as
+``aten._scaled_dot_product_flash_attention_for_cpu``, neither of which torch's registry knows:
+the stock counter reports **zero** attention FLOPs on CPU. :data:`ATTENTION_FORMULAS` maps both to
+torch's own SDPA formula, so the count is complete on CPU as it already is on CUDA.
+
+Roofline (:func:`matmul_gflops`): the best-of-N rate of one large square float32 ``torch.mm`` on
+the same device in the same run; ``flops / rate`` is the time the plan would take if every FLOP
+ran at that rate (convolutions included), a lower bound that says how far the plan is from it.
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+__all__ = ["ATTENTION_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
+           "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops", "dlp_plan_flops",
+           "matmul_gflops"]
+
+aten = torch.ops.aten
+
+
+def _sdpa_formula(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+# OpOverloadPacket -> formula over shapes: the CPU attention entry points torch does not count.
+ATTENTION_FORMULAS = {aten.scaled_dot_product_attention: _sdpa_formula}
+if hasattr(aten, "_scaled_dot_product_flash_attention_for_cpu"):
+    ATTENTION_FORMULAS[aten._scaled_dot_product_flash_attention_for_cpu] = _sdpa_formula
+
+
+def counting() -> FlopCounterMode:
+    """A silent ``FlopCounterMode`` that also counts CPU attention (see the module docstring)."""
+    return FlopCounterMode(display=False, custom_mapping=dict(ATTENTION_FORMULAS))
+
+
+def count_flops(fn, *args, **kwargs) -> tuple[int, object]:
+    """(FLOPs counted while ``fn(*args, **kwargs)`` ran, its result)."""
+    with counting() as fc:
+        out = fn(*args, **kwargs)
+    return int(fc.get_total_flops()), out
+
+
+# --- analytic counts ---------------------------------------------------------------------------
+
+def _lin(rows: int, fan_in: int, fan_out: int) -> int:
+    return 2 * rows * fan_in * fan_out
+
+
+def _fourier_dim(c, n: int) -> int:
+    return n * (1 + 2 * c.fourier_bands)  # FourierFeatures.out_dim
+
+
+def encoder_flops(c) -> dict[str, int]:
+    """``encode_history`` of one history: tokenizer embeddings and the encoder layers."""
+    K, H, P, d, ff = c.context_length, c.horizon, c.tokens_per_frame, c.d_model, c.ff_dim
+    L = (K + H) * P
+    tok = _lin(K * P, c.patch_dim, d) + _lin(K, _fourier_dim(c, 3), d) + _lin(K, _fourier_dim(c, 2), d)
+    layer = _lin(L, d, 3 * d) + 4 * L * L * d + _lin(L, d, d) + _lin(L, d, ff) + _lin(L, ff, d)
+    return {"tokenizer": tok, "layers": c.encoder_layers * layer, "total": tok + c.encoder_layers * layer}
+
+
+def memory_kv_flops(c) -> int:
+    """The decoder's per-layer cross-attention keys/values of the H*P context tokens."""
+    return c.decoder_layers * _lin(c.horizon * c.tokens_per_frame, c.d_model, 2 * c.d_model)
+
+
+def query_flops(c, batch: int, h: int, poses: bool = True) -> int:
+    """``intent_queries``: the Fourier pose embedding of B*h intended poses (0 for the masked prior)."""
+    return _lin(batch * h, _fourier_dim(c, 3), c.d_model) if poses else 0
+
+
+def decoder_pass_flops(c, batch: int, h: int) -> dict[str, int]:
+    """One ``decode_intents`` of B queries of h steps against the shared H*P-token memory
+    (keys/values precomputed): decoder layers, code projections and cosine logits."""
+    P, d, ff, D = c.tokens_per_frame, c.d_model, c.ff_dim, c.code_dim
+    Lq, Lm, n = h * P, c.horizon * P, batch * h * P  # query tokens per candidate, memory tokens, all query tokens
+    self_attn = _lin(n, d, 3 * d) + 4 * batch * Lq * Lq * d + _lin(n, d, d)
+    cross_attn = _lin(n, d, d) + 4 * batch * Lq * Lm * d + _lin(n, d, d)
+    feed_forward = _lin(n, d, ff) + _lin(n, ff, d)
+    layers = c.decoder_layers * (self_attn + cross_attn + feed_forward)
+    steps = batch * h
+    vq = (_lin(n, d, D) + _lin(n, D, c.image_codebook_size)  # image: per slot
+          + _lin(steps, d, D) + _lin(steps, D, c.pose_codebook_size)  # pose: per step
+          + _lin(steps, d, D) + _lin(steps, D, c.action_codebook_size))  # action: per step
+    return {"layers": layers, "self_attention": c.decoder_layers * self_attn,
+            "cross_attention": c.decoder_layers * cross_attn, "feed_forward": c.decoder_layers * feed_forward,
+            "vq": vq, "total": layers + vq}
+
+
+def deterministic_flops(c, batch: int, h: int, image: bool = False) -> int:
+    """``decode_deterministic``: pose/action heads per step, the image head per slot if asked."""
+    D = c.code_dim
+    out = _lin(batch * h, D, 3) + _lin(batch * h, D, 2)
+    return out + (_lin(batch * h * c.tokens_per_frame, D, c.patch_dim) if image else 0)
+
+
+def _timestep_freq_dim() -> int:
+    from ..model.flow import TimestepEmbedder
+
+    return int(inspect.signature(TimestepEmbedder.__init__).parameters["freq_dim"].default)
+
+
+def pointwise_flow_flops(c, rows: int, data_dim: int, depth: int, nfe: int) -> int:
+    """``PointwiseFlowHead.sample`` over ``rows`` codes: every Euler step re-runs the whole head
+    (code projection and timestep MLP included)."""
+    D, hid = c.code_dim, c.flow_hidden
+    inner = int(hid * c.flow_mlp_ratio)
+    step = (_lin(rows, D, hid) + _lin(rows, _timestep_freq_dim(), hid) + _lin(rows, hid, hid)  # condition
+            + _lin(rows, data_dim, hid)  # input projection
+            + depth * (_lin(rows, hid, 3 * hid) + _lin(rows, hid, inner) + _lin(rows, inner, hid))  # AdaLN blocks
+            + _lin(rows, hid, 2 * hid) + _lin(rows, hid, data_dim))  # final layer
+    return nfe * step
+
+
+def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_goal: bool = False,
+                   vae_flops: int = 0) -> dict[str, int]:
+    """Matmul FLOPs of one DLP plan, per component, in the order the planner runs them.
+
+    ``image_goal``: the goal view is visible and weighted, so every iteration also decodes the
+    candidates' image codes with the deterministic image head. ``vae_flops``: the VAE encode of
+    the history frames (see :func:`vae_encode_flops`), added as its own component.
+    """
+    N, B, h = iterations, candidates, horizon
+    enc = encoder_flops(c)["total"]
+    prior = decoder_pass_flops(c, 1, h)["total"] + deterministic_flops(c, 1, h)
+    per_iter = (query_flops(c, B, h) + decoder_pass_flops(c, B, h)["total"] + deterministic_flops(c, B, h)
+                + (deterministic_flops(c, B, h, image=True) if image_goal else 0))
+    flow = (pointwise_flow_flops(c, h, 3, c.pose_flow_depth, c.nfe_pose)
+            + pointwise_flow_flops(c, h, 2, c.action_flow_depth, c.nfe_action))
+    parts = {"vae_encode": int(vae_flops), "history_encode": enc + memory_kv_flops(c), "prior_decode": prior,
+             "search": N * per_iter, "search_per_iteration": per_iter,
+             "search_decoder_per_iteration": decoder_pass_flops(c, B, h)["total"], "flow_decode": flow}
+    parts["model_total"] = parts["history_encode"] + prior + parts["search"] + flow
+    parts["total"] = parts["model_total"] + parts["vae_encode"]
+    return parts
+
+
+# --- hardware --------------------------------------------------------------------------------
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repeats: int = 5) -> dict:
+    """Best-of-``repeats`` float32 throughput of one n x n x n ``torch.mm`` (default n: 1024 on
+    CPU, 4096 on CUDA), with the current torch thread count; ``{"gflops", "n", "best_ms", ...}``."""
+    dev = torch.device(device)
+    n = n or (4096 if dev.type == "cuda" else 1024)
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=g).to(dev)
+    b = torch.randn(n, n, generator=g).to(dev)
+    out = torch.empty(n, n, device=dev)
+    for _ in range(2):
+        torch.mm(a, b, out=out)
+    _sync(dev)
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        _sync(dev)
+        t0 = time.perf_counter()
+        torch.mm(a, b, out=out)
+        _sync(dev)
+        best = min(best, time.perf_counter() - t0)
+    rep = {"gflops": 2 * n ** 3 / best / 1e9, "n": n, "best_ms": best * 1e3, "repeats": repeats,
+           "dtype": "float32", "threads": torch.get_num_threads()}
+    if dev.type == "cuda":
+        rep["tf32"] = bool(torch.backends.cuda.matmul.allow_tf32)
+    return rep

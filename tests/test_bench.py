@@ -1,0 +1,130 @@
+"""hydra-bench's harness: the quick run end to end, and the analytic FLOP count against
+FlopCounterMode (with the CPU attention formulas) on the model's own calls."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from hydra_server.benchmarking import flops as F  # noqa: E402
+from hydra_server.benchmarking.probe import ModelProbe, dlp_stages  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # One intra-op thread: on 2 shared cores more threads only contend (tens of times slower).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _model(preset):
+    from hydra_server.model import HydraModel, get_preset
+
+    torch.manual_seed(0)
+    return HydraModel(get_preset(preset)).eval()
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory, one_thread):
+    from hydra_server.bench import main
+
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+def test_quick_run_reports_every_section(quick_report):
+    rep = quick_report
+    for key in ("dlp_cem_ratio", "dlp_mppi_ratio", "roofline_ratio", "grpc_overhead_ms_p50", "plan_time_ms_p50",
+                "stages", "sweep", "roofline", "grpc", "concurrency", "client"):
+        assert key in rep, key
+    assert set(rep["plan_time_ms_p50"]) == {"dlp", "cem", "mppi"}
+    assert all(v > 0 for v in rep["plan_time_ms_p50"].values())
+    for key in ("dlp_cem_ratio", "dlp_mppi_ratio", "roofline_ratio"):
+        assert math.isfinite(rep[key]) and rep[key] > 0, key
+    assert math.isfinite(rep["grpc_overhead_ms_p50"])
+    assert rep["grpc"]["in_process_ms_p50"] > 0 and rep["grpc"]["grpc_ms_p50"] > 0
+    assert rep["grpc"]["iterations_done"] == [[3, 3]]  # both paths ran the whole search
+
+
+def test_quick_run_stages_cover_the_plan(quick_report):
+    st = quick_report["stages"]
+    for name in ("vae_encode", "history_encode", "prior_decode", "search", "flow_decode"):
+        assert st[name]["ms"] > 0, name
+    assert len(st["search"]["iterations"]) == 3
+    assert st["search"]["decoder_ms"] > 0 and st["search"]["scoring_ms"] > 0
+    parts = sum(st[n]["ms"] for n in ("setup", "vae_encode", "history_encode", "prior_decode", "search",
+                                      "flow_decode", "finish"))
+    assert parts == pytest.approx(st["total"]["ms"], rel=1e-6)  # the stages tile the plan
+
+
+def test_quick_run_roofline_and_flop_crosscheck(quick_report):
+    rf = quick_report["roofline"]
+    for key in ("flops", "matmul_gflops", "roofline_ms"):
+        assert rf[key] > 0, key
+    # The analytic count against FlopCounterMode over the same plan's model calls.
+    assert rf["flops"] == pytest.approx(rf["flops_counted"], rel=0.25)
+    assert rf["flops_model"] == pytest.approx(rf["flops_counted_model"], rel=0.25)
+    for name, c in rf["components"].items():
+        assert c["analytic"] == pytest.approx(c["counted"], rel=0.25), name
+    assert rf["roofline_ratio"] == pytest.approx(rf["plan_time_ms_p50"] / rf["roofline_ms"])
+
+
+def test_quick_run_sweep_concurrency_client(quick_report):
+    rep = quick_report
+    rows = rep["sweep"]["rows"]
+    assert {r["axis"] for r in rows} == {"candidates", "iterations", "horizon"}
+    assert all(r["p50_ms"] > 0 for r in rows)
+    assert all(r["horizon"] <= 4 for r in rows)  # capped at tiny's H
+    conc = rep["concurrency"]
+    assert [r["robots"] for r in conc] == [1, 2]
+    for r in conc:
+        assert r["plans_per_s"] > 0 and r["latency_ms_p50"] > 0 and r["latency_ms_p95"] >= r["latency_ms_p50"]
+    assert rep["client"] and all(r["observation_build_us"] > 0 and r["request_bytes"] > 0 for r in rep["client"])
+
+
+@pytest.mark.parametrize("preset,batch,h", [("tiny", 5, 3), ("small", 3, 2)])
+def test_analytic_decoder_pass_equals_flop_counter(preset, batch, h):
+    m = _model(preset)
+    c = m.config
+    with torch.inference_mode():
+        lat = torch.randn(1, c.context_length, c.latent_channels, c.latent_size, c.latent_size)
+        ctx = m.encode_history(lat, torch.zeros(1, c.context_length, 3), torch.zeros(1, c.context_length, 2))
+        kv = m.memory_kv(ctx)
+        q = m.intent_queries(poses=torch.randn(batch, h, 3))
+        counted, _ = F.count_flops(m.decode_intents, kv, q)
+        stock = torch.utils.flop_counter.FlopCounterMode(display=False)
+        with stock:
+            m.decode_intents(kv, q)
+        enc, _ = F.count_flops(m.encode_history, lat, torch.zeros(1, c.context_length, 3),
+                               torch.zeros(1, c.context_length, 2))
+        kv_flops, _ = F.count_flops(m.memory_kv, ctx)
+        flow, _ = F.count_flops(m.flow_decode_pose, torch.randn(1, h, c.code_dim))
+    assert F.decoder_pass_flops(c, batch, h)["total"] == counted
+    assert stock.get_total_flops() <= counted  # the stock counter sees no CPU attention, never more
+    assert F.encoder_flops(c)["total"] == enc
+    assert F.memory_kv_flops(c) == kv_flops
+    assert F.pointwise_flow_flops(c, h, 3, c.pose_flow_depth, c.nfe_pose) == flow
+
+
+def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
+    from hydra_server.bench import random_history
+    from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
+    from hydra_server.planning.types import Goal
+
+    m = _model("tiny")
+    planner = DiscreteLatentPlanner(m, DLPConfig(iterations=2, candidates=4))
+    history = random_history(m.config, "cpu", torch.Generator().manual_seed(0), images=True)
+    with ModelProbe(m) as probe:
+        planner.plan(history, Goal(position=[3.0, 0.0]))
+    assert not any(name in vars(m) for name in probe.methods)
+    names = [c.name for c in probe.calls]
+    assert names.count("intent_queries") == 3 and names.count("encode_images") == 1
+    with pytest.raises(RuntimeError, match="call pattern"):
+        dlp_stages(probe.calls, probe.calls[0].t0, probe.calls[-1].t1, iterations=5)
