@@ -107,6 +107,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", required=True, metavar="FILE|preset:NAME|demo",
                     help="a .safetensors checkpoint, preset:NAME (random weights), or demo")
     ap.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
+    ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                    help="model arithmetic: auto (default) = bf16 autocast where the device runs bf16 natively "
+                         "(CUDA with bf16, CPUs with AMX/AVX512-BF16), else fp32")
     ap.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 for all)")
     ap.add_argument("--port", type=int, default=50051, help="gRPC port (default 50051; 0 = any free port)")
     ap.add_argument("--metrics-port", type=int, default=9100,
@@ -148,14 +151,14 @@ async def _serve(args, loaded: LoadedModel) -> None:
                          metrics_host=args.metrics_host, trained=loaded.trained,
                          checkpoint_metadata=loaded.metadata, device=loaded.device,
                          robot_ids=args.robot_ids, credentials=args.credentials, tokens=args.token_table,
-                         limits=args.limits)
+                         limits=args.limits, precision=args.precision)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     await server.start()
-    log.info("hydra-server ready: %s on %s (%s), port %d", loaded.source, loaded.device,
-             "trained" if loaded.trained else "UNTRAINED", server.port)
+    log.info("hydra-server ready: %s on %s (%s, %s), port %d", loaded.source, loaded.device,
+             "trained" if loaded.trained else "UNTRAINED", server.service.precision, server.port)
     await stop.wait()
     log.info("signal received: draining for up to %.1f s", args.grace)
     await server.stop(grace=args.grace)
@@ -201,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         loaded = load_model(args.checkpoint, args.device)
         asyncio.run(_serve(args, loaded))
-    except (ModelLoadError, OSError) as e:
+    except (ModelLoadError, OSError, ValueError) as e:  # ValueError: e.g. --precision bf16 on a GPU without it
         log.error("%s", e)
         return 1
     except KeyboardInterrupt:  # Ctrl-C before the server (and its signal handlers) started

@@ -60,6 +60,7 @@ from ..planning.types import Deadline
 from . import wire
 from .auth import TokenTable, authenticated_robot
 from .limits import LimitExceeded, RateLimiter, ServingLimits, StreamSlots
+from .precision import autocast_context, resolve_precision
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
 from .wire import WireError
@@ -205,12 +206,13 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         tokens: the bearer tokens the interceptor checks (None = no authentication); here they
             tie a request's robot_id to its token.
         limits: stream and observation-rate limits (.limits).
+        precision: "fp32" or "bf16" (resolved, see .precision): every model call runs under it.
     """
 
     def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics, *, trained: bool = True,
                  checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
                  decode_threads: int = 2, tokens: TokenTable | None = None,
-                 limits: ServingLimits | None = None):
+                 limits: ServingLimits | None = None, precision: str = "fp32"):
         self.model = model
         self.tokens = tokens
         self.limits = limits or ServingLimits()
@@ -224,6 +226,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="hydra-decode")
         c = self.config
         self.device = device or str(next(model.parameters()).device)
+        self.precision = resolve_precision(precision, self.device)
+        self._autocast = autocast_context(self.precision, self.device)
         self.model_info = hydra_pb2.ModelInfo(
             preset=c.name, trainable_parameters=int(model.trainable_parameters()), rate_hz=1.0 / c.dt, dt=c.dt,
             context_length=c.context_length, horizon=c.horizon, image_size=c.image_size,
@@ -233,7 +237,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             checkpoint_metadata=dict(checkpoint_metadata or {}))
         metrics.set_device(self.device)
         metrics.set_model_info({"preset": c.name, "device": self.device, "trained": str(bool(trained)).lower(),
-                                "proto_version": PROTO_VERSION, "context_length": c.context_length,
+                                "proto_version": PROTO_VERSION, "precision": self.precision,
+                                "context_length": c.context_length,
                                 "horizon": c.horizon, "image_size": c.image_size, "dt": c.dt,
                                 "trainable_parameters": self.model_info.trainable_parameters})
 
@@ -349,8 +354,9 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
         def work(job):
             history = wire.build_history(entries, c.image_size, c.context_length)
-            return choice.planner.plan(history, goal, constraints=choice.constraints, deadline=deadline,
-                                       generator=choice.generator)
+            with self._autocast():  # thread-local: entered on the worker thread
+                return choice.planner.plan(history, goal, constraints=choice.constraints, deadline=deadline,
+                                           generator=choice.generator)
 
         done = await self.worker.submit(work, deadline=call_deadline)
         plan = done.value
@@ -459,18 +465,19 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         def work(job):
             history = wire.build_history(entries, c.image_size, c.context_length)
             sent = 0
-            for f in imagine(model, history, actions, nfe=nfe, generator=generator):
-                pose = f.pose.detach().double().cpu().tolist()
-                if not all(math.isfinite(v) for v in (*pose, float(f.c_vq), float(f.c_ent))):
-                    raise NonFinitePlan(f"imagined frame {f.step} is not finite")
-                msg = hydra_pb2.ImaginedFrame(
-                    step=f.step, stamp=stamp0 + f.step * c.dt, image=wire.encode_image(f.image, fmt),
-                    pose=hydra_pb2.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]), c_vq=f.c_vq, c_ent=f.c_ent)
-                # Each frame goes out as soon as it exists, not when the rollout ends.
-                job.loop.call_soon_threadsafe(frames.put_nowait, msg)
-                sent += 1
-                if job.cancelled() or job.remaining() <= 0:
-                    break  # nobody is listening any more: free the model
+            with self._autocast():  # the rollout is lazy: every frame is computed inside
+                for f in imagine(model, history, actions, nfe=nfe, generator=generator):
+                    pose = f.pose.detach().double().cpu().tolist()
+                    if not all(math.isfinite(v) for v in (*pose, float(f.c_vq), float(f.c_ent))):
+                        raise NonFinitePlan(f"imagined frame {f.step} is not finite")
+                    msg = hydra_pb2.ImaginedFrame(
+                        step=f.step, stamp=stamp0 + f.step * c.dt, image=wire.encode_image(f.image, fmt),
+                        pose=hydra_pb2.Pose2D(x=pose[0], y=pose[1], yaw=pose[2]), c_vq=f.c_vq, c_ent=f.c_ent)
+                    # Each frame goes out as soon as it exists, not when the rollout ends.
+                    job.loop.call_soon_threadsafe(frames.put_nowait, msg)
+                    sent += 1
+                    if job.cancelled() or job.remaining() <= 0:
+                        break  # nobody is listening any more: free the model
             return sent
 
         fut = self.worker.submit(work, deadline=call_deadline)
