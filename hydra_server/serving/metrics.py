@@ -159,6 +159,7 @@ class ServerMetrics:
         # Zero-valued series from the start: rate() and "violations / plans" then read 0, not "no data".
         for rpc in RPCS:
             self.in_flight.labels(rpc=rpc)
+            self.auth_denied.labels(rpc=rpc)
         for rpc in PLAN_RPCS:
             for robot in (*sorted(self.robot_ids), OTHER_ROBOT):
                 self.budget_violations.labels(rpc=rpc, robot=robot)
