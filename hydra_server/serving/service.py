@@ -78,6 +78,10 @@ MAX_IMAGINE_NFE = 200
 # Reserve of the call's time for the winner's decode and the reply: 10 %, at most 50 ms.
 _RESERVE_FRACTION, _RESERVE_MAX_S = 0.1, 0.05
 _ROBOT_ID_MAX = 64
+# A Drive session's first plan waits for a quiet gap this long in the observation stream (a
+# reconnect's replay arrives back to back, ~1 ms apart), at most _SETTLE_MAX_S: a new session
+# pays 20 ms once, and a replaying one gets its first plan on the newest observation.
+_SETTLE_QUIET_S, _SETTLE_MAX_S = 0.02, 0.1
 
 
 class Draining(Exception):
@@ -587,6 +591,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
                 if self.draining:
                     raise Draining()
                 if s.has_new and s.spec is not None:
+                    if plans == 0:
+                        await self._settle(s)
                     entries = list(s.window)  # snapshot: later arrivals do not change this plan
                     newest = entries[-1]
                     s.has_new = False  # this observation is now planned on, never again
@@ -615,6 +621,19 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
                 await reader
             log.info("Drive %s robot=%s: session closed after %d plans, %d observations (%d dropped)", rid,
                      _robot(s.robot_id), plans, s.received, s.dropped)
+
+    @staticmethod
+    async def _settle(s: _DriveSession) -> None:
+        """Before a session's first plan, let a burst of observations land: a reconnecting client
+        re-sends its last K observations back to back, and planning on the first (oldest) of them
+        would produce a plan the client must discard as stale. Waits until the stream has been
+        quiet for _SETTLE_QUIET_S, at most _SETTLE_MAX_S (once per session)."""
+        t_end = time.monotonic() + _SETTLE_MAX_S
+        while not s.closed and s.error is None:
+            quiet = time.monotonic() - s.received_mono
+            if quiet >= _SETTLE_QUIET_S or time.monotonic() >= t_end:
+                return
+            await asyncio.sleep(min(_SETTLE_QUIET_S - quiet, max(0.0, t_end - time.monotonic())) + 1e-3)
 
     # --- warm-up -----------------------------------------------------------------------------------
     async def warm_up(self) -> float:
