@@ -1,9 +1,10 @@
-"""DLP/MPPI plan time at fp32 and under bf16 autocast on the same model and inputs, interleaved.
+"""DLP/MPPI plan time on torch fp32, torch bf16 autocast and ONNX Runtime (encoder, decoder and
+heads exported; ``--onnx``), on the same model and inputs, interleaved.
 
-    python benchmarks/bench_precision.py [--preset small] [--repeats 5] [--threads N]
+    python benchmarks/bench_precision.py [--preset small] [--repeats 5] [--threads N] [--onnx]
 
-Prints p50 per precision, the speedup, and how far the bf16 plan is from the fp32 one (same seed):
-max |actions| difference and the relative difference of the elite's total cost.
+Prints p50 per path, the speedup over fp32, and how far each plan is from the fp32 one (same
+seed): max |actions| difference and the relative difference of the elite's total cost.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--planners", default="dlp,mppi")
+    ap.add_argument("--onnx", action="store_true", help="also time the ONNX Runtime path")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -33,26 +35,36 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     model = HydraModel(cfg).eval()
     names = [n for n in args.planners.split(",") if n]
-    planners = build_planners(model, names, 3, 18, cfg.horizon)
     history = random_history(cfg, "cpu", torch.Generator().manual_seed(0))
     goal = Goal(position=[6.0, 1.0])
-    ctx = {"fp32": autocast_context("fp32", "cpu"), "bf16": autocast_context("bf16", "cpu")}
+    paths = {"fp32": (build_planners(model, names, 3, 18, cfg.horizon), autocast_context("fp32", "cpu")),
+             "bf16": (build_planners(model, names, 3, 18, cfg.horizon), autocast_context("bf16", "cpu"))}
+    if args.onnx:
+        from hydra_server.model.onnx_runtime import use_onnxruntime
+
+        torch.manual_seed(0)
+        ort_model = use_onnxruntime(HydraModel(cfg).eval())  # same seed: the same weights
+        paths["onnxruntime"] = (build_planners(ort_model, names, 3, 18, cfg.horizon), autocast_context("fp32", "cpu"))
     print(f"preset={args.preset} threads={torch.get_num_threads()} native bf16={fast_bf16('cpu')}")
-    for name, planner in planners.items():
-        times = {"fp32": [], "bf16": []}
+    for name in names:
+        times: dict[str, list[float]] = {k: [] for k in paths}
         plans = {}
+        order = list(paths)
         for r in range(args.repeats + 1):
-            for prec in ("fp32", "bf16") if r % 2 == 0 else ("bf16", "fp32"):
+            for key in order if r % 2 == 0 else order[::-1]:
+                planners, ctx = paths[key]
                 t0 = time.perf_counter()
-                with torch.inference_mode(), ctx[prec]():
-                    plans[prec] = planner.plan(history, goal, generator=torch.Generator().manual_seed(1))
+                with torch.inference_mode(), ctx():
+                    plans[key] = planners[name].plan(history, goal, generator=torch.Generator().manual_seed(1))
                 if r > 0:  # the first round warms up
-                    times[prec].append((time.perf_counter() - t0) * 1e3)
-        p32, p16 = statistics.median(times["fp32"]), statistics.median(times["bf16"])
-        da = float(abs(plans["bf16"].actions - plans["fp32"].actions).max())
-        c32, c16 = plans["fp32"].cost_terms["total"], plans["bf16"].cost_terms["total"]
-        print(f"{name:<5} fp32 p50 {p32:8.1f} ms   bf16 p50 {p16:8.1f} ms   speedup {p32 / p16:4.2f}x   "
-              f"max|d actions| {da:.4f}   d cost {abs(c16 - c32) / max(abs(c32), 1e-9):.2%}")
+                    times[key].append((time.perf_counter() - t0) * 1e3)
+        p32 = statistics.median(times["fp32"])
+        for key in paths:
+            p = statistics.median(times[key])
+            da = float(abs(plans[key].actions - plans["fp32"].actions).max())
+            c32, ck = plans["fp32"].cost_terms["total"], plans[key].cost_terms["total"]
+            print(f"{name:<5} {key:<12} p50 {p:8.1f} ms   speedup {p32 / p:4.2f}x   max|d actions| {da:.4f}   "
+                  f"d cost {abs(ck - c32) / max(abs(c32), 1e-9):.2%}")
     return 0
 
 

@@ -107,6 +107,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", required=True, metavar="FILE|preset:NAME|demo",
                     help="a .safetensors checkpoint, preset:NAME (random weights), or demo")
     ap.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
+    ap.add_argument("--runtime", default="torch", choices=("torch", "onnxruntime"),
+                    help="what runs the encoder, decoder and deterministic heads: torch (default) or "
+                         "onnxruntime (CPU; exported at start-up unless --onnx-dir holds hydra-export-onnx output)")
+    ap.add_argument("--onnx-dir", default=None, metavar="DIR", help="ONNX files from hydra-export-onnx")
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
                     help="model arithmetic: auto (default) = bf16 autocast where the device runs bf16 natively "
                          "(CUDA with bf16, CPUs with AMX/AVX512-BF16), else fp32")
@@ -202,7 +206,14 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", e)
         return 2
     try:
-        loaded = load_model(args.checkpoint, args.device)
+        loaded = load_model(args.checkpoint, "cpu" if args.runtime == "onnxruntime" and args.device == "auto"
+                            else args.device)
+        if args.runtime == "onnxruntime":
+            from ..model.onnx_runtime import use_onnxruntime
+
+            use_onnxruntime(loaded.model, args.onnx_dir)
+            args.precision = "fp32"  # ONNX Runtime runs the exported fp32 graphs
+            log.info("encoder, decoder and heads on ONNX Runtime (%s)", args.onnx_dir or "exported at start-up")
         asyncio.run(_serve(args, loaded))
     except (ModelLoadError, OSError, ValueError) as e:  # ValueError: e.g. --precision bf16 on a GPU without it
         log.error("%s", e)
