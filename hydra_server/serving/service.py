@@ -135,7 +135,7 @@ def _validation():
 
 
 def _check_finite_plan(plan) -> None:
-    """Last line of defence: a plan with NaN/inf actions, poses or total cost never leaves the
+    """Last line of defence: a plan with NaN/inf actions, poses or cost terms never leaves the
     server (the request fails with INTERNAL and the traceback is logged)."""
     bad = [name for name, a in (("actions", plan.actions), ("poses", plan.poses)) if not np.isfinite(a).all()]
     if not all(math.isfinite(float(v)) for v in plan.cost_terms.values()):
