@@ -35,6 +35,14 @@ def test_term_functions():
     poses = torch.tensor([[[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]]])
     assert float(geometric_goal_cost(poses, torch.tensor([0.0, 0.0]))) == pytest.approx(5.0)
     assert float(geometric_goal_cost(poses, None)) == 0.0
+    # Closest approach: a trajectory through the goal that drives on scores 0, the paper's final form does not.
+    through = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]])
+    goal_xy = torch.tensor([1.0, 0.0])
+    assert float(geometric_goal_cost(through, goal_xy, "closest")) == 0.0
+    assert float(geometric_goal_cost(through, goal_xy, "final")) == pytest.approx(1.0)
+    assert float(geometric_goal_cost(poses, torch.tensor([9.0, 12.0]), "closest")) == pytest.approx(10.0)  # = final
+    with pytest.raises(ValueError, match="reduce='mean' is invalid"):
+        geometric_goal_cost(poses, goal_xy, "mean")
     pred = torch.ones(1, 2, 4, 2, 2)
     goal = torch.zeros(4, 2, 2)
     torch.testing.assert_close(visual_goal_cost(pred, goal, visible=True), torch.ones(1, 2))

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["KPCWeights", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
+__all__ = ["GOAL_COSTS", "KPCWeights", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
            "visual_quantisation_error", "kpc_cost", "subgoal_tracking_cost", "chamfer_path_cost",
            "prior_deviation", "path_cost"]
 
@@ -54,12 +54,27 @@ def discount(gamma: float, steps: int, device=None) -> torch.Tensor:
     return gamma ** torch.arange(1, steps + 1, dtype=torch.float32, device=device)
 
 
-def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None) -> torch.Tensor:
-    """C_geo: L2 distance of the final predicted position to the goal. poses (B, T, 3) -> (B,).
-    Zero when there is no goal position (image-only goal)."""
+GOAL_COSTS = ("final", "closest")
+
+
+def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None, reduce: str = "final") -> torch.Tensor:
+    """C_geo of Eq. kpc: L2 distance of the predicted trajectory to the goal. poses (B, T, 3) -> (B,).
+
+    ``reduce="final"`` is the paper's: ||p_T - g||. ``"closest"``: min_t ||p_t - g||, the
+    distance at the trajectory's closest approach. When the goal lies within one horizon's reach
+    the paper's form rewards only plans that *end* on it, which the model's codes (trained on
+    demonstrations that slow down over the last metre) approximate poorly: its plans passed
+    0.5-0.6 m beside the goal and drove on into the wall behind (demo checkpoint, scene seed 301).
+    The closest-approach form rewards passing through the goal, and is identical to the paper's
+    while the goal is beyond reach (the closest point is then the last). Zero without a goal
+    position (image-only goal)."""
+    if reduce not in GOAL_COSTS:
+        raise ValueError(f"reduce={reduce!r} is invalid: expected one of {', '.join(GOAL_COSTS)}")
     if goal_xy is None:
         return poses.new_zeros(poses.shape[0])
-    return torch.linalg.vector_norm(poses[:, -1, :2] - goal_xy.to(poses), dim=-1)
+    if reduce == "final":
+        return torch.linalg.vector_norm(poses[:, -1, :2] - goal_xy.to(poses), dim=-1)
+    return torch.linalg.vector_norm(poses[:, :, :2] - goal_xy.to(poses), dim=-1).amin(dim=1)
 
 
 def visual_goal_cost(pred_latents: torch.Tensor, goal_latent: torch.Tensor | None, visible: bool) -> torch.Tensor:

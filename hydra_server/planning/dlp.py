@@ -30,8 +30,8 @@ import torch
 from ..model.geometry import integrate_deltas, poses_to_deltas
 from .base import Planner
 from .context import PlanningContext
-from .costs import (KPCWeights, geometric_goal_cost, kpc_cost, prior_nll, visual_entropy, visual_goal_cost,
-                    visual_quantisation_error)
+from .costs import (GOAL_COSTS, KPCWeights, geometric_goal_cost, kpc_cost, prior_nll, visual_entropy,
+                    visual_goal_cost, visual_quantisation_error)
 from .noise import ema_smooth, gumbel_noise, gumbel_smoothing, gumbel_temperature, topk_gumbel_max
 from .types import Deadline, Goal, Plan
 
@@ -65,8 +65,14 @@ class DLPConfig:
     # Fraction of the way the intent moves toward the elite's query each iteration.
     momentum: float = 0.5
     weights: KPCWeights = field(default_factory=KPCWeights)
+    # C_geo at the trajectory's closest approach to the goal, not only at its end (see
+    # costs.geometric_goal_cost): on the tuning scenes (seeds 100-101) it took the demo checkpoint
+    # from 5/10 to 9/10 unobstructed; "final" is the paper's form. The baselines keep "final".
+    goal_cost: str = "closest"
 
     def __post_init__(self) -> None:
+        if self.goal_cost not in GOAL_COSTS:
+            raise ValueError(f"dlp.goal_cost={self.goal_cost!r} is invalid: expected one of {', '.join(GOAL_COSTS)}")
         for f in ("iterations", "candidates", "top_k"):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
@@ -144,7 +150,7 @@ class DiscreteLatentPlanner(Planner):
                 pred_lat = m.decode_deterministic(it.pose.quantized, it.action.quantized,
                                                   it.image.quantized).latents  # (B, h, C, h_l, w_l)
             terms = kpc_cost(
-                c_geo=geometric_goal_cost(roll.poses, goal_xy),
+                c_geo=geometric_goal_cost(roll.poses, goal_xy, cfg.goal_cost),
                 c_img=visual_goal_cost(pred_lat, goal_lat, True) if pred_lat is not None else roll.poses.new_zeros(B, h),
                 c_prior=prior_nll(prior.pose.logits, codes["pose"]) + prior_nll(prior.action.logits, codes["action"]),
                 c_ent=visual_entropy(it.image.logits),
