@@ -25,10 +25,9 @@ def test_plan_shapes_and_argmin(tiny_model, tiny_batch):
     assert plan.cost_terms["total"] == pytest.approx(float(plan.candidate_costs.min()), rel=1e-5)
     parts = sum(plan.cost_terms[k] for k in ("geo", "img", "prior", "ent", "vq"))
     assert parts == pytest.approx(plan.cost_terms["total"], rel=1e-5)
-    # C_geo is the winner's closest approach to the goal (DLPConfig.goal_cost "closest").
+    # C_geo is the winner's final-position distance to the goal.
     best = plan.candidate_poses[int(plan.candidate_costs.argmin())]
-    closest = float(np.hypot(best[:, 0] - 1.0, best[:, 1] - 0.5).min())
-    assert plan.cost_terms["geo"] == pytest.approx(closest, rel=1e-4)
+    assert plan.cost_terms["geo"] == pytest.approx(float(np.hypot(best[-1, 0] - 1.0, best[-1, 1] - 0.5)), rel=1e-4)
     assert {"vae", "encode", "search", "decode", "total"} <= set(plan.timing)
     assert np.isfinite(plan.actions).all() and np.isfinite(plan.poses).all()
 
@@ -109,7 +108,7 @@ def test_config_validation(tiny_model):
 
 
 def test_goal_cost_form_is_validated():
-    assert DLPConfig().goal_cost == "closest"
-    DLPConfig(goal_cost="final")  # the paper's form stays available
+    assert DLPConfig().goal_cost == "final"  # the paper's form
+    DLPConfig(goal_cost="closest")
     with pytest.raises(ValueError, match="dlp.goal_cost='nearest' is invalid"):
         DLPConfig(goal_cost="nearest")

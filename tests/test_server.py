@@ -195,8 +195,8 @@ def test_plan_masked_history_and_odom_goal(srv):
                       timeout=TIMEOUT)
     check_plan(r, "dlp", stamp=3.0)
     # (5, 3) in odometry = 2 m straight ahead of a robot at (5, 1) facing +y: C_geo is measured from there.
-    best = floats(r.candidate_poses)[np.argmin(floats(r.candidate_costs)), :, :2]  # closest approach (DLP)
-    assert r.cost_terms["geo"] == pytest.approx(float(np.linalg.norm(best - [2.0, 0.0], axis=-1).min()), abs=1e-4)
+    final = floats(r.candidate_poses)[np.argmin(floats(r.candidate_costs)), -1, :2]
+    assert r.cost_terms["geo"] == pytest.approx(float(np.linalg.norm(final - [2.0, 0.0])), abs=1e-4)
 
 
 def test_plan_raw_and_png_images(srv):
@@ -602,8 +602,8 @@ def test_drive_robot_frame_goal_stays_put_as_the_robot_moves(srv):
         first.set()
     assert [r.plan.observation_stamp for r in out] == [1.0, 1.25]
     for r, target in zip(out, ([2.0, 0.0], [1.0, 0.0])):
-        best = floats(r.plan.candidate_poses)[np.argmin(floats(r.plan.candidate_costs)), :, :2]
-        assert r.plan.cost_terms["geo"] == pytest.approx(float(np.linalg.norm(best - target, axis=-1).min()), abs=1e-4)
+        final = floats(r.plan.candidate_poses)[np.argmin(floats(r.plan.candidate_costs)), -1, :2]
+        assert r.plan.cost_terms["geo"] == pytest.approx(float(np.linalg.norm(final - target)), abs=1e-4)
 
 
 def test_plan_call_deadline_bounds_the_search(srv, model):

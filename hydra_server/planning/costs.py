@@ -66,8 +66,9 @@ def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None, reduc
     demonstrations that slow down over the last metre) approximate poorly: its plans passed
     0.5-0.6 m beside the goal and drove on into the wall behind (demo checkpoint, scene seed 301).
     The closest-approach form rewards passing through the goal, and is identical to the paper's
-    while the goal is beyond reach (the closest point is then the last). Zero without a goal
-    position (image-only goal)."""
+    while the goal is beyond reach (the closest point is then the last); it is an option
+    (DLPConfig.goal_cost), not the default: its gain on the tuning scenes did not carry over to
+    held-out ones. Zero without a goal position (image-only goal)."""
     if reduce not in GOAL_COSTS:
         raise ValueError(f"reduce={reduce!r} is invalid: expected one of {', '.join(GOAL_COSTS)}")
     if goal_xy is None:

@@ -65,10 +65,11 @@ class DLPConfig:
     # Fraction of the way the intent moves toward the elite's query each iteration.
     momentum: float = 0.5
     weights: KPCWeights = field(default_factory=KPCWeights)
-    # C_geo at the trajectory's closest approach to the goal, not only at its end (see
-    # costs.geometric_goal_cost): on the tuning scenes (seeds 100-101) it took the demo checkpoint
-    # from 5/10 to 9/10 unobstructed; "final" is the paper's form. The baselines keep "final".
-    goal_cost: str = "closest"
+    # C_geo form (costs.geometric_goal_cost): "final" is the paper's. "closest" (closest approach)
+    # took the demo checkpoint from 5/10 to 9/10 unobstructed on the tuning scenes (seeds 100-101)
+    # but not on the held-out ones (300-301: unobstructed 5/10 either way, obstructed 3/10 -> 1/10),
+    # so the paper's form stays the default.
+    goal_cost: str = "final"
 
     def __post_init__(self) -> None:
         if self.goal_cost not in GOAL_COSTS:
