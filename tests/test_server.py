@@ -615,6 +615,23 @@ def test_plan_call_deadline_bounds_the_search(srv, model):
     assert 1 <= r.iterations_done < 64 and elapsed < 0.6
 
 
+def test_reply_reserve_adapts_to_a_slow_decode():
+    # A device whose winner decode takes 0.25 s: the fixed reserve (10 % of the call, <= 50 ms)
+    # would leave no time for it, and every call would end DEADLINE_EXCEEDED. The reserve learns
+    # the tail from the plans before, so the search stops early and the reply makes it.
+    model = tiny_model(4)
+    s = ServerThread(model)
+    try:
+        opts = pb.PlanOptions(iterations=64, candidates=4)
+        with patched(model, "decode_intents", slow(0.02)), patched(model, "flow_decode_pose", slow(0.25)):
+            s.stub.Plan(pb.PlanRequest(history=history(), goal=goal(), options=FAST), timeout=TIMEOUT)  # learns it
+            for _ in range(2):
+                r = s.stub.Plan(pb.PlanRequest(history=history(), goal=goal(), options=opts), timeout=1.0)
+                assert 1 <= r.iterations_done < 64
+    finally:
+        s.close()
+
+
 # --- units: wire and worker ------------------------------------------------------------------------
 def test_decode_image_policy():
     from hydra_server.serving.wire import WireError, decode_image

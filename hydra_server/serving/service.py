@@ -21,9 +21,11 @@ Status codes (proto/hydra/v1/hydra.proto):
 Every call, whatever its status, carries its request id in the trailing metadata
 (``hydra-request-id``); tracebacks and internal details stay in the server log.
 
-Time budget of a plan: ``min(options.budget_ms from receipt, the call's deadline)``, less a small
-reserve (10 % of the call's time, at most 50 ms) for the winner's flow decode and the reply. The
-planner stops at an iteration boundary near it and returns its best plan so far
+Time budget of a plan: ``min(options.budget_ms from receipt, the call's deadline)``, less a
+reserve for the winner's flow decode and the reply: 10 % of the call's time (at most 50 ms), or
+1.5x what that tail took in recent plans of the same planner when more (at most half the call),
+so a slow or loaded device stops its search early enough to still answer in time. The planner
+stops at an iteration boundary near it and returns its best plan so far
 (``iterations_done < iterations_requested``).
 
 Drive (latest observation wins): the session keeps the last K observations; whenever the worker
@@ -77,6 +79,9 @@ MAX_IMAGINE_STEPS = 64
 MAX_IMAGINE_NFE = 200
 # Reserve of the call's time for the winner's decode and the reply: 10 %, at most 50 ms.
 _RESERVE_FRACTION, _RESERVE_MAX_S = 0.1, 0.05
+# ... or this multiple of the measured tail (flow decode + packing + hand-off): the slowest recent
+# one, decaying toward faster ones with weight _TAIL_EMA.
+_TAIL_MARGIN, _TAIL_EMA = 1.5, 0.3
 _ROBOT_ID_MAX = 64
 # A Drive session's first plan waits for a quiet gap this long in the observation stream (a
 # reconnect's replay arrives back to back, ~1 ms apart), at most _SETTLE_MAX_S: a new session
@@ -156,14 +161,17 @@ def _call_deadline(context) -> float | None:
     return time.monotonic() + remaining
 
 
-def _planner_deadline(received: float, call_deadline: float | None, budget_s: float | None) -> Deadline:
+def _planner_deadline(received: float, call_deadline: float | None, budget_s: float | None,
+                      tail_s: float = 0.0) -> Deadline:
     """The planner's anytime deadline (monotonic): the request's budget from receipt, bounded by the
-    call's deadline less the reply reserve."""
+    call's deadline less the reply reserve; ``tail_s`` = the recent search-end-to-reply time."""
     ends = []
     if budget_s is not None:
         ends.append(received + budget_s)
     if call_deadline is not None:
-        ends.append(call_deadline - min(_RESERVE_MAX_S, _RESERVE_FRACTION * max(0.0, call_deadline - received)))
+        span = max(0.0, call_deadline - received)
+        reserve = max(min(_RESERVE_MAX_S, _RESERVE_FRACTION * span), min(_TAIL_MARGIN * tail_s, 0.5 * span))
+        ends.append(call_deadline - reserve)
     return Deadline(None) if not ends else Deadline(at=min(ends))
 
 
@@ -221,6 +229,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self.tokens = tokens
         self.limits = limits or ServingLimits()
         self._slots = StreamSlots(self.limits)
+        self._tail_s: dict[str, float] = {}  # planner class -> EMA of search-end-to-reply seconds
         self.config = model.config
         self.worker = worker
         self.metrics = metrics
@@ -354,13 +363,17 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         """Plan on the worker and pack the reply (shared by Plan, FollowPath, Drive and the warm-up,
         whose ``rpc`` None keeps it out of the metrics)."""
         c = self.config
-        deadline = _planner_deadline(received_mono, call_deadline, choice.budget_s)
+        kind = type(choice.planner).__name__
+        deadline = _planner_deadline(received_mono, call_deadline, choice.budget_s, self._tail_s.get(kind, 0.0))
+        plan_end = [0.0]
 
         def work(job):
             history = wire.build_history(entries, c.image_size, c.context_length)
             with self._autocast():  # thread-local: entered on the worker thread
-                return choice.planner.plan(history, goal, constraints=choice.constraints, deadline=deadline,
-                                           generator=choice.generator)
+                out = choice.planner.plan(history, goal, constraints=choice.constraints, deadline=deadline,
+                                          generator=choice.generator)
+            plan_end[0] = time.monotonic()
+            return out
 
         done = await self.worker.submit(work, deadline=call_deadline)
         plan = done.value
@@ -368,6 +381,11 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         timing = self._timing_ms(plan, queue_s=done.queue_seconds, decode_s=decode_s, received=received)
         resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=rid, timing_ms=timing,
                                   omit_candidates=omit_candidates)
+        # The tail this reply needed after the search ended: the winner's decode, then packing.
+        tail = plan.timing.get("decode", 0.0) + (time.monotonic() - plan_end[0])
+        prev = self._tail_s.get(kind)
+        # Rise at once, decay slowly: one slow tail (a loaded device) must protect the next call.
+        self._tail_s[kind] = tail if prev is None or tail > prev else prev + _TAIL_EMA * (tail - prev)
         if rpc is not None:
             self.metrics.observe_plan(rpc, plan, {k: v / 1e3 for k, v in timing.items()}, timing["total"] / 1e3,
                                       robot_id=robot_id)
