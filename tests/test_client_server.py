@@ -7,8 +7,6 @@ and the session reconnecting to a server restarted on the same port.
 
 Skipped (not failed) where the server side is not installed: the robot-side install has no torch.
 """
-import asyncio
-import contextlib
 import math
 import threading
 import time
@@ -17,38 +15,16 @@ import numpy as np
 import pytest
 
 pytest.importorskip("torch", reason="the server needs torch (the [server] extra)")
-server_mod = pytest.importorskip("hydra_server.serving.server", reason="hydra_server.serving.server is not available")
+pytest.importorskip("hydra_server.serving.server", reason="hydra_server.serving.server is not available")
 
 import torch  # noqa: E402
 
 from hydra_client import Deadman, HydraClient, HydraError, ensemble, observation  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
+from faultproxy import ServerThread  # noqa: E402  (a real server on its own event loop thread)
 
 TIMEOUT = 20.0  # generous deadlines: CI CPUs are slow, the tiny model is not the point here
-
-
-class ServerThread:
-    """A HydraServer on its own event loop thread; ``stop()`` kills it mid-call like a crash would."""
-
-    def __init__(self, model, port=0):
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
-        self.thread.start()
-        self.server, self.port = self._call(server_mod.create_server(model, port=port, reflection=False))
-        self.stopped = False
-
-    def _call(self, coro, timeout=60):
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
-
-    def stop(self, grace=0.0):
-        if self.stopped:
-            return
-        self.stopped = True
-        with contextlib.suppress(Exception):
-            self._call(self.server.stop(grace=grace))
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(10)
 
 
 @pytest.fixture(scope="module")

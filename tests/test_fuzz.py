@@ -956,43 +956,17 @@ def hostile_bytes(draw, rpc: str) -> bytes:
 
 
 # --- the tests ---------------------------------------------------------------------------------------
-def test_plan_hostile_requests(warm, tap):
-    @fuzz_settings(300)
-    @given(PLAN_REQUESTS)
+@pytest.mark.parametrize("rpc,examples", [("Plan", 300), ("FollowPath", 200), ("Imagine", 200), ("Drive", 120)])
+def test_hostile_requests(warm, tap, rpc, examples):
+    strategy = {"Plan": PLAN_REQUESTS, "FollowPath": FOLLOW_REQUESTS, "Imagine": IMAGINE_REQUESTS,
+                "Drive": drive_sessions()}[rpc]  # Drive: a whole session's requests
+
+    @fuzz_settings(examples)
+    @given(strategy)
     def fuzz(req):
-        run_case(warm, tap, "Plan", req)
+        run_case(warm, tap, rpc, req)
 
-    with batch(warm, "Plan"):
-        fuzz()
-
-
-def test_follow_path_hostile_requests(warm, tap):
-    @fuzz_settings(200)
-    @given(FOLLOW_REQUESTS)
-    def fuzz(req):
-        run_case(warm, tap, "FollowPath", req)
-
-    with batch(warm, "FollowPath"):
-        fuzz()
-
-
-def test_imagine_hostile_requests(warm, tap):
-    @fuzz_settings(200)
-    @given(IMAGINE_REQUESTS)
-    def fuzz(req):
-        run_case(warm, tap, "Imagine", req)
-
-    with batch(warm, "Imagine"):
-        fuzz()
-
-
-def test_drive_hostile_sessions(warm, tap):
-    @fuzz_settings(120)
-    @given(drive_sessions())
-    def fuzz(reqs):
-        run_case(warm, tap, "Drive", reqs)
-
-    with batch(warm, "Drive"):
+    with batch(warm, rpc):
         fuzz()
 
 

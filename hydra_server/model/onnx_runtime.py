@@ -16,8 +16,8 @@ on it unchanged. Parity with torch: tests/test_onnx.py.
 
 Measured side by side (benchmarks/bench_precision.py --onnx, ``small``, 2 threads of this Xeon):
 DLP torch fp32 325 ms, torch bf16 207 ms, ONNX Runtime 576 ms; MPPI 118 / 80 / 225 ms, the same
-plans. ONNX Runtime does not pay here (its CPU attention is unfused and it cannot use AMX for
-fp32), so it stays an option (``hydra-server --runtime onnxruntime``), torch the default.
+plans. ONNX Runtime does not pay here (why was not profiled), so it stays an option
+(``hydra-server --runtime onnxruntime``), torch the default.
 """
 
 from __future__ import annotations

@@ -126,13 +126,16 @@ def _bearer(metadata) -> bytes | None:
     return None
 
 
+def _robot_of(tokens: TokenTable, metadata) -> tuple[bytes | None, str | None]:
+    """(the bearer token sent, or None; the robot it belongs to, or None)."""
+    token = _bearer(metadata)
+    return token, (tokens.robot_for(token) if token else None)
+
+
 def authenticated_robot(tokens: TokenTable | None, context) -> str | None:
     """The robot id of the call's bearer token (None when tokens are off or it is unknown). The
     servicer re-reads it from the call's metadata: an aio interceptor cannot pass values on."""
-    if tokens is None:
-        return None
-    token = _bearer(context.invocation_metadata())
-    return tokens.robot_for(token) if token else None
+    return None if tokens is None else _robot_of(tokens, context.invocation_metadata())[1]
 
 
 def _deny(handler: grpc.RpcMethodHandler, code: grpc.StatusCode, message: str) -> grpc.RpcMethodHandler:
@@ -168,8 +171,7 @@ class TokenAuthInterceptor(grpc.aio.ServerInterceptor):
         method = handler_call_details.method
         if method.startswith(OPEN_METHOD_PREFIXES):
             return await continuation(handler_call_details)
-        token = _bearer(handler_call_details.invocation_metadata)
-        robot = self.tokens.robot_for(token) if token else None
+        token, robot = _robot_of(self.tokens, handler_call_details.invocation_metadata)
         if robot is None:
             handler = await continuation(handler_call_details)
             if handler is None:  # unknown method: let gRPC answer UNIMPLEMENTED

@@ -212,7 +212,9 @@ def main(argv: list[str] | None = None) -> int:
             from ..model.onnx_runtime import use_onnxruntime
 
             use_onnxruntime(loaded.model, args.onnx_dir)
-            args.precision = "fp32"  # ONNX Runtime runs the exported fp32 graphs
+            if args.precision == "bf16":
+                log.warning("--precision bf16 ignored: ONNX Runtime runs the exported fp32 graphs")
+            args.precision = "fp32"
             log.info("encoder, decoder and heads on ONNX Runtime (%s)", args.onnx_dir or "exported at start-up")
         asyncio.run(_serve(args, loaded))
     except (ModelLoadError, OSError, ValueError) as e:  # ValueError: e.g. --precision bf16 on a GPU without it

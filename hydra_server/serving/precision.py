@@ -7,9 +7,8 @@ bf16, reductions and the VQ/cost arithmetic that autocast keeps in fp32 stay fp3
 Measured (benchmarks/bench_precision.py, ``small``, 3 x 18 x 12, 2 CPU threads of a Xeon with AMX):
 DLP fp32 336 ms -> bf16 215 ms (1.57x), MPPI 121 -> 74 ms (1.63x), same plan (max action difference
 0.000 / 0.001). Tolerance against fp32 (tests/test_precision.py):
-context tokens and decoded poses agree within 5 % of their scale; a code choice can flip where two
-candidates' costs are within bf16 rounding of each other, which is below what the planner can tell
-apart anyway.
+context tokens, pose logits and decoded poses/actions agree within 5 % of their scale. A code
+choice can still flip where two candidates' costs lie within bf16 rounding of each other.
 """
 
 from __future__ import annotations

@@ -247,13 +247,19 @@ def decode_history(observations, image_size: int, context_length: int,
                                                   f"{e.stamp} follows {entries[-1].stamp}")
         entries.append(e)
     newest = entries[-1].pose
-    if newest is not None:
-        for i, e in enumerate(entries[:-1]):
-            if e.pose is not None and math.hypot(*(e.pose[:2] - newest[:2])) > MAX_COORDINATE_M:
-                raise WireError(f"{field}[{i}].pose", f"is {math.hypot(*(e.pose[:2] - newest[:2])):.0f} m from the "
-                                                      f"newest pose, beyond {MAX_COORDINATE_M:.0f} m: a history spans "
-                                                      f"seconds (odometry reset or wrong frame?)")
+    for i, e in enumerate(entries[:-1]):
+        d = _spread(e.pose, newest)
+        if d > MAX_COORDINATE_M:
+            raise WireError(f"{field}[{i}].pose", f"is {d:.0f} m from the newest pose, beyond {MAX_COORDINATE_M:.0f} m: "
+                                                  f"a history spans seconds (odometry reset or wrong frame?)")
     return entries
+
+
+def _spread(pose: np.ndarray | None, newest: np.ndarray | None) -> float:
+    """Planar distance (m) of a history pose from the newest one; 0 when either is missing."""
+    if pose is None or newest is None:
+        return 0.0
+    return math.hypot(*(pose[:2] - newest[:2]))
 
 
 def build_history(entries: list[ObservationEntry], image_size: int, context_length: int) -> History:
@@ -278,8 +284,7 @@ def build_history(entries: list[ObservationEntry], image_size: int, context_leng
             images[k], image_valid[k] = e.image, True
         # A pose implausibly far from the newest one (an odometry reset inside a Drive window)
         # is treated as missing rather than fed to the model as a kilometre-long history.
-        if e.pose is not None and newest is not None and \
-                math.hypot(*(e.pose[:2] - newest[:2])) <= MAX_COORDINATE_M:
+        if e.pose is not None and newest is not None and _spread(e.pose, newest) <= MAX_COORDINATE_M:
             poses[k], pose_valid[k] = torch.from_numpy(e.pose), True
         if e.action is not None:
             actions[k], action_valid[k] = torch.from_numpy(e.action).float(), True
