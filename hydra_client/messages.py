@@ -280,7 +280,8 @@ def _unpack_shaped(msg: pb.FloatArray, name: str, trailing: tuple, allow_empty: 
 # ---------------------------------------------------------------------------------------------
 # Replies
 
-_TIMING_FIELDS = ("queue_ms", "image_decode_ms", "vae_ms", "encode_ms", "search_ms", "decode_ms", "total_ms")
+_TIMING_FIELDS = ("queue_ms", "image_decode_ms", "vae_ms", "encode_ms", "search_ms", "decode_ms", "total_ms",
+                  "model_ms")
 
 
 @dataclass(frozen=True, eq=False)
@@ -301,7 +302,7 @@ class Plan:
         candidate_costs: float32 (M,).
         iterations_done / iterations_requested: fewer done = the time budget cut the search.
         timing: server-side milliseconds per stage (queue_ms, image_decode_ms, vae_ms, encode_ms,
-            search_ms, decode_ms, total_ms).
+            search_ms, decode_ms, total_ms, model_ms: the whole job on the model worker).
         planner: "dlp", "cem", "mppi", "cfg" or "sampling".
         request_id: also in the server log.
         pose_codes / action_codes: executed codebook indices (h,), int32.

@@ -22,7 +22,10 @@ planner decodes, not on the weights) and one device:
    divided by the float32 matmul rate measured here -> ``roofline_ms``; ``roofline_ratio`` =
    p50 plan time / roofline_ms (1 = every FLOP at matmul peak).
 5. **grpc**: the same DLP request in-process and over loopback gRPC, interleaved;
-   ``grpc_overhead_ms_p50`` = the median of the per-pair differences (:mod:`.benchmarking.serving`).
+   ``grpc_overhead_ms_p50`` = the median over calls of round trip - (server decode + model-worker
+   job), the same work the in-process path does, from the same call; the median of the per-pair
+   differences (``grpc.overhead_ms_p50``) estimates the same thing through two plans' noise
+   (:mod:`.benchmarking.serving`).
 6. **concurrency**: R = 1, 2, 4, 8 robots (threads) calling Plan back to back on one in-process
    server: plans/s and per-plan latency p50/p95.
 7. **client**: robot-side cost of an observation (JPEG of an S x S frame) and of building and
@@ -47,6 +50,8 @@ import time
 
 import numpy as np
 import torch
+
+from .serving.worker import run_in_fresh_thread
 
 __all__ = ["build_planners", "random_history", "run_bench", "format_report", "main", "SECTIONS", "PLANNERS"]
 
@@ -280,103 +285,113 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device='cuda' is invalid: CUDA is not available")
     config = get_preset(preset)
-    torch.manual_seed(seed)
-    model = HydraModel(config).to(dev).eval()
     h = min(horizon, config.horizon)
-    g = torch.Generator().manual_seed(seed)
-    history = random_history(config, dev, g, images=True)
-    # A goal with a position and a (visible) goal view, so every cost term of every planner runs.
-    goal = Goal(position=[6.0, 1.0], latent=torch.randn(config.latent_channels, config.latent_size,
-                                                        config.latent_size, generator=g), visible=True)
     run_dlp = "dlp" in planners
     skipped = [s for s in sections if s in DLP_SECTIONS and not run_dlp]
     todo = [s for s in sections if s not in skipped]
     t_run = time.perf_counter()
-    rep: dict = {
-        "preset": preset, "device": str(dev),
-        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
-        "torch": torch.__version__, "threads": torch.get_num_threads(),
-        "trainable_parameters": model.trainable_parameters(),
-        "iterations": iterations, "candidates": candidates, "horizon": h,
-        "repeats": repeats, "warmup": warmup, "quick": quick, "sections": todo, "sections_skipped": skipped,
-        "history": "images", "cpu_count": os.cpu_count(),
-        # Other jobs on the machine: read the times against this (1-minute load average).
-        "loadavg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-    }
+    rep: dict = {}
 
-    # 1. planners
-    times: dict[str, list[float]] = {}
-    iters_done: dict[str, int] = {}
-    built = {}
-    if "planners" in todo or run_dlp:
-        built = build_planners(model, planners if "planners" in todo else ["dlp"], iterations, candidates, h)
-    if "planners" in todo:
-        for name, planner in built.items():
-            _log(progress, f"planner {name}")
-            times[name], plan = _time_plans(planner, history, goal, dev, repeats, warmup, seed)
-            iters_done[name] = plan.iterations_done
-    p50 = {k: _pct(v, 50) for k, v in times.items()}
-    p95 = {k: _pct(v, 95) for k, v in times.items()}
+    def compute():
+        # Model build and the in-process sections on their own thread, which ends before the
+        # loopback server's model worker starts: one OpenMP team at a time, as in hydra-server
+        # (see hydra_server.serving.worker); two would slow every plan on both.
+        torch.manual_seed(seed)
+        model = HydraModel(config).to(dev).eval()
+        g = torch.Generator().manual_seed(seed)
+        history = random_history(config, dev, g, images=True)
+        # A goal with a position and a (visible) goal view, so every cost term of every planner runs.
+        goal = Goal(position=[6.0, 1.0], latent=torch.randn(config.latent_channels, config.latent_size,
+                                                            config.latent_size, generator=g), visible=True)
+        rep.update({
+            "preset": preset, "device": str(dev),
+            "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
+            "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "trainable_parameters": model.trainable_parameters(),
+            "iterations": iterations, "candidates": candidates, "horizon": h,
+            "repeats": repeats, "warmup": warmup, "quick": quick, "sections": todo, "sections_skipped": skipped,
+            "history": "images", "cpu_count": os.cpu_count(),
+            # Other jobs on the machine: read the times against this (1-minute load average).
+            "loadavg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        })
 
-    def ratio(other):
-        return p50[other] / p50["dlp"] if "dlp" in p50 and other in p50 and p50["dlp"] > 0 else None
+        # 1. planners
+        times: dict[str, list[float]] = {}
+        iters_done: dict[str, int] = {}
+        built = {}
+        if "planners" in todo or run_dlp:
+            built = build_planners(model, planners if "planners" in todo else ["dlp"], iterations, candidates, h)
+        if "planners" in todo:
+            for name, planner in built.items():
+                _log(progress, f"planner {name}")
+                times[name], plan = _time_plans(planner, history, goal, dev, repeats, warmup, seed)
+                iters_done[name] = plan.iterations_done
+        p50 = {k: _pct(v, 50) for k, v in times.items()}
+        p95 = {k: _pct(v, 95) for k, v in times.items()}
 
-    rep.update({
-        "iterations_done": iters_done, "visual_nfe_cem": getattr(built.get("cem"), "visual_nfe", None),
-        "plan_time_ms": times, "plan_time_ms_p50": p50, "plan_time_ms_p95": p95,
-        "dlp_cem_ratio": ratio("cem"), "dlp_mppi_ratio": ratio("mppi"),
-        "roofline_ratio": None, "grpc_overhead_ms_p50": None,
-    })
-    dlp = built.get("dlp")
+        def ratio(other):
+            return p50[other] / p50["dlp"] if "dlp" in p50 and other in p50 and p50["dlp"] > 0 else None
 
-    # 2. stages
-    if "stages" in todo:
-        _log(progress, "stages")
-        rep["stages"] = _stages(model, dlp, history, goal, dev, repeats, warmup, seed)
+        rep.update({
+            "iterations_done": iters_done, "visual_nfe_cem": getattr(built.get("cem"), "visual_nfe", None),
+            "plan_time_ms": times, "plan_time_ms_p50": p50, "plan_time_ms_p95": p95,
+            "dlp_cem_ratio": ratio("cem"), "dlp_mppi_ratio": ratio("mppi"),
+            "roofline_ratio": None, "grpc_overhead_ms_p50": None,
+        })
+        dlp = built.get("dlp")
 
-    if "stages" in rep and "dlp" in p50:
-        # What the probe's wrappers (and, on CUDA, its syncs) add to a plan.
-        rep["stages"]["probe_overhead_ms"] = rep["stages"]["total"]["ms"] - p50["dlp"]
+        # 2. stages
+        if "stages" in todo:
+            _log(progress, "stages")
+            rep["stages"] = _stages(model, dlp, history, goal, dev, repeats, warmup, seed)
 
-    # 4. roofline (before the sweep: it needs only one plan and the matmul)
-    if "roofline" in todo:
-        _log(progress, "roofline: FLOP count and matmul rate")
-        roof = _roofline(model, dlp, history, goal, dev, seed, iterations=iterations, candidates=candidates,
-                         horizon=h, horizon_cap=horizon, image_goal=goal.visible and dlp.config.weights.img > 0,
-                         matmul_n=matmul_n or (512 if quick and dev.type == "cpu" else None),
-                         matmul_repeats=3 if quick else 5)
-        if "dlp" in p50:
-            dlp_ms = p50["dlp"]
-        else:  # the planners section was not run: time DLP here
-            dlp_ms = _pct(_time_plans(dlp, history, goal, dev, repeats, warmup, seed)[0], 50)
-        roof["plan_time_ms_p50"] = dlp_ms
-        roof["roofline_ratio"] = dlp_ms / roof["roofline_ms"]
-        roof["achieved_gflops"] = roof["flops"] / (dlp_ms * 1e6)
-        rep["roofline"] = roof
-        rep["roofline_ratio"] = roof["roofline_ratio"]
-        if "stages" in rep:  # per-stage FLOPs and rate against the measured matmul peak
-            for name, comp in roof["components"].items():
-                st = rep["stages"][name]
-                st["flops"] = comp["analytic"]
-                st["gflops"] = comp["analytic"] / (st["ms"] * 1e6) if st["ms"] > 0 else None
-                st["pct_of_matmul"] = 100 * st["gflops"] / roof["matmul_gflops"] if st["gflops"] else None
-            se = rep["stages"]["search"]
-            dec = roof["analytic"]["search_decoder_per_iteration"] * len(se["iterations"])
-            se["decoder_flops"] = dec
-            se["decoder_gflops"] = dec / (se["decoder_ms"] * 1e6) if se["decoder_ms"] > 0 else None
-            se["decoder_pct_of_matmul"] = (100 * se["decoder_gflops"] / roof["matmul_gflops"]
-                                           if se["decoder_gflops"] else None)
+        if "stages" in rep and "dlp" in p50:
+            # What the probe's wrappers (and, on CUDA, its syncs) add to a plan.
+            rep["stages"]["probe_overhead_ms"] = rep["stages"]["total"]["ms"] - p50["dlp"]
 
-    # 3. sweep
-    if "sweep" in todo:
-        H = config.horizon
-        grid = ({"candidates": [6, candidates], "iterations": [1, iterations], "horizon": _horizon_grid(h, True)}
-                if quick else
-                {"candidates": [6, 18, 54], "iterations": [1, 3, 6], "horizon": _horizon_grid(h, False)})
-        for axis, base_v in (("candidates", candidates), ("iterations", iterations), ("horizon", h)):
-            grid[axis] = sorted({v for v in grid[axis] if v >= 1 and (axis != "horizon" or v <= H)} | {base_v})
-        rep["sweep"] = _sweep(model, history, goal, dev, base=(iterations, candidates, h), grid=grid,
-                              repeats=repeats, warmup=0 if quick else warmup, seed=seed, progress=progress)
+        # 4. roofline (before the sweep: it needs only one plan and the matmul)
+        if "roofline" in todo:
+            _log(progress, "roofline: FLOP count and matmul rate")
+            roof = _roofline(model, dlp, history, goal, dev, seed, iterations=iterations, candidates=candidates,
+                             horizon=h, horizon_cap=horizon, image_goal=goal.visible and dlp.config.weights.img > 0,
+                             matmul_n=matmul_n or (512 if quick and dev.type == "cpu" else None),
+                             matmul_repeats=3 if quick else 5)
+            if "dlp" in p50:
+                dlp_ms = p50["dlp"]
+            else:  # the planners section was not run: time DLP here
+                dlp_ms = _pct(_time_plans(dlp, history, goal, dev, repeats, warmup, seed)[0], 50)
+            roof["plan_time_ms_p50"] = dlp_ms
+            roof["roofline_ratio"] = dlp_ms / roof["roofline_ms"]
+            roof["achieved_gflops"] = roof["flops"] / (dlp_ms * 1e6)
+            rep["roofline"] = roof
+            rep["roofline_ratio"] = roof["roofline_ratio"]
+            if "stages" in rep:  # per-stage FLOPs and rate against the measured matmul peak
+                for name, comp in roof["components"].items():
+                    st = rep["stages"][name]
+                    st["flops"] = comp["analytic"]
+                    st["gflops"] = comp["analytic"] / (st["ms"] * 1e6) if st["ms"] > 0 else None
+                    st["pct_of_matmul"] = 100 * st["gflops"] / roof["matmul_gflops"] if st["gflops"] else None
+                se = rep["stages"]["search"]
+                dec = roof["analytic"]["search_decoder_per_iteration"] * len(se["iterations"])
+                se["decoder_flops"] = dec
+                se["decoder_gflops"] = dec / (se["decoder_ms"] * 1e6) if se["decoder_ms"] > 0 else None
+                se["decoder_pct_of_matmul"] = (100 * se["decoder_gflops"] / roof["matmul_gflops"]
+                                               if se["decoder_gflops"] else None)
+
+        # 3. sweep
+        if "sweep" in todo:
+            H = config.horizon
+            grid = ({"candidates": [6, candidates], "iterations": [1, iterations], "horizon": _horizon_grid(h, True)}
+                    if quick else
+                    {"candidates": [6, 18, 54], "iterations": [1, 3, 6], "horizon": _horizon_grid(h, False)})
+            for axis, base_v in (("candidates", candidates), ("iterations", iterations), ("horizon", h)):
+                grid[axis] = sorted({v for v in grid[axis] if v >= 1 and (axis != "horizon" or v <= H)} | {base_v})
+            rep["sweep"] = _sweep(model, history, goal, dev, base=(iterations, candidates, h), grid=grid,
+                                  repeats=repeats, warmup=0 if quick else warmup, seed=seed, progress=progress)
+
+        return model
+
+    model = run_in_fresh_thread(compute)
 
     # 5./6. gRPC overhead and concurrency, on one loopback server
     if "grpc" in todo or "concurrency" in todo:
@@ -390,7 +405,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
                 n = grpc_repeats or (3 if quick else max(20, repeats))
                 rep["grpc"] = grpc_overhead(model, server, iterations=iterations, candidates=candidates, horizon=h,
                                             repeats=n, warmup=1 if quick else 2, seed=seed + 1)
-                rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_ms_p50"]
+                rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_per_call_ms_p50"]
             if "concurrency" in todo:
                 _log(progress, f"concurrency R in {robots}")
                 rep["concurrency"] = concurrency(server, robots=robots,
@@ -497,9 +512,11 @@ def format_report(rep: dict) -> str:
                   f"in-process plan   p50 {gr['in_process_ms_p50']:8.1f} ms  p95 {gr['in_process_ms_p95']:8.1f} ms",
                   f"gRPC Plan         p50 {gr['grpc_ms_p50']:8.1f} ms  p95 {gr['grpc_ms_p95']:8.1f} ms  "
                   f"(server total p50 {gr['server_total_ms_p50']:.1f} ms)",
-                  f"overhead          p50 {gr['overhead_ms_p50']:8.2f} ms  ({gr['overhead_pct']:+.1f} %, paired; "
-                  f"difference of medians {gr['overhead_median_diff_ms']:.2f} ms; transport "
-                  f"{gr['transport_ms_p50']:.2f} ms)"]
+                  f"overhead          p50 {gr['overhead_per_call_ms_p50']:8.2f} ms  p95 "
+                  f"{gr['overhead_per_call_ms_p95']:8.2f} ms  (per call: round trip - decode - model job; "
+                  f"transport {gr['transport_ms_p50']:.2f} ms)",
+                  f"paired difference p50 {gr['overhead_ms_p50']:8.2f} ms  ({gr['overhead_pct']:+.1f} %; "
+                  f"difference of medians {gr['overhead_median_diff_ms']:.2f} ms)"]
     cc = rep.get("concurrency")
     if cc:
         lines += ["", "== concurrent robots (one server, one model worker)",

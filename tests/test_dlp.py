@@ -112,3 +112,24 @@ def test_goal_cost_form_is_validated():
     DLPConfig(goal_cost="closest")
     with pytest.raises(ValueError, match="dlp.goal_cost='nearest' is invalid"):
         DLPConfig(goal_cost="nearest")
+
+
+def test_uint8_images_plan_as_their_unit_scaled_floats(tiny_model, tiny_batch):
+    # The server keeps wire images as uint8 and the planner scales them (types.pixels): the
+    # plan must equal the one from the same images given as floats in [0, 1], goal view included.
+    c = tiny_model.config
+    g = torch.Generator().manual_seed(3)
+    u8 = torch.randint(0, 256, (c.context_length, 3, c.image_size, c.image_size), dtype=torch.uint8, generator=g)
+    goal_u8 = torch.randint(0, 256, (3, c.image_size, c.image_size), dtype=torch.uint8, generator=g)
+    b = tiny_batch
+    cfg = DLPConfig(iterations=2, candidates=4, weights=KPCWeights(img=1.0))
+    plans = []
+    for imgs, goal_img in ((u8, goal_u8), (u8.float() / 255.0, goal_u8.float() / 255.0)):
+        hist = History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], images=imgs)
+        plans.append(DiscreteLatentPlanner(tiny_model, cfg).plan(
+            hist, Goal(position=[1.0, 0.5], image=goal_img, visible=True), generator=torch.Generator().manual_seed(0)))
+    a, f = plans
+    assert a.cost_terms["img"] > 0
+    np.testing.assert_array_equal(a.actions, f.actions)
+    np.testing.assert_array_equal(a.candidate_costs, f.candidate_costs)
+    assert u8.dtype == torch.uint8  # scaled into a new tensor, never in place

@@ -138,6 +138,10 @@ def check_plan(r: pb.PlanResponse, planner: str, h=H, stamp=None):
     assert len(r.pose_codes) == h and len(r.action_codes) == h
     assert re.fullmatch(r"[0-9a-f]{12}(-\d+)?", r.request_id)  # Drive: session id - plan index
     assert r.timing.total_ms > 0 and r.timing.total_ms >= r.timing.search_ms
+    # The worker's job holds the plan's stages; the rest of total is queue, decode and handling.
+    t = r.timing
+    assert t.vae_ms + t.encode_ms + t.search_ms + t.decode_ms <= t.model_ms + 1e-3
+    assert t.queue_ms + t.image_decode_ms + t.model_ms <= t.total_ms + 1e-3
     m = floats(r.candidate_costs).shape[0]
     assert m >= 1 and floats(r.candidate_poses).shape == (m, h, 3)
 
@@ -639,13 +643,14 @@ def test_decode_image_policy():
     ok, prog = cv2.imencode(".jpg", np.zeros((30, 40, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
     for data in (jpeg(40, 30), jpeg(30, 40), prog.tobytes(), png(16, 16)):  # 4:3 either way; SOF2; PNG
         img = decode_image(pb.Image(encoded=data), 16, "img")
-        assert img.shape == (3, 16, 16) and img.dtype == torch.float32 and 0 <= img.min() <= img.max() <= 1
+        # uint8: the decode pool runs no torch kernel (the planner scales to [0, 1] on the worker)
+        assert img.shape == (3, 16, 16) and img.dtype == torch.uint8
     red = np.zeros((8, 8, 3), np.uint8)
     red[..., 0] = 255  # RGB order on the wire
     img = decode_image(pb.Image(raw=pb.RawImage(height=8, width=8, rgb=red.tobytes())), 16, "img")
-    assert torch.allclose(img[0], torch.ones(16, 16)) and img[1:].abs().max() == 0
+    assert bool((img[0] == 255).all()) and int(img[1:].max()) == 0
     ok, red_png = cv2.imencode(".png", red[..., ::-1].copy())  # OpenCV writes BGR
-    assert torch.allclose(decode_image(pb.Image(encoded=red_png.tobytes()), 16, "img"), img)
+    assert torch.equal(decode_image(pb.Image(encoded=red_png.tobytes()), 16, "img"), img)
     for bad, msg in ((jpeg(41, 30), "aspect"), (jpeg(16, 4), "aspect"), (jpeg()[:40], "undecodable"),
                      (_bad_png_header(4097), "4096"), (b"GIF89a", "JPEG or PNG"), (b"", "JPEG or PNG")):
         with pytest.raises(WireError, match=msg) as e:
@@ -688,6 +693,21 @@ def test_float_array_and_response_packing():
                 np.zeros(0), np.zeros(0), np.zeros(0), 0, 1)
     with pytest.raises(RuntimeError):  # never an empty success
         plan_response(plan, observation_stamp=1.0, request_id="x", timing_ms={})
+
+
+def test_run_in_fresh_thread_returns_raises_and_ends_its_thread():
+    from hydra_server.serving.worker import run_in_fresh_thread
+
+    seen = []
+
+    def work(x, *, y):
+        seen.append(threading.current_thread())
+        return x + y
+
+    assert run_in_fresh_thread(work, 2, y=3) == 5
+    assert seen[0] is not threading.current_thread() and not seen[0].is_alive()
+    with pytest.raises(ValueError, match="bad load"):
+        run_in_fresh_thread(lambda: (_ for _ in ()).throw(ValueError("bad load")))
 
 
 def test_worker_queue_skip_and_stop():

@@ -274,7 +274,7 @@ class DriveResponse(_message.Message):
     def __init__(self, plan: _Optional[_Union[PlanResponse, _Mapping]] = ..., observations_received: _Optional[int] = ..., observations_dropped: _Optional[int] = ...) -> None: ...
 
 class Timing(_message.Message):
-    __slots__ = ("queue_ms", "image_decode_ms", "vae_ms", "encode_ms", "search_ms", "decode_ms", "total_ms")
+    __slots__ = ("queue_ms", "image_decode_ms", "vae_ms", "encode_ms", "search_ms", "decode_ms", "total_ms", "model_ms")
     QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
     IMAGE_DECODE_MS_FIELD_NUMBER: _ClassVar[int]
     VAE_MS_FIELD_NUMBER: _ClassVar[int]
@@ -282,6 +282,7 @@ class Timing(_message.Message):
     SEARCH_MS_FIELD_NUMBER: _ClassVar[int]
     DECODE_MS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_MS_FIELD_NUMBER: _ClassVar[int]
     queue_ms: float
     image_decode_ms: float
     vae_ms: float
@@ -289,7 +290,8 @@ class Timing(_message.Message):
     search_ms: float
     decode_ms: float
     total_ms: float
-    def __init__(self, queue_ms: _Optional[float] = ..., image_decode_ms: _Optional[float] = ..., vae_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., search_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+    model_ms: float
+    def __init__(self, queue_ms: _Optional[float] = ..., image_decode_ms: _Optional[float] = ..., vae_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., search_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., model_ms: _Optional[float] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
     __slots__ = ("actions", "poses", "dt", "observation_stamp", "valid_until", "cost_terms", "candidate_poses", "candidate_costs", "iterations_done", "iterations_requested", "timing", "planner", "request_id", "pose_codes", "action_codes")

@@ -3,7 +3,7 @@ R concurrent robots against one server, and what a robot pays to build a request
 
 Everything runs in this one process: :class:`LoopbackServer` starts
 :func:`hydra_server.serving.server.create_server` on 127.0.0.1, port 0, in a background
-event-loop thread (as ``benchmarks/bench_grpc.py`` always did), and the clients are ordinary
+event-loop thread, and the clients are ordinary
 :class:`hydra_client.HydraClient` s in the calling thread or in R threads. Client, server event
 loop and model worker therefore share the CPU cores and the GIL, as a robot simulator and a
 server on one host would; on a machine with few cores read the concurrency rows as a lower bound
@@ -11,8 +11,9 @@ on what a dedicated server does.
 
 - :func:`grpc_overhead`: the same request (K JPEG observations, a goal, the same N x B x h and
   seed) planned in-process and over gRPC, interleaved in pairs (alternating which goes first) so
-  machine-load drift hits both alike. The
-  in-process path runs the server's own request handling without the wire:
+  machine-load drift hits both alike. The in-process plan runs on the server's model worker thread
+  and is timed there (so both sides run under the same OpenMP team); it is the server's own
+  request handling without the wire:
   ``wire.decode_history`` (JPEG decode, validation), ``wire.goal_spec``, ``wire.build_history``,
   then ``planner.plan``. So ``grpc - in_process`` (reported as the median over back-to-back pairs)
   is serialisation, HTTP/2 on loopback, the hand-off to the model worker and the reply's packing
@@ -126,14 +127,24 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
     req = plan_request(obs, iterations=iterations, candidates=candidates, horizon=horizon, seed=seed)
     planner = DiscreteLatentPlanner(model, DLPConfig(iterations=iterations, candidates=candidates, horizon=horizon))
 
-    def in_process():
+    def plan_here():
         # What the server does with the decoded request, minus the RPC: decode/validate, plan.
+        t0 = time.perf_counter()
         entries = wire.decode_history(req.history, S, K)
         goal = wire.goal_spec(req.goal, S).resolve(entries[-1].pose)
         history = wire.build_history(entries, S, K)
-        return planner.plan(history, goal, generator=torch.Generator().manual_seed(seed))
+        plan = planner.plan(history, goal, generator=torch.Generator().manual_seed(seed))
+        return plan, (time.perf_counter() - t0) * 1e3
 
-    local, remote, server_total, iters = [], [], [], set()
+    def in_process():
+        # On the server's own model worker (the thread its plans run on, with its OpenMP team),
+        # timed inside: a plan on any other thread would run under different threading.
+        async def go():
+            return (await server.server.worker.submit(lambda job: plan_here())).value
+
+        return asyncio.run_coroutine_threadsafe(go(), server.loop).result()
+
+    local, remote, server_total, per_call, iters = [], [], [], [], set()
     with HydraClient(server.target, timeout=120.0, robot_id="bench-overhead") as client:
         def over_grpc():
             return client.plan(obs, goal_xy=GOAL_XY, iterations=iterations, candidates=candidates, horizon=horizon,
@@ -150,12 +161,15 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
                 p = fn()
                 ms = (time.perf_counter() - t0) * 1e3
                 if fn is in_process:
-                    p_local = p
+                    p_local, ms = p
                     local.append(ms)
                 else:
                     p_remote = p
                     remote.append(ms)
                     server_total.append(p.timing["total_ms"])
+                    # Everything but the work the in-process path also does (decode, then the
+                    # worker's job), from the same call: no run-to-run noise in it.
+                    per_call.append(ms - p.timing["image_decode_ms"] - p.timing["model_ms"])
             iters.add((p_local.iterations_done, p_remote.iterations_done))
     paired = [r - lo for lo, r in zip(local, remote)]
     transport = [r - s for r, s in zip(remote, server_total)]
@@ -171,7 +185,14 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
         # drift between pairs cancels); on a busy machine it is steadier than the next one.
         "overhead_ms_p50": _pct(paired, 50),
         "overhead_pct": 100.0 * _pct(paired, 50) / p50_l if p50_l > 0 else None,
-        # As benchmarks/bench_grpc.py used to report it: the difference of the two medians.
+        # Round trip minus the server's decode and model-worker job for the same call: what the
+        # RPC adds (serialisation both ways, HTTP/2, handler, hand-offs to the decode pool and the
+        # worker, reply packing). Exact per call, so it resolves a 2 ms budget that the paired
+        # difference of two ~0.3 s plans (run-to-run noise of several ms) cannot.
+        "overhead_per_call_ms": per_call,
+        "overhead_per_call_ms_p50": _pct(per_call, 50),
+        "overhead_per_call_ms_p95": _pct(per_call, 95),
+        # The difference of the two medians.
         "overhead_median_diff_ms": p50_r - p50_l,
         # Client round trip minus the server's own receive-to-reply time: serialisation + HTTP/2.
         "transport_ms_p50": _pct(transport, 50),

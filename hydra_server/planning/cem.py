@@ -34,7 +34,7 @@ from .base import Planner
 from .checks import config_error, is_finite as _finite, is_int as _is_int, number_pair
 from .context import PlanningContext
 from .costs import geometric_goal_cost
-from .types import Deadline, Goal, Plan
+from .types import Deadline, Goal, Plan, pixels
 
 __all__ = ["CEMConfig", "CEMPlanner"]
 
@@ -170,7 +170,7 @@ class CEMPlanner(Planner):
             S = self.model.config.image_size
             if tuple(goal.image.shape) != (3, S, S):
                 raise ValueError(f"goal.image: expected shape (3, {S}, {S}), got {tuple(goal.image.shape)}")
-            return goal.image.to(ctx.device).float()
+            return pixels(goal.image, ctx.device)
         if goal.latent is not None:
             return self.model.decode_latents(goal.latent.to(ctx.device).float()[None, None])[0, 0]
         return None

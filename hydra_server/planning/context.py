@@ -14,7 +14,7 @@ import torch
 
 from ..model.geometry import integrate_deltas
 from ..model.hydra import HydraModel, Intents
-from .types import Goal, History
+from .types import Goal, History, pixels
 
 __all__ = ["PlanningContext", "Rollout"]
 
@@ -67,7 +67,7 @@ class PlanningContext:
         if history.latents is not None:
             lat = history.latents.to(self.device).float()
         else:
-            imgs = history.images.to(self.device).float()
+            imgs = pixels(history.images, self.device)
             lat = self.model.encode_images(imgs[None])[0]
         if lat.shape[0] != c.context_length:
             raise ValueError(f"history: expected {c.context_length} observations, got {lat.shape[0]}")
@@ -78,7 +78,7 @@ class PlanningContext:
         if goal.latent is not None:
             return goal.latent.to(self.device).float()
         if goal.image is not None:
-            return self.model.encode_images(goal.image.to(self.device).float()[None, None])[0, 0]
+            return self.model.encode_images(pixels(goal.image, self.device)[None, None])[0, 0]
         return None
 
     def decode(self, queries: torch.Tensor) -> Intents:

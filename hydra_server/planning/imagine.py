@@ -29,7 +29,7 @@ import torch
 from ..model.geometry import integrate_deltas, to_frame, wrap_angle
 from ..model.hydra import HydraModel
 from .costs import visual_entropy, visual_quantisation_error
-from .types import History
+from .types import History, pixels
 
 __all__ = ["ImaginedFrame", "imagine"]
 
@@ -103,7 +103,7 @@ def _frames(model: HydraModel, history: History, actions: torch.Tensor, nfe: int
         if history.latents is not None:
             lat = history.latents.to(dev).float()  # (K, C, h, w)
         else:
-            lat = model.encode_images(history.images.to(dev).float()[None])[0]
+            lat = model.encode_images(pixels(history.images, dev)[None])[0]
         # The window of the last K observations, in the frame of its newest pose.
         win_lat, win_pose = lat, history.poses.to(dev).float()  # (K, C, h, w), (K, 3)
         win_act = history.actions.to(dev).float()  # (K, 2)

@@ -2,7 +2,8 @@
 
 Frames and units (DESIGN.md §2): poses are (x m, y m, yaw rad) in the robot frame at the newest
 observation (origin, heading +x, y left); actions are (v m/s, w rad/s); images are float
-(3, S, S) in [0, 1] at the model's image size; latents are scaled VAE latents (C, h, w).
+(3, S, S) in [0, 1] or uint8 (3, S, S) in 0..255 at the model's image size; latents are scaled VAE
+latents (C, h, w).
 """
 
 from __future__ import annotations
@@ -14,17 +15,26 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-__all__ = ["History", "Goal", "Plan", "Deadline"]
+__all__ = ["History", "Goal", "Plan", "Deadline", "pixels"]
+
+
+def pixels(images: torch.Tensor, device) -> torch.Tensor:
+    """Images (..., 3, S, S) as float in [0, 1] on ``device``. uint8 (0..255, what the server's
+    wire layer keeps: a quarter of the memory to hold and to copy to the device) is scaled here,
+    on the planning thread; float passes through unchanged."""
+    images = images.to(device)
+    return images.float().div_(255.0) if images.dtype == torch.uint8 else images.float()
 
 
 def _finite(name: str, t: torch.Tensor | None) -> None:
-    if t is not None and not bool(torch.isfinite(t).all()):
+    # Integer images are finite by construction; checking them would only cost a pass.
+    if t is not None and t.is_floating_point() and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
 
 
 @dataclass
 class History:
-    """K observations O_{t-K+1..t}. Give ``images`` (K, 3, S, S) in [0, 1] or ``latents``
+    """K observations O_{t-K+1..t}. Give ``images`` (K, 3, S, S) (float in [0, 1] or uint8) or ``latents``
     (K, C, h, w); ``poses`` (K, 3) in the robot frame at t (the last is the origin);
     ``actions`` (K, 2) = a_{t-K}..a_{t-1}. ``*_valid`` (K,) bool mark missing readings."""
 
@@ -48,7 +58,7 @@ class Goal:
     """What to plan toward. Any combination of:
 
     - ``position`` (2,) metres in the robot frame at t (C_geo, the subgoal g of Eq. subgoal);
-    - ``image`` (3, S, S) in [0, 1] or ``latent`` (C, h, w) of the goal view (C_img), used only
+    - ``image`` (3, S, S) (float in [0, 1] or uint8) or ``latent`` (C, h, w) of the goal view (C_img), used only
       when ``visible`` says the goal is in view (Table goal_visibility_ablation);
     - ``path`` (S, 2) reference waypoints in the robot frame (Eq. chamfer), nearest first.
     """

@@ -23,6 +23,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .worker import run_in_fresh_thread
+
 __all__ = ["main", "load_model", "LoadedModel", "resolve_device", "DEMO_CHECKPOINT"]
 
 log = logging.getLogger("hydra_server")
@@ -205,13 +207,20 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # AuthError is a ValueError
         log.error("%s", e)
         return 2
-    try:
+    def prepare() -> LoadedModel:
         loaded = load_model(args.checkpoint, "cpu" if args.runtime == "onnxruntime" and args.device == "auto"
                             else args.device)
         if args.runtime == "onnxruntime":
             from ..model.onnx_runtime import use_onnxruntime
 
             use_onnxruntime(loaded.model, args.onnx_dir)
+        return loaded
+
+    try:
+        # Loaded on a thread that then exits, so its OpenMP team goes with it and the model
+        # worker's is the only one left (see run_in_fresh_thread).
+        loaded = run_in_fresh_thread(prepare)
+        if args.runtime == "onnxruntime":
             if args.precision == "bf16":
                 log.warning("--precision bf16 ignored: ONNX Runtime runs the exported fp32 graphs")
             args.precision = "fp32"

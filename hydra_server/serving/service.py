@@ -350,9 +350,11 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         finally:
             self._slots.release(key)
 
-    def _timing_ms(self, plan, *, queue_s: float, decode_s: float, received: float) -> dict[str, float]:
+    def _timing_ms(self, plan, *, queue_s: float, run_s: float, decode_s: float,
+                   received: float) -> dict[str, float]:
         t = plan.timing
-        return {"queue": queue_s * 1e3, "image_decode": decode_s * 1e3, "vae": t.get("vae", 0.0) * 1e3,
+        return {"queue": queue_s * 1e3, "image_decode": decode_s * 1e3, "model": run_s * 1e3,
+                "vae": t.get("vae", 0.0) * 1e3,
                 "encode": t.get("encode", 0.0) * 1e3, "search": t.get("search", 0.0) * 1e3,
                 "decode": t.get("decode", 0.0) * 1e3, "total": (time.perf_counter() - received) * 1e3}
 
@@ -378,7 +380,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         done = await self.worker.submit(work, deadline=call_deadline)
         plan = done.value
         _check_finite_plan(plan)
-        timing = self._timing_ms(plan, queue_s=done.queue_seconds, decode_s=decode_s, received=received)
+        timing = self._timing_ms(plan, queue_s=done.queue_seconds, run_s=done.run_seconds, decode_s=decode_s,
+                                 received=received)
         resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=rid, timing_ms=timing,
                                   omit_candidates=omit_candidates)
         # The tail this reply needed after the search ended: the winner's decode, then packing.

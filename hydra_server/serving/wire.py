@@ -146,8 +146,14 @@ def _check_size(field: str, w: int, h: int) -> None:
 
 
 def decode_image(msg: hydra_pb2.Image, size: int, field: str) -> torch.Tensor:
-    """An ``Image`` message -> float32 (3, size, size) RGB in [0, 1] (see the module docstring for
-    accepted formats, the size limit and the resize policy). Raises WireError naming ``field``."""
+    """An ``Image`` message -> uint8 (3, size, size) RGB in 0..255 (see the module docstring for
+    accepted formats, the size limit and the resize policy). Raises WireError naming ``field``.
+
+    No torch kernel runs here (the result is a view of the decoded array): this runs on the
+    decode pool, and a torch op big enough to go parallel would start an OpenMP thread team owned
+    by that thread. With more teams than cores libgomp stops spinning between parallel regions,
+    and every plan on the model worker then runs measurably slower (``hydra-bench``, grpc rows).
+    The planner scales to [0, 1] on the worker (:func:`hydra_server.planning.types.pixels`)."""
     kind = msg.WhichOneof("data")
     if kind == "encoded":
         data = msg.encoded
@@ -179,7 +185,7 @@ def decode_image(msg: hydra_pb2.Image, size: int, field: str) -> torch.Tensor:
     if rgb.shape[0] != size or rgb.shape[1] != size:
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
     # np.require copies a read-only (frombuffer) array: torch warns on non-writable memory.
-    return torch.from_numpy(np.require(rgb, requirements=("C", "W"))).permute(2, 0, 1).float().div_(255.0)
+    return torch.from_numpy(np.require(rgb, requirements=("C", "W"))).permute(2, 0, 1)  # (S, S, 3) -> (3, S, S)
 
 
 def encode_image(image: torch.Tensor, fmt: int, *, jpeg_quality: int = 90) -> hydra_pb2.Image:
@@ -206,7 +212,7 @@ class ObservationEntry:
     coordinates keep millimetres); None = missing, as are ``image`` and ``action``."""
 
     stamp: float  # seconds, robot clock
-    image: torch.Tensor | None  # (3, S, S) float32 in [0, 1]
+    image: torch.Tensor | None  # (3, S, S) uint8 RGB
     pose: np.ndarray | None  # (3,) x m, y m, yaw rad; odometry frame
     action: np.ndarray | None  # (2,) v m/s, w rad/s: a_{t-1}
     decode_seconds: float = 0.0
@@ -271,7 +277,7 @@ def build_history(entries: list[ObservationEntry], image_size: int, context_leng
     K, S = context_length, image_size
     entries = entries[-K:]
     pad = K - len(entries)
-    images = torch.zeros(K, 3, S, S)
+    images = torch.zeros(K, 3, S, S, dtype=torch.uint8)  # scaled to [0, 1] by the planner
     poses = torch.zeros(K, 3, dtype=torch.float64)
     actions = torch.zeros(K, 2)
     image_valid = torch.zeros(K, dtype=torch.bool)
@@ -331,7 +337,7 @@ class TargetSpec:
     points: np.ndarray | None  # (N, 2) metres: path waypoints, or one goal position / subgoal
     is_path: bool  # points are waypoints (Goal.path), else one position (Goal.position)
     frame: int  # hydra_pb2.Frame
-    image: torch.Tensor | None = None  # (3, S, S) goal view
+    image: torch.Tensor | None = None  # (3, S, S) uint8 goal view
     visible: bool = False
     field: str = "goal"  # names the points in errors
     frame_field: str = "goal.frame"

@@ -12,6 +12,16 @@ asyncio event loop stays free to accept, decode and answer while the worker comp
 - ``fn(job)`` runs on the worker thread with a :class:`Job`: ``job.remaining()`` is the time left
   (seconds, ``inf`` without a deadline), ``job.cancelled()`` lets long work (Imagine) stop early.
 - The result is a :class:`Done` with the value and the measured queue and run times.
+
+Torch compute belongs on this thread alone. torch's CPU kernels run on OpenMP (libgomp), which
+keeps one thread team per thread that has started a parallel region, for that thread's life. Once
+the teams' threads outnumber the cores, libgomp throttles its spin-wait between regions (100 spins
+instead of 300,000), so every parallel op pays a futex wake-up. On 2 cores a small-preset DLP
+plan took 625 ms on a thread beside a second team against 371 ms alone
+(``benchmarks/bench_threads.py``), and a ``hydra-server`` Plan 571 ms when the model was loaded
+on the main thread against 386 ms now. So the server loads its model with
+:func:`run_in_fresh_thread`, the wire layer decodes images to uint8 without running a torch
+kernel, and the planner scales them here.
 """
 
 from __future__ import annotations
@@ -25,9 +35,32 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-__all__ = ["ModelWorker", "Job", "Done", "QueueFull", "WorkerStopped", "DeadlineExpired"]
+__all__ = ["ModelWorker", "Job", "Done", "QueueFull", "WorkerStopped", "DeadlineExpired", "run_in_fresh_thread"]
 
 log = logging.getLogger(__name__)
+
+
+def run_in_fresh_thread(fn: Callable[..., Any], *args, **kwargs) -> Any:
+    """``fn(*args, **kwargs)`` on a new thread that ends when it returns; its value or exception.
+
+    For start-up compute (loading, converting, exporting a model) done before the model worker
+    exists: the OpenMP team such work creates ends with its thread instead of outliving it beside
+    the worker's (see the module docstring)."""
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["value"] = fn(*args, **kwargs)
+        except BaseException as e:  # re-raised in the caller
+            out["error"] = e
+
+    t = threading.Thread(target=run, name="hydra-load", daemon=True)
+    t.start()
+    while t.is_alive():
+        t.join(0.2)  # a timed join leaves the main thread able to take Ctrl-C
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
 
 
 class QueueFull(Exception):
