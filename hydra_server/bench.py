@@ -264,8 +264,12 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
               warmup: int = 1, iterations: int = PAPER_ITERATIONS, candidates: int = PAPER_CANDIDATES,
               horizon: int = PAPER_HORIZON, *, sections=SECTIONS, quick: bool = False, grpc_repeats: int | None = None,
               robots=None, concurrency_plans: int | None = None, matmul_n: int | None = None,
-              progress: bool = False) -> dict:
+              progress: bool = False, compile: bool = False) -> dict:
     """Run the requested ``sections`` (see the module docstring); the report as a dict.
+
+    ``compile``: torch.compile the intent decoder (:mod:`.serving.compile`), warmed on the DLP
+    plan at N x B x h before anything is timed; every section then runs with it (shapes that were
+    not warmed, such as the sweep's other points, run eager), and so does the loopback server.
 
     ``quick`` shrinks what ``repeats``/``warmup`` do not cover: a 2 x 2 x 2 sweep, R in (1, 2)
     with 4 plans per level, 3 gRPC pairs, a 512^3 matmul on CPU.
@@ -321,6 +325,16 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
         built = {}
         if "planners" in todo or run_dlp:
             built = build_planners(model, planners if "planners" in todo else ["dlp"], iterations, candidates, h)
+        if compile:
+            from .serving.compile import compile_decoder
+
+            _log(progress, "compiling the intent decoder")
+            cd = compile_decoder(model)
+            t0 = time.perf_counter()
+            if "dlp" in built:
+                cd.warm(lambda: built["dlp"].plan(history, goal, generator=torch.Generator().manual_seed(seed)))
+            rep["compile"] = {"mode": cd.mode, "warm_s": time.perf_counter() - t0, "graphs": cd.graphs,
+                              "failed": cd.failed}
         if "planners" in todo:
             for name, planner in built.items():
                 _log(progress, f"planner {name}")
@@ -441,6 +455,10 @@ def format_report(rep: dict) -> str:
              f"{rep['threads']} torch threads"
              + (f", load {rep['loadavg_1m']:.1f} on {rep['cpu_count']} cores" if rep.get("loadavg_1m") is not None
                 else "")]
+    cp = rep.get("compile")
+    if cp:
+        lines.append(f"intent decoder compiled ({cp['mode']}): {cp['graphs']} graph(s), warm-up {cp['warm_s']:.1f} s"
+                     + (f"; FAILED, eager: {cp['failed']}" if cp["failed"] else ""))
     if rep["plan_time_ms_p50"]:
         lines += ["", "== plan time (history = K frames, VAE encode included)",
                   f"{'planner':<8}{'p50 ms':>12}{'p95 ms':>12}{'iters':>7}"]
@@ -568,6 +586,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", default=None, help="comma-separated R values for the concurrency rows "
                                                    "(default 1,2,4,8)")
     ap.add_argument("--concurrency-plans", type=int, default=None, help="plans per R level (default 32)")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the intent decoder first (warmed on the DLP plan), as hydra-server --compile")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE")
     ap.add_argument("--progress", action="store_true", help="say on stderr which section runs")
@@ -608,7 +628,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = run_bench(args.preset, args.device, repeats, names, args.seed, warmup, sections=sections,
                         quick=args.quick, grpc_repeats=args.grpc_repeats, robots=robots,
-                        concurrency_plans=args.concurrency_plans, progress=args.progress)
+                        concurrency_plans=args.concurrency_plans, progress=args.progress, compile=args.compile)
     finally:  # main() is also called in-process (tests): leave torch as it was
         torch.set_num_threads(threads_before)
     print(format_report(rep))

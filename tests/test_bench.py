@@ -128,3 +128,16 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
     assert names.count("intent_queries") == 3 and names.count("encode_images") == 1
     with pytest.raises(RuntimeError, match="call pattern"):
         dlp_stages(probe.calls, probe.calls[0].t0, probe.calls[-1].t1, iterations=5)
+
+
+def test_compile_flag_warms_the_dlp_shapes_before_timing(tmp_path, one_thread, capsys):
+    from hydra_server.bench import main
+
+    out = tmp_path / "bench.json"
+    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--sections", "planners", "--planners", "dlp",
+                 "--compile", "--json", str(out)]) == 0
+    cp = json.loads(out.read_text())["compile"]
+    if cp["failed"]:
+        pytest.skip(f"no working torch.compile here: {cp['failed']}")
+    assert cp["graphs"] == 2 and cp["warm_s"] > 0  # the prior pass and the candidates', compiled up front
+    assert "intent decoder compiled" in capsys.readouterr().out

@@ -42,11 +42,11 @@ TIMEOUT = 20.0
 class ServerThread:
     """A HydraServer on its own event loop thread."""
 
-    def __init__(self, model, **kwargs):
+    def __init__(self, model, start_timeout=30, **kwargs):
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
-        self.server, self.port = self.call(create_server(model, **kwargs))
+        self.server, self.port = self.call(create_server(model, **kwargs), start_timeout)
         self.channel = grpc.insecure_channel(f"127.0.0.1:{self.port}")
         self.stub = pbg.HydraPlannerStub(self.channel)
 

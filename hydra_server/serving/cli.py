@@ -116,6 +116,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
                     help="model arithmetic: auto (default) = bf16 autocast where the device runs bf16 natively "
                          "(CUDA with bf16, CPUs with AMX/AVX512-BF16), else fp32")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the intent decoder (the search loop's pass; CUDA graphs on a GPU) for the "
+                         "default request's shapes during warm-up; other shapes run eager. Off by default: on CPU it "
+                         "did not pay (benchmarks/bench_compile.py)")
     ap.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 for all)")
     ap.add_argument("--port", type=int, default=50051, help="gRPC port (default 50051; 0 = any free port)")
     ap.add_argument("--metrics-port", type=int, default=9100,
@@ -157,7 +161,7 @@ async def _serve(args, loaded: LoadedModel) -> None:
                          metrics_host=args.metrics_host, trained=loaded.trained,
                          checkpoint_metadata=loaded.metadata, device=loaded.device,
                          robot_ids=args.robot_ids, credentials=args.credentials, tokens=args.token_table,
-                         limits=args.limits, precision=args.precision)
+                         limits=args.limits, precision=args.precision, compile=args.compile)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -181,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if args.grace < 0:
         log.error("--grace=%s is invalid: expected >= 0", args.grace)
+        return 2
+    if args.compile and args.runtime == "onnxruntime":
+        log.error("--compile applies to the torch runtime; --runtime onnxruntime runs exported graphs")
         return 2
     try:  # validated before the model loads, which can take a while
         from .metrics import validate_robot_ids

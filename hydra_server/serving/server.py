@@ -91,6 +91,8 @@ class HydraServer:
         tokens: per-robot bearer tokens (.auth.TokenTable); None = no authentication.
         limits: stream and Drive observation-rate limits (.limits.ServingLimits).
         precision: "auto", "fp32" or "bf16" for every model call (.precision).
+        compile: torch.compile the intent decoder for the default request's shapes at warm-up
+            (.compile; other shapes run eager). Off by default: on CPU it did not pay.
     """
 
     def __init__(self, model, *, host: str = "127.0.0.1", port: int = 0, max_queue: int = 8,
@@ -99,7 +101,7 @@ class HydraServer:
                  checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
                  robot_ids: tuple[str, ...] = (), credentials: grpc.ServerCredentials | None = None,
                  tokens: TokenTable | None = None, limits: ServingLimits | None = None,
-                 precision: str = "fp32"):
+                 precision: str = "fp32", compile: bool = False):
         if not max_message_mb > 0:
             raise ValueError(f"max_message_mb={max_message_mb!r} is invalid: expected > 0")
         if not latency_budget_ms > 0:
@@ -115,7 +117,7 @@ class HydraServer:
         self.worker = ModelWorker(max_queue, on_depth=self.metrics.queue_depth.set)
         self.service = HydraPlannerService(model, self.worker, self.metrics, trained=trained,
                                            checkpoint_metadata=checkpoint_metadata, device=device,
-                                           tokens=tokens, limits=limits, precision=precision)
+                                           tokens=tokens, limits=limits, precision=precision, compile=compile)
         self.credentials, self.tokens = credentials, tokens
         self.health = health_aio.HealthServicer()
         self.port: int | None = None
@@ -210,12 +212,12 @@ async def create_server(model, *, host: str = "127.0.0.1", port: int = 0, max_qu
                         warm_up: bool = True, robot_ids: tuple[str, ...] = (),
                         metrics_host: str | None = None, credentials: grpc.ServerCredentials | None = None,
                         tokens: TokenTable | None = None, limits: ServingLimits | None = None,
-                        precision: str = "fp32") -> tuple[HydraServer, int]:
+                        precision: str = "fp32", compile: bool = False) -> tuple[HydraServer, int]:
     """Build, start and (unless ``warm_up=False``) warm up a :class:`HydraServer`; returns it and its port."""
     server = HydraServer(model, host=host, port=port, max_queue=max_queue, max_message_mb=max_message_mb,
                          latency_budget_ms=latency_budget_ms, reflection=reflection, metrics_port=metrics_port,
                          trained=trained, checkpoint_metadata=checkpoint_metadata, device=device,
                          robot_ids=robot_ids, metrics_host=metrics_host, credentials=credentials,
-                         tokens=tokens, limits=limits, precision=precision)
+                         tokens=tokens, limits=limits, precision=precision, compile=compile)
     port = await server.start(warm_up=warm_up)
     return server, port

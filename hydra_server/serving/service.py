@@ -224,7 +224,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
     def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics, *, trained: bool = True,
                  checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
                  decode_threads: int = 2, tokens: TokenTable | None = None,
-                 limits: ServingLimits | None = None, precision: str = "fp32"):
+                 limits: ServingLimits | None = None, precision: str = "fp32", compile: bool = False):
         self.model = model
         self.tokens = tokens
         self.limits = limits or ServingLimits()
@@ -241,6 +241,12 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self.device = device or str(next(model.parameters()).device)
         self.precision = resolve_precision(precision, self.device)
         self._autocast = autocast_context(self.precision, self.device)
+        # Compiled for the shapes warm_up reaches, eager for any other (see .compile).
+        self.compiled = None
+        if compile:
+            from .compile import compile_decoder
+
+            self.compiled = compile_decoder(model)
         self.model_info = hydra_pb2.ModelInfo(
             preset=c.name, trainable_parameters=int(model.trainable_parameters()), rate_hz=1.0 / c.dt, dt=c.dt,
             context_length=c.context_length, horizon=c.horizon, image_size=c.image_size,
@@ -251,6 +257,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         metrics.set_device(self.device)
         metrics.set_model_info({"preset": c.name, "device": self.device, "trained": str(bool(trained)).lower(),
                                 "proto_version": PROTO_VERSION, "precision": self.precision,
+                                "compile": self.compiled.mode if self.compiled is not None else "off",
                                 "context_length": c.context_length,
                                 "horizon": c.horizon, "image_size": c.image_size, "dt": c.dt,
                                 "trainable_parameters": self.model_info.trainable_parameters})
@@ -667,4 +674,17 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         goal = wire.TargetSpec(np.array([[1.0, 0.0]]), False, hydra_pb2.FRAME_ROBOT).resolve(np.zeros(3))
         await self._run_plan(None, choice, entries, goal, received=t0, received_mono=time.monotonic(),
                              call_deadline=None, decode_s=0.0, rid="warmup", omit_candidates=True)
+        if self.compiled is not None:
+            # The default request's shapes (DLP N x B x H: the prior pass and the candidates'),
+            # twice: compiled now, not on a robot's first call; CUDA graphs record on the second.
+            default = self.factory.for_plan(hydra_pb2.PlanOptions())
+            with self.compiled.warming():
+                for _ in range(2):
+                    await self._run_plan(None, default, entries, goal, received=time.perf_counter(),
+                                         received_mono=time.monotonic(), call_deadline=None, decode_s=0.0,
+                                         rid="warmup", omit_candidates=True)
+            if self.compiled.failed:
+                log.warning("serving the eager decoder: %s", self.compiled.failed)
+            else:
+                log.info("intent decoder compiled (%s) for %d shape(s)", self.compiled.mode, self.compiled.graphs)
         return time.perf_counter() - t0
