@@ -455,6 +455,9 @@ def format_report(rep: dict) -> str:
              f"{rep['threads']} torch threads"
              + (f", load {rep['loadavg_1m']:.1f} on {rep['cpu_count']} cores" if rep.get("loadavg_1m") is not None
                 else "")]
+    if "malloc_tuning" in rep:
+        lines.append("glibc malloc: " + ("tuned as hydra-server (serving.malloc)" if rep["malloc_tuning"]
+                                         else "defaults"))
     cp = rep.get("compile")
     if cp:
         lines.append(f"intent decoder compiled ({cp['mode']}): {cp['graphs']} graph(s), warm-up {cp['warm_s']:.1f} s"
@@ -534,7 +537,9 @@ def format_report(rep: dict) -> str:
                   f"{gr['overhead_per_call_ms_p95']:8.2f} ms  (per call: round trip - decode - model job; "
                   f"transport {gr['transport_ms_p50']:.2f} ms)",
                   f"paired difference p50 {gr['overhead_ms_p50']:8.2f} ms  ({gr['overhead_pct']:+.1f} %; "
-                  f"difference of medians {gr['overhead_median_diff_ms']:.2f} ms)"]
+                  f"difference of medians {gr['overhead_median_diff_ms']:.2f} ms)",
+                  f"empty RPC floor   p50 {gr['empty_rpc_ms_p50']:8.2f} ms back to back, "
+                  f"{gr['empty_rpc_after_idle_ms_p50']:.2f} ms after idling one plan's time (GetModelInfo)"]
     cc = rep.get("concurrency")
     if cc:
         lines += ["", "== concurrent robots (one server, one model worker)",
@@ -588,6 +593,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--concurrency-plans", type=int, default=None, help="plans per R level (default 32)")
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the intent decoder first (warmed on the DLP plan), as hydra-server --compile")
+    ap.add_argument("--no-tune-malloc", action="store_true",
+                    help="keep glibc malloc's defaults instead of hydra-server's tuning (serving.malloc)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE")
     ap.add_argument("--progress", action="store_true", help="say on stderr which section runs")
@@ -622,6 +629,11 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--robots: expected comma-separated integers >= 1")
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: CUDA is not available")
+    malloc = None
+    if not args.no_tune_malloc:  # as hydra-server runs (process-wide, so not undone at return)
+        from .serving.malloc import tune_malloc
+
+        malloc = tune_malloc()
     threads_before = torch.get_num_threads()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -631,6 +643,7 @@ def main(argv: list[str] | None = None) -> int:
                         concurrency_plans=args.concurrency_plans, progress=args.progress, compile=args.compile)
     finally:  # main() is also called in-process (tests): leave torch as it was
         torch.set_num_threads(threads_before)
+    rep["malloc_tuning"] = malloc
     print(format_report(rep))
     if args.json:
         with open(args.json, "w") as f:

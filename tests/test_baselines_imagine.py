@@ -325,7 +325,7 @@ def test_bench_reports_times_and_ratios(tmp_path, capsys):
     out = tmp_path / "bench.json"
     # The plan-time section only (tests/test_bench.py runs every section); one thread: see there.
     assert main(["--preset", "tiny", "--repeats", "2", "--warmup", "0", "--sections", "planners", "--threads", "1",
-                 "--json", str(out)]) == 0
+                 "--no-tune-malloc", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["preset"] == "tiny" and rep["device"] == "cpu"
     assert set(rep["plan_time_ms_p50"]) == set(rep["plan_time_ms_p95"]) == {"dlp", "cem", "mppi"}
@@ -340,7 +340,8 @@ def test_bench_runs_without_dlp(tmp_path):
     from hydra_server.bench import main
 
     out = tmp_path / "bench.json"
-    assert main(["--preset", "tiny", "--repeats", "1", "--planners", "cem,mppi", "--json", str(out)]) == 0
+    assert main(["--preset", "tiny", "--repeats", "1", "--planners", "cem,mppi", "--no-tune-malloc",
+                 "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert set(rep["plan_time_ms_p50"]) == {"cem", "mppi"} and rep["dlp_cem_ratio"] is None
     with pytest.raises(SystemExit):

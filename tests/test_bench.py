@@ -35,7 +35,7 @@ def quick_report(tmp_path_factory, one_thread):
     from hydra_server.bench import main
 
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--json", str(out)]) == 0
+    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--json", str(out)]) == 0
     return json.loads(out.read_text())
 
 
@@ -51,6 +51,11 @@ def test_quick_run_reports_every_section(quick_report):
     assert math.isfinite(rep["grpc_overhead_ms_p50"])
     assert rep["grpc"]["in_process_ms_p50"] > 0 and rep["grpc"]["grpc_ms_p50"] > 0
     assert rep["grpc"]["iterations_done"] == [[3, 3]]  # both paths ran the whole search
+    g = rep["grpc"]
+    # Per call: the round trip minus work the in-process path also does, so less than the trip.
+    assert all(0 < o < r for o, r in zip(g["overhead_per_call_ms"], g["grpc_ms"]))
+    assert rep["grpc_overhead_ms_p50"] == g["overhead_per_call_ms_p50"]
+    assert 0 < g["empty_rpc_ms_p50"] and 0 < g["empty_rpc_after_idle_ms_p50"]
 
 
 def test_quick_run_stages_cover_the_plan(quick_report):
@@ -134,7 +139,7 @@ def test_compile_flag_warms_the_dlp_shapes_before_timing(tmp_path, one_thread, c
     from hydra_server.bench import main
 
     out = tmp_path / "bench.json"
-    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--sections", "planners", "--planners", "dlp",
+    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--sections", "planners", "--planners", "dlp",
                  "--compile", "--json", str(out)]) == 0
     cp = json.loads(out.read_text())["compile"]
     if cp["failed"]:

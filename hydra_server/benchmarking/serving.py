@@ -171,6 +171,17 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
                     # worker's job), from the same call: no run-to-run noise in it.
                     per_call.append(ms - p.timing["image_decode_ms"] - p.timing["model_ms"])
             iters.add((p_local.iterations_done, p_remote.iterations_done))
+        # The floor under any unary call on this host: an empty GetModelInfo back to back, and
+        # after sitting idle as long as a plan takes (threads parked, caches cold): the part of
+        # the overhead that is the host's wake-up, not this server's work.
+        floor, floor_idle = [], []
+        for gap, out in ((0.0, floor), (min(1.0, _pct(remote, 50) / 1e3), floor_idle)):
+            for _ in range(3 if gap else 20):
+                if gap:
+                    time.sleep(gap)
+                t0 = time.perf_counter()
+                client.model_info()
+                out.append((time.perf_counter() - t0) * 1e3)
     paired = [r - lo for lo, r in zip(local, remote)]
     transport = [r - s for r, s in zip(remote, server_total)]
     p50_l, p50_r = _pct(local, 50), _pct(remote, 50)
@@ -192,6 +203,7 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
         "overhead_per_call_ms": per_call,
         "overhead_per_call_ms_p50": _pct(per_call, 50),
         "overhead_per_call_ms_p95": _pct(per_call, 95),
+        "empty_rpc_ms_p50": _pct(floor, 50), "empty_rpc_after_idle_ms_p50": _pct(floor_idle, 50),
         # The difference of the two medians.
         "overhead_median_diff_ms": p50_r - p50_l,
         # Client round trip minus the server's own receive-to-reply time: serialisation + HTTP/2.

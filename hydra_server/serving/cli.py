@@ -120,6 +120,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="torch.compile the intent decoder (the search loop's pass; CUDA graphs on a GPU) for the "
                          "default request's shapes during warm-up; other shapes run eager. Off by default: on CPU it "
                          "did not pay (benchmarks/bench_compile.py)")
+    ap.add_argument("--no-tune-malloc", action="store_true",
+                    help="keep glibc malloc's defaults (by default freed activations stay mapped between plans, "
+                         "which saves the page faults of re-touching them; see hydra_server.serving.malloc)")
     ap.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 for all)")
     ap.add_argument("--port", type=int, default=50051, help="gRPC port (default 50051; 0 = any free port)")
     ap.add_argument("--metrics-port", type=int, default=9100,
@@ -223,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
             use_onnxruntime(loaded.model, args.onnx_dir)
         return loaded
 
+    if not args.no_tune_malloc:
+        from .malloc import tune_malloc
+
+        tune_malloc()  # before the model's first allocation
     try:
         # Loaded on a thread that then exits, so its OpenMP team goes with it and the model
         # worker's is the only one left (see run_in_fresh_thread).
