@@ -5,7 +5,7 @@ precision, in one process with interleaved repeats.
 
 Reports the compile (warm-up) time, plan p50 eager vs compiled and their ratio, and the largest
 action difference between the two plans (same seed). The run happens on one thread whose OpenMP
-team is the process's only one, as in hydra-server.
+team is the process's only one, with malloc tuned, as in hydra-server.
 """
 
 from __future__ import annotations
@@ -20,7 +20,12 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--precision", default="fp32,bf16")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--no-tune-malloc", action="store_true", help="glibc malloc defaults (hydra-server tunes it)")
     args = ap.parse_args(argv)
+    if not args.no_tune_malloc:  # as hydra-server runs
+        from hydra_server.serving.malloc import tune_malloc
+
+        tune_malloc()
 
     import numpy as np
     import torch

@@ -28,7 +28,12 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--planners", default="dlp,mppi")
     ap.add_argument("--onnx", action="store_true", help="also time the ONNX Runtime path")
+    ap.add_argument("--no-tune-malloc", action="store_true", help="glibc malloc defaults (hydra-server tunes it)")
     args = ap.parse_args(argv)
+    if not args.no_tune_malloc:  # as hydra-server runs
+        from hydra_server.serving.malloc import tune_malloc
+
+        tune_malloc()
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = get_preset(args.preset)

@@ -191,7 +191,8 @@ def _count_plan(model, planner, history, goal, seed: int) -> dict:
 
 
 def _roofline(model, planner, history, goal, dev, seed: int, *, iterations: int, candidates: int, horizon: int,
-              horizon_cap: int, image_goal: bool, matmul_n: int | None, matmul_repeats: int) -> dict:
+              horizon_cap: int, image_goal: bool, matmul_n: int | None, matmul_repeats: int,
+              matmul_dtype: torch.dtype = torch.float32) -> dict:
     from .benchmarking.flops import dlp_plan_flops, matmul_gflops
     from .model.config import get_preset
 
@@ -201,7 +202,7 @@ def _roofline(model, planner, history, goal, dev, seed: int, *, iterations: int,
                         horizon=horizon, image_goal=image_goal, vae_flops=cs["vae_encode"])
     components = {k: {"analytic": an[k], "counted": cs[k]}
                   for k in ("vae_encode", "history_encode", "prior_decode", "search", "flow_decode")}
-    mm = matmul_gflops(dev, matmul_n, matmul_repeats)
+    mm = matmul_gflops(dev, matmul_n, matmul_repeats, matmul_dtype)
     paper = get_preset("paper")
     paper_h = min(horizon_cap, paper.horizon)
     roofline_ms = an["total"] / (mm["gflops"] * 1e9) * 1e3
@@ -264,8 +265,12 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
               warmup: int = 1, iterations: int = PAPER_ITERATIONS, candidates: int = PAPER_CANDIDATES,
               horizon: int = PAPER_HORIZON, *, sections=SECTIONS, quick: bool = False, grpc_repeats: int | None = None,
               robots=None, concurrency_plans: int | None = None, matmul_n: int | None = None,
-              progress: bool = False, compile: bool = False) -> dict:
+              progress: bool = False, compile: bool = False, precision: str = "fp32") -> dict:
     """Run the requested ``sections`` (see the module docstring); the report as a dict.
+
+    ``precision``: "fp32" (the reference), "bf16" or "auto" as hydra-server --precision: every
+    section's model calls run under it (the loopback server's too) and the roofline divides by the
+    matmul rate in that dtype.
 
     ``compile``: torch.compile the intent decoder (:mod:`.serving.compile`), warmed on the DLP
     plan at N x B x h before anything is timed; every section then runs with it (shapes that were
@@ -288,7 +293,10 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device='cuda' is invalid: CUDA is not available")
+    from .serving.precision import autocast_context, resolve_precision
+
     config = get_preset(preset)
+    prec = resolve_precision(precision, dev)
     h = min(horizon, config.horizon)
     run_dlp = "dlp" in planners
     skipped = [s for s in sections if s in DLP_SECTIONS and not run_dlp]
@@ -297,6 +305,10 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     rep: dict = {}
 
     def compute():
+        with autocast_context(prec, dev)():  # thread-local: entered on the thread that computes
+            return sections()
+
+    def sections():
         # Model build and the in-process sections on their own thread, which ends before the
         # loopback server's model worker starts: one OpenMP team at a time, as in hydra-server
         # (see hydra_server.serving.worker); two would slow every plan on both.
@@ -308,7 +320,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
         goal = Goal(position=[6.0, 1.0], latent=torch.randn(config.latent_channels, config.latent_size,
                                                             config.latent_size, generator=g), visible=True)
         rep.update({
-            "preset": preset, "device": str(dev),
+            "preset": preset, "device": str(dev), "precision": prec,
+            "autocast": torch.is_autocast_enabled(dev.type),  # what the sections really ran under
             "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or "cpu",
             "torch": torch.__version__, "threads": torch.get_num_threads(),
             "trainable_parameters": model.trainable_parameters(),
@@ -369,7 +382,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
             roof = _roofline(model, dlp, history, goal, dev, seed, iterations=iterations, candidates=candidates,
                              horizon=h, horizon_cap=horizon, image_goal=goal.visible and dlp.config.weights.img > 0,
                              matmul_n=matmul_n or (512 if quick and dev.type == "cpu" else None),
-                             matmul_repeats=3 if quick else 5)
+                             matmul_repeats=3 if quick else 5,
+                         matmul_dtype=torch.bfloat16 if prec == "bf16" else torch.float32)
             if "dlp" in p50:
                 dlp_ms = p50["dlp"]
             else:  # the planners section was not run: time DLP here
@@ -413,12 +427,12 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
 
         robots = tuple(robots or ((1, 2) if quick else (1, 2, 4, 8)))
         _log(progress, "starting the loopback server")
-        with LoopbackServer(model, max_queue=max(16, 2 * max(robots))) as server:
+        with LoopbackServer(model, max_queue=max(16, 2 * max(robots)), precision=prec) as server:
             if "grpc" in todo:
                 _log(progress, "grpc overhead")
                 n = grpc_repeats or (3 if quick else max(20, repeats))
                 rep["grpc"] = grpc_overhead(model, server, iterations=iterations, candidates=candidates, horizon=h,
-                                            repeats=n, warmup=1 if quick else 2, seed=seed + 1)
+                                            repeats=n, warmup=1 if quick else 2, seed=seed + 1, precision=prec)
                 rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_per_call_ms_p50"]
             if "concurrency" in todo:
                 _log(progress, f"concurrency R in {robots}")
@@ -450,7 +464,8 @@ def _g(x: float) -> str:
 
 def format_report(rep: dict) -> str:
     """The report as readable tables."""
-    lines = [f"hydra-bench preset={rep['preset']} device={rep['device']} ({rep['device_name']}), "
+    lines = [f"hydra-bench preset={rep['preset']} device={rep['device']} ({rep['device_name']}) "
+             f"{rep.get('precision', 'fp32')}, "
              f"N={rep['iterations']} B={rep['candidates']} h={rep['horizon']}, {rep['repeats']} repeats, "
              f"{rep['threads']} torch threads"
              + (f", load {rep['loadavg_1m']:.1f} on {rep['cpu_count']} cores" if rep.get("loadavg_1m") is not None
@@ -520,7 +535,7 @@ def format_report(rep: dict) -> str:
         lines += [f"{'total':<16}{_g(rf['flops']):>12}{_g(rf['flops_counted']):>12}   "
                   f"(|analytic - counted| / counted = {100 * rf['relative_error']:.2f} %; VAE counted in both)",
                   f"stock FlopCounterMode: {_g(rf['flops_counted_stock'])}FLOP (no attention on CPU)",
-                  f"matmul {rf['matmul']['n']}^3 float32: {rf['matmul_gflops']:.1f} GFLOP/s -> roofline "
+                  f"matmul {rf['matmul']['n']}^3 {rf['matmul']['dtype']}: {rf['matmul_gflops']:.1f} GFLOP/s -> roofline "
                   f"{rf['roofline_ms']:.3f} ms; plan p50 {rf['plan_time_ms_p50']:.1f} ms = "
                   f"{rf['roofline_ratio']:.1f}x roofline ({rf['achieved_gflops']:.2f} GFLOP/s achieved)",
                   f"(paper preset at N={rep['iterations']} B={rep['candidates']} h={rf['paper_horizon']}: "
@@ -591,6 +606,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", default=None, help="comma-separated R values for the concurrency rows "
                                                    "(default 1,2,4,8)")
     ap.add_argument("--concurrency-plans", type=int, default=None, help="plans per R level (default 32)")
+    ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
+                    help="model arithmetic for every section, as hydra-server --precision (default fp32, "
+                         "the reference; hydra-server defaults to auto)")
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the intent decoder first (warmed on the DLP plan), as hydra-server --compile")
     ap.add_argument("--no-tune-malloc", action="store_true",
@@ -640,7 +658,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = run_bench(args.preset, args.device, repeats, names, args.seed, warmup, sections=sections,
                         quick=args.quick, grpc_repeats=args.grpc_repeats, robots=robots,
-                        concurrency_plans=args.concurrency_plans, progress=args.progress, compile=args.compile)
+                        concurrency_plans=args.concurrency_plans, progress=args.progress, compile=args.compile,
+                        precision=args.precision)
     finally:  # main() is also called in-process (tests): leave torch as it was
         torch.set_num_threads(threads_before)
     rep["malloc_tuning"] = malloc

@@ -41,6 +41,7 @@ def quick_report(tmp_path_factory, one_thread):
 
 def test_quick_run_reports_every_section(quick_report):
     rep = quick_report
+    assert rep["precision"] == "fp32" and not rep["autocast"]  # the reference unless asked
     for key in ("dlp_cem_ratio", "dlp_mppi_ratio", "roofline_ratio", "grpc_overhead_ms_p50", "plan_time_ms_p50",
                 "stages", "sweep", "roofline", "grpc", "concurrency", "client"):
         assert key in rep, key
@@ -146,3 +147,14 @@ def test_compile_flag_warms_the_dlp_shapes_before_timing(tmp_path, one_thread, c
         pytest.skip(f"no working torch.compile here: {cp['failed']}")
     assert cp["graphs"] == 2 and cp["warm_s"] > 0  # the prior pass and the candidates', compiled up front
     assert "intent decoder compiled" in capsys.readouterr().out
+
+
+def test_precision_flag_runs_sections_and_roofline_in_bf16(tmp_path, one_thread):
+    from hydra_server.bench import main
+
+    out = tmp_path / "bench.json"
+    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--sections",
+                 "planners,roofline,grpc", "--planners", "dlp", "--precision", "bf16", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["precision"] == "bf16" and rep["autocast"] and rep["roofline"]["matmul"]["dtype"] == "bfloat16"
+    assert rep["plan_time_ms_p50"]["dlp"] > 0 and math.isfinite(rep["grpc_overhead_ms_p50"])

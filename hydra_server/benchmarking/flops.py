@@ -172,15 +172,17 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repeats: int = 5) -> dict:
-    """Best-of-``repeats`` float32 throughput of one n x n x n ``torch.mm`` (default n: 1024 on
-    CPU, 4096 on CUDA), with the current torch thread count; ``{"gflops", "n", "best_ms", ...}``."""
+def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repeats: int = 5,
+                  dtype: torch.dtype = torch.float32) -> dict:
+    """Best-of-``repeats`` throughput of one n x n x n ``torch.mm`` in ``dtype`` (float32, or
+    bfloat16 for plans under bf16 autocast; default n: 1024 on CPU, 4096 on CUDA), with the
+    current torch thread count; ``{"gflops", "n", "best_ms", ...}``."""
     dev = torch.device(device)
     n = n or (4096 if dev.type == "cuda" else 1024)
     g = torch.Generator().manual_seed(0)
-    a = torch.randn(n, n, generator=g).to(dev)
-    b = torch.randn(n, n, generator=g).to(dev)
-    out = torch.empty(n, n, device=dev)
+    a = torch.randn(n, n, generator=g).to(dev, dtype)
+    b = torch.randn(n, n, generator=g).to(dev, dtype)
+    out = torch.empty(n, n, device=dev, dtype=dtype)
     for _ in range(2):
         torch.mm(a, b, out=out)
     _sync(dev)
@@ -192,7 +194,7 @@ def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repe
         _sync(dev)
         best = min(best, time.perf_counter() - t0)
     rep = {"gflops": 2 * n ** 3 / best / 1e9, "n": n, "best_ms": best * 1e3, "repeats": repeats,
-           "dtype": "float32", "threads": torch.get_num_threads()}
+           "dtype": str(dtype).removeprefix("torch."), "threads": torch.get_num_threads()}
     if dev.type == "cuda":
         rep["tf32"] = bool(torch.backends.cuda.matmul.allow_tf32)
     return rep

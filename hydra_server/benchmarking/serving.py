@@ -51,8 +51,9 @@ class LoopbackServer:
     """``with LoopbackServer(model) as srv: HydraClient(srv.target)``: a HydraServer on
     127.0.0.1 (any free port) in a background event-loop thread, stopped on exit."""
 
-    def __init__(self, model, max_queue: int = 16, start_timeout: float = 120.0):
+    def __init__(self, model, max_queue: int = 16, start_timeout: float = 120.0, precision: str = "fp32"):
         self.model, self.max_queue, self.start_timeout = model, max_queue, start_timeout
+        self.precision = precision
         self.server = self.port = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -69,7 +70,8 @@ class LoopbackServer:
         self._thread.start()
         try:
             fut = asyncio.run_coroutine_threadsafe(
-                create_server(self.model, port=0, max_queue=self.max_queue, reflection=False), self.loop)
+                create_server(self.model, port=0, max_queue=self.max_queue, reflection=False,
+                              precision=self.precision), self.loop)
             self.server, self.port = fut.result(self.start_timeout)
         except BaseException:
             self._stop_loop()
@@ -114,13 +116,16 @@ def plan_request(observations, *, iterations: int, candidates: int, horizon: int
 
 
 def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates: int, horizon: int,
-                  repeats: int = 20, warmup: int = 2, seed: int = 1) -> dict:
-    """In-process vs loopback-gRPC DLP plans of one request, interleaved; times in ms."""
+                  repeats: int = 20, warmup: int = 2, seed: int = 1, precision: str = "fp32") -> dict:
+    """In-process vs loopback-gRPC DLP plans of one request, interleaved; times in ms. Both
+    under ``precision`` (the server's, as ``server`` was started with it)."""
     from hydra_client import HydraClient
 
     from ..planning.dlp import DiscreteLatentPlanner, DLPConfig
     from ..serving import wire
+    from ..serving.precision import autocast_context
 
+    autocast = autocast_context(precision, next(model.parameters()).device)
     c = model.config
     K, S = c.context_length, c.image_size
     obs = synthetic_observations(c, seed=0)
@@ -133,7 +138,8 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
         entries = wire.decode_history(req.history, S, K)
         goal = wire.goal_spec(req.goal, S).resolve(entries[-1].pose)
         history = wire.build_history(entries, S, K)
-        plan = planner.plan(history, goal, generator=torch.Generator().manual_seed(seed))
+        with autocast():
+            plan = planner.plan(history, goal, generator=torch.Generator().manual_seed(seed))
         return plan, (time.perf_counter() - t0) * 1e3
 
     def in_process():
