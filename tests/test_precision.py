@@ -47,6 +47,27 @@ def test_bf16_stays_within_tolerance_of_fp32():
     assert _rel(det16.pose_deltas, det32.pose_deltas) < 0.05 and _rel(det16.actions, det32.actions) < 0.05
 
 
+def test_executed_commands_are_flow_decoded_in_fp32_under_bf16():
+    from hydra_server.planning import History
+    from hydra_server.planning.context import PlanningContext
+
+    model = tiny_model(7)
+    c = model.config
+    g = torch.Generator().manual_seed(1)
+    K, H = c.context_length, c.horizon
+    hist = History(poses=torch.zeros(K, 3), actions=torch.zeros(K, 2),
+                   latents=torch.randn(K, c.latent_channels, c.latent_size, c.latent_size, generator=g))
+    codes = torch.randint(0, c.pose_codebook_size, (1, H), generator=g)
+    acodes = torch.randint(0, c.action_codebook_size, (1, H), generator=g)
+    with torch.inference_mode():
+        ctx = PlanningContext(model, hist, H)
+        ref = ctx.flow_decode(codes, acodes, torch.Generator().manual_seed(2))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = ctx.flow_decode(codes, acodes, torch.Generator().manual_seed(2))
+    for a, b in zip(out, ref):  # the same fp32 computation: bit for bit, not merely close
+        assert a.dtype == torch.float32 and torch.equal(a, b)
+
+
 @pytest.fixture(scope="module")
 def bf16_server():
     s = ServerThread(tiny_model(6), precision="bf16")

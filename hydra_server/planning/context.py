@@ -109,8 +109,13 @@ class PlanningContext:
     def flow_decode(self, pose_codes: torch.Tensor, action_codes: torch.Tensor,
                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The flow heads (NFE from the config, 10 in the paper) on codes (B, h) -> integrated
-        poses (B, h, 3) and actions (B, h, 2)."""
+        poses (B, h, 3) and actions (B, h, 2).
+
+        Always in fp32, autocast or not: these are the commands the robot executes, and at the
+        winner's batch of one the bf16 casts cost more than they save (small preset on an AMX
+        CPU: 23 ms under bf16 autocast against 14 ms in fp32, ``hydra-bench --precision bf16``)."""
         m = self.model
-        deltas = m.flow_decode_pose(m.pose_codebook.lookup(pose_codes), generator=generator)
-        actions = m.flow_decode_action(m.action_codebook.lookup(action_codes), generator=generator)
+        with torch.autocast(self.device.type, enabled=False):
+            deltas = m.flow_decode_pose(m.pose_codebook.lookup(pose_codes).float(), generator=generator)
+            actions = m.flow_decode_action(m.action_codebook.lookup(action_codes).float(), generator=generator)
         return integrate_deltas(deltas), actions

@@ -1,7 +1,8 @@
 """Reduced precision for serving: bf16 autocast where the hardware runs it fast.
 
 ``--precision`` ``fp32`` (the reference), ``bf16`` (autocast to bfloat16: matmuls and attention in
-bf16, reductions and the VQ/cost arithmetic that autocast keeps in fp32 stay fp32), or ``auto``
+bf16, reductions and the VQ/cost arithmetic that autocast keeps in fp32 stay fp32, and the
+winner's flow decode into executed commands runs fp32 regardless), or ``auto``
 (default): bf16 on CUDA devices with bf16 support and on CPUs with AMX or AVX512-BF16, else fp32.
 
 Measured (benchmarks/bench_precision.py, ``small``, 3 x 18 x 12, 2 CPU threads of a Xeon with AMX):
