@@ -383,7 +383,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
                              horizon=h, horizon_cap=horizon, image_goal=goal.visible and dlp.config.weights.img > 0,
                              matmul_n=matmul_n or (512 if quick and dev.type == "cpu" else None),
                              matmul_repeats=3 if quick else 5,
-                         matmul_dtype=torch.bfloat16 if prec == "bf16" else torch.float32)
+                             matmul_dtype=torch.bfloat16 if prec == "bf16" else torch.float32)
             if "dlp" in p50:
                 dlp_ms = p50["dlp"]
             else:  # the planners section was not run: time DLP here

@@ -116,6 +116,6 @@ class PlanningContext:
         CPU: 23 ms under bf16 autocast against 14 ms in fp32, ``hydra-bench --precision bf16``)."""
         m = self.model
         with torch.autocast(self.device.type, enabled=False):
-            deltas = m.flow_decode_pose(m.pose_codebook.lookup(pose_codes).float(), generator=generator)
-            actions = m.flow_decode_action(m.action_codebook.lookup(action_codes).float(), generator=generator)
+            deltas = m.flow_decode_pose(m.pose_codebook.lookup(pose_codes), generator=generator)
+            actions = m.flow_decode_action(m.action_codebook.lookup(action_codes), generator=generator)
         return integrate_deltas(deltas), actions

@@ -22,7 +22,7 @@ import ctypes
 import ctypes.util
 import logging
 import platform
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 __all__ = ["MallocTuning", "tune_malloc"]
 
@@ -38,7 +38,7 @@ class MallocTuning:
     # Blocks up to this size come from the heap, not fresh mmaps: glibc's maximum, above the
     # small preset's largest activation (the paper preset's larger ones stay mmapped on CPU).
     mmap_threshold: int = _MMAP_THRESHOLD_MAX
-    # Free memory at a heap's top kept instead of trimmed: a plan's working set is a few hundred MB.
+    # Free memory at a heap's top kept instead of trimmed, up to well above one plan's working set.
     trim_threshold: int = 1 << 30
     # Extra grown per heap extension, so a plan's allocations do not grow the heap piecemeal.
     top_pad: int = 64 << 20
@@ -72,5 +72,5 @@ def tune_malloc(tuning: MallocTuning | None = None) -> dict[str, int] | None:
             applied[name] = value
         else:
             log.warning("mallopt refused %s=%d", name, value)
-    log.debug("malloc tuned: %s", applied or asdict(tuning))
+    log.debug("malloc tuned: %s", applied)
     return applied

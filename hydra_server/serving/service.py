@@ -669,20 +669,21 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         lazy initialisation (kernels, allocator) here instead of on a robot's first request.
         Returns its duration in seconds."""
         t0 = time.perf_counter()
-        choice = self.factory.for_plan(hydra_pb2.PlanOptions(iterations=1, candidates=2))
         entries = [wire.ObservationEntry(0.0, None, np.zeros(3), None)]
         goal = wire.TargetSpec(np.array([[1.0, 0.0]]), False, hydra_pb2.FRAME_ROBOT).resolve(np.zeros(3))
-        await self._run_plan(None, choice, entries, goal, received=t0, received_mono=time.monotonic(),
-                             call_deadline=None, decode_s=0.0, rid="warmup", omit_candidates=True)
+
+        async def plan(options: hydra_pb2.PlanOptions) -> None:
+            await self._run_plan(None, self.factory.for_plan(options), entries, goal, received=time.perf_counter(),
+                                 received_mono=time.monotonic(), call_deadline=None, decode_s=0.0, rid="warmup",
+                                 omit_candidates=True)
+
+        await plan(hydra_pb2.PlanOptions(iterations=1, candidates=2))
         if self.compiled is not None:
             # The default request's shapes (DLP N x B x H: the prior pass and the candidates'),
             # twice: compiled now, not on a robot's first call; CUDA graphs record on the second.
-            default = self.factory.for_plan(hydra_pb2.PlanOptions())
             with self.compiled.warming():
                 for _ in range(2):
-                    await self._run_plan(None, default, entries, goal, received=time.perf_counter(),
-                                         received_mono=time.monotonic(), call_deadline=None, decode_s=0.0,
-                                         rid="warmup", omit_candidates=True)
+                    await plan(hydra_pb2.PlanOptions())
             if self.compiled.failed:
                 log.warning("serving the eager decoder: %s", self.compiled.failed)
             else:

@@ -152,7 +152,7 @@ def decode_image(msg: hydra_pb2.Image, size: int, field: str) -> torch.Tensor:
     No torch kernel runs here (the result is a view of the decoded array): this runs on the
     decode pool, and a torch op big enough to go parallel would start an OpenMP thread team owned
     by that thread. With more teams than cores libgomp stops spinning between parallel regions,
-    and every plan on the model worker then runs measurably slower (``hydra-bench``, grpc rows).
+    and every plan on the model worker then runs measurably slower (``benchmarks/bench_threads.py``).
     The planner scales to [0, 1] on the worker (:func:`hydra_server.planning.types.pixels`)."""
     kind = msg.WhichOneof("data")
     if kind == "encoded":
