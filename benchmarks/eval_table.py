@@ -1,13 +1,14 @@
-"""The paper's planning table in closed loop: planner x scenario (Table global_planning) and the
-avoidance-cost ablations (Table avoidance_cost_ablation), on one checkpoint.
+"""The paper's planning table in closed loop: planner x scenario (Table global_planning), the
+avoidance-cost ablations (Table avoidance_cost_ablation) and the reference rows, on one checkpoint.
 
 Starts one ``hydra-server`` in-process on the checkpoint (port 0), runs ``hydra_sim.evaluate`` for
 every requested row through ``hydra_client`` (the robot's own path), writes one JSON per row and
-prints a Markdown table.
+prints a Markdown table with each row's failure classes. ``expert`` (A* with the map: the
+ceiling) and ``pursuit`` (straight at the goal without a map: the floor) rows need no model.
 
-    python benchmarks/eval_table.py --checkpoint demo --seed 100 --trials 10 \
-        --rows dlp:unobstructed dlp:obstructed dlp:corner mppi:obstructed dlp:obstructed:prior \
-        --out eval_results/
+    python benchmarks/eval_table.py --checkpoint demo --seed 500 --trials 10 \
+        --rows dlp:unobstructed dlp:obstructed dlp:corner expert:corner pursuit:obstructed \
+        --charge-latency 0.9 --executor track --plot plots/ --out eval_results/
 """
 from __future__ import annotations
 
@@ -20,9 +21,10 @@ import time
 from pathlib import Path
 
 from hydra_client import HydraClient
-from hydra_sim.evaluate import ABLATIONS, MAX_TIME, evaluate
+from hydra_sim.cli import charge_latency
+from hydra_sim.evaluate import ABLATIONS, EXECUTORS, MAX_TIME, OUTCOMES, REFERENCES, evaluate
 
-PLANNERS = ("dlp", "cem", "mppi")
+PLANNERS = ("dlp", "cem", "mppi") + REFERENCES
 SCENARIOS = ("unobstructed", "obstructed", "corner")
 
 
@@ -38,16 +40,24 @@ def parse_row(text: str) -> tuple[str, str, str | None]:
 
 
 def markdown(rows: list[dict]) -> str:
-    head = ("| planner | scenario | ablate | SR | time (s) | collisions | plan p50 (ms) | plan p95 (ms) | "
-            "iterations | seeds |\n|---|---|---|---|---|---|---|---|---|---|")
+    head = ("| planner | executor | scenario | ablate | SR | failures | closest (m, median) | time (s) | "
+            "track err 1 s (m, mean) | plan p50 (ms) | charge | seeds |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
+
+    def num(v, fmt):
+        return "-" if v is None or v != v else format(v, fmt)
+
     for s in rows:
         t, sd = s["traversal_time_s"], s["traversal_time_std_s"]
         seeds = sorted({r["scene_seed"] for r in s["per_trial"]})
+        fails = ", ".join(f"{k} {s['outcomes'][k]}" for k in OUTCOMES if k != "success" and s["outcomes"].get(k))
+        charge = s["charge_latency"] if isinstance(s["charge_latency"], str) else f"{s['charge_latency']:g} s"
         lines.append(
-            f"| {s['planner']} | {s['scenario']} | {s['ablate'] or '-'} | {s['successes']}/{s['trials']} | "
-            f"{'-' if t is None else f'{t:.1f} ± {sd:.1f}'} | {s['collisions']} | "
-            f"{s['plan_time_p50_ms']:.0f} | {s['plan_time_p95_ms']:.0f} | {s['iterations_done_mean']:.2f} | "
+            f"| {s['planner']} | {s['executor'] or '-'} | {s['scenario']} | {s['ablate'] or '-'} | "
+            f"{s['successes']}/{s['trials']} | {fails or '-'} | {num(s['closest_approach_median_m'], '.2f')} | "
+            f"{'-' if t is None else f'{t:.1f} ± {sd:.1f}'} | {num(s['tracking_error_1s_mean_m'], '.2f')} | "
+            f"{num(s['plan_time_p50_ms'], '.0f')} | {charge if s['planner'] not in REFERENCES else '-'} | "
             f"{seeds[0]}-{seeds[-1]} |")
     return "\n".join(lines)
 
@@ -64,6 +74,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="eval_results", help="folder for one JSON per row and table.md")
     ap.add_argument("--weights", default="", metavar="TERM=V[,TERM=V...]",
                     help="KPC weights for every row (e.g. prior=0.02); an ablation still zeroes its term")
+    ap.add_argument("--executor", default="actions", choices=EXECUTORS,
+                    help="actions: ACT-blended action chunks; track: PathTracker on the plans' pose paths")
+    ap.add_argument("--charge-latency", default="measured", type=charge_latency, metavar="measured|SECONDS",
+                    help="simulated seconds per plan: the measured latency or a fixed charge (the paper's 0.9)")
+    ap.add_argument("--plot", metavar="DIR", help="a top-down PNG per trial in this folder")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's); 1 lets two evaluations share two cores")
     args = ap.parse_args(argv)
@@ -79,6 +94,8 @@ def main(argv=None) -> int:
     from hydra_server.serving.cli import load_model
     from hydra_server.serving.server import create_server
 
+    if args.plot:
+        Path(args.plot).mkdir(parents=True, exist_ok=True)
     loaded = load_model(args.checkpoint, args.device)
     loop = asyncio.new_event_loop()
     threading.Thread(target=loop.run_forever, daemon=True).start()
@@ -95,18 +112,20 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
 
                 def progress(i, r):
-                    status = "success" if r.success else ("collision" if r.collided else "timeout")
                     print(f"  [{planner}:{scenario}:{ablate or '-'} {i + 1}/{args.trials}] seed {r.scene_seed} yaw "
-                          f"{r.start_yaw_offset_deg:+.0f}: {status} {r.time_s:.1f} s, {r.plans} plans, "
-                          f"final {r.final_distance_m:.2f} m", flush=True)
+                          f"{r.start_yaw_offset_deg:+.0f}: {r.outcome} {r.time_s:.1f} s, {r.plans} plans, "
+                          f"closest {r.closest_approach_m:.2f} m", flush=True)
 
                 s = evaluate(client, family=scenario, planner=planner, trials=args.trials, seed=args.seed,
                              ablate=ablate, image_size=info.image_size, context_length=info.context_length,
-                             max_time=args.max_time, progress=progress, weights=weights or None)
+                             max_time=args.max_time, progress=progress, weights=weights or None,
+                             executor=args.executor, charge_latency=args.charge_latency, plot_dir=args.plot)
                 s["model"] = {"preset": info.preset, "trained": info.trained, "checkpoint": args.checkpoint}
                 s["wall_s"] = time.perf_counter() - t0
                 s["max_time_s"] = args.max_time
                 name = f"{planner}_{scenario}" + (f"_no-{ablate}" if ablate else "")
+                if planner not in REFERENCES:
+                    name += f"_{args.executor}"
                 (out / f"{name}.json").write_text(json.dumps(s, indent=2))
                 done.append(s)
                 print(markdown([s]).splitlines()[-1], flush=True)

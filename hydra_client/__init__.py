@@ -9,6 +9,7 @@ checks ``sys.modules``).
 - :class:`DriveSession`: background Drive stream; ``send_observation`` never blocks the control
   loop; ``command(now)`` gives a safe (v, w) at any rate (blending + deadman); reconnects.
 - :func:`ensemble` / :class:`ChunkBlender`: ACT temporal ensembling of action chunks.
+- :class:`PathTracker`: follows the ensembled pose paths of the newest plans with odometry feedback.
 - :class:`Deadman`: bounded-deceleration stop on plan expiry or link loss.
 - :func:`tls_credentials`: TLS / mutual-TLS credentials; ``HydraClient(token=...)`` for bearer tokens.
 - :func:`observation`, :func:`encode_image`: message helpers; :class:`Plan`,
@@ -34,6 +35,7 @@ from hydra_client.messages import (
 )
 from hydra_client.metrics import ClientMetrics
 from hydra_client.session import DriveSession, SessionStats
+from hydra_client.tracking import PathTracker
 
 __all__ = [
     "HydraClient",
@@ -47,6 +49,7 @@ __all__ = [
     "ChunkBlender",
     "Chunk",
     "ensemble",
+    "PathTracker",
     "Deadman",
     "ClientMetrics",
     "observation",

@@ -3,9 +3,11 @@
 - ``hydra-sim record --out DIR --episodes N --seed S [--families F ...] [--image-size 64]
   [--workers 1]``: expert demonstrations in the GNM layout (see :mod:`hydra_sim.record`), with a
   summary (kept/discarded per family, frames, time).
-- ``hydra-sim eval --server HOST:PORT --planner dlp|cem|mppi --scenario unobstructed|obstructed|corner
-  --trials 10 --seed S [--ablate prior|vq|ent|img] [--json FILE]``: the closed-loop evaluation
-  against a running ``hydra-server`` through ``hydra_client`` (see :mod:`hydra_sim.evaluate`).
+- ``hydra-sim eval --server HOST:PORT --planner dlp|cem|mppi|expert|pursuit --scenario
+  unobstructed|obstructed|corner --trials 10 --seed S [--ablate prior|vq|ent|img]
+  [--executor actions|track] [--charge-latency measured|SECONDS] [--plot DIR] [--json FILE]``:
+  the closed-loop evaluation against a running ``hydra-server`` through ``hydra_client`` (see
+  :mod:`hydra_sim.evaluate`); ``expert`` and ``pursuit`` are the reference rows (no server).
 """
 from __future__ import annotations
 
@@ -23,6 +25,19 @@ def _families(values) -> list[str]:
     if bad:
         raise argparse.ArgumentTypeError(f"unknown families {bad}; choose from {', '.join(ALL_FAMILIES)}")
     return out
+
+
+def charge_latency(text: str) -> float | None:
+    """``measured`` -> None; a number of seconds >= 0 -> that number."""
+    if text == "measured":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not (v >= 0 and v < 1e6):
+        raise argparse.ArgumentTypeError(f"expected 'measured' or seconds >= 0, got {text!r}")
+    return v
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -43,14 +58,22 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     rec.add_argument("--quiet", action="store_true")
     ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server")
-    ev.add_argument("--server", required=True, help="HOST:PORT of a running hydra-server")
-    ev.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi"))
+    ev.add_argument("--server", help="HOST:PORT of a running hydra-server (not needed for expert/pursuit)")
+    ev.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi", "expert", "pursuit"),
+                    help="expert = A* on the map (ceiling), pursuit = straight at the goal without a map (floor)")
     ev.add_argument("--scenario", default="obstructed", choices=("unobstructed", "obstructed", "corner"))
     ev.add_argument("--trials", type=int, default=10)
     ev.add_argument("--seed", type=int, default=0, help="first scene seed (5 headings per scene)")
     ev.add_argument("--ablate", choices=("prior", "vq", "ent", "img"), help="zero one KPC weight")
     ev.add_argument("--max-time", type=float, default=180.0, help="simulated seconds per trial")
     ev.add_argument("--timeout", type=float, default=300.0, help="deadline of each Plan call, seconds")
+    ev.add_argument("--executor", default="actions", choices=("actions", "track"),
+                    help="how the robot executes plans: their action chunks (ACT blending) or their pose "
+                         "paths (PathTracker, odometry feedback)")
+    ev.add_argument("--charge-latency", default="measured", type=charge_latency, metavar="measured|SECONDS",
+                    help="simulated seconds each plan costs: the measured latency, or a fixed charge "
+                         "(the paper's 0.9, say) to compare models across machines")
+    ev.add_argument("--plot", metavar="DIR", help="write a top-down PNG per trial here")
     ev.add_argument("--json", help="write the summary and per-trial results here")
     ev.add_argument("--quiet", action="store_true")
     return ap
@@ -62,30 +85,47 @@ def _eval(args) -> int:
     from hydra_client import HydraClient, HydraError
     from hydra_sim.evaluate import evaluate
 
+    from pathlib import Path
+
+    from hydra_sim.evaluate import REFERENCES
+
     if args.trials < 1 or args.max_time <= 0:
         raise SystemExit("hydra-sim eval: --trials must be >= 1 and --max-time > 0")
-    client = HydraClient(args.server, timeout=args.timeout)
+    reference = args.planner in REFERENCES
+    if not reference and not args.server:
+        raise SystemExit(f"hydra-sim eval: --planner {args.planner} needs --server HOST:PORT")
+    if args.plot:
+        Path(args.plot).mkdir(parents=True, exist_ok=True)
+
+    def progress(i, r):
+        if not args.quiet:
+            print(f"[{i + 1}/{args.trials}] seed {r.scene_seed} yaw {r.start_yaw_offset_deg:+.0f} deg: {r.outcome} "
+                  f"in {r.time_s:.1f} s, {r.plans} plans, closest {r.closest_approach_m:.2f} m, "
+                  f"final distance {r.final_distance_m:.2f} m", flush=True)
+
+    client = None if reference else HydraClient(args.server, timeout=args.timeout)
+    info = None
     try:
-        info = client.model_info()
-
-        def progress(i, r):
-            if not args.quiet:
-                status = "success" if r.success else ("collision" if r.collided else "timeout")
-                print(f"[{i + 1}/{args.trials}] seed {r.scene_seed} yaw {r.start_yaw_offset_deg:+.0f} deg: {status} "
-                      f"in {r.time_s:.1f} s, {r.plans} plans, final distance {r.final_distance_m:.2f} m", flush=True)
-
+        image_size, context_length = 64, 8
+        if client is not None:
+            info = client.model_info()
+            image_size, context_length = info.image_size, info.context_length
         summary = evaluate(client, family=args.scenario, planner=args.planner, trials=args.trials, seed=args.seed,
-                           ablate=args.ablate, image_size=info.image_size, context_length=info.context_length,
-                           max_time=args.max_time, progress=progress)
+                           ablate=args.ablate, image_size=image_size, context_length=context_length,
+                           max_time=args.max_time, progress=progress, executor=args.executor,
+                           charge_latency=args.charge_latency, plot_dir=args.plot)
     except HydraError as e:
         raise SystemExit(f"hydra-sim eval: {e}")
     finally:
-        client.close()
-    summary["model"] = {"preset": info.preset, "trained": info.trained}
+        if client is not None:
+            client.close()
+    if info is not None:
+        summary["model"] = {"preset": info.preset, "trained": info.trained}
     t = summary["traversal_time_s"]
+    plan_t = "" if reference else (f", plan time p50 {summary['plan_time_p50_ms']:.0f} ms "
+                                   f"p95 {summary['plan_time_p95_ms']:.0f} ms")
     print(f"{args.planner} on {args.scenario} (ablate={args.ablate}): success {summary['successes']}/{args.trials}, "
-          f"collisions {summary['collisions']}, time {'-' if t is None else f'{t:.1f} s'}, plan time p50 "
-          f"{summary['plan_time_p50_ms']:.0f} ms p95 {summary['plan_time_p95_ms']:.0f} ms")
+          f"outcomes {summary['outcomes']}, time {'-' if t is None else f'{t:.1f} s'}{plan_t}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(summary, f, indent=2)

@@ -6,11 +6,20 @@ heading ``PAPER_START_YAW_OFFSETS[i % 5]`` (-40..40 deg); success = within 0.5 m
 under 3 minutes of simulated time without a collision.
 
 The simulated robot talks to the server only through :class:`hydra_client.HydraClient` (unary
-Plan) and executes with the client's temporal ensembling (:class:`hydra_client.ChunkBlender`)
-behind its :class:`hydra_client.Deadman`, exactly as a real robot would. Simulated time advances
-by the measured plan latency while the robot keeps executing its previous blended command, so a
-slow planner pays for its latency; between plans the robot runs one control period (dt) at
-``control_hz``.
+Plan) and executes each plan behind its :class:`hydra_client.Deadman`, as a real robot would,
+with one of two executors: ``actions`` (the action chunks, temporally ensembled by
+:class:`hydra_client.ChunkBlender`) or ``track`` (the plans' pose paths, ensembled and followed
+with odometry feedback by :class:`hydra_client.PathTracker`). Simulated time advances by the plan
+latency while the robot keeps executing what it had: ``charge_latency=None`` charges the measured
+latency (what a user of this machine gets), a number charges that many seconds per plan (the
+paper's 0.9 s, say: compares models across machines and loads).
+
+Every trial is classified (:data:`OUTCOMES`, :func:`classify`) and records its closest approach to
+the goal, its driven path, its last plans (world frame, for :func:`plot_trial`) and the
+closed-loop tracking error (where each plan put the robot ``TRACK_CHECK_S`` after its stamp
+against where the robot was then). Reference rows (:func:`run_reference_trial`) bound the table:
+``expert`` (the demonstrator: A* on the map, pure pursuit) and ``pursuit`` (pure pursuit straight
+at the goal, no map).
 """
 
 from __future__ import annotations
@@ -18,21 +27,29 @@ from __future__ import annotations
 import math
 import statistics
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from hydra_client import ChunkBlender, Deadman, HydraClient, observation
+from hydra_client import ChunkBlender, Deadman, HydraClient, PathTracker, observation
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS, generate_scenario
 from hydra_sim.world import SimWorld
 
-__all__ = ["TrialResult", "run_trial", "evaluate", "ABLATIONS", "SUCCESS_RADIUS", "MAX_TIME"]
+__all__ = ["TrialResult", "run_trial", "run_reference_trial", "evaluate", "classify", "plot_trial", "ABLATIONS",
+           "SUCCESS_RADIUS", "MAX_TIME", "OUTCOMES", "EXECUTORS", "REFERENCES", "NEAR_RADIUS"]
 
 SUCCESS_RADIUS = 0.5  # metres (paper)
 MAX_TIME = 180.0  # seconds of simulated time (paper: 3 minutes)
+# A failure that came this close (m) is a near miss: the plan found the goal but not its spot.
+NEAR_RADIUS = 1.5
+TRACK_CHECK_S = 1.0  # seconds after a plan's stamp at which the tracking error is read
+OUTCOMES = ("success", "obstacle_contact", "wall_contact", "missed_lateral", "overshoot", "timeout")
+EXECUTORS = ("actions", "track")
+REFERENCES = ("expert", "pursuit")
 # An ablation zeroes one KPC weight (Table avoidance_cost_ablation; "img" = Table goal_visibility).
 ABLATIONS = ("prior", "vq", "ent", "img")
+PLANS_KEPT = 6  # last plans a trial keeps for its plot
 
 
 @dataclass
@@ -45,9 +62,40 @@ class TrialResult:
     time_s: float  # simulated time at the end of the trial
     final_distance_m: float
     plans: int
+    outcome: str = "timeout"  # one of OUTCOMES
+    contact: str | None = None  # "wall" / "obstacle" when the trial ended in contact
+    closest_approach_m: float = math.inf
+    goal_at_closest: tuple[float, float] = (math.nan, math.nan)  # goal in the robot frame then (lon, lat)
+    tracking_error_m: list[float] = field(default_factory=list)  # per plan, TRACK_CHECK_S after its stamp
     plan_time_ms: list[float] = field(default_factory=list)
     iterations_done: list[int] = field(default_factory=list)
     path: list[tuple[float, float]] = field(default_factory=list)  # world-frame positions, one per plan
+    driven: list[tuple[float, float]] = field(default_factory=list)  # world-frame positions, every 0.25 s
+    last_plans: list[list[tuple[float, float]]] = field(default_factory=list)  # world-frame plan paths
+
+
+def classify(success: bool, contact: str | None, closest: float, goal_at_closest: tuple[float, float]) -> str:
+    """A trial's outcome.
+
+    - ``success``: within SUCCESS_RADIUS without contact.
+    - a near miss (closest approach under NEAR_RADIUS): ``missed_lateral`` when the goal was more
+      to the side than ahead or behind at the closest approach (the path went by beside it),
+      ``overshoot`` when it was behind (the robot reached its line and drove on past it), whatever
+      happened after (a contact after a near miss is still recorded in ``contact``);
+    - otherwise ``obstacle_contact`` / ``wall_contact`` for a trial that ended touching one, or
+      ``timeout`` (never near, never touching: lost, stuck or stopped short).
+    """
+    if success:
+        return "success"
+    lon, lat = goal_at_closest
+    if closest < NEAR_RADIUS and math.isfinite(lon):
+        if abs(lat) >= abs(lon):
+            return "missed_lateral"
+        if lon < 0:
+            return "overshoot"
+    if contact is not None:
+        return f"{contact}_contact"
+    return "timeout"
 
 
 def _weights(ablate: str | None) -> dict[str, float] | None:
@@ -58,19 +106,62 @@ def _weights(ablate: str | None) -> dict[str, float] | None:
     return {ablate: 0.0}
 
 
+def _to_world(poses: np.ndarray, origin) -> list[tuple[float, float]]:
+    ox, oy, oyaw = origin
+    c, s = math.cos(oyaw), math.sin(oyaw)
+    return [(float(ox + c * x - s * y), float(oy + s * x + c * y)) for x, y in np.asarray(poses)[:, :2]]
+
+
+class _Monitor:
+    """Per-tick bookkeeping of a trial: closest approach, driven path, tracking error checks."""
+
+    def __init__(self, world: SimWorld, res: TrialResult):
+        self.world, self.res = world, res
+        self.pending: list[tuple[float, tuple[float, float]]] = []  # (time, expected world xy)
+        self._next_sample = 0.0
+        self.tick()
+
+    def expect(self, plan, origin_world) -> None:
+        k = int(round(TRACK_CHECK_S / plan.dt))
+        if 1 <= k <= len(plan.poses):
+            self.pending.append((plan.observation_stamp + k * plan.dt, _to_world(plan.poses[k - 1:k], origin_world)[0]))
+
+    def tick(self) -> None:
+        w, res = self.world, self.res
+        x, y, yaw = w.world_pose()
+        d = w.distance_to_goal()
+        if d < res.closest_approach_m:
+            res.closest_approach_m = d
+            gx, gy = w.scenario.goal
+            c, s = math.cos(yaw), math.sin(yaw)
+            res.goal_at_closest = (float(c * (gx - x) + s * (gy - y)), float(-s * (gx - x) + c * (gy - y)))
+        if w.time >= self._next_sample - 1e-9:
+            res.driven.append((float(x), float(y)))
+            self._next_sample = w.time + 0.25
+        while self.pending and self.pending[0][0] <= w.time + 1e-9:
+            _, (ex, ey) = self.pending.pop(0)
+            res.tracking_error_m.append(float(math.hypot(ex - x, ey - y)))
+
+
 def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: float, *, planner: str = "dlp",
               ablate: str | None = None, image_size: int = 64, context_length: int = 8,
               max_time: float = MAX_TIME, max_plans: int | None = None, control_hz: float = 20.0,
               use_goal_image: bool = True, seed: int = 0, timeout: float = 120.0,
-              on_plan=None, weights: dict[str, float] | None = None) -> TrialResult:
+              on_plan=None, weights: dict[str, float] | None = None, executor: str = "actions",
+              charge_latency: float | None = None) -> TrialResult:
     """One closed-loop trial; ``max_plans`` bounds the number of plan calls (smoke tests).
     ``on_plan(world, history, plan)`` is called after each plan arrives (before it is executed)."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor={executor!r} is invalid: expected one of {', '.join(EXECUTORS)}")
+    if charge_latency is not None and not (math.isfinite(charge_latency) and charge_latency >= 0):
+        raise ValueError(f"charge_latency={charge_latency!r} is invalid: expected seconds >= 0 or None (measured)")
     scenario = generate_scenario(family, scene_seed, start_yaw_offset=yaw_offset)
     world = SimWorld(scenario, image_size=image_size)
     world.reset()
     dt = world.dt
     history: deque = deque(maxlen=context_length)
-    blender, deadman = ChunkBlender(), Deadman(link_timeout=max_time)  # link liveness = the call's own deadline
+    blender, tracker = ChunkBlender(), PathTracker()
+    deadman = Deadman(link_timeout=max_time)  # link liveness = the call's own deadline
     goal_image = None
     if use_goal_image:
         gx, gy = scenario.goal
@@ -78,18 +169,26 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         goal_image = world.render_at(gx, gy, math.atan2(gy - sy, gx - sx))
     weights = {**(weights or {}), **(_weights(ablate) or {})} or None  # the ablation wins
     res = TrialResult(family, scene_seed, math.degrees(yaw_offset), False, False, 0.0, world.distance_to_goal(), 0)
+    mon = _Monitor(world, res)
+
+    def commanded(now: float):
+        if executor == "track":
+            return tracker.command(now, world.pose())
+        return blender.command(now)
 
     def drive(seconds: float) -> str | None:
-        """Execute the blended, deadman-guarded command for ``seconds``, checking the goal and
-        contacts every control tick (a robot that passes within the radius has arrived, even if
-        its plan would carry it on); "collision", "goal" or None."""
+        """Execute the deadman-guarded command for ``seconds``, checking the goal and contacts
+        every control tick (a robot that passes within the radius has arrived, even if its plan
+        would carry it on); "collision", "goal" or None."""
         tick = 1.0 / control_hz
         left = seconds
         while left > 1e-9:
             piece = min(tick, left)
             now = world.time
-            v, w = deadman.step(now, blender.command(now), link_ok=True)
-            if world.advance(piece, v, w).collided:
+            v, w = deadman.step(now, commanded(now), link_ok=True)
+            hit = world.advance(piece, v, w).collided
+            mon.tick()
+            if hit:
                 return "collision"
             if world.distance_to_goal() <= SUCCESS_RADIUS:
                 return "goal"
@@ -98,7 +197,7 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
 
     def finish(event: str | None) -> bool:
         if event == "collision":
-            res.collided = True
+            res.collided, res.contact = True, world.last_contact
         elif event == "goal":
             res.success = True
         return event is not None
@@ -106,29 +205,81 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
     last_action = (0.0, 0.0)
     while world.time < max_time and (max_plans is None or res.plans < max_plans):
         stamp = world.time
-        history.append(observation(stamp, world.render(), pose=tuple(world.pose()), last_action=last_action))
+        odom = tuple(float(v) for v in world.pose())
+        origin_world = tuple(float(v) for v in world.world_pose())
+        history.append(observation(stamp, world.render(), pose=odom, last_action=last_action))
         visible = bool(use_goal_image and world.goal_visible())
         t0 = time.perf_counter()
         plan = client.plan(list(history), goal_xy=tuple(world.goal_robot()), goal_image=goal_image,
                            goal_visible=visible, planner=planner, weights=weights, seed=seed + res.plans,
                            timeout=timeout)
-        latency = time.perf_counter() - t0
+        latency = time.perf_counter() - t0 if charge_latency is None else charge_latency
         res.plans += 1
-        res.plan_time_ms.append(latency * 1e3)
+        res.plan_time_ms.append((time.perf_counter() - t0) * 1e3)
         res.iterations_done.append(plan.iterations_done)
-        wx, wy, _ = world.world_pose()
-        res.path.append((float(wx), float(wy)))
+        res.path.append(origin_world[:2])
+        res.last_plans = (res.last_plans + [_to_world(plan.poses, origin_world)])[-PLANS_KEPT:]
         if on_plan is not None:
             on_plan(world, list(history), plan)
-        # The robot keeps executing its previous chunks while the server plans.
+        # The robot keeps executing its previous plans while the server plans.
         if finish(drive(min(latency, max_time - world.time))):
             break
         blender.add(plan)
+        tracker.add(plan, odom)
+        mon.expect(plan, origin_world)
         if finish(drive(dt)):
             break
         last_action = tuple(world.velocity)
+    _close(res, world)
+    return res
+
+
+def _close(res: TrialResult, world: SimWorld) -> None:
     res.time_s = world.time
     res.final_distance_m = world.distance_to_goal()
+    res.outcome = classify(res.success, res.contact, res.closest_approach_m, res.goal_at_closest)
+    world.close()
+
+
+def run_reference_trial(kind: str, family: str, scene_seed: int, yaw_offset: float, *,
+                        max_time: float = MAX_TIME) -> TrialResult:
+    """A reference row's trial, no model involved: ``expert`` drives the demonstrator (A* on the
+    scenario's map, smoothing, pure pursuit; default :class:`~hydra_sim.expert.ExpertParams`),
+    ``pursuit`` the same pure pursuit on the straight segment to the goal without a map (the
+    floor a planner must beat: it drives into whatever is in the way)."""
+    from hydra_sim.expert import ExpertParams, PurePursuit, plan_path
+
+    if kind not in REFERENCES:
+        raise ValueError(f"reference={kind!r} is invalid: expected one of {', '.join(REFERENCES)}")
+    scenario = generate_scenario(family, scene_seed, start_yaw_offset=yaw_offset)
+    world = SimWorld(scenario, image_size=16)  # never rendered
+    world.reset()
+    params = ExpertParams()
+    res = TrialResult(family, scene_seed, math.degrees(yaw_offset), False, False, 0.0, world.distance_to_goal(), 0)
+    mon = _Monitor(world, res)
+    if kind == "expert":
+        path = plan_path(scenario, params)
+        grid = scenario.occupancy()
+    else:
+        path = np.array([scenario.start[:2], scenario.goal], float)
+        n = max(2, int(np.linalg.norm(path[1] - path[0]) / 0.05))
+        path = np.linspace(path[0], path[1], n)
+        grid = None
+    if path is not None:
+        ctrl = PurePursuit(path, params, world.dt, world.max_speed, world.max_yaw_rate, world.max_accel,
+                           world.max_yaw_accel, grid=grid)
+        while world.time < max_time:
+            v, w = ctrl(world.world_pose())
+            res.plans += 1
+            hit = world.step(v, w).collided
+            mon.tick()
+            if hit:
+                res.collided, res.contact = True, world.last_contact
+                break
+            if world.distance_to_goal() <= SUCCESS_RADIUS:
+                res.success = True
+                break
+    _close(res, world)
     return res
 
 
@@ -138,31 +289,88 @@ def _percentile(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
 
-def evaluate(client: HydraClient, *, family: str, planner: str, trials: int, seed: int, ablate: str | None = None,
-             image_size: int = 64, context_length: int = 8, max_time: float = MAX_TIME, progress=None,
-             weights: dict[str, float] | None = None) -> dict:
-    """``trials`` trials of one family; the summary the CLI prints and writes as JSON."""
+def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: int, seed: int,
+             ablate: str | None = None, image_size: int = 64, context_length: int = 8, max_time: float = MAX_TIME,
+             progress=None, weights: dict[str, float] | None = None, executor: str = "actions",
+             charge_latency: float | None = None, plot_dir=None) -> dict:
+    """``trials`` trials of one family; the summary the CLI prints and writes as JSON. ``planner``
+    in :data:`REFERENCES` runs a reference row (no server: ``client`` may be None)."""
     results = []
     for i in range(trials):
-        r = run_trial(client, family, seed + i // len(PAPER_START_YAW_OFFSETS),
-                      PAPER_START_YAW_OFFSETS[i % len(PAPER_START_YAW_OFFSETS)], planner=planner, ablate=ablate,
-                      image_size=image_size, context_length=context_length, max_time=max_time, seed=seed,
-                      weights=weights)
+        scene_seed = seed + i // len(PAPER_START_YAW_OFFSETS)
+        yaw = PAPER_START_YAW_OFFSETS[i % len(PAPER_START_YAW_OFFSETS)]
+        if planner in REFERENCES:
+            r = run_reference_trial(planner, family, scene_seed, yaw, max_time=max_time)
+        else:
+            r = run_trial(client, family, scene_seed, yaw, planner=planner, ablate=ablate, image_size=image_size,
+                          context_length=context_length, max_time=max_time, seed=seed, weights=weights,
+                          executor=executor, charge_latency=charge_latency)
         results.append(r)
+        if plot_dir is not None:
+            plot_trial(r, f"{plot_dir}/{planner}_{family}_{scene_seed}_{r.start_yaw_offset_deg:+.0f}.png",
+                       title=f"{planner} ({executor})" if planner not in REFERENCES else planner)
         if progress:
             progress(i, r)
-    times = [t for r in results for t in r.plan_time_ms]
+    times = [t for r in results for t in r.plan_time_ms] if planner not in REFERENCES else []
     ok = [r for r in results if r.success]
+    track = [e for r in results for e in r.tracking_error_m]
     return {
         "scenario": family, "planner": planner, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
+        "executor": executor if planner not in REFERENCES else None,
+        "charge_latency": "measured" if charge_latency is None else charge_latency,
         "success_rate": len(ok) / max(trials, 1),
         "successes": len(ok),
         "collisions": sum(r.collided for r in results),
+        "outcomes": dict(Counter(r.outcome for r in results)),
+        "closest_approach_median_m": statistics.median(r.closest_approach_m for r in results) if results else None,
         "traversal_time_s": statistics.mean(r.time_s for r in ok) if ok else None,
         "traversal_time_std_s": statistics.pstdev([r.time_s for r in ok]) if len(ok) > 1 else 0.0,
         "plan_time_p50_ms": _percentile(times, 50),
         "plan_time_p95_ms": _percentile(times, 95),
+        "tracking_error_1s_mean_m": statistics.mean(track) if track else None,
+        "tracking_error_1s_p90_m": _percentile(track, 90) if track else None,
         "iterations_done_mean": statistics.mean(i for r in results for i in r.iterations_done) if times else None,
         "interventions": 0,  # the simulator never intervenes: a collision ends the trial
         "per_trial": [asdict(r) for r in results],
     }
+
+
+def plot_trial(res: TrialResult, out_path: str, *, title: str = "", size: int = 480) -> None:
+    """A top-down PNG of one trial: walls and obstacles, start, goal (with the success radius),
+    the driven path (blue), the last plans (orange, the newest darkest) and the outcome."""
+    import cv2
+
+    sc = generate_scenario(res.family, res.scene_seed, start_yaw_offset=math.radians(res.start_yaw_offset_deg))
+    x0, y0, x1, y1 = sc.bounds
+    scale = (size - 20) / max(x1 - x0, y1 - y0)
+    H = int((y1 - y0) * scale) + 60
+
+    def px(x, y):
+        return int(10 + (x - x0) * scale), int(H - 10 - (y - y0) * scale)
+
+    img = np.full((H, size, 3), 255, np.uint8)
+    grid = sc.occupancy()
+    half = grid.resolution / 2
+    for r, c in np.argwhere(grid.occ):
+        x, y = grid.cell_to_world(r, c)
+        cv2.rectangle(img, px(x - half, y - half), px(x + half, y + half), (150, 150, 150), -1)
+    for shape in sc.obstacles:
+        xa, ya, xb, yb = shape.aabb()
+        cv2.rectangle(img, px(xa, ya), px(xb, yb), (60, 60, 200), 1)
+    gx, gy = sc.goal
+    cv2.circle(img, px(gx, gy), int(SUCCESS_RADIUS * scale), (40, 170, 40), 2)
+    n = len(res.last_plans)
+    for i, plan in enumerate(res.last_plans):
+        shade = int(200 - 150 * (i + 1) / max(n, 1))
+        pts = np.array([px(x, y) for x, y in plan], np.int32)
+        cv2.polylines(img, [pts], False, (0, 120 + shade // 3, 255 - shade // 2), 1 if i < n - 1 else 2)
+    if len(res.driven) > 1:
+        cv2.polylines(img, [np.array([px(x, y) for x, y in res.driven], np.int32)], False, (200, 80, 0), 2)
+    sx, sy, syaw = sc.start
+    cv2.arrowedLine(img, px(sx, sy), px(sx + 0.6 * math.cos(syaw), sy + 0.6 * math.sin(syaw)), (0, 0, 0), 2)
+    text = (f"{title} {res.family} seed {res.scene_seed} yaw {res.start_yaw_offset_deg:+.0f}: {res.outcome}, "
+            f"closest {res.closest_approach_m:.2f} m, {res.time_s:.1f} s")
+    cv2.putText(img, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "blue: driven  orange: last plans (newest bold)  green: goal 0.5 m", (8, 36),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.36, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.imwrite(str(out_path), img)  # colours above are BGR

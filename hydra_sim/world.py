@@ -148,7 +148,9 @@ class SimWorld:
         self._client = p.connect(p.DIRECT)
         self._tmp = tempfile.mkdtemp(prefix="hydra_sim_tex_")
         self._textures: dict[Texture, int] = {}
-        self._obstacle_ids: set[int] = set()
+        self._obstacle_ids: set[int] = set()  # every wall and obstacle body
+        self._wall_ids: set[int] = set()
+        self.last_contact: str | None = None  # "wall" or "obstacle": what the last contact touched
         self._proj = p.computeProjectionMatrixFOV(self.fov_deg, 1.0, 0.05, 60.0, physicsClientId=self._client)
         try:
             self._build()
@@ -193,7 +195,8 @@ class SimWorld:
             ceil = ([(x0, y0, 0), (x0, y1, 0), (x1, y1, 0), (x1, y0, 0)], [0, 1, 2, 0, 2, 3], [(0, 0, -1)] * 4,
                     [(x0 / s, y0 / s), (x0 / s, y1 / s), (x1 / s, y1 / s), (x1 / s, y0 / s)])
             self._mesh_body(ceil, (0, 0, h), 0.0, sc.ceiling)
-        for shape in sc.shapes:
+        n_walls = len(sc.walls)
+        for i, shape in enumerate(sc.shapes):
             if isinstance(shape, Box):
                 col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[shape.hx, shape.hy, shape.height / 2],
                                              physicsClientId=c)
@@ -207,6 +210,8 @@ class SimWorld:
             else:  # pragma: no cover
                 raise TypeError(f"unknown shape {shape!r}")
             self._obstacle_ids.add(body)
+            if i < n_walls:
+                self._wall_ids.add(body)
         col = p.createCollisionShape(p.GEOM_CYLINDER, radius=ROBOT_RADIUS, height=ROBOT_HEIGHT, physicsClientId=c)
         # The renderers draw the collision shape of a body without a visual one; a tiny visual
         # sphere buried under the floor keeps the robot out of its own camera.
@@ -228,6 +233,7 @@ class SimWorld:
         self._cmd = (0.0, 0.0)
         self._time = 0.0
         self.collisions = 0
+        self.last_contact = None
         self._place(self._wpose)
         return StepInfo(self.pose(), False, (0.0, 0.0), (0.0, 0.0), 0.0)
 
@@ -306,6 +312,7 @@ class SimWorld:
                                         physicsClientId=c) or ()
         for body, _link in cands:
             if body in self._obstacle_ids and p.getClosestPoints(self._robot, body, 0.0, physicsClientId=c):
+                self.last_contact = "wall" if body in self._wall_ids else "obstacle"
                 return True
         return False
 
