@@ -61,8 +61,9 @@ def test_quick_run_reports_every_section(quick_report):
 
 def test_quick_run_stages_cover_the_plan(quick_report):
     st = quick_report["stages"]
-    for name in ("vae_encode", "history_encode", "prior_decode", "search", "flow_decode"):
+    for name in ("vae_encode", "history_encode", "prior_decode", "search"):
         assert st[name]["ms"] > 0, name
+    assert st["flow_decode"]["ms"] == 0  # the winner is executed as scored: no flow decode
     assert len(st["search"]["iterations"]) == 3
     assert st["search"]["decoder_ms"] > 0 and st["search"]["scoring_ms"] > 0
     parts = sum(st[n]["ms"] for n in ("setup", "vae_encode", "history_encode", "prior_decode", "search",
@@ -131,7 +132,9 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
         planner.plan(history, Goal(position=[3.0, 0.0]))
     assert not any(name in vars(m) for name in probe.methods)
     names = [c.name for c in probe.calls]
-    assert names.count("intent_queries") == 3 and names.count("encode_images") == 1
+    # The prior's query and one per perturbed iteration: iteration 0 reuses the prior's decode.
+    assert names.count("intent_queries") == 2 and names.count("decode_intents") == 2
+    assert names.count("encode_images") == 1
     with pytest.raises(RuntimeError, match="call pattern"):
         dlp_stages(probe.calls, probe.calls[0].t0, probe.calls[-1].t1, iterations=5)
 

@@ -7,6 +7,7 @@ import torch
 from hydra_server.planning import CodeConstraints, CodeMotionTable, Deadline, Goal, History, KPCWeights
 from hydra_server.planning.context import PlanningContext
 from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
+from hydra_server.planning.kinematics import integrate_unicycle, unicycle_actions
 
 
 def _history(batch):
@@ -39,7 +40,10 @@ def test_noise_free_search_is_the_greedy_prior(tiny_model, tiny_batch):
     with torch.inference_mode():
         ctx = PlanningContext(tiny_model, hist, tiny_model.config.horizon)
     assert np.array_equal(plan.pose_codes, ctx.prior.pose.codes[0].numpy())
-    assert np.array_equal(plan.action_codes, ctx.prior.action.codes[0].numpy())
+    # Coupled: the action codes are those of the commands that drive the prior's rollout.
+    with torch.inference_mode():
+        expected = ctx.action_codes_for(unicycle_actions(ctx.prior_rollout.poses, tiny_model.config.dt))
+    assert np.array_equal(plan.action_codes, expected[0].numpy())
     # Every candidate is that same trajectory.
     np.testing.assert_allclose(plan.candidate_poses, np.broadcast_to(ctx.prior_rollout.poses.numpy(),
                                                                      plan.candidate_poses.shape), atol=1e-5)
@@ -93,7 +97,7 @@ def test_tight_deadline_returns_partial_result(tiny_model, tiny_batch):
 def test_image_goal_cost_only_when_visible(tiny_model, tiny_batch):
     hist = _history(tiny_batch)
     lat = tiny_batch["fut_latents"][0, -1]
-    cfg = DLPConfig(iterations=1, candidates=4, weights=KPCWeights(img=1.0))
+    cfg = DLPConfig(iterations=1, candidates=4, weights=KPCWeights(img=1.0, normalize=False))  # raw: C_img > 0
     seen = DiscreteLatentPlanner(tiny_model, cfg).plan(hist, Goal(latent=lat, visible=True))
     unseen = DiscreteLatentPlanner(tiny_model, cfg).plan(hist, Goal(latent=lat, visible=False))
     assert seen.cost_terms["img"] > 0 and unseen.cost_terms["img"] == 0.0
@@ -122,7 +126,7 @@ def test_uint8_images_plan_as_their_unit_scaled_floats(tiny_model, tiny_batch):
     u8 = torch.randint(0, 256, (c.context_length, 3, c.image_size, c.image_size), dtype=torch.uint8, generator=g)
     goal_u8 = torch.randint(0, 256, (3, c.image_size, c.image_size), dtype=torch.uint8, generator=g)
     b = tiny_batch
-    cfg = DLPConfig(iterations=2, candidates=4, weights=KPCWeights(img=1.0))
+    cfg = DLPConfig(iterations=2, candidates=4, weights=KPCWeights(img=1.0, normalize=False))
     plans = []
     for imgs, goal_img in ((u8, goal_u8), (u8.float() / 255.0, goal_u8.float() / 255.0)):
         hist = History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], images=imgs)

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from hydra_server.planning.candidates import candidate_split, decode_vocabulary_candidates, vocabulary_candidates
 from hydra_server.planning.cfg import CFGConfig, CFGPathFollower, resample_path
 from hydra_server.planning.context import PlanningContext
+from hydra_server.planning.kinematics import unicycle_actions
 from hydra_server.planning.costs import chamfer_path_cost, path_cost, prior_deviation, subgoal_tracking_cost
 from hydra_server.planning.motion import CodeConstraints, CodeMotionTable
 from hydra_server.planning.sampling import SamplingConfig, SamplingPathFollower
@@ -139,9 +140,11 @@ def test_cfg_vocabulary_requantises_every_candidate_and_picks_the_argmin(tiny_mo
     np.testing.assert_array_equal(plan.poses, plan.candidate_poses[b])
     np.testing.assert_array_equal(plan.pose_codes, codes[b].numpy())
     assert plan.cost_terms["total"] == pytest.approx(float(plan.candidate_costs.min()))
-    # Actions by inverse kinodynamics on the winner's poses.
+    # Actions: the arcs through the winner's poses, which integrate back onto them; the action
+    # codes are the codes of those commands.
     with torch.inference_mode():
-        action_codes, actions = ctx.actions_for_poses(torch.as_tensor(plan.poses)[None])
+        actions = unicycle_actions(torch.as_tensor(plan.poses)[None], tiny_model.config.dt)
+        action_codes = ctx.action_codes_for(actions)
     np.testing.assert_array_equal(plan.action_codes, action_codes[0].numpy())
     np.testing.assert_allclose(plan.actions, actions[0].numpy(), atol=1e-6)
     assert set(plan.timing) >= {"search", "decode", "total"}

@@ -16,7 +16,7 @@ def test_discount():
 
 
 def test_kpc_against_hand_computed_values():
-    w = KPCWeights(img=2.0, prior=0.5, ent=0.1, vq=3.0, gamma=0.5)
+    w = KPCWeights(img=2.0, prior=0.5, ent=0.1, vq=3.0, gamma=0.5, normalize=False)  # Eq. kpc in raw units
     c_geo = torch.tensor([1.0, 2.0])
     c_img = torch.tensor([[1.0, 1.0], [0.0, 2.0]])
     c_prior = torch.tensor([[2.0, 0.0], [1.0, 1.0]])

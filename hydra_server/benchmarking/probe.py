@@ -19,18 +19,21 @@ vae_encode          ``encode_images`` of the K history frames (only when the his
 history_encode      ``encode_history`` then ``memory_kv`` (decoder K/V of the context, once per plan)
 prior_decode        ``intent_queries`` (masked, batch 1), ``decode_intents``, ``decode_deterministic``
                     (the unbiased prior and its rollout)
-search[i]           ``intent_queries`` (B pose-carrying queries), ``decode_intents`` (one batched
+search[0]           ``decode_deterministic`` only: the unperturbed first pass reuses the prior's
+                    decoder output (Site 2 on its logits, rollouts, the KPC cost: all *scoring*)
+search[i >= 1]      ``intent_queries`` (B pose-carrying queries), ``decode_intents`` (one batched
                     decoder pass + VQ logits: *decoder*), ``decode_deterministic`` (rollout, and the
                     image head when a visible goal view is scored); everything that is not
                     ``decode_intents`` -- Gumbel top-k, rollouts, the KPC cost -- is *scoring*
-flow_decode         ``flow_decode_pose`` and ``flow_decode_action`` of the winner
-setup / finish      what runs before the first model call / after the flow decode (code masks,
-                    device moves; the result's numpy copies)
+flow_decode         ``flow_decode_pose`` of the winner, only with ``DLPConfig.execute="flow"``
+setup / finish      what runs before the first model call / after the last one (code masks,
+                    device moves; the last iteration's cost and the winner's result)
 ==================  ===============================================================================
 
 Boundaries are the start times of the ``intent_queries`` calls (one for the prior, one per
-iteration) and of ``flow_decode_pose``: a change to that call pattern raises, rather than
-silently mislabelling stages.
+iteration after the first), the end of the prior's rollout, and the flow decode (else the end of
+the last model call): a change to that call pattern raises, rather than silently mislabelling
+stages.
 """
 
 from __future__ import annotations
@@ -145,11 +148,16 @@ def dlp_stages(calls: list[Call], t_start: float, t_end: float, iterations: int)
     ``t_start`` to ``t_end`` (perf_counter) and did ``iterations`` search iterations."""
     queries = [c for c in calls if c.name == "intent_queries"]
     flows = [c for c in calls if c.name in ("flow_decode_pose", "flow_decode_action")]
-    if len(queries) != iterations + 1 or not flows:
-        raise RuntimeError(f"DLP call pattern changed: expected {iterations + 1} intent_queries calls "
-                           f"(prior + one per iteration) and a flow decode, got {len(queries)} and {len(flows)}; "
-                           f"update hydra_server.benchmarking.probe.dlp_stages")
-    f0, f1 = flows[0].t0, max(c.t1 for c in flows)
+    rollouts = [c for c in calls if c.name == "decode_deterministic" and queries and c.t0 > queries[0].t0]
+    if len(queries) != iterations or not rollouts:
+        raise RuntimeError(f"DLP call pattern changed: expected {iterations} intent_queries calls "
+                           f"(prior + one per iteration after the first) and the prior's rollout, got "
+                           f"{len(queries)} and {len(rollouts)}; update hydra_server.benchmarking.probe.dlp_stages")
+    prior_end = rollouts[0].t1
+    if flows:
+        f0, f1 = flows[0].t0, max(c.t1 for c in flows)
+    else:
+        f0 = f1 = max(c.t1 for c in calls)
     everything = tuple({c.name for c in calls})
     ms = lambda s: s * 1e3  # noqa: E731
     vae = _sum(calls, ("encode_images",), t_start, queries[0].t0)
@@ -158,7 +166,7 @@ def dlp_stages(calls: list[Call], t_start: float, t_end: float, iterations: int)
         "setup": {"ms": ms(queries[0].t0 - t_start - vae - hist)},
         "vae_encode": {"ms": ms(vae)},
         "history_encode": {"ms": ms(hist)},
-        "prior_decode": {"ms": ms(queries[1].t0 - queries[0].t0)},
+        "prior_decode": {"ms": ms(prior_end - queries[0].t0)},
     }
     counted = calls and calls[0].flops is not None
     if counted:
@@ -166,11 +174,12 @@ def dlp_stages(calls: list[Call], t_start: float, t_end: float, iterations: int)
         out["history_encode"]["flops"] = _sum(calls, ("encode_history", "memory_kv"), t_start, queries[0].t0, "flops")
         out["setup"]["flops"] = _sum(calls, everything, t_start, queries[0].t0, "flops") \
             - out["vae_encode"]["flops"] - out["history_encode"]["flops"]
-        out["prior_decode"]["flops"] = _sum(calls, everything, queries[0].t0, queries[1].t0, "flops")
+        out["prior_decode"]["flops"] = _sum(calls, everything, queries[0].t0, prior_end, "flops")
+    starts = [prior_end] + [q.t0 for q in queries[1:]]  # iteration 0 starts when the prior's rollout ends
     iters = []
     for i in range(iterations):
-        a = queries[i + 1].t0
-        b = queries[i + 2].t0 if i + 1 < iterations else f0
+        a = starts[i]
+        b = starts[i + 1] if i + 1 < iterations else f0
         dec = _sum(calls, ("decode_intents",), a, b)
         row = {"ms": ms(b - a), "decoder_ms": ms(dec), "scoring_ms": ms(b - a - dec)}
         if counted:

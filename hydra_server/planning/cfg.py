@@ -5,8 +5,8 @@ Two variants, both scored by the geometric tracking cost to the subgoal (Eq. sub
 
 - ``vocabulary`` (App. cfg, the default): Eq. candidates -- the expert default, pure codebook
   maneuvers and convex mixes toward them -- every one re-quantised and decoded by the
-  deterministic pose head; the argmin of J_track wins. Its actions come from inverse
-  kinodynamics (the action codes the model predicts for the winner's poses). The executed poses
+  deterministic pose head; the argmin of J_track wins. Its actions are the arcs through the
+  winner's poses (:mod:`.kinematics`), its action codes the codes nearest those commands. The executed poses
   are the very decode that was scored, so selection and execution are identical.
 - ``extrapolation`` (Sec. path following): z~_g = z_0 + omega (z_g - z_0), z_0 the unconditional
   prior's intent and z_g the intent of a decoder pass whose query carries the reference path as
@@ -26,6 +26,7 @@ import torch
 from .base import Planner
 from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
+from .kinematics import unicycle_actions
 from .costs import subgoal_tracking_cost
 from .types import Deadline, Goal, Plan
 
@@ -114,7 +115,8 @@ class CFGPathFollower(Planner):
             costs = subgoal_tracking_cost(poses, subgoal)  # (B,)
             b = int(costs.argmin())
             t1 = time.perf_counter()
-            action_codes, actions = ctx.actions_for_poses(poses[b:b + 1])  # inverse kinodynamics
+            actions = unicycle_actions(poses[b:b + 1], self.model.config.dt)  # executes what was scored
+            action_codes = ctx.action_codes_for(actions)
         else:
             pose_codes, action_codes = self._extrapolated_codes(ctx, goal)
             roll = ctx.rollout(pose_codes, action_codes)

@@ -102,6 +102,17 @@ class PlanningContext:
         it = self.decode(q)
         return it.action.codes, self.model.action_det(it.action.quantized)
 
+    def action_codes_for(self, actions: torch.Tensor) -> torch.Tensor:
+        """The allowed action codes whose deterministic decode is nearest each command (in the
+        data's standardised (v, w) units): actions (B, h, 2) -> codes (B, h). No decoder pass:
+        the codes of the commands the robot will execute, for C_prior to score."""
+        m = self.model
+        table = m.action_target.normalize(m.action_det(m.action_codebook.codebook()))  # (V, 2)
+        d = torch.cdist(m.action_target.normalize(actions.to(table)).flatten(0, -2), table)  # (B*h, V)
+        if self.forbidden_action is not None:
+            d = d.masked_fill(self.forbidden_action.to(d.device), float("inf"))
+        return d.argmin(-1).reshape(actions.shape[:-1])
+
     def rollout_actions(self, actions: torch.Tensor) -> Intents:
         """Forward kinodynamics: decode with actions (B, h, 2) given and poses masked."""
         return self.decode(self.model.intent_queries(actions=actions))

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["GOAL_COSTS", "KPCWeights", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
+__all__ = ["GOAL_COSTS", "NORMALISE_FLOORS", "KPCWeights", "spread", "normalise_term", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
            "visual_quantisation_error", "kpc_cost", "subgoal_tracking_cost", "chamfer_path_cost",
            "prior_deviation", "path_cost"]
 
@@ -18,26 +18,41 @@ __all__ = ["GOAL_COSTS", "KPCWeights", "discount", "geometric_goal_cost", "visua
 MAX_WEIGHT = 1e6
 
 
+# Per-iteration normalisation (KPCWeights.normalize): a term whose spread across the candidates is
+# below its floor varies by noise, not by information; it is divided by the floor instead, so it
+# cannot be blown up to C_geo's scale. Floors are in each term's discounted sum over the horizon
+# (sum of gamma^t ~ 5.7 for 12 steps at gamma 0.9): metres for geo, latent MSE for img, nats for
+# prior and ent, cosine error for vq.
+NORMALISE_FLOORS = {"geo": 0.05, "img": 0.05, "prior": 1.0, "ent": 0.05, "vq": 0.005}
+
+
 @dataclass(frozen=True)
 class KPCWeights:
-    """Weights of Eq. kpc. The paper gives no values; these defaults put each term on the scale of
-    a metre of C_geo over a 12-step horizon (sum of gamma^t ~ 6.5 at gamma 0.9) and are meant to be
-    tuned per deployment (set per request)."""
+    """Weights of Eq. kpc. The paper gives no values and asks for the safety terms to be "heavily
+    weighted"; raw, their scales differ by orders of magnitude (C_ent ~ ln V nats, C_vq ~ 0.01
+    cosine, C_prior tens of nats, C_geo metres), so one fixed lambda cannot be right for every
+    model. With ``normalize`` (the default) each non-geometric term is normalised per iteration:
 
-    # Visual goal: latent MSE ~ 1 for unrelated views, so 0.2 per step ~ 1.3 m over the horizon.
-    img: float = 0.2
-    # Kinodynamic prior: NLL in nats of pose + action codes: ~1-4 per step for the prior's own
-    # codes, but ~9 for a sharp turn (cosine logits at temperature 0.1). At 0.05 the prior, which
-    # does not know the goal, outweighed C_geo and no plan turned toward a goal 40 deg off the
-    # heading; 0.01 (tuned on unobstructed scene seed 100 of the sim, not an evaluation seed) lets
-    # the search turn while an implausible maneuver still costs ~1 m of C_geo.
-    prior: float = 0.01
-    # Predictive entropy of the visual codes, nats per slot (log 2048 = 7.6 at most).
-    ent: float = 0.05
-    # Manifold rejection: cosine quantisation error in [0, 2], usually 0.05-0.5.
+        C~_k = s_geo (C_k - min_b C_k) / max(std_b C_k, floor_k),   s_geo = max(std_b C_geo, floor_geo)
+
+    over the iteration's B candidates, C_k the term's discounted sum. Then lambda_k = 1 means a
+    candidate one spread worse in term k pays as much as one spread more goal distance, whatever
+    the term's units; a term with no spread adds nothing (the image terms of an uninformed
+    codebook, or iteration 0's shared prior). ``normalize=False`` is Eq. kpc in raw units."""
+
+    # Visual goal (only when the goal view is visible).
+    img: float = 0.5
+    # Kinodynamic prior: a third of C_geo's say, so the goal-blind prior shapes the motion but
+    # cannot forbid the turn the goal needs.
+    prior: float = 0.3
+    # Predictive entropy of the visual codes: as much say as C_geo ("heavily weighted").
+    ent: float = 1.0
+    # Manifold rejection: cosine quantisation error of the visual intents; as much say as C_geo.
     vq: float = 1.0
     # Temporal discount gamma in (0, 1): early infractions weigh most.
     gamma: float = 0.9
+    # Normalise each term per iteration (above); False = raw units.
+    normalize: bool = True
 
     def __post_init__(self) -> None:
         for f in ("img", "prior", "ent", "vq"):
@@ -107,22 +122,34 @@ def visual_quantisation_error(image_error: torch.Tensor) -> torch.Tensor:
     return image_error.float().mean(-1)
 
 
+def spread(term: torch.Tensor, floor: float) -> torch.Tensor:
+    """max(std_b C, floor) of one candidate set's term (B,) (population std; the floor for B = 1)."""
+    return term.std(correction=0).clamp_min(floor) if term.numel() > 1 else term.new_tensor(floor)
+
+
+def normalise_term(term: torch.Tensor, scale: torch.Tensor | float, floor: float) -> torch.Tensor:
+    """C~ = scale (C - min_b C) / max(std_b C, floor): one candidate set's term (B,) on the scale
+    ``scale`` (KPCWeights' per-iteration normalisation)."""
+    return scale * (term - term.min()) / spread(term, floor)
+
+
 def kpc_cost(*, c_geo: torch.Tensor, c_img: torch.Tensor, c_prior: torch.Tensor, c_ent: torch.Tensor,
              c_vq: torch.Tensor, weights: KPCWeights) -> dict[str, torch.Tensor]:
-    """Eq. kpc: J = C_geo + sum_t gamma^t (l_img C_img + l_prior C_prior + l_ent C_ent + l_vq C_vq).
+    """Eq. kpc: J = C_geo + sum_t gamma^t (l_img C_img + l_prior C_prior + l_ent C_ent + l_vq C_vq),
+    each discounted sum normalised across the B candidates when ``weights.normalize`` (see
+    :class:`KPCWeights`).
 
     c_geo (B,); the others (B, T). Returns each weighted, discounted term per candidate (B,) and
     ``total``; the terms add up to the total.
     """
     T = c_img.shape[1]
     g = discount(weights.gamma, T, c_img.device)
-    terms = {
-        "geo": c_geo.float(),
-        "img": weights.img * (g * c_img).sum(-1),
-        "prior": weights.prior * (g * c_prior).sum(-1),
-        "ent": weights.ent * (g * c_ent).sum(-1),
-        "vq": weights.vq * (g * c_vq).sum(-1),
-    }
+    raw = {"img": (g * c_img).sum(-1), "prior": (g * c_prior).sum(-1), "ent": (g * c_ent).sum(-1),
+           "vq": (g * c_vq).sum(-1)}
+    if weights.normalize:
+        s_geo = spread(c_geo.float(), NORMALISE_FLOORS["geo"])
+        raw = {k: normalise_term(v.float(), s_geo, NORMALISE_FLOORS[k]) for k, v in raw.items()}
+    terms = {"geo": c_geo.float(), **{k: getattr(weights, k) * v for k, v in raw.items()}}
     terms["total"] = terms["geo"] + terms["img"] + terms["prior"] + terms["ent"] + terms["vq"]
     return terms
 

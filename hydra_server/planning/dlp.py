@@ -1,23 +1,32 @@
 """Discrete Latent Planning (Algorithm 1, App. "Latent Planning Algorithm Details").
 
 Per request: encode the history once; decode the unbiased expert prior (future conditions
-masked) and keep its logits for C_prior; then N iterations, each one batched decoder pass over B
-candidate queries:
+masked) and keep its logits for C_prior; then N iterations over B candidates:
 
-- Site 1: the continuous intent (a trajectory of per-step deltas, starting at the prior's
-  rollout) is perturbed, delta_b = intent + sigma_i * std * e~_b with e~ Gaussian noise
-  EMA-smoothed over the horizon (alpha_sm), std the training data's per-step delta std and
-  sigma_i shrinking geometrically, and carried into the decoder as the query's intended poses;
-  candidate 0 is unperturbed, so the current intent itself is always scored.
-- Site 2: pose and action codes by top-K Gumbel-max over the cosine logits, the Gumbel noise
-  EMA-smoothed over time with alpha_gum_i = min(0.4 + 0.15 i, 1) and temperature
-  rho_i = rho_0 0.1^i; candidate 0 decodes greedily. Visual codes are the nearest codes: the
-  visual terms of the cost (C_ent, C_vq) read the distribution and the error, not a sample.
-- Candidates are decoded with the deterministic heads and ranked by Eq. kpc; the global best over
-  all iterations wins; the intent moves with momentum toward the query that carries the
-  iteration elite's predicted poses ("momentum update toward P_b*").
+- Iteration 0 is unperturbed, as Alg. 1 ("unperturbed on the first pass"): every candidate is the
+  prior itself, so its decoder output is the prior's (no decoder pass) and Site 2 alone varies it.
+- Site 1 (iterations i >= 1): the continuous intent is a command sequence (v, w) per step,
+  starting at the one that realises the prior's rollout; it is perturbed by
+  sigma_i * std * e~_b, e~ Gaussian noise EMA-smoothed over the horizon (alpha_sm) and rescaled
+  to unit stationary std, std the training data's (v, w) std, sigma_i = sigma_0 decay^(i-1);
+  integrated as a unicycle it becomes the query's intended poses, one batched decoder pass for
+  all B. Perturbing commands keeps every query a drivable path; candidate 0 is unperturbed.
+- Site 2: pose codes by top-K Gumbel-max over the cosine logits, the Gumbel noise EMA-smoothed
+  over time with alpha_gum_i = min(0.4 + 0.15 i, 1) and temperature rho_i = rho_0 0.1^i;
+  candidate 0 decodes greedily. Visual codes are the nearest codes: C_ent and C_vq read the
+  distribution and the error, not a sample.
+- Coupled actions: a candidate's poses are its pose codes' deterministic decode (what C_geo
+  scores); its commands are the arcs through them (:func:`.kinematics.unicycle_actions`) and its
+  action codes the codes nearest those commands, so C_prior scores the pose and action codes of
+  the very motion the robot would execute, not an independent action draw.
+- Candidates are ranked by Eq. kpc, each term normalised per iteration (``KPCWeights.normalize``);
+  the global best over all iterations wins; the intent moves with momentum toward the best
+  candidate's commands ("momentum update toward P_b*").
 
-Only the winner is flow-decoded (pose/action heads, NFE 10) into the executed poses and actions.
+The winner is executed as it was scored: its poses and the commands that realise them
+(``execute="scored"``). ``execute="flow"`` flow-decodes the winner's pose codes (NFE 10) as
+Alg. 1's last line does and derives the commands from those poses; the flow head's per-step
+samples then move the executed path away from the scored one.
 """
 
 from __future__ import annotations
@@ -27,15 +36,17 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ..model.geometry import integrate_deltas, poses_to_deltas
 from .base import Planner
 from .context import PlanningContext
 from .costs import (GOAL_COSTS, KPCWeights, geometric_goal_cost, kpc_cost, prior_nll, visual_entropy,
                     visual_goal_cost, visual_quantisation_error)
-from .noise import ema_smooth, gumbel_noise, gumbel_smoothing, gumbel_temperature, topk_gumbel_max
+from .kinematics import integrate_unicycle, unicycle_actions
+from .noise import ema_gain, ema_smooth, gumbel_noise, gumbel_smoothing, gumbel_temperature, topk_gumbel_max
 from .types import Deadline, Goal, Plan
 
-__all__ = ["DLPConfig", "DiscreteLatentPlanner"]
+__all__ = ["DLPConfig", "DiscreteLatentPlanner", "EXECUTE"]
+
+EXECUTE = ("scored", "flow")
 
 
 @dataclass(frozen=True)
@@ -53,17 +64,20 @@ class DLPConfig:
     rho0: float = 1.0
     # Site 2 on/off (off + sigma0 0 = greedy decoding of the intent).
     gumbel: bool = True
-    # Site 1 scale in units of the training data's per-step pose-delta std (the model's
-    # pose_target.std), so it transfers across robots and datasets. Before the EMA smoothing
-    # (alpha_sm 0.3 leaves ~0.42 of it): ~0.8 std per step, i.e. turns of about +-0.2 rad/s
-    # sustained over the horizon on the demo data.
-    sigma0: float = 2.0
-    # Geometric shrink per iteration: coarse-to-fine, CEM-like.
+    # Site 1 scale at iteration 1, in units of the training data's (v, w) std (the model's
+    # action_target.std), so it transfers across robots and datasets; the smoothed noise has unit
+    # stationary std, so sigma0 is the per-step spread of the perturbed commands. At 1.5 the
+    # candidates' 3 s end headings span the demonstrations' (benchmarks/bench_execution.py).
+    sigma0: float = 1.5
+    # Geometric shrink per iteration after the first perturbed one: coarse-to-fine, CEM-like.
     sigma_decay: float = 0.5
     # Site 1 EMA coefficient alpha_sm (fixed, not annealed): low = smooth alternate paths.
     alpha_sm: float = 0.3
-    # Fraction of the way the intent moves toward the elite's query each iteration.
-    momentum: float = 0.5
+    # Fraction of the way the intent moves toward the best candidate so far each iteration;
+    # 1 = the next iteration searches around it (Alg. 1: "queries around c_best").
+    momentum: float = 1.0
+    # How the winner is executed (see the module docstring): as scored, or flow-decoded.
+    execute: str = "scored"
     weights: KPCWeights = field(default_factory=KPCWeights)
     # C_geo form (costs.geometric_goal_cost): "final" is the paper's. "closest" (closest approach)
     # took the demo checkpoint from 5/10 to 9/10 unobstructed on the tuning scenes (seeds 100-101)
@@ -72,6 +86,8 @@ class DLPConfig:
     goal_cost: str = "final"
 
     def __post_init__(self) -> None:
+        if self.execute not in EXECUTE:
+            raise ValueError(f"dlp.execute={self.execute!r} is invalid: expected one of {', '.join(EXECUTE)}")
         if self.goal_cost not in GOAL_COSTS:
             raise ValueError(f"dlp.goal_cost={self.goal_cost!r} is invalid: expected one of {', '.join(GOAL_COSTS)}")
         for f in ("iterations", "candidates", "top_k"):
@@ -106,21 +122,16 @@ class DiscreteLatentPlanner(Planner):
     def search(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,
                generator: torch.Generator | None) -> Plan:
         cfg, m, dev = self.config, self.model, ctx.device
-        B, h = cfg.candidates, self.horizon
+        B, h, dt = cfg.candidates, self.horizon, m.config.dt
         t_search = time.perf_counter()
         goal_xy = None if goal.position is None else goal.position.to(dev)
         use_img = goal.visible and cfg.weights.img > 0
         goal_lat = ctx.goal_latent(goal) if use_img else None
         prior = ctx.prior
-        # The continuous intent is a kinodynamic trajectory, held as per-step body-frame deltas
-        # (1, h, 3) and turned into a decoder query by the tokenizer; it starts at the expert
-        # prior's rollout. Site 1 perturbs it there, in units of the training data's per-step
-        # delta std: the decoder reads pose-carrying queries (that is what it was trained on), so
-        # the perturbation reaches the decoded codes, whereas noise added to the query vector
-        # itself decodes back to the prior (measured: lateral spread of 18 candidates' end points
-        # 0.06 m either way, against a demonstrated turning range of +-0.5 rad/s).
-        intent = poses_to_deltas(ctx.prior_rollout.poses)  # (1, h, 3)
-        delta_std = m.pose_target.std  # (3,), a buffer: already on the model's device
+        # The continuous intent: commands (1, h, 2) that realise the prior's rollout.
+        intent = unicycle_actions(ctx.prior_rollout.poses, dt)
+        action_std = m.action_target.std  # (2,), a buffer: already on the model's device
+        gain = ema_gain(cfg.alpha_sm, h)  # (h,) stationary std of the smoothed noise per step
 
         best: dict | None = None
         cand_poses, cand_costs = [], []
@@ -130,49 +141,57 @@ class DiscreteLatentPlanner(Planner):
             if i > 0 and not deadline.allows(last_iter):
                 break
             t_it = time.perf_counter()
-            # Site 1: smoothed Gaussian noise on the continuous intent; candidate 0 unperturbed.
-            eps = ema_smooth(torch.randn(B, h, 3, generator=generator), cfg.alpha_sm).to(dev)  # (B, h, 3)
-            eps[0] = 0
-            sigma = cfg.sigma0 * cfg.sigma_decay ** i
-            queries = m.intent_queries(poses=integrate_deltas(intent + sigma * delta_std * eps))  # (B, h, d)
-            it = ctx.decode(queries)  # one batched decoder pass for all B candidates
+            if i == 0:
+                it = prior  # unperturbed first pass: every query is the prior's (batch 1, broadcast)
+            else:
+                # Site 1: smoothed Gaussian noise on the commands; candidate 0 unperturbed.
+                eps = ema_smooth(torch.randn(B, h, 2, generator=generator), cfg.alpha_sm) / gain[:, None]
+                eps = eps.to(dev)  # (B, h, 2)
+                eps[0] = 0
+                sigma = cfg.sigma0 * cfg.sigma_decay ** (i - 1)
+                cmds = intent + sigma * action_std * eps
+                cmds = torch.stack([cmds[..., 0].clamp_min(0), cmds[..., 1]], dim=-1)  # demonstrations never reverse
+                it = ctx.decode(m.intent_queries(poses=integrate_unicycle(cmds, dt)))  # one batched pass
             # Site 2: top-K Gumbel-max with temporally smoothed Gumbel noise; candidate 0 greedy.
             rho, a_gum = gumbel_temperature(cfg.rho0, i), gumbel_smoothing(i)
-            codes = {}
-            for name, out in (("pose", it.pose), ("action", it.action)):
-                g = None
-                if cfg.gumbel:
-                    g = ema_smooth(gumbel_noise(out.logits.shape, generator), a_gum).to(dev)  # (B, h, V)
-                    g[0] = 0
-                codes[name] = topk_gumbel_max(out.logits, cfg.top_k, rho, g)  # (B, h)
-            roll = ctx.rollout(codes["pose"], codes["action"])
+            logits = it.pose.logits.expand(B, -1, -1)  # (B, h, V)
+            g = None
+            if cfg.gumbel:
+                g = ema_smooth(gumbel_noise(logits.shape, generator), a_gum).to(dev)  # (B, h, V)
+                g[0] = 0
+            pose_codes = topk_gumbel_max(logits, cfg.top_k, rho, g)  # (B, h)
+            poses = ctx.rollout(pose_codes, prior.action.codes.expand(B, -1)).poses  # (B, h, 3) scored path
+            actions = unicycle_actions(poses, dt)  # (B, h, 2): what the robot would execute
+            action_codes = ctx.action_codes_for(actions)  # coupled: the codes of those commands
             pred_lat = None
             if goal_lat is not None:
-                pred_lat = m.decode_deterministic(it.pose.quantized, it.action.quantized,
-                                                  it.image.quantized).latents  # (B, h, C, h_l, w_l)
+                pred_lat = m.decode_deterministic(m.pose_codebook.lookup(pose_codes), m.action_codebook.lookup(action_codes),
+                                                  it.image.quantized.expand(B, -1, -1, -1)).latents  # (B, h, C, h_l, w_l)
             terms = kpc_cost(
-                c_geo=geometric_goal_cost(roll.poses, goal_xy, cfg.goal_cost),
-                c_img=visual_goal_cost(pred_lat, goal_lat, True) if pred_lat is not None else roll.poses.new_zeros(B, h),
-                c_prior=prior_nll(prior.pose.logits, codes["pose"]) + prior_nll(prior.action.logits, codes["action"]),
-                c_ent=visual_entropy(it.image.logits),
-                c_vq=visual_quantisation_error(it.image.error),
+                c_geo=geometric_goal_cost(poses, goal_xy, cfg.goal_cost),
+                c_img=visual_goal_cost(pred_lat, goal_lat, True) if pred_lat is not None else poses.new_zeros(B, h),
+                c_prior=prior_nll(prior.pose.logits, pose_codes) + prior_nll(prior.action.logits, action_codes),
+                c_ent=visual_entropy(it.image.logits).expand(B, -1),
+                c_vq=visual_quantisation_error(it.image.error).expand(B, -1),
                 weights=cfg.weights,
             )
             total = terms["total"]
-            cand_poses.append(roll.poses)
+            cand_poses.append(poses)
             cand_costs.append(total)
             b = int(total.argmin())
             if best is None or float(total[b]) < best["total"]:
                 best = {"total": float(total[b]), "terms": {k: v[b] for k, v in terms.items()},
-                        "pose_codes": codes["pose"][b:b + 1], "action_codes": codes["action"][b:b + 1],
-                        "iteration": i}
-            # Momentum update of the intent toward the elite's predicted trajectory.
-            intent = intent + cfg.momentum * (poses_to_deltas(roll.poses[b:b + 1]) - intent)
+                        "pose_codes": pose_codes[b:b + 1], "action_codes": action_codes[b:b + 1],
+                        "poses": poses[b:b + 1], "actions": actions[b:b + 1], "iteration": i}
+            # Momentum update of the intent toward the best candidate's commands.
+            intent = intent + cfg.momentum * (best["actions"] - intent)
             done += 1
             last_iter = time.perf_counter() - t_it
         t_decode = time.perf_counter()
-        # Only the winner is flow-decoded to continuous poses and actions.
-        poses, actions = ctx.flow_decode(best["pose_codes"], best["action_codes"], generator)
+        poses, actions = best["poses"], best["actions"]
+        if cfg.execute == "flow":
+            poses, _ = ctx.flow_decode(best["pose_codes"], best["action_codes"], generator)
+            actions = unicycle_actions(poses, dt)
         t_end = time.perf_counter()
         return self._result(
             actions=actions[0], poses=poses[0], cost_terms=best["terms"],

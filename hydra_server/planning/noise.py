@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["ema_smooth", "gumbel_noise", "topk_mask", "topk_gumbel_max", "gumbel_temperature",
+__all__ = ["ema_smooth", "ema_gain", "gumbel_noise", "topk_mask", "topk_gumbel_max", "gumbel_temperature",
            "gumbel_smoothing"]
 
 
@@ -22,6 +22,19 @@ def ema_smooth(noise: torch.Tensor, alpha: float) -> torch.Tensor:
     for t in range(1, noise.shape[1]):
         out[:, t] = alpha * noise[:, t] + (1 - alpha) * out[:, t - 1]
     return out
+
+
+def ema_gain(alpha: float, steps: int) -> torch.Tensor:
+    """Std of step t of :func:`ema_smooth` applied to unit Gaussian noise: (steps,).
+    e~[t] = sum_j w_j e[j] with w = (1 - alpha)^t for j = 0 and alpha (1 - alpha)^(t - j) after,
+    so std_t = sqrt((1 - alpha)^(2t) + alpha^2 sum_{k<t} (1 - alpha)^(2k)); dividing by it gives
+    smooth noise of unit std at every step (the level tends to alpha / sqrt(1 - (1 - alpha)^2))."""
+    if not 0 < alpha <= 1:
+        raise ValueError(f"alpha={alpha!r} is invalid: expected a number in (0, 1]")
+    t = torch.arange(steps, dtype=torch.float64)
+    r2 = (1 - alpha) ** 2
+    tail = alpha ** 2 * (1 - r2 ** t) / (1 - r2) if r2 < 1 else torch.zeros(steps, dtype=torch.float64)
+    return torch.sqrt(r2 ** t + tail).float()
 
 
 def gumbel_noise(shape, generator: torch.Generator | None = None, device=None) -> torch.Tensor:

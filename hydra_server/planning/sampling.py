@@ -6,8 +6,8 @@ prior and the pose vocabulary only), each re-quantised and decoded by the determ
 head, then scored against the global planner's reference path by the truncated Chamfer distance
 with a progress reward (Eq. chamfer) blended with the deviation from the expert trajectory
 (Eq. pathcost). The image codebook is not consulted (Sec. "Computational Trade-offs": latency
-over visual obstacle checks; avoidance is inherited from the prior). The winner's actions come
-from inverse kinodynamics on its poses.
+over visual obstacle checks; avoidance is inherited from the prior). The winner's actions are
+the arcs through its poses (:mod:`.kinematics`).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import torch
 from .base import Planner
 from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
+from .kinematics import unicycle_actions
 from .costs import chamfer_path_cost, path_cost, prior_deviation
 from .types import Deadline, Goal, Plan
 
@@ -80,7 +81,8 @@ class SamplingPathFollower(Planner):
         costs = path_cost(d_path, deviation, cfg.omega)  # (B,)
         b = int(costs.argmin())
         t1 = time.perf_counter()
-        action_codes, actions = ctx.actions_for_poses(poses[b:b + 1])  # inverse kinodynamics
+        actions = unicycle_actions(poses[b:b + 1], self.model.config.dt)  # executes what was scored
+        action_codes = ctx.action_codes_for(actions)
         t2 = time.perf_counter()
         # Weighted terms of Eq. pathcost, so they add up to the total.
         terms = {"path": cfg.omega * d_path[b], "prior": max(1.0 - cfg.omega, 0.0) * deviation[b], "total": costs[b]}
