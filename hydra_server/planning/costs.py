@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["GOAL_COSTS", "NORMALISE_FLOORS", "KPCWeights", "spread", "normalise_term", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
+__all__ = ["GOAL_COSTS", "TURN_RADIUS", "goal_reach_cost", "NORMALISE_FLOORS", "KPCWeights", "spread", "normalise_term", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
            "visual_quantisation_error", "kpc_cost", "subgoal_tracking_cost", "chamfer_path_cost",
            "prior_deviation", "path_cost"]
 
@@ -69,7 +69,10 @@ def discount(gamma: float, steps: int, device=None) -> torch.Tensor:
     return gamma ** torch.arange(1, steps + 1, dtype=torch.float32, device=device)
 
 
-GOAL_COSTS = ("final", "closest")
+GOAL_COSTS = ("final", "closest", "reach")
+# "reach": turning radius (m) of the heading term, ~ v / w at the demonstrations' cruise speed
+# and turn rate (0.6 m/s / 1.2 rad/s).
+TURN_RADIUS = 0.5
 
 
 def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None, reduce: str = "final") -> torch.Tensor:
@@ -88,9 +91,29 @@ def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None, reduc
         raise ValueError(f"reduce={reduce!r} is invalid: expected one of {', '.join(GOAL_COSTS)}")
     if goal_xy is None:
         return poses.new_zeros(poses.shape[0])
+    if reduce == "reach":
+        return goal_reach_cost(poses, goal_xy)
     if reduce == "final":
         return torch.linalg.vector_norm(poses[:, -1, :2] - goal_xy.to(poses), dim=-1)
     return torch.linalg.vector_norm(poses[:, :, :2] - goal_xy.to(poses), dim=-1).amin(dim=1)
+
+
+def goal_reach_cost(poses: torch.Tensor, goal_xy: torch.Tensor, turn_radius: float = TURN_RADIUS) -> torch.Tensor:
+    """C_geo, heading-aware (``reduce="reach"``): min_t [d_t + min(d_t, R) |alpha_t|], d_t the
+    distance from pose t to the goal and alpha_t the angle between its heading and the goal's
+    bearing -- roughly the arc a unicycle turning at radius R still drives to the goal from pose t.
+
+    The paper's ||p_T - g|| barely sees heading while the goal is far: 0.3 m of lateral offset
+    5.6 m short of the goal adds 8 mm, so a plan that drifts off the goal's bearing costs
+    nothing until the robot is too close to turn. The heading term charges it now (0.3 rad ~ 15 cm);
+    min(d, R) fades it out at the goal, where the bearing is undefined, and the minimum over t
+    rewards passing through the goal (success is reaching it, not ending a plan on it).
+    poses (B, T, 3), goal (2,) -> (B,)."""
+    delta = goal_xy.to(poses) - poses[..., :2]  # (B, T, 2)
+    d = torch.linalg.vector_norm(delta, dim=-1)  # (B, T)
+    bearing = torch.atan2(delta[..., 1], delta[..., 0])
+    alpha = torch.remainder(bearing - poses[..., 2] + torch.pi, 2 * torch.pi) - torch.pi
+    return (d + d.clamp_max(turn_radius) * alpha.abs()).amin(dim=1)
 
 
 def visual_goal_cost(pred_latents: torch.Tensor, goal_latent: torch.Tensor | None, visible: bool) -> torch.Tensor:

@@ -83,7 +83,7 @@ class DLPConfig:
     # took the demo checkpoint from 5/10 to 9/10 unobstructed on the tuning scenes (seeds 100-101)
     # but not on the held-out ones (300-301: unobstructed 5/10 either way, obstructed 3/10 -> 1/10),
     # so the paper's form stays the default.
-    goal_cost: str = "final"
+    goal_cost: str = "reach"
 
     def __post_init__(self) -> None:
         if self.execute not in EXECUTE:
