@@ -4,11 +4,14 @@ Starts a ``hydra-server`` on the demo checkpoint (or ``--checkpoint``) on a loop
 one obstructed scenario through ``hydra_client`` exactly as ``hydra-sim eval`` does, prints the
 summary and writes a PNG with three panels:
 
-- the top-down map (occupancy, start, goal) with the executed path;
+- the top-down map (occupancy, start, goal) with the driven path beside the paths the planner
+  scored and the robot then executed (each plan's elite, from where it was planned);
 - the candidate branch tree of one plan (cf. App. "RViz Branch Trees"): every evaluated candidate
   in green, the elite in purple, drawn in the world frame from the robot's pose at that plan;
 - a strip of the robot's ego frames after that plan above the model's imagined frames for the
   commands actually executed (server-streamed Imagine).
+
+Each panel has a title, the map a legend, and the picture's header the trial's outcome.
 
 The server side needs the ``[server]`` extra (torch); it is imported only here.
 """
@@ -45,9 +48,18 @@ def _robot_to_world(poses: np.ndarray, origin) -> np.ndarray:
     return np.stack([ox + c * poses[..., 0] - s * poses[..., 1], oy + s * poses[..., 0] + c * poses[..., 1]], -1)
 
 
-def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int = 420) -> np.ndarray:
-    """Compose the PNG (RGB uint8). ``tree`` = (origin world pose, candidate poses (M, h, 3),
-    candidate costs (M,), elite poses (h, 3)) or None."""
+def _label(img: np.ndarray, text: str, height: int = 22, scale: float = 0.45) -> np.ndarray:
+    """``img`` with a white title bar above it."""
+    bar = np.full((height, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, text, (4, height - 7), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([bar, img], 0)
+
+
+def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int = 420, *,
+                  title: str = "", scored=()) -> np.ndarray:
+    """Compose the PNG (RGB uint8). ``path``: driven world (x, y); ``tree`` = (origin world pose,
+    candidate poses (M, h, 3), candidate costs (M,), elite poses (h, 3)) or None; ``scored``:
+    world-frame (x, y) paths of the plans the robot executed, as scored."""
     grid = scenario.occupancy()
     xmin, ymin, xmax, ymax = scenario.bounds
     scale = size / max(xmax - xmin, ymax - ymin)
@@ -67,9 +79,20 @@ def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int 
         return img
 
     top = base()
+    for sp in scored:
+        q = [_to_px(x, y, scenario.bounds, scale, H) for x, y in sp]
+        if len(q) > 1:
+            cv2.polylines(top, [np.array(q, np.int32)], False, PURPLE, 1)
     pts = [_to_px(x, y, scenario.bounds, scale, H) for x, y in path]
     for a, b in zip(pts, pts[1:]):
         cv2.line(top, a, b, BLUE, 2)
+    legend = np.full((20, W, 3), 255, np.uint8)
+    x = 4
+    for colour, text in ((BLUE, "driven"), (PURPLE, "scored plans"), (RED, "goal 0.5 m"), ((40, 40, 40), "walls")):
+        cv2.line(legend, (x, 10), (x + 16, 10), colour, 3)
+        cv2.putText(legend, text, (x + 20, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 26 + 8 * len(text)
+    top = np.concatenate([top, legend], 0)
     branch = base()
     if tree is not None:
         origin, cand, costs, elite = tree
@@ -80,7 +103,10 @@ def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int 
         q = [_to_px(x, y, scenario.bounds, scale, H) for x, y in _robot_to_world(elite[..., :2], origin)]
         q.insert(0, _to_px(origin[0], origin[1], scenario.bounds, scale, H))
         cv2.polylines(branch, [np.array(q, np.int32)], False, PURPLE, 2)
-    maps = np.concatenate([top, np.full((H, 8, 3), 255, np.uint8), branch], axis=1)
+    top = _label(top, "top-down: driven path and the plans it executed")
+    branch = _label(np.concatenate([branch, np.full((20, W, 3), 255, np.uint8)], 0),
+                    "one plan's search: candidates (green), elite (purple)")
+    maps = np.concatenate([top, np.full((top.shape[0], 8, 3), 255, np.uint8), branch], axis=1)
     n = max(len(real_frames), len(imagined_frames), 1)
     tile = max(32, min(96, maps.shape[1] // n))
 
@@ -90,13 +116,15 @@ def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int 
             row[:, i * tile:(i + 1) * tile] = cv2.resize(f, (tile, tile), interpolation=cv2.INTER_NEAREST)
         return row
 
-    strips = np.concatenate([strip(real_frames), np.full((4, n * tile, 3), 255, np.uint8), strip(imagined_frames)], 0)
+    strips = np.concatenate([_label(strip(real_frames), "ego camera after that plan (real)"),
+                             _label(strip(imagined_frames), "the model's imagination of the same commands")], 0)
     width = max(maps.shape[1], strips.shape[1])
 
     def pad(img):
         return np.pad(img, ((0, 0), (0, width - img.shape[1]), (0, 0)), constant_values=255)
 
-    return np.concatenate([pad(maps), np.full((8, width, 3), 255, np.uint8), pad(strips)], 0)
+    out = np.concatenate([pad(maps), np.full((8, width, 3), 255, np.uint8), pad(strips)], 0)
+    return _label(out, title, height=28, scale=0.55) if title else out
 
 
 def main(argv=None) -> int:
@@ -125,11 +153,13 @@ def main(argv=None) -> int:
         create_server(loaded.model, port=0, reflection=False, trained=loaded.trained,
                       checkpoint_metadata=loaded.metadata), loop).result(300)
     captured: dict = {}
+    scored: list = []
     frames: list[np.ndarray] = []
     executed: list[tuple[float, float]] = []
 
     def on_plan(world, history, plan):
         frames.append(world.render())
+        scored.append(_robot_to_world(plan.poses[:, :2], tuple(world.world_pose())))
         if len(frames) > 1:
             executed.append(tuple(world.velocity))
         if len(frames) - 1 == args.tree_plan:
@@ -142,7 +172,7 @@ def main(argv=None) -> int:
             res = run_trial(client, "obstructed", args.seed, PAPER_START_YAW_OFFSETS[1], planner=args.planner,
                             image_size=info.image_size, context_length=info.context_length, on_plan=on_plan,
                             max_time=args.max_time)
-            status = "success" if res.success else ("collision" if res.collided else "timeout")
+            status = res.outcome
             print(f"hydra-demo: {args.planner} on obstructed seed {args.seed} ({info.preset}, "
                   f"{'trained' if info.trained else 'UNTRAINED'}): {status} in {res.time_s:.1f} s, {res.plans} plans, "
                   f"final distance {res.final_distance_m:.2f} m, plan time p50 "
@@ -159,7 +189,10 @@ def main(argv=None) -> int:
     finally:
         asyncio.run_coroutine_threadsafe(server.stop(grace=1.0), loop).result(60)
         loop.call_soon_threadsafe(loop.stop)
-    png = render_panels(scenario, res.path, tree, real, imagined)
+    title = (f"hydra-demo: {args.planner} on obstructed seed {args.seed} ({info.preset}"
+             f"{'' if info.trained else ', UNTRAINED'}): {res.outcome} in {res.time_s:.1f} s, closest "
+             f"{res.closest_approach_m:.2f} m, {res.plans} plans")
+    png = render_panels(scenario, res.driven, tree, real, imagined, title=title, scored=scored)
     cv2.imwrite(args.out, cv2.cvtColor(png, cv2.COLOR_RGB2BGR))
     print(f"hydra-demo: wrote {args.out}")
     return 0
