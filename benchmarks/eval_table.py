@@ -41,7 +41,7 @@ def parse_row(text: str) -> tuple[str, str, str | None]:
 
 def markdown(rows: list[dict]) -> str:
     head = ("| planner | executor | scenario | ablate | SR | failures | closest (m, median) | time (s) | "
-            "track err 1 s (m, mean) | plan p50 (ms) | charge | seeds |\n"
+            "track / cross-track err 1 s (m, mean) | plan p50 (ms) | charge | seeds |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
 
@@ -56,7 +56,8 @@ def markdown(rows: list[dict]) -> str:
         lines.append(
             f"| {s['planner']} | {s['executor'] or '-'} | {s['scenario']} | {s['ablate'] or '-'} | "
             f"{s['successes']}/{s['trials']} | {fails or '-'} | {num(s['closest_approach_median_m'], '.2f')} | "
-            f"{'-' if t is None else f'{t:.1f} ± {sd:.1f}'} | {num(s['tracking_error_1s_mean_m'], '.2f')} | "
+            f"{'-' if t is None else f'{t:.1f} ± {sd:.1f}'} | {num(s['tracking_error_1s_mean_m'], '.2f')} / "
+            f"{num(s.get('cross_track_1s_mean_m'), '.2f')} | "
             f"{num(s['plan_time_p50_ms'], '.0f')} | {charge if s['planner'] not in REFERENCES else '-'} | "
             f"{seeds[0]}-{seeds[-1]} |")
     return "\n".join(lines)

@@ -96,7 +96,9 @@ def options_proto(
     Args:
         planner: "dlp", "cem" or "mppi".
         iterations / candidates / horizon: N, B, steps (1..H); positive integers.
-        weights: KPC weights, keys among img, prior, ent, vq (>= 0) and gamma (in (0, 1)).
+        weights: KPC weights, keys among img, prior, ent, vq (>= 0), gamma (in (0, 1)) and
+            raw_units (bool: apply the lambdas to the raw terms instead of the per-iteration
+            normalised ones, see ``CostWeights`` in the proto).
         constraints: max_speed (m/s, > 0), no_left_turns, no_right_turns (bools).
         budget_ms: planner time budget, milliseconds (> 0); the call deadline also bounds it.
         seed: reproducible sampling, 1..2**64-1 (0/None = unseeded).
@@ -115,8 +117,13 @@ def options_proto(
         if not isinstance(weights, Mapping):
             raise ValueError(f"weights: expected a dict with keys among {_WEIGHT_KEYS}, got {type(weights).__name__}")
         for k, v in weights.items():
+            if k == "raw_units":
+                if not isinstance(v, (bool, np.bool_)):
+                    raise ValueError(f"weights.raw_units: expected a bool, got {v!r}")
+                opts.weights.raw_units = bool(v)
+                continue
             if k not in _WEIGHT_KEYS:
-                raise ValueError(f"weights: unknown key {k!r}; expected keys among {_WEIGHT_KEYS}")
+                raise ValueError(f"weights: unknown key {k!r}; expected keys among {_WEIGHT_KEYS + ('raw_units',)}")
             f = _nonneg_float(v, f"weights.{k}")
             if k == "gamma" and not 0 < f < 1:
                 raise ValueError(f"weights.gamma: must be in (0, 1), got {v!r}")

@@ -56,6 +56,7 @@ from hydra_client.blending import DEFAULT_M, DEFAULT_MAX_CHUNKS, ChunkBlender
 from hydra_client.deadman import Deadman
 from hydra_client.errors import from_rpc_error
 from hydra_client.messages import Plan, _observation_like, plan_from_proto
+from hydra_client.tracking import PathTracker
 from hydra_client import requests as rq
 
 __all__ = ["DriveSession", "SessionStats"]
@@ -171,6 +172,10 @@ class DriveSession:
         self._clock = clock
         self.metrics = metrics
         self._blender = ChunkBlender(m=m, max_chunks=max_chunks, metrics=metrics)
+        # The plans' pose paths, for command(now, pose=...): lifted into odometry with the pose
+        # each plan was planned from (remembered per sent stamp, bounded like _sent_at).
+        self._tracker = PathTracker(m=m, max_chunks=max_chunks)
+        self._given_poses: "collections.OrderedDict[float, tuple]" = collections.OrderedDict()
         self.deadman = deadman if deadman is not None else Deadman(metrics=metrics)
         self._backoff_initial = float(backoff_initial)
         self._backoff_max = float(backoff_max)
@@ -233,6 +238,9 @@ class DriveSession:
             self._last_given_stamp = msg.stamp
             if msg.HasField("pose"):
                 self._last_given_pose = (msg.pose.x, msg.pose.y, msg.pose.yaw)
+                self._given_poses[msg.stamp] = self._last_given_pose
+                while len(self._given_poses) > _SENT_AT_MAX:
+                    self._given_poses.popitem(last=False)
             if self._pending_obs is not None:
                 self._n["observations_superseded"] += 1
             self._pending_obs = msg
@@ -262,13 +270,18 @@ class DriveSession:
             self._pending_target = True
             if flush:
                 self._blender.clear()
+                self._tracker.clear()
             self._cond.notify_all()
 
-    def command(self, now: Optional[float] = None) -> tuple:
+    def command(self, now: Optional[float] = None, pose: Optional[Sequence[float]] = None) -> tuple:
         """The (v m/s, w rad/s) to send at robot-clock time ``now`` (default ``clock()``).
 
-        Blended from valid chunks while the newest plan is valid and the link is alive; otherwise
-        the deadman's bounded-deceleration ramp to zero. Cheap; call it at the control rate.
+        Without ``pose``: blended from the valid action chunks. With the robot's current odometry
+        ``pose`` (x, y, yaw): steered onto the ensembled pose paths of the valid plans
+        (:class:`hydra_client.PathTracker`, feedback against drift and slip), falling back to the
+        chunks for plans whose observation carried no pose. Either only while the newest plan is
+        valid and the link is alive; otherwise the deadman's bounded-deceleration ramp to zero.
+        Cheap; call it at the control rate.
         """
         with self._lock:
             now = self._clock() if now is None else float(now)
@@ -278,7 +291,10 @@ class DriveSession:
             # Only while the NEWEST plan is valid: an older chunk with a longer horizon must not
             # keep the robot going after the latest plan expired.
             if newest is not None and newest.valid_until > now:
-                blended = self._blender.command(now)
+                if pose is not None and len(self._tracker):
+                    blended = self._tracker.command(now, pose)
+                if blended is None:
+                    blended = self._blender.command(now)
             return self.deadman.step(now, blended, link_ok)
 
     @property
@@ -527,6 +543,9 @@ class DriveSession:
             else:
                 self._newest_stamp = plan.observation_stamp
                 self._blender.add(plan)
+                origin = self._given_poses.get(plan.observation_stamp)
+                if origin is not None and plan.poses.shape[0] == plan.actions.shape[0]:
+                    self._tracker.add(plan, origin)
                 self._latest_plan = plan
                 self._n["plans_accepted"] += 1
             self._cond.notify_all()

@@ -16,8 +16,8 @@ paper's 0.9 s, say: compares models across machines and loads).
 
 Every trial is classified (:data:`OUTCOMES`, :func:`classify`) and records its closest approach to
 the goal, its driven path, its last plans (world frame, for :func:`plot_trial`) and the
-closed-loop tracking error (where each plan put the robot ``TRACK_CHECK_S`` after its stamp
-against where the robot was then). Reference rows (:func:`run_reference_trial`) bound the table:
+closed-loop tracking error: ``TRACK_CHECK_S`` after each plan's stamp, the distance from where the
+robot was to where the plan put it then (timing included) and to the plan's path (cross-track). Reference rows (:func:`run_reference_trial`) bound the table:
 ``expert`` (the demonstrator: A* on the map, pure pursuit) and ``pursuit`` (pure pursuit straight
 at the goal, no map).
 """
@@ -67,6 +67,7 @@ class TrialResult:
     closest_approach_m: float = math.inf
     goal_at_closest: tuple[float, float] = (math.nan, math.nan)  # goal in the robot frame then (lon, lat)
     tracking_error_m: list[float] = field(default_factory=list)  # per plan, TRACK_CHECK_S after its stamp
+    cross_track_m: list[float] = field(default_factory=list)  # then, distance to the plan's path (timing aside)
     plan_time_ms: list[float] = field(default_factory=list)
     iterations_done: list[int] = field(default_factory=list)
     path: list[tuple[float, float]] = field(default_factory=list)  # world-frame positions, one per plan
@@ -112,19 +113,28 @@ def _to_world(poses: np.ndarray, origin) -> list[tuple[float, float]]:
     return [(float(ox + c * x - s * y), float(oy + s * x + c * y)) for x, y in np.asarray(poses)[:, :2]]
 
 
+def _polyline_distance(p: np.ndarray, pts: np.ndarray) -> float:
+    """Distance from point p (2,) to the polyline through pts (n, 2)."""
+    a, b = pts[:-1], pts[1:]
+    ab = b - a
+    t = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * ab - p, axis=-1).min()) if len(ab) else float(np.linalg.norm(p - pts[0]))
+
+
 class _Monitor:
     """Per-tick bookkeeping of a trial: closest approach, driven path, tracking error checks."""
 
     def __init__(self, world: SimWorld, res: TrialResult):
         self.world, self.res = world, res
-        self.pending: list[tuple[float, tuple[float, float]]] = []  # (time, expected world xy)
+        self.pending: list[tuple[float, tuple[float, float], np.ndarray]] = []  # (time, expected xy, path)
         self._next_sample = 0.0
         self.tick()
 
     def expect(self, plan, origin_world) -> None:
         k = int(round(TRACK_CHECK_S / plan.dt))
         if 1 <= k <= len(plan.poses):
-            self.pending.append((plan.observation_stamp + k * plan.dt, _to_world(plan.poses[k - 1:k], origin_world)[0]))
+            path = np.array([origin_world[:2]] + _to_world(plan.poses, origin_world))
+            self.pending.append((plan.observation_stamp + k * plan.dt, tuple(path[k]), path))
 
     def tick(self) -> None:
         w, res = self.world, self.res
@@ -139,8 +149,9 @@ class _Monitor:
             res.driven.append((float(x), float(y)))
             self._next_sample = w.time + 0.25
         while self.pending and self.pending[0][0] <= w.time + 1e-9:
-            _, (ex, ey) = self.pending.pop(0)
+            _, (ex, ey), path = self.pending.pop(0)
             res.tracking_error_m.append(float(math.hypot(ex - x, ey - y)))
+            res.cross_track_m.append(_polyline_distance(np.array([x, y]), path))
 
 
 def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: float, *, planner: str = "dlp",
@@ -314,6 +325,7 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
     times = [t for r in results for t in r.plan_time_ms] if planner not in REFERENCES else []
     ok = [r for r in results if r.success]
     track = [e for r in results for e in r.tracking_error_m]
+    cross = [e for r in results for e in r.cross_track_m]
     return {
         "scenario": family, "planner": planner, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
         "executor": executor if planner not in REFERENCES else None,
@@ -329,6 +341,8 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
         "plan_time_p95_ms": _percentile(times, 95),
         "tracking_error_1s_mean_m": statistics.mean(track) if track else None,
         "tracking_error_1s_p90_m": _percentile(track, 90) if track else None,
+        "cross_track_1s_mean_m": statistics.mean(cross) if cross else None,
+        "cross_track_1s_p90_m": _percentile(cross, 90) if cross else None,
         "iterations_done_mean": statistics.mean(i for r in results for i in r.iterations_done) if times else None,
         "interventions": 0,  # the simulator never intervenes: a collision ends the trial
         "per_trial": [asdict(r) for r in results],

@@ -20,9 +20,12 @@ from hydra_client.messages import pack_array
 H, DT, V = 12, 0.25, 0.5
 
 
-def plan_msg(stamp, v=V, w=0.0, h=H, valid_until=None):
+def plan_msg(stamp, v=V, w=0.0, h=H, valid_until=None, straight_poses=False):
+    poses = np.zeros((h, 3))
+    if straight_poses:  # the path the commands drive (w = 0): along +x at v
+        poses[:, 0] = v * DT * np.arange(1, h + 1)
     return pb.PlanResponse(
-        actions=pack_array(np.tile([v, w], (h, 1))), poses=pack_array(np.zeros((h, 3))), dt=DT,
+        actions=pack_array(np.tile([v, w], (h, 1))), poses=pack_array(poses), dt=DT,
         observation_stamp=stamp, valid_until=stamp + h * DT if valid_until is None else valid_until,
         planner="dlp", request_id=f"req-{stamp:.3f}", iterations_done=3, iterations_requested=3)
 
@@ -32,6 +35,7 @@ class FakePlanner(pb_grpc.HydraPlannerServicer):
         self.streams = []  # one list of DriveRequests per Drive stream
         self.extra = []    # DriveResponses to send after the next plan (for sanity tests)
         self.delay = 0.0
+        self.straight_poses = False  # Drive plans carry the straight path their commands drive
         self.lock = threading.Lock()
 
     def Plan(self, request, context):
@@ -67,7 +71,8 @@ class FakePlanner(pb_grpc.HydraPlannerServicer):
             if req.WhichOneof("update") != "observation":
                 continue
             n += 1
-            yield pb.DriveResponse(plan=plan_msg(req.observation.stamp), observations_received=n)
+            yield pb.DriveResponse(plan=plan_msg(req.observation.stamp, straight_poses=self.straight_poses),
+                                   observations_received=n)
             with self.lock:
                 extra, self.extra = self.extra, []
             for e in extra:
@@ -177,6 +182,27 @@ def test_drive_session_streams_config_goal_and_produces_commands(fake):
         # After close the command ramps down; it is zero at the latest one ramp later.
         t = time.monotonic()
         assert s.command(t + 1.0) == (0.0, 0.0)
+
+
+def test_drive_session_tracks_the_plans_paths_when_given_the_pose(fake):
+    servicer, _, port = fake
+    servicer.straight_poses = True
+    with HydraClient(f"127.0.0.1:{port}") as c:
+        s = c.drive(goal_xy=(3.0, 0.0))
+        try:
+            run_robot(s, 0.6)
+            now = time.monotonic()
+            # Plans are anchored at the pose their observation carried, (0, 0, 0): the path runs
+            # along +x. On it, the tracker drives along it (a little faster than the plan: this
+            # robot never moved, so it is behind the plan's schedule); 20 cm to its right it
+            # steers left, back onto it; the action chunks alone cannot see the drift.
+            v, w = s.command(now, pose=(0.02, 0.0, 0.0))
+            assert V * 0.8 < v < V * 2 and abs(w) < 0.05
+            v, w = s.command(now, pose=(0.02, -0.2, 0.0))
+            assert w > 0.3
+            assert s.command(now) == pytest.approx((V, 0.0))
+        finally:
+            s.close()
 
 
 def test_stale_and_late_plans_are_never_executed(fake):

@@ -122,18 +122,20 @@ class Goal(_message.Message):
     def __init__(self, pose: _Optional[_Union[Pose2D, _Mapping]] = ..., frame: _Optional[_Union[Frame, str]] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., visible: _Optional[bool] = ...) -> None: ...
 
 class CostWeights(_message.Message):
-    __slots__ = ("img", "prior", "ent", "vq", "gamma")
+    __slots__ = ("img", "prior", "ent", "vq", "gamma", "raw_units")
     IMG_FIELD_NUMBER: _ClassVar[int]
     PRIOR_FIELD_NUMBER: _ClassVar[int]
     ENT_FIELD_NUMBER: _ClassVar[int]
     VQ_FIELD_NUMBER: _ClassVar[int]
     GAMMA_FIELD_NUMBER: _ClassVar[int]
+    RAW_UNITS_FIELD_NUMBER: _ClassVar[int]
     img: float
     prior: float
     ent: float
     vq: float
     gamma: float
-    def __init__(self, img: _Optional[float] = ..., prior: _Optional[float] = ..., ent: _Optional[float] = ..., vq: _Optional[float] = ..., gamma: _Optional[float] = ...) -> None: ...
+    raw_units: bool
+    def __init__(self, img: _Optional[float] = ..., prior: _Optional[float] = ..., ent: _Optional[float] = ..., vq: _Optional[float] = ..., gamma: _Optional[float] = ..., raw_units: _Optional[bool] = ...) -> None: ...
 
 class CodeConstraints(_message.Message):
     __slots__ = ("max_speed", "no_left_turns", "no_right_turns")

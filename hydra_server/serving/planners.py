@@ -113,6 +113,8 @@ class PlannerFactory:
         for name in ("img", "prior", "ent", "vq", "gamma"):
             if o.HasField("weights") and w.HasField(name):
                 kw[name] = float(getattr(w, name))
+        if o.HasField("weights") and w.HasField("raw_units"):
+            kw["normalize"] = not w.raw_units
         try:
             return KPCWeights(**kw)
         except ValueError as e:
