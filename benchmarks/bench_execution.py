@@ -8,7 +8,12 @@ planner plans to goals at every bearing in -75..75 deg (15 deg apart, ``--distan
   fraction of the path length (p50, p90) and heading gap (p90, worst);
 - search coverage: the spread (5th-95th percentile) of the candidates' end-point lateral offset
   and heading change, beside the same spread over 3 s windows of expert demonstrations
-  (``training`` scenes, no rendering).
+  (``training`` scenes, no rendering);
+- can the cost see danger: in obstructed scenes, 18 constant arcs (w from -1.2 to 1.2 rad/s at
+  0.6 m/s) are decoded as pose-conditioned queries; their raw C_vq and C_ent (discounted sums)
+  are compared between the arcs that hit an obstacle or wall (on the scene's map) and those that
+  stay free, and against the normalisation floors; and one plan per history is made again with
+  every frame replaced by grey, to see whether the camera changes the plan at all.
 
     python benchmarks/bench_execution.py --checkpoint demo --planners dlp mppi --json out.json
 """
@@ -39,8 +44,9 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def histories(seeds, family="unobstructed", warm_steps=8):
-    """(History, world) after the expert drove ``warm_steps`` steps in each scene."""
+def histories(seeds, family="unobstructed", warm_steps=8, with_scene=False):
+    """Histories after the expert drove ``warm_steps`` steps in each scene (with ``with_scene``:
+    (History, scenario, world pose at the newest observation) triples)."""
     from hydra_sim.expert import ExpertParams, PurePursuit, plan_path
     from hydra_sim.scene import generate_scenario
     from hydra_sim.world import SimWorld
@@ -66,9 +72,54 @@ def histories(seeds, family="unobstructed", warm_steps=8):
             p = torch.tensor(np.array(poses), dtype=torch.float64)
             hist = History(poses=to_frame(p, p[-1]).float(), actions=torch.tensor(actions, dtype=torch.float32),
                            images=torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous())
-            out.append(hist)
+            out.append((hist, sc, world.world_pose()) if with_scene else hist)
             world.close()
     return out
+
+
+def danger_visibility(model, seeds, dt: float = 0.25) -> dict:
+    """Raw C_vq / C_ent of arcs that collide against arcs that stay free, and real vs grey frames."""
+    from hydra_server.planning import DiscreteLatentPlanner, Goal, History
+    from hydra_server.planning.context import PlanningContext
+    from hydra_server.planning.costs import NORMALISE_FLOORS, discount, visual_entropy, visual_quantisation_error
+    from hydra_server.planning.kinematics import integrate_unicycle
+    from hydra_sim.scene import ROBOT_RADIUS
+
+    h = model.config.horizon
+    w = torch.linspace(-1.2, 1.2, 18)
+    arcs = integrate_unicycle(torch.stack([torch.full((18, h), 0.6), w[:, None].expand(18, h)], -1), dt)
+    g = discount(0.9, h)
+    hit_vq, free_vq, hit_ent, free_ent, spread_vq, spread_ent, moved = [], [], [], [], [], [], []
+    for hist, sc, (x, y, yaw) in histories(seeds, "obstructed", with_scene=True):
+        grid = sc.occupancy().inflate(ROBOT_RADIUS)
+        c, s = math.cos(yaw), math.sin(yaw)
+        with torch.inference_mode():
+            ctx = PlanningContext(model, hist, h)
+            it = ctx.decode(model.intent_queries(poses=arcs))
+            vq = (g * visual_quantisation_error(it.image.error)).sum(-1)
+            ent = (g * visual_entropy(it.image.logits)).sum(-1)
+        for b in range(18):
+            px = x + c * arcs[b, :, 0] - s * arcs[b, :, 1]
+            py = y + s * arcs[b, :, 0] + c * arcs[b, :, 1]
+            hit = bool(grid.occupied(px.numpy(), py.numpy()).any())
+            (hit_vq if hit else free_vq).append(float(vq[b]))
+            (hit_ent if hit else free_ent).append(float(ent[b]))
+        spread_vq.append(float(vq.std(correction=0)))
+        spread_ent.append(float(ent.std(correction=0)))
+        goal = Goal(position=[3.0, 0.0])
+        planner = DiscreteLatentPlanner(model)
+        real = planner.plan(hist, goal, generator=torch.Generator().manual_seed(1))
+        grey = History(poses=hist.poses, actions=hist.actions, images=torch.full_like(hist.images, 128))
+        blind = planner.plan(grey, goal, generator=torch.Generator().manual_seed(1))
+        moved.append(float(np.hypot(*(real.poses[-1, :2] - blind.poses[-1, :2]))))
+    mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
+    return {"arcs_hit": len(hit_vq), "arcs_free": len(free_vq),
+            "c_vq_hit_mean": mean(hit_vq), "c_vq_free_mean": mean(free_vq),
+            "c_ent_hit_mean": mean(hit_ent), "c_ent_free_mean": mean(free_ent),
+            "c_vq_spread_mean": mean(spread_vq), "c_ent_spread_mean": mean(spread_ent),
+            "floors": {"vq": NORMALISE_FLOORS["vq"], "ent": NORMALISE_FLOORS["ent"]},
+            "real_vs_grey_end_point_m": moved}
+
 
 
 def demonstration_spread(episodes: int = 12, horizon: int = 12) -> dict:
@@ -132,6 +183,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[100, 101], help="unobstructed scene seeds")
     ap.add_argument("--distance", type=float, default=3.0, help="goal distance (m)")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--no-danger", action="store_true", help="skip the obstructed-scene visibility check")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.threads:
@@ -157,6 +209,13 @@ def main(argv=None) -> int:
               f"max {r['heading_gap_max_deg']:.1f} deg; candidates lateral {r['candidates_lateral_m'][0]:+.2f}.."
               f"{r['candidates_lateral_m'][1]:+.2f} m, yaw {math.degrees(r['candidates_yaw_rad'][0]):+.0f}.."
               f"{math.degrees(r['candidates_yaw_rad'][1]):+.0f} deg", flush=True)
+    if not args.no_danger:
+        d = out["danger"] = danger_visibility(model, args.seeds)
+        print(f"danger: C_vq hit {d['c_vq_hit_mean']:.4f} vs free {d['c_vq_free_mean']:.4f} "
+              f"(spread {d['c_vq_spread_mean']:.4f}, floor {d['floors']['vq']}); C_ent hit {d['c_ent_hit_mean']:.3f} "
+              f"vs free {d['c_ent_free_mean']:.3f} (spread {d['c_ent_spread_mean']:.4f}, floor {d['floors']['ent']}); "
+              f"{d['arcs_hit']} arcs hit, {d['arcs_free']} free; real vs grey frames move the plan's end by "
+              f"{np.mean(d['real_vs_grey_end_point_m']):.3f} m on average", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

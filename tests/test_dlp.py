@@ -6,6 +6,7 @@ import torch
 
 from hydra_server.planning import CodeConstraints, CodeMotionTable, Deadline, Goal, History, KPCWeights
 from hydra_server.planning.context import PlanningContext
+from hydra_server.planning.costs import geometric_goal_cost
 from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
 from hydra_server.planning.kinematics import integrate_unicycle, unicycle_actions
 
@@ -26,9 +27,10 @@ def test_plan_shapes_and_argmin(tiny_model, tiny_batch):
     assert plan.cost_terms["total"] == pytest.approx(float(plan.candidate_costs.min()), rel=1e-5)
     parts = sum(plan.cost_terms[k] for k in ("geo", "img", "prior", "ent", "vq"))
     assert parts == pytest.approx(plan.cost_terms["total"], rel=1e-5)
-    # C_geo is the winner's final-position distance to the goal.
-    best = plan.candidate_poses[int(plan.candidate_costs.argmin())]
-    assert plan.cost_terms["geo"] == pytest.approx(float(np.hypot(best[-1, 0] - 1.0, best[-1, 1] - 0.5)), rel=1e-4)
+    # C_geo is the winner's (default: reach) goal cost.
+    best = torch.as_tensor(plan.candidate_poses[int(plan.candidate_costs.argmin())])[None]
+    assert plan.cost_terms["geo"] == pytest.approx(float(geometric_goal_cost(best, torch.tensor([1.0, 0.5]), "reach")),
+                                                   rel=1e-4)
     assert {"vae", "encode", "search", "decode", "total"} <= set(plan.timing)
     assert np.isfinite(plan.actions).all() and np.isfinite(plan.poses).all()
 
@@ -112,8 +114,9 @@ def test_config_validation(tiny_model):
 
 
 def test_goal_cost_form_is_validated():
-    assert DLPConfig().goal_cost == "final"  # the paper's form
+    assert DLPConfig().goal_cost == "reach"  # heading-aware (costs.goal_reach_cost)
     DLPConfig(goal_cost="closest")
+    DLPConfig(goal_cost="final")  # the paper's form
     with pytest.raises(ValueError, match="dlp.goal_cost='nearest' is invalid"):
         DLPConfig(goal_cost="nearest")
 

@@ -192,6 +192,16 @@ def test_plan_budget_cuts_the_search_short(srv):
     assert r.iterations_requested == 64 and 1 <= r.iterations_done < 64
 
 
+def _winner_geo(reply, target) -> float:
+    """C_geo (DLP's default form) of the reply's lowest-cost candidate toward ``target`` (robot frame)."""
+    from hydra_server.planning.costs import geometric_goal_cost
+    from hydra_server.planning.dlp import DLPConfig
+
+    best = floats(reply.candidate_poses)[np.argmin(floats(reply.candidate_costs))]
+    return float(geometric_goal_cost(torch.as_tensor(best)[None], torch.tensor(target, dtype=torch.float32),
+                                     DLPConfig().goal_cost)[0])
+
+
 def test_plan_masked_history_and_odom_goal(srv):
     # One observation only (front-padded), no image; goal in the odometry frame.
     hist = [pb.Observation(stamp=3.0, pose=pb.Pose2D(x=5.0, y=1.0, yaw=math.pi / 2))]
@@ -199,8 +209,7 @@ def test_plan_masked_history_and_odom_goal(srv):
                       timeout=TIMEOUT)
     check_plan(r, "dlp", stamp=3.0)
     # (5, 3) in odometry = 2 m straight ahead of a robot at (5, 1) facing +y: C_geo is measured from there.
-    final = floats(r.candidate_poses)[np.argmin(floats(r.candidate_costs)), -1, :2]
-    assert r.cost_terms["geo"] == pytest.approx(float(np.linalg.norm(final - [2.0, 0.0])), abs=1e-4)
+    assert r.cost_terms["geo"] == pytest.approx(_winner_geo(r, [2.0, 0.0]), abs=1e-4)
 
 
 def test_plan_raw_and_png_images(srv):
@@ -606,8 +615,7 @@ def test_drive_robot_frame_goal_stays_put_as_the_robot_moves(srv):
         first.set()
     assert [r.plan.observation_stamp for r in out] == [1.0, 1.25]
     for r, target in zip(out, ([2.0, 0.0], [1.0, 0.0])):
-        final = floats(r.plan.candidate_poses)[np.argmin(floats(r.plan.candidate_costs)), -1, :2]
-        assert r.plan.cost_terms["geo"] == pytest.approx(float(np.linalg.norm(final - target)), abs=1e-4)
+        assert r.plan.cost_terms["geo"] == pytest.approx(_winner_geo(r.plan, target), abs=1e-4)
 
 
 def test_plan_call_deadline_bounds_the_search(srv, model):

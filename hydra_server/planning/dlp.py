@@ -79,10 +79,10 @@ class DLPConfig:
     # How the winner is executed (see the module docstring): as scored, or flow-decoded.
     execute: str = "scored"
     weights: KPCWeights = field(default_factory=KPCWeights)
-    # C_geo form (costs.geometric_goal_cost): "final" is the paper's. "closest" (closest approach)
-    # took the demo checkpoint from 5/10 to 9/10 unobstructed on the tuning scenes (seeds 100-101)
-    # but not on the held-out ones (300-301: unobstructed 5/10 either way, obstructed 3/10 -> 1/10),
-    # so the paper's form stays the default.
+    # C_geo form (costs.geometric_goal_cost): "final" is the paper's ||p_T - g||, which barely
+    # sees a plan drifting off the goal's bearing while the goal is far; "reach" (closest approach
+    # plus a turning-radius heading term) charges the drift while there is still room to turn
+    # (benchmarks/results/closed_loop.md has the tuning and held-out numbers).
     goal_cost: str = "reach"
 
     def __post_init__(self) -> None:
