@@ -134,7 +134,7 @@ def test_cfg_vocabulary_requantises_every_candidate_and_picks_the_argmin(tiny_mo
     n_pure, _ = candidate_split(n, book.shape[0])
     assert torch.equal(codes[1:1 + n_pure], codes[1:1 + n_pure, :1].expand(-1, H))
     # Scored by Eq. subgoal; the winner is the argmin and is executed exactly as it was scored.
-    expected = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), GOAL.subgoal()).numpy()
+    expected = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), GOAL.position).numpy()
     np.testing.assert_allclose(plan.candidate_costs, expected, rtol=1e-5)
     b = int(plan.candidate_costs.argmin())
     np.testing.assert_array_equal(plan.poses, plan.candidate_poses[b])
@@ -270,3 +270,56 @@ def test_configs_name_the_bad_field(tiny_model):
         CFGPathFollower(tiny_model, CFGConfig(horizon=5))
     with pytest.raises(ValueError, match="sampling.horizon=5"):
         SamplingPathFollower(tiny_model, SamplingConfig(horizon=5))
+
+
+# --- the subgoal a path gives CFG ------------------------------------------------------------------
+
+BEND = torch.tensor([[0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0], [2.0, 1.0], [2.0, 2.0], [2.0, 3.0]])
+BOX = (1.3, 0.5, 1.8, 3.0)  # x0, y0, x1, y1: what the path bends around (inside the L)
+
+
+def _cuts(a, b, box) -> bool:
+    """Does the segment a -> b pass through the axis-aligned box?"""
+    t = torch.linspace(0, 1, 200)[:, None]
+    q = torch.as_tensor(a) + t * (torch.as_tensor(b) - torch.as_tensor(a))
+    x0, y0, x1, y1 = box
+    return bool(((q[:, 0] > x0) & (q[:, 0] < x1) & (q[:, 1] > y0) & (q[:, 1] < y1)).any())
+
+
+def test_lookahead_subgoal_follows_a_bend_and_never_cuts_it():
+    from hydra_server.planning.subgoal import CORRIDOR_M, _distance_to, lookahead_subgoal
+
+    assert _cuts((0, 0), BEND[-1], BOX)  # heading for the last waypoint drives through the box
+    for reach in (0.5, 1.0, 2.0, 3.0, 6.0):
+        g = lookahead_subgoal(BEND, reach)
+        assert not _cuts((0, 0), g, BOX), (reach, g)
+        # on the path, never much past the reach
+        assert float(_distance_to(g[None], BEND)[0]) < 1e-5
+        assert float(torch.linalg.vector_norm(g)) <= reach + 0.5 + 1e-6
+    # Short reach: a point ahead on the first leg; long reach: just past the bend, not the end.
+    torch.testing.assert_close(lookahead_subgoal(BEND, 1.0), torch.tensor([1.5, 0.0]))
+    far = lookahead_subgoal(BEND, 6.0)
+    assert float(far[0]) == pytest.approx(2.0) and 0.0 < float(far[1]) <= CORRIDOR_M + 0.1
+    # From the bend, the subgoal moves up the second leg.
+    shifted = BEND - torch.tensor([2.0, 0.2])  # the robot at (2.0, 0.2), the path re-expressed
+    assert float(lookahead_subgoal(shifted, 2.0)[1]) > 1.5
+    torch.testing.assert_close(lookahead_subgoal(torch.tensor([[3.0, 1.0]]), 1.0), torch.tensor([3.0, 1.0]))
+    with pytest.raises(ValueError, match="path: expected shape"):
+        lookahead_subgoal(torch.zeros(0, 2), 1.0)
+
+
+def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, history):
+    from hydra_server.planning.subgoal import MIN_REACH_M, lookahead_subgoal
+
+    planner = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17))
+    plan = planner.plan(history, Goal(path=BEND), generator=_gen())
+    ctx = _ctx(tiny_model, history)
+    prior = ctx.prior_rollout.poses[0, :, :2]
+    reach = max(float(torch.linalg.vector_norm(torch.diff(torch.cat([torch.zeros(1, 2), prior]), dim=0), dim=-1).sum()),
+                MIN_REACH_M)
+    g = lookahead_subgoal(BEND, reach)
+    assert not _cuts((0, 0), g, BOX)
+    expected = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), g).numpy()
+    np.testing.assert_allclose(plan.candidate_costs, expected, rtol=1e-5)
+    far_end = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), BEND[-1]).numpy()
+    assert not np.allclose(plan.candidate_costs, far_end)

@@ -1,7 +1,11 @@
 """Classifier-Free Guidance path following (Sec. "Path Following via Global Guidance";
 App. "Classifier-Free Guidance for Navigation Trajectory Generation").
 
-Two variants, both scored by the geometric tracking cost to the subgoal (Eq. subgoal):
+The subgoal g of a path is the point the horizon can reach along it (:mod:`.subgoal`: the reach
+is the arc length of the unconditional prior's rollout, at least 1 m, pulled back so the straight
+line to it stays within 0.3 m of the path), not the path's last waypoint: a path that bends
+around an obstacle then gets a plan that bends with it. A goal position, when given, is the
+subgoal itself. Two variants, both scored by the geometric tracking cost to g (Eq. subgoal):
 
 - ``vocabulary`` (App. cfg, the default): Eq. candidates -- the expert default, pure codebook
   maneuvers and convex mixes toward them -- every one re-quantised and decoded by the
@@ -28,6 +32,7 @@ from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
 from .kinematics import unicycle_actions
 from .costs import subgoal_tracking_cost
+from .subgoal import MIN_REACH_M, lookahead_subgoal
 from .types import Deadline, Goal, Plan
 
 __all__ = ["CFGConfig", "CFGPathFollower", "guided_intent", "resample_path"]
@@ -107,7 +112,7 @@ class CFGPathFollower(Planner):
                generator: torch.Generator | None) -> Plan:
         # A single pass: nothing to cut short, so the deadline never truncates it.
         cfg = self.config
-        subgoal = goal.subgoal().to(ctx.device)
+        subgoal = self.subgoal(ctx, goal)
         t0 = time.perf_counter()
         if cfg.variant == "vocabulary":
             pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
@@ -129,6 +134,18 @@ class CFGPathFollower(Planner):
             actions=actions[0], poses=poses[b], cost_terms={"track": costs[b], "total": costs[b]},
             candidate_poses=poses, candidate_costs=costs, pose_codes=pose_codes[b], action_codes=action_codes[0],
             iterations_done=1, iterations_requested=1, timing={"search": t1 - t0, "decode": t2 - t1})
+
+    @staticmethod
+    def subgoal(ctx: PlanningContext, goal: Goal) -> torch.Tensor:
+        """g: the goal position, else the path's lookahead subgoal at the prior's reach (2,)."""
+        if goal.position is not None:
+            return goal.position.to(ctx.device)
+        if goal.path is None:
+            raise ValueError("goal: expected a position or a path")
+        prior = ctx.prior_rollout.poses[0, :, :2]  # (h, 2) where the unconditioned model would drive
+        steps = torch.diff(torch.cat([prior.new_zeros(1, 2), prior]), dim=0)
+        reach = max(float(torch.linalg.vector_norm(steps, dim=-1).sum()), MIN_REACH_M)
+        return lookahead_subgoal(goal.path.to(ctx.device), reach)
 
     def _extrapolated_codes(self, ctx: PlanningContext, goal: Goal) -> tuple[torch.Tensor, torch.Tensor]:
         """z~_g for the pose and action intents, re-quantised with the request's masks -> codes (1, h) each."""

@@ -81,14 +81,6 @@ class Goal:
         for name in ("position", "image", "latent", "path"):
             _finite(f"goal.{name}", getattr(self, name))
 
-    def subgoal(self) -> torch.Tensor:
-        """The point a path follower tracks: the goal position, else the path's last waypoint."""
-        if self.position is not None:
-            return self.position
-        if self.path is not None:
-            return self.path[-1]
-        raise ValueError("goal: expected a position or a path")
-
     def reference_path(self) -> torch.Tensor:
         """The path a path follower scores against: the given path, else origin -> position."""
         if self.path is not None:

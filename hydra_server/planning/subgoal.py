@@ -1,0 +1,76 @@
+"""The lookahead subgoal a path follower tracks on a reference path (Sec. "Path Following via
+Global Guidance": "a global planner ... provides a local subgoal g").
+
+Given a whole path, tracking its last waypoint drives straight at a point metres beyond the next
+bend, through whatever the path bends around. The subgoal is instead the point the horizon can
+reach along the path, pulled back until the straight line to it stays inside a corridor around
+the path (so it never cuts a corner by more than the corridor's half-width):
+
+    s* = max { s in [s_0, s_0 + L] : max_{q on [origin, p(s)]} dist(q, path) <= w },
+
+p(s) the path point at arc length s, s_0 the arc length of the path point nearest the robot,
+L the reach (the distance the robot covers in h steps), w the corridor half-width.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["lookahead_subgoal", "CORRIDOR_M", "MIN_REACH_M"]
+
+# Corridor half-width (m): a robot radius (0.2 m) of deviation beside the path, plus slack for
+# the plan's own curvature; a corner is never cut by more than this.
+CORRIDOR_M = 0.3
+# Shortest reach (m): a robot at rest (whose prior barely moves) still needs a subgoal ahead.
+MIN_REACH_M = 1.0
+_STEP_M = 0.05  # resolution of the search over s and of the chord's samples
+
+
+def _point_at(pts: torch.Tensor, cum: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Points at arc lengths s (N,) on the polyline pts (S, 2) with cumulative lengths cum (S,)."""
+    i = torch.searchsorted(cum, s.clamp(0, float(cum[-1]))).clamp(1, pts.shape[0] - 1)  # (N,)
+    seg = cum[i] - cum[i - 1]
+    f = ((s - cum[i - 1]) / seg.clamp_min(1e-9)).clamp(0, 1)[:, None]
+    return pts[i - 1] + f * (pts[i] - pts[i - 1])
+
+
+def _distance_to(points: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Distance of points (..., 2) to the polyline pts (S, 2) -> (...)."""
+    if pts.shape[0] == 1:
+        return torch.linalg.vector_norm(points - pts[0], dim=-1)
+    a, b = pts[:-1], pts[1:]  # (S-1, 2)
+    ab = b - a
+    ap = points[..., None, :] - a  # (..., S-1, 2)
+    t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0, 1)  # (..., S-1)
+    closest = a + t[..., None] * ab
+    return torch.linalg.vector_norm(points[..., None, :] - closest, dim=-1).amin(-1)
+
+
+def lookahead_subgoal(path: torch.Tensor, reach: float, corridor: float = CORRIDOR_M) -> torch.Tensor:
+    """s* above: path (S, 2) waypoints in the robot frame (robot at the origin), nearest first;
+    ``reach`` L metres; ``corridor`` w metres -> the subgoal (2,). A single waypoint is the
+    subgoal itself."""
+    pts = path.float()
+    if pts.dim() != 2 or pts.shape[-1] != 2 or pts.shape[0] < 1:
+        raise ValueError(f"path: expected shape (S >= 1, 2), got {tuple(pts.shape)}")
+    if pts.shape[0] == 1:
+        return pts[0]
+    cum = torch.cat([pts.new_zeros(1), torch.cumsum(torch.linalg.vector_norm(torch.diff(pts, dim=0), dim=-1), 0)])
+    # s_0: the arc length of the path point nearest the robot, on a fine resampling.
+    grid = torch.arange(0, float(cum[-1]) + _STEP_M, _STEP_M, device=pts.device).clamp_max(cum[-1])  # (N,)
+    samples = _point_at(pts, cum, grid)  # (N, 2)
+    s0 = grid[int(torch.linalg.vector_norm(samples, dim=-1).argmin())]
+    cand = grid[(grid >= s0) & (grid <= s0 + max(reach, 0.0))]  # (M,) candidate arc lengths, increasing
+    ends = _point_at(pts, cum, cand)  # (M, 2)
+    # Chord from the robot to each candidate end, sampled every ~_STEP_M.
+    n = max(2, int(float(torch.linalg.vector_norm(ends, dim=-1).max()) / _STEP_M) + 1)
+    u = torch.linspace(0, 1, n, device=pts.device)[None, :, None]  # (1, n, 1)
+    chords = u * ends[:, None, :]  # (M, n, 2)
+    # Only the part of the chord beyond the robot's first corridor-width counts: the robot may
+    # start off the path, and the chord's first metre then is its way back onto it.
+    dev = _distance_to(chords, pts)  # (M, n)
+    far = torch.linalg.vector_norm(chords, dim=-1) > corridor + float(_distance_to(pts.new_zeros(1, 2), pts)[0])
+    worst = torch.where(far, dev, torch.zeros_like(dev)).amax(-1)  # (M,)
+    ok = (worst <= corridor).nonzero()
+    k = int(ok[-1]) if ok.numel() else 0
+    return ends[k]
