@@ -22,19 +22,23 @@ from pathlib import Path
 
 from hydra_client import HydraClient
 from hydra_sim.cli import charge_latency
-from hydra_sim.evaluate import ABLATIONS, EXECUTORS, MAX_TIME, OUTCOMES, REFERENCES, evaluate
+from hydra_sim.evaluate import ABLATIONS, EXECUTORS, FOLLOW_MODES, MAX_TIME, OUTCOMES, REFERENCES, evaluate
+from hydra_sim.scene import FAMILIES, FOLLOW_FAMILIES
 
 PLANNERS = ("dlp", "cem", "mppi") + REFERENCES
-SCENARIOS = ("unobstructed", "obstructed", "corner")
+SCENARIOS = FAMILIES + FOLLOW_FAMILIES
+# Path-following rows: follow-MODE follows the expert's route (hydra_sim.evaluate, --waypoint-spacing).
+FOLLOWERS = tuple(f"follow-{m}" for m in FOLLOW_MODES)
 
 
 def parse_row(text: str) -> tuple[str, str, str | None]:
-    """``planner:scenario[:ablate]`` -> (planner, scenario, ablate)."""
+    """``planner:scenario[:ablate]`` -> (planner, scenario, ablate); planner may be follow-cfg,
+    follow-sampling or follow-dlp (path following of the expert's route)."""
     parts = text.split(":")
-    if len(parts) not in (2, 3) or parts[0] not in PLANNERS or parts[1] not in SCENARIOS or (
+    if len(parts) not in (2, 3) or parts[0] not in PLANNERS + FOLLOWERS or parts[1] not in SCENARIOS or (
             len(parts) == 3 and parts[2] not in ABLATIONS):
         raise argparse.ArgumentTypeError(
-            f"row {text!r} is invalid: expected planner:scenario[:ablate] with planner in {PLANNERS}, "
+            f"row {text!r} is invalid: expected planner:scenario[:ablate] with planner in {PLANNERS + FOLLOWERS}, "
             f"scenario in {SCENARIOS}, ablate in {ABLATIONS}")
     return parts[0], parts[1], (parts[2] if len(parts) == 3 else None)
 
@@ -54,7 +58,8 @@ def markdown(rows: list[dict]) -> str:
         fails = ", ".join(f"{k} {s['outcomes'][k]}" for k in OUTCOMES if k != "success" and s["outcomes"].get(k))
         charge = s["charge_latency"] if isinstance(s["charge_latency"], str) else f"{s['charge_latency']:g} s"
         lines.append(
-            f"| {s['planner']} | {s['executor'] or '-'} | {s['scenario']} | {s['ablate'] or '-'} | "
+            f"| {s['planner']}{' @' + format(s['waypoint_spacing_m'], 'g') + ' m' if s.get('follow') else ''} | "
+            f"{s['executor'] or '-'} | {s['scenario']} | {s['ablate'] or '-'} | "
             f"{s['successes']}/{s['trials']} | {fails or '-'} | {num(s['closest_approach_median_m'], '.2f')} | "
             f"{'-' if t is None else f'{t:.1f} ± {sd:.1f}'} | {num(s['tracking_error_1s_mean_m'], '.2f')} / "
             f"{num(s.get('cross_track_1s_mean_m'), '.2f')} | "
@@ -80,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--charge-latency", default="measured", type=charge_latency, metavar="measured|SECONDS",
                     help="simulated seconds per plan: the measured latency or a fixed charge (the paper's 0.9)")
     ap.add_argument("--plot", metavar="DIR", help="a top-down PNG per trial in this folder")
+    ap.add_argument("--waypoint-spacing", type=float, nargs="+", default=[2.0], metavar="M",
+                    help="route waypoint spacing(s) in metres for follow-* rows (each row runs at each spacing)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's); 1 lets two evaluations share two cores")
     args = ap.parse_args(argv)
@@ -109,8 +116,11 @@ def main(argv=None) -> int:
     try:
         with HydraClient(f"127.0.0.1:{port}", timeout=600.0) as client:
             info = client.model_info()
-            for planner, scenario, ablate in args.rows:
+            jobs = [(p, sc, ab, sp) for p, sc, ab in args.rows
+                    for sp in (args.waypoint_spacing if p in FOLLOWERS else [None])]
+            for planner, scenario, ablate, spacing in jobs:
                 t0 = time.perf_counter()
+                follow = planner[len("follow-"):] if planner in FOLLOWERS else None
 
                 def progress(i, r):
                     print(f"  [{planner}:{scenario}:{ablate or '-'} {i + 1}/{args.trials}] seed {r.scene_seed} yaw "
@@ -120,11 +130,13 @@ def main(argv=None) -> int:
                 s = evaluate(client, family=scenario, planner=planner, trials=args.trials, seed=args.seed,
                              ablate=ablate, image_size=info.image_size, context_length=info.context_length,
                              max_time=args.max_time, progress=progress, weights=weights or None,
-                             executor=args.executor, charge_latency=args.charge_latency, plot_dir=args.plot)
+                             executor=args.executor, charge_latency=args.charge_latency, plot_dir=args.plot,
+                             follow=follow, waypoint_spacing=spacing or 2.0)
                 s["model"] = {"preset": info.preset, "trained": info.trained, "checkpoint": args.checkpoint}
                 s["wall_s"] = time.perf_counter() - t0
                 s["max_time_s"] = args.max_time
-                name = f"{planner}_{scenario}" + (f"_no-{ablate}" if ablate else "")
+                name = f"{planner}_{scenario}" + (f"_no-{ablate}" if ablate else "") + (
+                    f"_{spacing:g}m" if follow else "")
                 if planner not in REFERENCES:
                     name += f"_{args.executor}"
                 (out / f"{name}.json").write_text(json.dumps(s, indent=2))

@@ -5,7 +5,8 @@
   summary (kept/discarded per family, frames, time).
 - ``hydra-sim eval --server HOST:PORT --planner dlp|cem|mppi|expert|pursuit --scenario
   unobstructed|obstructed|corner --trials 10 --seed S [--ablate prior|vq|ent|img]
-  [--executor actions|track] [--charge-latency measured|SECONDS] [--plot DIR] [--json FILE]``:
+  [--executor actions|track] [--charge-latency measured|SECONDS] [--plot DIR] [--json FILE]
+  [--follow cfg|sampling|dlp --waypoint-spacing M]``:
   the closed-loop evaluation against a running ``hydra-server`` through ``hydra_client`` (see
   :mod:`hydra_sim.evaluate`); ``expert`` and ``pursuit`` are the reference rows (no server).
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hydra_sim.scene import ALL_FAMILIES
+from hydra_sim.scene import ALL_FAMILIES, FAMILIES, FOLLOW_FAMILIES
 
 
 def _families(values) -> list[str]:
@@ -61,7 +62,12 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--server", help="HOST:PORT of a running hydra-server (not needed for expert/pursuit)")
     ev.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi", "expert", "pursuit"),
                     help="expert = A* on the map (ceiling), pursuit = straight at the goal without a map (floor)")
-    ev.add_argument("--scenario", default="obstructed", choices=("unobstructed", "obstructed", "corner"))
+    ev.add_argument("--scenario", default="obstructed", choices=FAMILIES + FOLLOW_FAMILIES)
+    ev.add_argument("--follow", choices=("cfg", "sampling", "dlp"),
+                    help="follow the expert's A* route (waypoints ahead, odometry frame) with FollowPath's cfg "
+                         "or sampling mode, or with DLP to the next waypoint, instead of planning to the goal")
+    ev.add_argument("--waypoint-spacing", type=float, default=2.0, metavar="M",
+                    help="metres between the route's waypoints (with --follow)")
     ev.add_argument("--trials", type=int, default=10)
     ev.add_argument("--seed", type=int, default=0, help="first scene seed (5 headings per scene)")
     ev.add_argument("--ablate", choices=("prior", "vq", "ent", "img"), help="zero one KPC weight")
@@ -89,8 +95,8 @@ def _eval(args) -> int:
 
     from hydra_sim.evaluate import REFERENCES
 
-    if args.trials < 1 or args.max_time <= 0:
-        raise SystemExit("hydra-sim eval: --trials must be >= 1 and --max-time > 0")
+    if args.trials < 1 or args.max_time <= 0 or not args.waypoint_spacing > 0:
+        raise SystemExit("hydra-sim eval: --trials must be >= 1, --max-time and --waypoint-spacing > 0")
     reference = args.planner in REFERENCES
     if not reference and not args.server:
         raise SystemExit(f"hydra-sim eval: --planner {args.planner} needs --server HOST:PORT")
@@ -113,7 +119,8 @@ def _eval(args) -> int:
         summary = evaluate(client, family=args.scenario, planner=args.planner, trials=args.trials, seed=args.seed,
                            ablate=args.ablate, image_size=image_size, context_length=context_length,
                            max_time=args.max_time, progress=progress, executor=args.executor,
-                           charge_latency=args.charge_latency, plot_dir=args.plot)
+                           charge_latency=args.charge_latency, plot_dir=args.plot, follow=args.follow,
+                           waypoint_spacing=args.waypoint_spacing)
     except HydraError as e:
         raise SystemExit(f"hydra-sim eval: {e}")
     finally:
@@ -124,7 +131,7 @@ def _eval(args) -> int:
     t = summary["traversal_time_s"]
     plan_t = "" if reference else (f", plan time p50 {summary['plan_time_p50_ms']:.0f} ms "
                                    f"p95 {summary['plan_time_p95_ms']:.0f} ms")
-    print(f"{args.planner} on {args.scenario} (ablate={args.ablate}): success {summary['successes']}/{args.trials}, "
+    print(f"{summary['planner']} on {args.scenario} (ablate={args.ablate}): success {summary['successes']}/{args.trials}, "
           f"outcomes {summary['outcomes']}, time {'-' if t is None else f'{t:.1f} s'}{plan_t}")
     if args.json:
         with open(args.json, "w") as f:

@@ -14,6 +14,11 @@ latency while the robot keeps executing what it had: ``charge_latency=None`` cha
 latency (what a user of this machine gets), a number charges that many seconds per plan (the
 paper's 0.9 s, say: compares models across machines and loads).
 
+With ``follow`` set, the robot follows a global planner's route instead of planning to the goal:
+the expert's A* route on the map (:class:`Route`), sampled every ``waypoint_spacing`` metres and
+re-sent at every replan as the waypoints still ahead, in the odometry frame, to FollowPath
+(``cfg`` or ``sampling``), or as DLP's goal (the next waypoint, ``dlp``).
+
 Every trial is classified (:data:`OUTCOMES`, :func:`classify`) and records its closest approach to
 the goal, its driven path, its last plans (world frame, for :func:`plot_trial`) and the
 closed-loop tracking error: ``TRACK_CHECK_S`` after each plan's stamp, the distance from where the
@@ -36,7 +41,7 @@ from hydra_client import ChunkBlender, Deadman, HydraClient, PathTracker, observ
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS, generate_scenario
 from hydra_sim.world import SimWorld
 
-__all__ = ["TrialResult", "run_trial", "run_reference_trial", "evaluate", "classify", "plot_trial", "ABLATIONS",
+__all__ = ["TrialResult", "Route", "FOLLOW_MODES", "run_trial", "run_reference_trial", "evaluate", "classify", "plot_trial", "ABLATIONS",
            "SUCCESS_RADIUS", "MAX_TIME", "OUTCOMES", "EXECUTORS", "REFERENCES", "NEAR_RADIUS"]
 
 SUCCESS_RADIUS = 0.5  # metres (paper)
@@ -45,6 +50,9 @@ MAX_TIME = 180.0  # seconds of simulated time (paper: 3 minutes)
 NEAR_RADIUS = 1.5
 TRACK_CHECK_S = 1.0  # seconds after a plan's stamp at which the tracking error is read
 OUTCOMES = ("success", "obstacle_contact", "wall_contact", "missed_lateral", "overshoot", "timeout")
+# Path following (Sec. "Path Following via Global Guidance"): FollowPath's modes, and DLP planning
+# to the next waypoint (the planner given the same sparse guidance).
+FOLLOW_MODES = ("cfg", "sampling", "dlp")
 EXECUTORS = ("actions", "track")
 REFERENCES = ("expert", "pursuit")
 # An ablation zeroes one KPC weight (Table avoidance_cost_ablation; "img" = Table goal_visibility).
@@ -73,6 +81,7 @@ class TrialResult:
     path: list[tuple[float, float]] = field(default_factory=list)  # world-frame positions, one per plan
     driven: list[tuple[float, float]] = field(default_factory=list)  # world-frame positions, every 0.25 s
     last_plans: list[list[tuple[float, float]]] = field(default_factory=list)  # world-frame plan paths
+    route: list[tuple[float, float]] = field(default_factory=list)  # path following: the waypoints given
 
 
 def classify(success: bool, contact: str | None, closest: float, goal_at_closest: tuple[float, float]) -> str:
@@ -154,14 +163,46 @@ class _Monitor:
             res.cross_track_m.append(_polyline_distance(np.array([x, y]), path))
 
 
+class Route:
+    """The global planner of a path-following trial: the expert's A* route (world frame, default
+    :class:`~hydra_sim.expert.ExpertParams`) as waypoints every ``spacing`` m, and the robot's
+    progress along it (monotone: the nearest route point, searched forward from the last)."""
+
+    def __init__(self, scenario, spacing: float):
+        from hydra_sim.expert import ExpertParams, plan_path, resample
+
+        if not (math.isfinite(spacing) and spacing > 0):
+            raise ValueError(f"waypoint_spacing={spacing!r} is invalid: expected metres > 0")
+        dense = plan_path(scenario, ExpertParams())
+        if dense is None:
+            raise ValueError(f"no route to the goal of {scenario.family} seed {scenario.seed}")
+        self.dense = dense
+        self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        self.waypoints = resample(dense, spacing)[1:]  # (N, 2), the start itself is not a waypoint
+        self.waypoint_s = np.linspace(0.0, self.s[-1], len(self.waypoints) + 1)[1:]
+        self._i = 0
+
+    def ahead(self, x: float, y: float) -> np.ndarray:
+        """The waypoints beyond the robot's progress at world (x, y), nearest first (the goal last)."""
+        hi = min(len(self.dense), self._i + 200)
+        d2 = (self.dense[self._i:hi, 0] - x) ** 2 + (self.dense[self._i:hi, 1] - y) ** 2
+        self._i += int(np.argmin(d2))
+        return self.waypoints[self.waypoint_s > self.s[self._i] + 1e-6] if self._i < len(self.dense) - 1 \
+            else self.waypoints[-1:]
+
+
 def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: float, *, planner: str = "dlp",
               ablate: str | None = None, image_size: int = 64, context_length: int = 8,
               max_time: float = MAX_TIME, max_plans: int | None = None, control_hz: float = 20.0,
               use_goal_image: bool = True, seed: int = 0, timeout: float = 120.0,
               on_plan=None, weights: dict[str, float] | None = None, executor: str = "actions",
-              charge_latency: float | None = None) -> TrialResult:
+              charge_latency: float | None = None, follow: str | None = None,
+              waypoint_spacing: float = 2.0) -> TrialResult:
     """One closed-loop trial; ``max_plans`` bounds the number of plan calls (smoke tests).
-    ``on_plan(world, history, plan)`` is called after each plan arrives (before it is executed)."""
+    ``on_plan(world, history, plan)`` is called after each plan arrives (before it is executed).
+    ``follow`` (one of :data:`FOLLOW_MODES`) follows the expert's route (see the module doc)."""
+    if follow is not None and follow not in FOLLOW_MODES:
+        raise ValueError(f"follow={follow!r} is invalid: expected one of {', '.join(FOLLOW_MODES)}")
     if executor not in EXECUTORS:
         raise ValueError(f"executor={executor!r} is invalid: expected one of {', '.join(EXECUTORS)}")
     if charge_latency is not None and not (math.isfinite(charge_latency) and charge_latency >= 0):
@@ -179,8 +220,23 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         sx, sy, _ = world.world_pose()
         goal_image = world.render_at(gx, gy, math.atan2(gy - sy, gx - sx))
     weights = {**(weights or {}), **(_weights(ablate) or {})} or None  # the ablation wins
+    route = Route(scenario, waypoint_spacing) if follow is not None else None
     res = TrialResult(family, scene_seed, math.degrees(yaw_offset), False, False, 0.0, world.distance_to_goal(), 0)
+    if route is not None:
+        res.route = [(float(x), float(y)) for x, y in route.waypoints]
     mon = _Monitor(world, res)
+
+    def request(hist: list, visible: bool):
+        if route is None:
+            return client.plan(hist, goal_xy=tuple(world.goal_robot()), goal_image=goal_image, goal_visible=visible,
+                               planner=planner, weights=weights, seed=seed + res.plans, timeout=timeout)
+        wx, wy, _ = world.world_pose()
+        ahead = np.array([world.to_odom(float(px), float(py)) for px, py in route.ahead(wx, wy)])  # (N, 2) odom
+        if follow == "dlp":
+            return client.plan(hist, goal_xy=tuple(ahead[0]), goal_frame="odom", planner="dlp", weights=weights,
+                               seed=seed + res.plans, timeout=timeout)
+        return client.follow_path(hist, path=ahead, frame="odom", mode=follow, seed=seed + res.plans,
+                                  timeout=timeout)
 
     def commanded(now: float):
         if executor == "track":
@@ -221,9 +277,7 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         history.append(observation(stamp, world.render(), pose=odom, last_action=last_action))
         visible = bool(use_goal_image and world.goal_visible())
         t0 = time.perf_counter()
-        plan = client.plan(list(history), goal_xy=tuple(world.goal_robot()), goal_image=goal_image,
-                           goal_visible=visible, planner=planner, weights=weights, seed=seed + res.plans,
-                           timeout=timeout)
+        plan = request(list(history), visible)
         latency = time.perf_counter() - t0 if charge_latency is None else charge_latency
         res.plans += 1
         res.plan_time_ms.append((time.perf_counter() - t0) * 1e3)
@@ -303,7 +357,8 @@ def _percentile(xs: list[float], q: float) -> float:
 def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: int, seed: int,
              ablate: str | None = None, image_size: int = 64, context_length: int = 8, max_time: float = MAX_TIME,
              progress=None, weights: dict[str, float] | None = None, executor: str = "actions",
-             charge_latency: float | None = None, plot_dir=None) -> dict:
+             charge_latency: float | None = None, plot_dir=None, follow: str | None = None,
+             waypoint_spacing: float = 2.0) -> dict:
     """``trials`` trials of one family; the summary the CLI prints and writes as JSON. ``planner``
     in :data:`REFERENCES` runs a reference row (no server: ``client`` may be None)."""
     results = []
@@ -315,11 +370,13 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
         else:
             r = run_trial(client, family, scene_seed, yaw, planner=planner, ablate=ablate, image_size=image_size,
                           context_length=context_length, max_time=max_time, seed=seed, weights=weights,
-                          executor=executor, charge_latency=charge_latency)
+                          executor=executor, charge_latency=charge_latency, follow=follow,
+                          waypoint_spacing=waypoint_spacing)
         results.append(r)
         if plot_dir is not None:
-            plot_trial(r, f"{plot_dir}/{planner}_{family}_{scene_seed}_{r.start_yaw_offset_deg:+.0f}.png",
-                       title=f"{planner} ({executor})" if planner not in REFERENCES else planner)
+            name = planner if follow is None else f"follow-{follow}-{waypoint_spacing:g}m"
+            plot_trial(r, f"{plot_dir}/{name}_{family}_{scene_seed}_{r.start_yaw_offset_deg:+.0f}.png",
+                       title=f"{name} ({executor})" if planner not in REFERENCES else planner)
         if progress:
             progress(i, r)
     times = [t for r in results for t in r.plan_time_ms] if planner not in REFERENCES else []
@@ -327,7 +384,8 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
     track = [e for r in results for e in r.tracking_error_m]
     cross = [e for r in results for e in r.cross_track_m]
     return {
-        "scenario": family, "planner": planner, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
+        "scenario": family, "planner": planner if follow is None else f"follow:{follow}", "follow": follow,
+        "waypoint_spacing_m": waypoint_spacing if follow is not None else None, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
         "executor": executor if planner not in REFERENCES else None,
         "charge_latency": "measured" if charge_latency is None else charge_latency,
         "success_rate": len(ok) / max(trials, 1),
@@ -378,6 +436,8 @@ def plot_trial(res: TrialResult, out_path: str, *, title: str = "", size: int = 
         shade = int(200 - 150 * (i + 1) / max(n, 1))
         pts = np.array([px(x, y) for x, y in plan], np.int32)
         cv2.polylines(img, [pts], False, (0, 120 + shade // 3, 255 - shade // 2), 1 if i < n - 1 else 2)
+    for x, y in res.route:
+        cv2.circle(img, px(x, y), 3, (40, 170, 40), -1)
     if len(res.driven) > 1:
         cv2.polylines(img, [np.array([px(x, y) for x, y in res.driven], np.int32)], False, (200, 80, 0), 2)
     sx, sy, syaw = sc.start
@@ -385,6 +445,6 @@ def plot_trial(res: TrialResult, out_path: str, *, title: str = "", size: int = 
     text = (f"{title} {res.family} seed {res.scene_seed} yaw {res.start_yaw_offset_deg:+.0f}: {res.outcome}, "
             f"closest {res.closest_approach_m:.2f} m, {res.time_s:.1f} s")
     cv2.putText(img, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "blue: driven  orange: last plans (newest bold)  green: goal 0.5 m", (8, 36),
+    cv2.putText(img, "blue: driven  orange: last plans (newest bold)  green: goal 0.5 m" + (", route waypoints" if res.route else ""), (8, 36),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.36, (60, 60, 60), 1, cv2.LINE_AA)
     cv2.imwrite(str(out_path), img)  # colours above are BGR

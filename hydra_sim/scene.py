@@ -15,6 +15,13 @@ orientations within +-40 deg of the goal direction):
 - ``corner``: an L-shaped corridor (1.8-2.8 m wide), turning left or right; the goal lies in the
   second leg, ~8 m of path from the start and out of line of sight from it (the inner corner hides
   it). Its reference heading is the first leg's direction rather than the (wall-facing) bearing.
+- ``obstructed_goal`` (path following): a room whose goal, 6-9 m away, sits 0.8-1.5 m behind a
+  wide obstacle (1.6-3 m across the line of sight): blocked and hidden from the start.
+- ``long_distance`` (path following): a 22-27 m hall split lengthwise by a divider wall with a
+  fork: the side the start and goal lie on is closed by a cross wall (a dead end), so the route
+  (20-30 m) must cross to the other side at the fork; clutter along the way.
+- ``corridor`` (path following): an S-shaped indoor corridor 1.9-2.4 m wide (a left then a right
+  turn, or mirrored), 10-15 m of path, the goal in the last leg.
 - ``training`` (demonstrations): layouts of the three kinds with wider ranges (goal 4-10 m, start
   heading offset uniform in +-60 deg), plus ``roam``: a bigger room, possibly split by a partition
   wall with a doorway, scattered obstacles, a random start heading and a random reachable goal.
@@ -54,7 +61,9 @@ PLAN_INFLATION_MAX = ROBOT_RADIUS + MAX_EXPERT_CLEARANCE + 0.05
 """Inflation (m) at which every generated scenario is still solvable (checked at generation)."""
 GRID_RESOLUTION = 0.1
 FAMILIES = ("unobstructed", "obstructed", "corner")
-ALL_FAMILIES = FAMILIES + ("training",)
+# The paper's local-following scenarios (Table local_comparison), for path following.
+FOLLOW_FAMILIES = ("obstructed_goal", "long_distance", "corridor")
+ALL_FAMILIES = FAMILIES + FOLLOW_FAMILIES + ("training",)
 TRAINING_LAYOUTS = ("unobstructed", "obstructed", "corner", "roam")
 TRAINING_LAYOUT_PROBS = (0.2, 0.3, 0.2, 0.3)
 PAPER_START_YAW_OFFSETS_DEG = (-40.0, -20.0, 0.0, 20.0, 40.0)
@@ -557,6 +566,88 @@ def _corner_layout(rng, path_range):
                 lighting=light, start_xy=start_xy, goal=goal_xy, heading_ref=0.0)
 
 
+def _obstructed_goal_layout(rng):
+    """A room; the goal right behind a wide obstacle across the line of sight."""
+    floor, palette, wall_height, ceiling, light = _scene_style(rng)
+    D = float(rng.uniform(6.0, 9.0))
+    width = float(rng.uniform(6.0, 9.0))
+    half, margin = width / 2, PLAN_INFLATION_MAX + 0.15
+    ys = float(rng.uniform(-half / 3, half / 3))
+    yg = float(np.clip(ys + rng.uniform(-1.5, 1.5), -half + margin + 1.0, half - margin - 1.0))
+    xg = math.sqrt(max(D * D - (yg - ys) ** 2, 1.0))
+    start_xy, goal_xy = (0.0, ys), (xg, yg)
+    walls = _room_walls(rng, -float(rng.uniform(1.0, 2.0)), -half, xg + float(rng.uniform(1.5, 2.5)), half,
+                        wall_height, palette)
+    heading = math.atan2(yg - ys, xg)
+    behind = float(rng.uniform(0.8, 1.5))  # goal to the obstacle's centre
+    cx, cy = xg - behind * math.cos(heading), yg - behind * math.sin(heading)
+    obstacles: list[Shape] = [Box(round(cx, 4), round(cy, 4), round(heading + math.pi / 2, 4),
+                                  round(float(rng.uniform(0.8, 1.5)), 4), round(float(rng.uniform(0.2, 0.4)), 4),
+                                  round(float(rng.uniform(1.2, 2.0)), 3), _texture(rng, scale=(0.3, 1.2)))]
+    for _ in range(int(rng.integers(2, 7)) * 5):
+        if len(obstacles) >= 7:
+            break
+        ob = _obstacle(rng, rng.uniform(0.5, xg + 1.0), rng.uniform(-half + 0.3, half - 0.3))
+        if min(math.hypot(ob.x - p[0], ob.y - p[1]) for p in (start_xy, goal_xy)) < ob.radius + 1.2:
+            continue
+        if any(math.hypot(ob.x - o.x, ob.y - o.y) < ob.radius + o.radius + 0.9 for o in obstacles):
+            continue
+        obstacles.append(ob)
+    return dict(walls=walls, obstacles=obstacles, floor=floor, ceiling=ceiling, wall_height=wall_height,
+                lighting=light, start_xy=start_xy, goal=goal_xy, heading_ref=heading)
+
+
+def _long_distance_layout(rng):
+    """A long hall split by a divider with a fork: one side is a dead end."""
+    floor, palette, wall_height, ceiling, light = _scene_style(rng)
+    L, W = float(rng.uniform(22.0, 27.0)), float(rng.uniform(7.0, 9.0))
+    walls = _room_walls(rng, 0.0, -W / 2, L, W / 2, wall_height, palette)
+    tex = palette[int(rng.integers(len(palette)))]
+    a, b = float(rng.uniform(4.0, 6.0)), L - float(rng.uniform(4.0, 6.0))  # the divider along y = 0
+    walls.append(_wall(a, 0.0, b, 0.0, 0.2, wall_height, tex))
+    side = 1.0 if rng.uniform() < 0.5 else -1.0  # the dead-end side
+    c = float(rng.uniform(a + 0.4 * (b - a), a + 0.7 * (b - a)))  # its cross wall
+    walls.append(_wall(c, 0.0, c, side * W / 2, 0.2, wall_height, tex))
+    # Start and goal on the dead-end side: the route must cross to the open side at the fork.
+    start_xy = (1.5, side * float(rng.uniform(1.0, 2.0)))
+    goal_xy = (L - 1.5, side * float(rng.uniform(1.0, 2.0)))
+    obstacles: list[Shape] = []
+    for _ in range(40):
+        if len(obstacles) >= int(rng.integers(3, 9)):
+            break
+        ob = _obstacle(rng, rng.uniform(1.0, L - 1.0), rng.uniform(-W / 2 + 0.3, W / 2 - 0.3))
+        if min(math.hypot(ob.x - p[0], ob.y - p[1]) for p in (start_xy, goal_xy)) < ob.radius + 1.5:
+            continue
+        # keep the open side passable: obstacles only against the outer walls there
+        if abs(ob.y) < W / 2 - 1.0 and a - 1.5 < ob.x < b + 1.5:
+            continue
+        if any(math.hypot(ob.x - o.x, ob.y - o.y) < ob.radius + o.radius + 0.5 for o in obstacles):
+            continue
+        obstacles.append(ob)
+    return dict(walls=walls, obstacles=obstacles, floor=floor, ceiling=ceiling, wall_height=wall_height,
+                lighting=light, start_xy=start_xy, goal=goal_xy, heading_ref=0.0)
+
+
+def _corridor_layout(rng):
+    """An S-shaped corridor: leg 1 along +x, a left turn into leg 2 (+y), a right turn into leg 3 (+x)."""
+    floor, palette, wall_height, ceiling, light = _scene_style(rng)
+    wall_height = max(wall_height, 2.0)
+    W = float(rng.uniform(1.9, 2.4))
+    L1, L2, L3 = (float(rng.uniform(3.5, 5.0)), float(rng.uniform(3.0, 5.0)), float(rng.uniform(3.5, 5.0)))
+    xb, xe = -float(rng.uniform(1.0, 1.8)), L1 + L3
+    h, t = W / 2, float(rng.uniform(0.15, 0.3))
+    poly = [(xb, -h), (L1 + h, -h), (L1 + h, L2 - h), (xe, L2 - h), (xe, L2 + h), (L1 - h, L2 + h), (L1 - h, h), (xb, h)]
+    tex = lambda: palette[int(rng.integers(len(palette)))]  # noqa: E731
+    walls = [_wall(*poly[i], *poly[(i + 1) % len(poly)], t, wall_height, tex()) for i in range(len(poly))]
+    start_xy, goal_xy = (0.0, 0.0), (xe - float(rng.uniform(0.8, 1.5)), L2)
+    obstacles: list[Shape] = []
+    if rng.uniform() < 0.5:  # mirror: a right then a left turn
+        walls = [dataclasses.replace(w, y=-w.y, yaw=_wrap(-w.yaw)) for w in walls]
+        goal_xy = (goal_xy[0], -goal_xy[1])
+    return dict(walls=walls, obstacles=obstacles, floor=floor, ceiling=ceiling, wall_height=wall_height,
+                lighting=light, start_xy=start_xy, goal=goal_xy, heading_ref=0.0)
+
+
 def _roam_layout(rng):
     """A bigger room, maybe split by a partition with a doorway, scattered obstacles, random goal."""
     floor, palette, wall_height, ceiling, light = _scene_style(rng)
@@ -613,7 +704,7 @@ def _validate(layout: str, d: dict, bounds) -> dict:
     elif layout == "obstructed":
         if grid.inflate(ROBOT_RADIUS).segment_free(s, g):
             raise _Retry
-    elif layout == "corner":
+    elif layout in ("corner", "obstructed_goal"):
         if grid.line_of_sight(s, g):
             raise _Retry
     return info
@@ -638,6 +729,12 @@ def generate_scenario(family: str, seed: int, start_yaw_offset: float | None = N
                 d = _corner_layout(rng, (7.5, 8.5) if family != "training" else (4.5, 10.0))
             elif layout == "roam":
                 d = _roam_layout(rng)
+            elif layout == "obstructed_goal":
+                d = _obstructed_goal_layout(rng)
+            elif layout == "long_distance":
+                d = _long_distance_layout(rng)
+            elif layout == "corridor":
+                d = _corridor_layout(rng)
             elif family == "training":
                 d = _room_layout(rng, layout, (4.0, 10.0), 30.0, (0, 10))
             else:

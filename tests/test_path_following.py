@@ -10,6 +10,7 @@ from hydra_server.planning.candidates import candidate_split, decode_vocabulary_
 from hydra_server.planning.cfg import CFGConfig, CFGPathFollower, resample_path
 from hydra_server.planning.context import PlanningContext
 from hydra_server.planning.kinematics import unicycle_actions
+from hydra_server.planning.subgoal import densify
 from hydra_server.planning.costs import chamfer_path_cost, path_cost, prior_deviation, subgoal_tracking_cost
 from hydra_server.planning.motion import CodeConstraints, CodeMotionTable
 from hydra_server.planning.sampling import SamplingConfig, SamplingPathFollower
@@ -234,7 +235,8 @@ def test_sampling_picks_the_minimal_path_cost(tiny_model, history, omega):
     plan = SamplingPathFollower(tiny_model, cfg).plan(history, goal, generator=_gen())
     ctx = _ctx(tiny_model, history)
     poses = torch.as_tensor(plan.candidate_poses)
-    d_path = chamfer_path_cost(poses, goal.reference_path(), cfg.progress_weight)
+    # Scored against the path itself: the polyline from the robot through the waypoints, every 10 cm.
+    d_path = chamfer_path_cost(poses, densify(goal.reference_path()), cfg.progress_weight)
     dev = prior_deviation(poses, ctx.prior_rollout.poses)
     np.testing.assert_allclose(plan.candidate_costs, path_cost(d_path, dev, omega).numpy(), rtol=1e-5, atol=1e-6)
     b = int(plan.candidate_costs.argmin())
@@ -246,6 +248,24 @@ def test_sampling_picks_the_minimal_path_cost(tiny_model, history, omega):
         assert t["prior"] == 0.0
     np.testing.assert_allclose(plan.candidate_poses[0], ctx.prior_rollout.poses[0].numpy(), atol=1e-6)
     assert plan.planner == "sampling" and plan.iterations_done == 1
+
+
+def test_sampling_scores_the_distance_to_the_path_not_to_sparse_waypoints():
+    from hydra_server.planning.costs import chamfer_path_cost
+
+    # Waypoints 2 m apart on the x axis; a candidate driving exactly along it is up to 1 m from
+    # every waypoint, one 0.5 m beside it is nearer some of them. Against the densified path the
+    # one on it wins.
+    path = torch.tensor([[2.0, 0.0], [4.0, 0.0]])
+    x = torch.linspace(0.25, 3.0, 12)
+    on = torch.stack([x, torch.zeros(12), torch.zeros(12)], -1)
+    beside = torch.stack([x, torch.full((12,), 0.5), torch.zeros(12)], -1)
+    both = torch.stack([on, beside])
+    dense = chamfer_path_cost(both, densify(path), 0.0)
+    assert float(dense[0]) < 0.03 and float(dense[1]) > 0.45  # within the 10 cm resampling
+    sparse = chamfer_path_cost(both, path, 0.0)
+    assert float(sparse[0]) > 0.5  # the waypoints alone barely tell the two apart
+    assert densify(path).shape == (41, 2) and torch.equal(densify(path)[0], torch.zeros(2))
 
 
 def test_single_pass_honours_any_deadline(tiny_model, history):

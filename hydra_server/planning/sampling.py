@@ -3,7 +3,9 @@ App. "Sampling: Candidate Path Guidance").
 
 Candidates come from the shared mechanism (Eq. candidates, goal condition masked: the expert
 prior and the pose vocabulary only), each re-quantised and decoded by the deterministic pose
-head, then scored against the global planner's reference path by the truncated Chamfer distance
+head, then scored against the global planner's reference path (the polyline from the robot
+through its waypoints, resampled every 10 cm, so sparse waypoints still give the distance to
+the path itself) by the truncated Chamfer distance
 with a progress reward (Eq. chamfer) blended with the deviation from the expert trajectory
 (Eq. pathcost). The image codebook is not consulted (Sec. "Computational Trade-offs": latency
 over visual obstacle checks; avoidance is inherited from the prior). The winner's actions are
@@ -22,6 +24,7 @@ from .base import Planner
 from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
 from .kinematics import unicycle_actions
+from .subgoal import densify
 from .costs import chamfer_path_cost, path_cost, prior_deviation
 from .types import Deadline, Goal, Plan
 
@@ -72,7 +75,7 @@ class SamplingPathFollower(Planner):
                generator: torch.Generator | None) -> Plan:
         # A single pass: nothing to cut short, so the deadline never truncates it.
         cfg = self.config
-        path = goal.reference_path().to(ctx.device)
+        path = densify(goal.reference_path().to(ctx.device))  # (N, 2): the path itself, not its waypoints
         t0 = time.perf_counter()
         pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
                                                          cfg.noise_scale, cfg.noise_alpha)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["lookahead_subgoal", "CORRIDOR_M", "MIN_REACH_M"]
+__all__ = ["lookahead_subgoal", "densify", "CORRIDOR_M", "MIN_REACH_M", "DENSE_SPACING_M"]
 
 # Corridor half-width (m): a robot radius (0.2 m) of deviation beside the path, plus slack for
 # the plan's own curvature; a corner is never cut by more than this.
@@ -24,6 +24,9 @@ CORRIDOR_M = 0.3
 # Shortest reach (m): a robot at rest (whose prior barely moves) still needs a subgoal ahead.
 MIN_REACH_M = 1.0
 _STEP_M = 0.05  # resolution of the search over s and of the chord's samples
+# Path points every 10 cm: nearest-point distances (Eq. chamfer) then measure the distance to the
+# path itself, not to its waypoints, which a global planner may space metres apart.
+DENSE_SPACING_M = 0.1
 
 
 def _point_at(pts: torch.Tensor, cum: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -44,6 +47,17 @@ def _distance_to(points: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     t = ((ap * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0, 1)  # (..., S-1)
     closest = a + t[..., None] * ab
     return torch.linalg.vector_norm(points[..., None, :] - closest, dim=-1).amin(-1)
+
+
+def densify(path: torch.Tensor, spacing: float = DENSE_SPACING_M) -> torch.Tensor:
+    """The polyline robot (origin) -> r_1 .. r_S resampled every ``spacing`` m of arc length (its
+    last point r_S kept): (S, 2) -> (N, 2), the origin first."""
+    pts = torch.cat([path.new_zeros(1, 2), path.float()])  # (S+1, 2)
+    cum = torch.cat([pts.new_zeros(1), torch.cumsum(torch.linalg.vector_norm(torch.diff(pts, dim=0), dim=-1), 0)])
+    if float(cum[-1]) < 1e-9:
+        return pts[-1:]
+    s = torch.cat([torch.arange(0, float(cum[-1]), spacing, device=pts.device), cum[-1:]])
+    return _point_at(pts, cum, s)
 
 
 def lookahead_subgoal(path: torch.Tensor, reach: float, corridor: float = CORRIDOR_M) -> torch.Tensor:
