@@ -58,7 +58,8 @@ def markdown(rows: list[dict]) -> str:
         fails = ", ".join(f"{k} {s['outcomes'][k]}" for k in OUTCOMES if k != "success" and s["outcomes"].get(k))
         charge = s["charge_latency"] if isinstance(s["charge_latency"], str) else f"{s['charge_latency']:g} s"
         lines.append(
-            f"| {s['planner']}{' @' + format(s['waypoint_spacing_m'], 'g') + ' m' if s.get('follow') else ''} | "
+            f"| {s['planner']}{' @' + format(s['waypoint_spacing_m'], 'g') + ' m' if s.get('follow') else ''}"
+            f"{' (Drive)' if s.get('via') == 'drive' else ''} | "
             f"{s['executor'] or '-'} | {s['scenario']} | {s['ablate'] or '-'} | "
             f"{s['successes']}/{s['trials']} | {fails or '-'} | {num(s['closest_approach_median_m'], '.2f')} | "
             f"{'-' if t is None else f'{t:.1f} ± {sd:.1f}'} | {num(s['tracking_error_1s_mean_m'], '.2f')} / "
@@ -85,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--charge-latency", default="measured", type=charge_latency, metavar="measured|SECONDS",
                     help="simulated seconds per plan: the measured latency or a fixed charge (the paper's 0.9)")
     ap.add_argument("--plot", metavar="DIR", help="a top-down PNG per trial in this folder")
+    ap.add_argument("--via", default="unary", choices=("unary", "drive"),
+                    help="follow-cfg/-sampling rows: unary FollowPath or one Drive session per trial")
     ap.add_argument("--waypoint-spacing", type=float, nargs="+", default=[2.0], metavar="M",
                     help="route waypoint spacing(s) in metres for follow-* rows (each row runs at each spacing)")
     ap.add_argument("--threads", type=int, default=None,
@@ -131,12 +134,13 @@ def main(argv=None) -> int:
                              ablate=ablate, image_size=info.image_size, context_length=info.context_length,
                              max_time=args.max_time, progress=progress, weights=weights or None,
                              executor=args.executor, charge_latency=args.charge_latency, plot_dir=args.plot,
-                             follow=follow, waypoint_spacing=spacing or 2.0)
+                             follow=follow, waypoint_spacing=spacing or 2.0,
+                             via=args.via if follow in ("cfg", "sampling") else "unary")
                 s["model"] = {"preset": info.preset, "trained": info.trained, "checkpoint": args.checkpoint}
                 s["wall_s"] = time.perf_counter() - t0
                 s["max_time_s"] = args.max_time
                 name = f"{planner}_{scenario}" + (f"_no-{ablate}" if ablate else "") + (
-                    f"_{spacing:g}m" if follow else "")
+                    f"_{spacing:g}m" if follow else "") + ("_drive" if follow and s["via"] == "drive" else "")
                 if planner not in REFERENCES:
                     name += f"_{args.executor}"
                 (out / f"{name}.json").write_text(json.dumps(s, indent=2))

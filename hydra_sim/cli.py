@@ -6,7 +6,7 @@
 - ``hydra-sim eval --server HOST:PORT --planner dlp|cem|mppi|expert|pursuit --scenario
   unobstructed|obstructed|corner --trials 10 --seed S [--ablate prior|vq|ent|img]
   [--executor actions|track] [--charge-latency measured|SECONDS] [--plot DIR] [--json FILE]
-  [--follow cfg|sampling|dlp --waypoint-spacing M]``:
+  [--follow cfg|sampling|dlp --waypoint-spacing M [--via unary|drive]]``:
   the closed-loop evaluation against a running ``hydra-server`` through ``hydra_client`` (see
   :mod:`hydra_sim.evaluate`); ``expert`` and ``pursuit`` are the reference rows (no server).
 """
@@ -68,6 +68,8 @@ def _parser() -> argparse.ArgumentParser:
                          "or sampling mode, or with DLP to the next waypoint, instead of planning to the goal")
     ev.add_argument("--waypoint-spacing", type=float, default=2.0, metavar="M",
                     help="metres between the route's waypoints (with --follow)")
+    ev.add_argument("--via", default="unary", choices=("unary", "drive"),
+                    help="with --follow cfg|sampling: unary FollowPath calls, or one Drive session (PathUpdates)")
     ev.add_argument("--trials", type=int, default=10)
     ev.add_argument("--seed", type=int, default=0, help="first scene seed (5 headings per scene)")
     ev.add_argument("--ablate", choices=("prior", "vq", "ent", "img"), help="zero one KPC weight")
@@ -120,7 +122,7 @@ def _eval(args) -> int:
                            ablate=args.ablate, image_size=image_size, context_length=context_length,
                            max_time=args.max_time, progress=progress, executor=args.executor,
                            charge_latency=args.charge_latency, plot_dir=args.plot, follow=args.follow,
-                           waypoint_spacing=args.waypoint_spacing)
+                           waypoint_spacing=args.waypoint_spacing, via=args.via)
     except HydraError as e:
         raise SystemExit(f"hydra-sim eval: {e}")
     finally:

@@ -41,7 +41,7 @@ from hydra_client import ChunkBlender, Deadman, HydraClient, PathTracker, observ
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS, generate_scenario
 from hydra_sim.world import SimWorld
 
-__all__ = ["TrialResult", "Route", "FOLLOW_MODES", "run_trial", "run_reference_trial", "evaluate", "classify", "plot_trial", "ABLATIONS",
+__all__ = ["TrialResult", "Route", "FOLLOW_MODES", "VIAS", "run_trial", "run_reference_trial", "evaluate", "classify", "plot_trial", "ABLATIONS",
            "SUCCESS_RADIUS", "MAX_TIME", "OUTCOMES", "EXECUTORS", "REFERENCES", "NEAR_RADIUS"]
 
 SUCCESS_RADIUS = 0.5  # metres (paper)
@@ -53,6 +53,7 @@ OUTCOMES = ("success", "obstacle_contact", "wall_contact", "missed_lateral", "ov
 # Path following (Sec. "Path Following via Global Guidance"): FollowPath's modes, and DLP planning
 # to the next waypoint (the planner given the same sparse guidance).
 FOLLOW_MODES = ("cfg", "sampling", "dlp")
+VIAS = ("unary", "drive")  # how a path-following trial talks to the server
 EXECUTORS = ("actions", "track")
 REFERENCES = ("expert", "pursuit")
 # An ablation zeroes one KPC weight (Table avoidance_cost_ablation; "img" = Table goal_visibility).
@@ -197,12 +198,18 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
               use_goal_image: bool = True, seed: int = 0, timeout: float = 120.0,
               on_plan=None, weights: dict[str, float] | None = None, executor: str = "actions",
               charge_latency: float | None = None, follow: str | None = None,
-              waypoint_spacing: float = 2.0) -> TrialResult:
+              waypoint_spacing: float = 2.0, via: str = "unary") -> TrialResult:
     """One closed-loop trial; ``max_plans`` bounds the number of plan calls (smoke tests).
     ``on_plan(world, history, plan)`` is called after each plan arrives (before it is executed).
-    ``follow`` (one of :data:`FOLLOW_MODES`) follows the expert's route (see the module doc)."""
+    ``follow`` (one of :data:`FOLLOW_MODES`) follows the expert's route (see the module doc).
+    ``via="drive"`` (path following with cfg or sampling) runs it through a
+    :class:`hydra_client.DriveSession` on the simulated clock instead of unary FollowPath: the
+    route goes out as PathUpdates, each observation as the stream's newest, and the robot executes
+    the session's own ``command(now[, pose])`` (its blending or path tracking, and its deadman)."""
     if follow is not None and follow not in FOLLOW_MODES:
         raise ValueError(f"follow={follow!r} is invalid: expected one of {', '.join(FOLLOW_MODES)}")
+    if via not in VIAS or (via == "drive" and follow not in ("cfg", "sampling")):
+        raise ValueError(f"via={via!r} is invalid: expected one of {', '.join(VIAS)} ('drive' with follow cfg or sampling)")
     if executor not in EXECUTORS:
         raise ValueError(f"executor={executor!r} is invalid: expected one of {', '.join(EXECUTORS)}")
     if charge_latency is not None and not (math.isfinite(charge_latency) and charge_latency >= 0):
@@ -226,12 +233,33 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         res.route = [(float(x), float(y)) for x, y in route.waypoints]
     mon = _Monitor(world, res)
 
+    session = None
+    if via == "drive":
+        session = client.drive(path=[world.to_odom(*route.waypoints[0])], path_frame="odom",
+                               mode=follow, seed=seed, omit_candidates=False, clock=lambda: world.time,
+                               deadman=Deadman(link_timeout=max_time), stall_timeout=None)
+
+    def via_drive(hist: list, ahead: np.ndarray):
+        session.set_path(ahead, frame="odom", mode=follow)
+        stamp = hist[-1].stamp
+        session.send_observation(hist[-1])  # the session keeps the stream's window of K on the server
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            p = session.latest_plan
+            if p is not None and p.observation_stamp == stamp:
+                return p
+            time.sleep(0.002)
+        raise TimeoutError(f"Drive: no plan for the observation stamped {stamp} within {timeout} s "
+                           f"({session.stats()})")
+
     def request(hist: list, visible: bool):
         if route is None:
             return client.plan(hist, goal_xy=tuple(world.goal_robot()), goal_image=goal_image, goal_visible=visible,
                                planner=planner, weights=weights, seed=seed + res.plans, timeout=timeout)
         wx, wy, _ = world.world_pose()
         ahead = np.array([world.to_odom(float(px), float(py)) for px, py in route.ahead(wx, wy)])  # (N, 2) odom
+        if session is not None:
+            return via_drive(hist, ahead)
         if follow == "dlp":
             return client.plan(hist, goal_xy=tuple(ahead[0]), goal_frame="odom", planner="dlp", weights=weights,
                                seed=seed + res.plans, timeout=timeout)
@@ -239,6 +267,8 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
                                   timeout=timeout)
 
     def commanded(now: float):
+        if session is not None:
+            return session.command(now, pose=world.pose() if executor == "track" else None)
         if executor == "track":
             return tracker.command(now, world.pose())
         return blender.command(now)
@@ -295,6 +325,8 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
         if finish(drive(dt)):
             break
         last_action = tuple(world.velocity)
+    if session is not None:
+        session.close()
     _close(res, world)
     return res
 
@@ -358,7 +390,7 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
              ablate: str | None = None, image_size: int = 64, context_length: int = 8, max_time: float = MAX_TIME,
              progress=None, weights: dict[str, float] | None = None, executor: str = "actions",
              charge_latency: float | None = None, plot_dir=None, follow: str | None = None,
-             waypoint_spacing: float = 2.0) -> dict:
+             waypoint_spacing: float = 2.0, via: str = "unary") -> dict:
     """``trials`` trials of one family; the summary the CLI prints and writes as JSON. ``planner``
     in :data:`REFERENCES` runs a reference row (no server: ``client`` may be None)."""
     results = []
@@ -371,7 +403,7 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
             r = run_trial(client, family, scene_seed, yaw, planner=planner, ablate=ablate, image_size=image_size,
                           context_length=context_length, max_time=max_time, seed=seed, weights=weights,
                           executor=executor, charge_latency=charge_latency, follow=follow,
-                          waypoint_spacing=waypoint_spacing)
+                          waypoint_spacing=waypoint_spacing, via=via)
         results.append(r)
         if plot_dir is not None:
             name = planner if follow is None else f"follow-{follow}-{waypoint_spacing:g}m"
@@ -385,7 +417,8 @@ def evaluate(client: HydraClient | None, *, family: str, planner: str, trials: i
     cross = [e for r in results for e in r.cross_track_m]
     return {
         "scenario": family, "planner": planner if follow is None else f"follow:{follow}", "follow": follow,
-        "waypoint_spacing_m": waypoint_spacing if follow is not None else None, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
+        "waypoint_spacing_m": waypoint_spacing if follow is not None else None,
+        "via": via if follow is not None else None, "ablate": ablate, "weights": weights, "seed": seed, "trials": trials,
         "executor": executor if planner not in REFERENCES else None,
         "charge_latency": "measured" if charge_latency is None else charge_latency,
         "success_rate": len(ok) / max(trials, 1),
