@@ -339,7 +339,12 @@ def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, hist
                 MIN_REACH_M)
     g = lookahead_subgoal(BEND, reach)
     assert not _cuts((0, 0), g, BOX)
-    expected = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), g).numpy()
+    poses = torch.as_tensor(plan.candidate_poses)
+    # Eq. subgoal to g, plus the mean distance to the path itself (path_weight 1).
+    expected = (subgoal_tracking_cost(poses, g) + chamfer_path_cost(poses, densify(BEND), 0.0)).numpy()
     np.testing.assert_allclose(plan.candidate_costs, expected, rtol=1e-5)
+    subgoal_only = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17, path_weight=0.0)).plan(
+        history, Goal(path=BEND), generator=_gen())
+    np.testing.assert_allclose(subgoal_only.candidate_costs, subgoal_tracking_cost(poses, g).numpy(), rtol=1e-5)
     far_end = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), BEND[-1]).numpy()
     assert not np.allclose(plan.candidate_costs, far_end)

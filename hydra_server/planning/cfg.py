@@ -5,7 +5,8 @@ The subgoal g of a path is the point the horizon can reach along it (:mod:`.subg
 is the arc length of the unconditional prior's rollout, at least 1 m, pulled back so the straight
 line to it stays within 0.3 m of the path), not the path's last waypoint: a path that bends
 around an obstacle then gets a plan that bends with it. A goal position, when given, is the
-subgoal itself. Two variants, both scored by the geometric tracking cost to g (Eq. subgoal):
+subgoal itself. Two variants, both scored by the geometric tracking cost to g (Eq. subgoal),
+plus, given a path, the candidate's mean distance to it (``CFGConfig.path_weight``):
 
 - ``vocabulary`` (App. cfg, the default): Eq. candidates -- the expert default, pure codebook
   maneuvers and convex mixes toward them -- every one re-quantised and decoded by the
@@ -31,8 +32,8 @@ from .base import Planner
 from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
 from .kinematics import unicycle_actions
-from .costs import subgoal_tracking_cost
-from .subgoal import MIN_REACH_M, lookahead_subgoal
+from .costs import chamfer_path_cost, subgoal_tracking_cost
+from .subgoal import MIN_REACH_M, densify, lookahead_subgoal
 from .types import Deadline, Goal, Plan
 
 __all__ = ["CFGConfig", "CFGPathFollower", "guided_intent", "resample_path"]
@@ -51,6 +52,11 @@ class CFGConfig:
     # App. cfg's vocabulary candidates by default: extrapolation risks manifold deviation on
     # long routes (Sec. path-following experiments, Long Distance).
     variant: str = "vocabulary"
+    # Given a path, each candidate also pays this times its mean distance to the path (Eq. chamfer's
+    # first term, on the path resampled every 10 cm): the subgoal alone says where to end, not to
+    # stay on the path on the way, and a plan toward it could still cut the corner it lies behind.
+    # 0 = Eq. subgoal alone (the paper's score).
+    path_weight: float = 1.0
     # Extrapolation only: omega = 1 decodes the path-conditioned intent itself; 0 = the prior.
     omega: float = 1.0
     # Vocabulary only: no perturbation by default -- deterministic decode of fixed candidates is
@@ -66,6 +72,8 @@ class CFGConfig:
             raise ValueError(f"cfg.num_candidates={self.num_candidates!r} is invalid: expected an integer >= 1")
         if self.variant not in VARIANTS:
             raise ValueError(f"cfg.variant={self.variant!r} is invalid: expected one of {', '.join(VARIANTS)}")
+        if not (math.isfinite(self.path_weight) and self.path_weight >= 0):
+            raise ValueError(f"cfg.path_weight={self.path_weight!r} is invalid: expected a finite number >= 0")
         if not (math.isfinite(self.omega) and self.omega >= 0):
             raise ValueError(f"cfg.omega={self.omega!r} is invalid: expected a finite guidance scale >= 0")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
@@ -117,7 +125,7 @@ class CFGPathFollower(Planner):
         if cfg.variant == "vocabulary":
             pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
                                                              cfg.noise_scale, cfg.noise_alpha)
-            costs = subgoal_tracking_cost(poses, subgoal)  # (B,)
+            costs = self._score(poses, subgoal, goal)  # (B,)
             b = int(costs.argmin())
             t1 = time.perf_counter()
             actions = unicycle_actions(poses[b:b + 1], self.model.config.dt)  # executes what was scored
@@ -126,7 +134,7 @@ class CFGPathFollower(Planner):
             pose_codes, action_codes = self._extrapolated_codes(ctx, goal)
             roll = ctx.rollout(pose_codes, action_codes)
             poses, actions = roll.poses, roll.actions
-            costs = subgoal_tracking_cost(poses, subgoal)
+            costs = self._score(poses, subgoal, goal)
             b = 0
             t1 = time.perf_counter()
         t2 = time.perf_counter()
@@ -134,6 +142,13 @@ class CFGPathFollower(Planner):
             actions=actions[0], poses=poses[b], cost_terms={"track": costs[b], "total": costs[b]},
             candidate_poses=poses, candidate_costs=costs, pose_codes=pose_codes[b], action_codes=action_codes[0],
             iterations_done=1, iterations_requested=1, timing={"search": t1 - t0, "decode": t2 - t1})
+
+    def _score(self, poses: torch.Tensor, subgoal: torch.Tensor, goal: Goal) -> torch.Tensor:
+        """Eq. subgoal, plus ``path_weight`` x the mean distance to the path when one is given."""
+        costs = subgoal_tracking_cost(poses, subgoal)  # (B,)
+        if goal.path is not None and self.config.path_weight > 0:
+            costs = costs + self.config.path_weight * chamfer_path_cost(poses, densify(goal.path.to(poses)), 0.0)
+        return costs
 
     @staticmethod
     def subgoal(ctx: PlanningContext, goal: Goal) -> torch.Tensor:
