@@ -16,6 +16,7 @@ from hydra_sim.expert import ExpertParams, astar, plan_path, run_episode  # noqa
 from hydra_sim.scene import (  # noqa: E402
     ALL_FAMILIES,
     FAMILIES,
+    FOLLOW_FAMILIES,
     MAX_EXPERT_CLEARANCE,
     PAPER_START_YAW_OFFSETS,
     ROBOT_RADIUS,
@@ -254,3 +255,43 @@ def test_failed_attempts_are_discarded_and_counted(tmp_path, monkeypatch):
     assert s["kept"] == 0 and fam["discarded"] == 2 and fam["discarded_by_reason"] == {"no_path": 2}
     assert fam["failed_indices"] == [0] and fam["discard_rate"] == 1.0
     assert sorted(os.listdir(tmp_path / "ds")) == ["dataset.json"]  # nothing half-written is left
+
+
+@pytest.mark.parametrize("family", FOLLOW_FAMILIES)
+def test_path_following_families(family):
+    for seed in range(4):
+        sc = generate_scenario(family, seed)
+        g = sc.occupancy()
+        path = plan_path(sc, ExpertParams())
+        assert path is not None, seed
+        length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        s, goal = sc.start[:2], sc.goal
+        if family == "obstructed_goal":  # blocked and hidden: the goal is right behind the obstacle
+            assert not g.line_of_sight(s, goal) and not g.inflate(ROBOT_RADIUS).segment_free(s, goal), seed
+            assert 6.0 <= sc.straight_distance() <= 9.0 and length > sc.straight_distance(), seed
+        elif family == "long_distance":  # 20-30 m, crossing the divider's open side at the fork
+            assert 20.0 <= length <= 30.0, (seed, length)
+            side = np.sign(s[1])
+            mid = path[(path[:, 0] > sc.start[0] + 6.0) & (path[:, 0] < sc.goal[0] - 6.0)]
+            assert np.sign(goal[1]) == side and len(mid) and (np.sign(mid[:, 1]) == -side).all(), seed
+        else:  # corridor: two turns, no line of sight
+            assert not g.line_of_sight(s, goal), seed
+            assert 8.0 <= length <= 15.0, (seed, length)
+
+
+def test_route_gives_the_waypoints_ahead():
+    from hydra_sim.evaluate import Route
+
+    sc = generate_scenario("long_distance", 3)
+    route = Route(sc, 2.0)
+    gaps = np.linalg.norm(np.diff(route.waypoints, axis=0), axis=1)
+    assert gaps.max() <= 2.0 + 1e-6 and np.allclose(route.waypoints[-1], sc.goal, atol=0.06)
+    first = route.ahead(*sc.start[:2])
+    assert len(first) == len(route.waypoints)  # at the start everything lies ahead
+    wx, wy = route.waypoints[4]
+    later = route.ahead(wx, wy)
+    assert len(later) == len(route.waypoints) - 5 and np.allclose(later[-1], route.waypoints[-1])
+    # Progress never runs backwards: back at the start, the passed waypoints stay passed.
+    assert len(route.ahead(*sc.start[:2])) == len(later)
+    with pytest.raises(ValueError, match="waypoint_spacing"):
+        Route(sc, 0.0)

@@ -66,3 +66,17 @@ def test_hydra_demo_writes_png(tmp_path, capsys):
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 400
     text = capsys.readouterr().out
     assert "UNTRAINED" in text and "wrote" in text
+
+
+@pytest.mark.parametrize("follow,via", [("cfg", "unary"), ("sampling", "drive"), ("dlp", "unary")])
+def test_path_following_trial_smoke(server_port, follow, via):
+    from hydra_sim.evaluate import run_trial
+
+    with HydraClient(f"127.0.0.1:{server_port}", timeout=30.0) as client:
+        info = client.model_info()
+        r = run_trial(client, "corridor", 3, 0.0, image_size=info.image_size, context_length=info.context_length,
+                      max_plans=3, follow=follow, waypoint_spacing=2.0, via=via, charge_latency=0.3)
+    assert r.plans == 3 or r.success or r.collided
+    assert len(r.route) >= 4 and r.time_s >= 0.55 * (r.plans - 1)  # 0.3 s charged + one control period each
+    with pytest.raises(ValueError, match="via="):
+        run_trial(None, "corridor", 3, 0.0, follow="dlp", via="drive")
