@@ -335,8 +335,8 @@ def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, hist
     plan = planner.plan(history, Goal(path=BEND), generator=_gen())
     ctx = _ctx(tiny_model, history)
     prior = ctx.prior_rollout.poses[0, :, :2]
-    reach = max(float(torch.linalg.vector_norm(torch.diff(torch.cat([torch.zeros(1, 2), prior]), dim=0), dim=-1).sum()),
-                MIN_REACH_M)
+    reach = max(0.5 * float(torch.linalg.vector_norm(torch.diff(torch.cat([torch.zeros(1, 2), prior]), dim=0),
+                                                     dim=-1).sum()), MIN_REACH_M)  # reach_fraction 0.5
     g = lookahead_subgoal(BEND, reach)
     assert not _cuts((0, 0), g, BOX)
     poses = torch.as_tensor(plan.candidate_poses)

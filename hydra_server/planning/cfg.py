@@ -2,8 +2,8 @@
 App. "Classifier-Free Guidance for Navigation Trajectory Generation").
 
 The subgoal g of a path is the point the horizon can reach along it (:mod:`.subgoal`: the reach
-is the arc length of the unconditional prior's rollout, at least 1 m, pulled back so the straight
-line to it stays within 0.3 m of the path), not the path's last waypoint: a path that bends
+is half the arc length of the unconditional prior's rollout, at least 1 m, pulled back so the
+straight line to it stays within 0.3 m of the path), not the path's last waypoint: a path that bends
 around an obstacle then gets a plan that bends with it. A goal position, when given, is the
 subgoal itself. Two variants, both scored by the geometric tracking cost to g (Eq. subgoal),
 plus, given a path, the candidate's mean distance to it (``CFGConfig.path_weight``):
@@ -52,6 +52,12 @@ class CFGConfig:
     # App. cfg's vocabulary candidates by default: extrapolation risks manifold deviation on
     # long routes (Sec. path-following experiments, Long Distance).
     variant: str = "vocabulary"
+    # The subgoal lies this fraction of the prior's 3 s reach along the path (at least 1 m): the
+    # robot executes about a third of a plan before the next replaces it, so, like a pure-pursuit
+    # lookahead, a nearer subgoal keeps the plan on the part of the path it is about to drive
+    # (held-out seeds, 2 m waypoints: 1.0 -> 0.5 took corridor 4/10 -> 7/10, obstructed goal
+    # 7/10 -> 10/10; benchmarks/results/path_following.md).
+    reach_fraction: float = 0.5
     # Given a path, each candidate also pays this times its mean distance to the path (Eq. chamfer's
     # first term, on the path resampled every 10 cm): the subgoal alone says where to end, not to
     # stay on the path on the way, and a plan toward it could still cut the corner it lies behind.
@@ -72,6 +78,8 @@ class CFGConfig:
             raise ValueError(f"cfg.num_candidates={self.num_candidates!r} is invalid: expected an integer >= 1")
         if self.variant not in VARIANTS:
             raise ValueError(f"cfg.variant={self.variant!r} is invalid: expected one of {', '.join(VARIANTS)}")
+        if not (math.isfinite(self.reach_fraction) and self.reach_fraction > 0):
+            raise ValueError(f"cfg.reach_fraction={self.reach_fraction!r} is invalid: expected a finite number > 0")
         if not (math.isfinite(self.path_weight) and self.path_weight >= 0):
             raise ValueError(f"cfg.path_weight={self.path_weight!r} is invalid: expected a finite number >= 0")
         if not (math.isfinite(self.omega) and self.omega >= 0):
@@ -120,7 +128,7 @@ class CFGPathFollower(Planner):
                generator: torch.Generator | None) -> Plan:
         # A single pass: nothing to cut short, so the deadline never truncates it.
         cfg = self.config
-        subgoal = self.subgoal(ctx, goal)
+        subgoal = self.subgoal(ctx, goal, cfg.reach_fraction)
         t0 = time.perf_counter()
         if cfg.variant == "vocabulary":
             pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
@@ -151,15 +159,16 @@ class CFGPathFollower(Planner):
         return costs
 
     @staticmethod
-    def subgoal(ctx: PlanningContext, goal: Goal) -> torch.Tensor:
-        """g: the goal position, else the path's lookahead subgoal at the prior's reach (2,)."""
+    def subgoal(ctx: PlanningContext, goal: Goal, reach_fraction: float = 0.5) -> torch.Tensor:
+        """g: the goal position, else the path's lookahead subgoal at ``reach_fraction`` of the
+        prior's reach (2,)."""
         if goal.position is not None:
             return goal.position.to(ctx.device)
         if goal.path is None:
             raise ValueError("goal: expected a position or a path")
         prior = ctx.prior_rollout.poses[0, :, :2]  # (h, 2) where the unconditioned model would drive
         steps = torch.diff(torch.cat([prior.new_zeros(1, 2), prior]), dim=0)
-        reach = max(float(torch.linalg.vector_norm(steps, dim=-1).sum()), MIN_REACH_M)
+        reach = max(reach_fraction * float(torch.linalg.vector_norm(steps, dim=-1).sum()), MIN_REACH_M)
         return lookahead_subgoal(goal.path.to(ctx.device), reach)
 
     def _extrapolated_codes(self, ctx: PlanningContext, goal: Goal) -> tuple[torch.Tensor, torch.Tensor]:
