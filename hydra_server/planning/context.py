@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 
@@ -95,23 +96,21 @@ class PlanningContext:
         """Re-quantise continuous pose intents (B, h, D) through the pose codebook -> codes (B, h)."""
         return self.model.pose_codebook(pose_z, self.forbidden_pose).codes
 
-    def actions_for_poses(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Inverse kinodynamics: decode with the poses (B, h, 3) given and actions masked, then the
-        action codes' deterministic decode -> (action codes (B, h), actions (B, h, 2))."""
-        q = self.model.intent_queries(poses=poses)
-        it = self.decode(q)
-        return it.action.codes, self.model.action_det(it.action.quantized)
-
     def action_codes_for(self, actions: torch.Tensor) -> torch.Tensor:
         """The allowed action codes whose deterministic decode is nearest each command (in the
         data's standardised (v, w) units): actions (B, h, 2) -> codes (B, h). No decoder pass:
         the codes of the commands the robot will execute, for C_prior to score."""
-        m = self.model
-        table = m.action_target.normalize(m.action_det(m.action_codebook.codebook()))  # (V, 2)
-        d = torch.cdist(m.action_target.normalize(actions.to(table)).flatten(0, -2), table)  # (B*h, V)
+        table = self._action_table  # (V, 2)
+        d = torch.cdist(self.model.action_target.normalize(actions.to(table)).flatten(0, -2), table)  # (B*h, V)
         if self.forbidden_action is not None:
             d = d.masked_fill(self.forbidden_action.to(d.device), float("inf"))
         return d.argmin(-1).reshape(actions.shape[:-1])
+
+    @cached_property
+    def _action_table(self) -> torch.Tensor:
+        """Every action code's deterministic command, standardised: (V, 2), once per request."""
+        m = self.model
+        return m.action_target.normalize(m.action_det(m.action_codebook.codebook()))
 
     def rollout_actions(self, actions: torch.Tensor) -> Intents:
         """Forward kinodynamics: decode with actions (B, h, 2) given and poses masked."""

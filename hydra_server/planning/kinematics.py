@@ -7,11 +7,11 @@ its executed poses with :func:`unicycle_actions` (Eq. arc): the command of step 
 with :func:`integrate_unicycle`, the chunk passes through every waypoint (up to the arc's
 reachability), so position errors never accumulate along the horizon.
 
-Why not the model's own action head: its inverse-kinodynamics decode of a winner's poses (and,
-before, independently sampled action codes) turned less than the poses it was given, leaving the
-executed end point 17-20 % of the path away from the scored one for goals 60-75 deg aside
-(``benchmarks/bench_execution.py`` measures both). The exact inverse exists for a unicycle, so the
-learned head is not needed to realise a path; the action codes nearest the executed commands
+Why not the model's own action head: its inverse-kinodynamics decode of a winner's poses (and
+DLP's independently sampled action codes) turned less than the poses it was given, so the
+executed end point landed a fifth of the path or more from the scored one at the 90th percentile
+(``benchmarks/bench_execution.py``; numbers in benchmarks/results/closed_loop.md). The exact
+inverse exists for a unicycle, so the learned head is not needed to realise a path; the action codes nearest the executed commands
 still enter C_prior (``PlanningContext.action_codes_for``).
 """
 
