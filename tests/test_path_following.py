@@ -1,6 +1,7 @@
 """Path following: the shared vocabulary candidates (Eq. candidates), CFG (vocabulary and
 extrapolation) scored by Eq. subgoal, and Sampling scored by Eq. chamfer / Eq. pathcost."""
 
+import math
 import numpy as np
 import pytest
 import torch
@@ -235,8 +236,8 @@ def test_sampling_picks_the_minimal_path_cost(tiny_model, history, omega):
     plan = SamplingPathFollower(tiny_model, cfg).plan(history, goal, generator=_gen())
     ctx = _ctx(tiny_model, history)
     poses = torch.as_tensor(plan.candidate_poses)
-    # Scored against the path itself: the polyline from the robot through the waypoints, every 10 cm.
-    d_path = chamfer_path_cost(poses, densify(goal.reference_path()), cfg.progress_weight)
+    # Scored against the path itself: the curve from the robot through the waypoints, every 10 cm.
+    d_path = chamfer_path_cost(poses, densify(goal.reference_path(), shape="spline"), cfg.progress_weight)
     dev = prior_deviation(poses, ctx.prior_rollout.poses)
     np.testing.assert_allclose(plan.candidate_costs, path_cost(d_path, dev, omega).numpy(), rtol=1e-5, atol=1e-6)
     b = int(plan.candidate_costs.argmin())
@@ -268,6 +269,34 @@ def test_sampling_scores_the_distance_to_the_path_not_to_sparse_waypoints():
     assert densify(path).shape == (41, 2) and torch.equal(densify(path)[0], torch.zeros(2))
 
 
+def test_spline_reads_sparse_waypoints_as_the_route_they_sample():
+    from hydra_server.planning.subgoal import _distance_to, catmull_rom, path_curve
+
+    # A route around a right-angle bend of radius 1 m (the arc centred on (0, 1)), sampled every ~2 m
+    # of arc as a global planner would: the chords cut the bend's inside, the curve stays near it.
+    th = torch.linspace(0, math.pi / 2, 200)
+    route = torch.cat([torch.stack([torch.linspace(-3, 0, 60), torch.zeros(60)], -1),
+                       torch.stack([torch.sin(th), 1 - torch.cos(th)], -1),
+                       torch.stack([torch.ones(60), torch.linspace(1, 4, 60)], -1)])
+    waypoints = torch.tensor([[-1.0, 0.0], [0.841, 0.460], [1.0, 2.43], [1.0, 4.0]]) - torch.tensor([-3.0, 0.0])
+    route = route - torch.tensor([-3.0, 0.0])  # robot at the origin, 3 m before the bend
+
+    def worst(shape):
+        return float(_distance_to(densify(waypoints, shape=shape), route).max())
+
+    assert worst("polyline") > 0.25 and worst("spline") < 0.5 * worst("polyline")
+    curve = path_curve(waypoints, "spline")
+    # It passes through the robot and every waypoint, and a straight path stays straight.
+    assert float(_distance_to(waypoints, curve).max()) < 1e-5 and torch.equal(curve[0], torch.zeros(2))
+    line = catmull_rom(torch.tensor([[0.0, 0.0], [1.0, 0.0], [4.0, 0.0], [4.5, 0.0]]))
+    assert float(line[:, 1].abs().max()) < 1e-6 and float(line[:, 0].min()) >= 0 and float(line[:, 0].max()) <= 4.5
+    # Uneven gaps do not make it loop back (centripetal parametrisation): x never decreases.
+    uneven = catmull_rom(torch.tensor([[0.0, 0.0], [0.1, 0.0], [3.0, 1.0], [3.1, 1.0]]))
+    assert bool((torch.diff(uneven[:, 0]) >= -1e-6).all())
+    with pytest.raises(ValueError, match="path shape='bezier'"):
+        path_curve(waypoints, "bezier")
+
+
 def test_single_pass_honours_any_deadline(tiny_model, history):
     for p in (CFGPathFollower(tiny_model, CFGConfig(num_candidates=1)), SamplingPathFollower(tiny_model)):
         plan = p.plan(history, GOAL, deadline=Deadline(0.0))
@@ -277,12 +306,14 @@ def test_single_pass_honours_any_deadline(tiny_model, history):
 def test_configs_name_the_bad_field(tiny_model):
     for kwargs, field in (({"variant": "linear"}, "cfg.variant"), ({"omega": -1.0}, "cfg.omega"),
                           ({"num_candidates": 0}, "cfg.num_candidates"), ({"noise_scale": -0.1}, "cfg.noise_scale"),
-                          ({"noise_alpha": 1.5}, "cfg.noise_alpha"), ({"horizon": 0}, "cfg.horizon")):
+                          ({"noise_alpha": 1.5}, "cfg.noise_alpha"), ({"horizon": 0}, "cfg.horizon"),
+                          ({"path_shape": "arc"}, "cfg.path_shape")):
         with pytest.raises(ValueError, match=field):
             CFGConfig(**kwargs)
     for kwargs, field in (({"omega": -0.5}, "sampling.omega"), ({"omega": float("nan")}, "sampling.omega"),
                           ({"progress_weight": -1.0}, "sampling.progress_weight"),
-                          ({"num_candidates": 2.5}, "sampling.num_candidates")):
+                          ({"num_candidates": 2.5}, "sampling.num_candidates"),
+                          ({"path_shape": "arc"}, "sampling.path_shape")):
         with pytest.raises(ValueError, match=field):
             SamplingConfig(**kwargs)
     assert SamplingConfig(omega=3.0).omega == 3.0  # omega > 1 is permitted
@@ -341,7 +372,7 @@ def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, hist
     assert not _cuts((0, 0), g, BOX)
     poses = torch.as_tensor(plan.candidate_poses)
     # Eq. subgoal to g, plus the mean distance to the path itself (path_weight 1).
-    expected = (subgoal_tracking_cost(poses, g) + chamfer_path_cost(poses, densify(BEND), 0.0)).numpy()
+    expected = (subgoal_tracking_cost(poses, g) + chamfer_path_cost(poses, densify(BEND, shape="spline"), 0.0)).numpy()
     np.testing.assert_allclose(plan.candidate_costs, expected, rtol=1e-5)
     subgoal_only = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17, path_weight=0.0)).plan(
         history, Goal(path=BEND), generator=_gen())

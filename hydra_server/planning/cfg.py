@@ -6,7 +6,8 @@ is half the arc length of the unconditional prior's rollout, at least 1 m, pulle
 straight line to it stays within 0.3 m of the path), not the path's last waypoint: a path that bends
 around an obstacle then gets a plan that bends with it. A goal position, when given, is the
 subgoal itself. Two variants, both scored by the geometric tracking cost to g (Eq. subgoal),
-plus, given a path, the candidate's mean distance to it (``CFGConfig.path_weight``):
+plus, given a path, the candidate's mean distance to the curve through its waypoints
+(``CFGConfig.path_weight``, ``path_shape``):
 
 - ``vocabulary`` (App. cfg, the default): Eq. candidates -- the expert default, pure codebook
   maneuvers and convex mixes toward them -- every one re-quantised and decoded by the
@@ -33,7 +34,7 @@ from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
 from .kinematics import unicycle_actions
 from .costs import chamfer_path_cost, subgoal_tracking_cost
-from .subgoal import MIN_REACH_M, densify, lookahead_subgoal
+from .subgoal import MIN_REACH_M, PATH_SHAPES, densify, lookahead_subgoal
 from .types import Deadline, Goal, Plan
 
 __all__ = ["CFGConfig", "CFGPathFollower", "guided_intent", "resample_path"]
@@ -63,6 +64,10 @@ class CFGConfig:
     # stay on the path on the way, and a plan toward it could still cut the corner it lies behind.
     # 0 = Eq. subgoal alone (the paper's score).
     path_weight: float = 1.0
+    # How the path term joins the waypoints (subgoal.PATH_SHAPES): the curve through them stays
+    # nearer the route inside its bends (tuning seeds, corridor 7/10 -> 8/10). The subgoal's
+    # corridor test keeps the polyline: on the curve it pulled the subgoal nearer (5/10).
+    path_shape: str = "spline"
     # Extrapolation only: omega = 1 decodes the path-conditioned intent itself; 0 = the prior.
     omega: float = 1.0
     # Vocabulary only: no perturbation by default -- deterministic decode of fixed candidates is
@@ -82,6 +87,8 @@ class CFGConfig:
             raise ValueError(f"cfg.reach_fraction={self.reach_fraction!r} is invalid: expected a finite number > 0")
         if not (math.isfinite(self.path_weight) and self.path_weight >= 0):
             raise ValueError(f"cfg.path_weight={self.path_weight!r} is invalid: expected a finite number >= 0")
+        if self.path_shape not in PATH_SHAPES:
+            raise ValueError(f"cfg.path_shape={self.path_shape!r} is invalid: expected one of {', '.join(PATH_SHAPES)}")
         if not (math.isfinite(self.omega) and self.omega >= 0):
             raise ValueError(f"cfg.omega={self.omega!r} is invalid: expected a finite guidance scale >= 0")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
@@ -155,7 +162,8 @@ class CFGPathFollower(Planner):
         """Eq. subgoal, plus ``path_weight`` x the mean distance to the path when one is given."""
         costs = subgoal_tracking_cost(poses, subgoal)  # (B,)
         if goal.path is not None and self.config.path_weight > 0:
-            costs = costs + self.config.path_weight * chamfer_path_cost(poses, densify(goal.path.to(poses)), 0.0)
+            costs = costs + self.config.path_weight * chamfer_path_cost(
+                poses, densify(goal.path.to(poses), shape=self.config.path_shape), 0.0)
         return costs
 
     @staticmethod

@@ -3,9 +3,9 @@ App. "Sampling: Candidate Path Guidance").
 
 Candidates come from the shared mechanism (Eq. candidates, goal condition masked: the expert
 prior and the pose vocabulary only), each re-quantised and decoded by the deterministic pose
-head, then scored against the global planner's reference path (the polyline from the robot
-through its waypoints, resampled every 10 cm, so sparse waypoints still give the distance to
-the path itself) by the truncated Chamfer distance
+head, then scored against the global planner's reference path (the curve from the robot through its
+waypoints, resampled every 10 cm, so sparse waypoints still give the distance to the route they
+sample) by the truncated Chamfer distance
 with a progress reward (Eq. chamfer) blended with the deviation from the expert trajectory
 (Eq. pathcost). The image codebook is not consulted (Sec. "Computational Trade-offs": latency
 over visual obstacle checks; avoidance is inherited from the prior). The winner's actions are
@@ -24,7 +24,7 @@ from .base import Planner
 from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
 from .kinematics import unicycle_actions
-from .subgoal import densify
+from .subgoal import PATH_SHAPES, densify
 from .costs import chamfer_path_cost, path_cost, prior_deviation
 from .types import Deadline, Goal, Plan
 
@@ -46,6 +46,10 @@ class SamplingConfig:
     # The shared mechanism's optional smoothed Gaussian perturbation (see CFGConfig); off by default.
     noise_scale: float = 0.0
     noise_alpha: float = 0.3
+    # How the waypoints are joined before Eq. chamfer measures the distance to them
+    # (subgoal.PATH_SHAPES): the polyline cuts the inside of every bend between two sparse
+    # waypoints (tuning seeds, corridor at 2 m: polyline 5/10, spline 8/10).
+    path_shape: str = "spline"
 
     def __post_init__(self) -> None:
         if self.horizon is not None and not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -58,6 +62,8 @@ class SamplingConfig:
                 raise ValueError(f"sampling.{f}={v!r} is invalid: expected a finite number >= 0")
         if not 0 < self.noise_alpha <= 1:
             raise ValueError(f"sampling.noise_alpha={self.noise_alpha!r} is invalid: expected a number in (0, 1]")
+        if self.path_shape not in PATH_SHAPES:
+            raise ValueError(f"sampling.path_shape={self.path_shape!r} is invalid: expected one of {', '.join(PATH_SHAPES)}")
 
 
 class SamplingPathFollower(Planner):
@@ -75,7 +81,7 @@ class SamplingPathFollower(Planner):
                generator: torch.Generator | None) -> Plan:
         # A single pass: nothing to cut short, so the deadline never truncates it.
         cfg = self.config
-        path = densify(goal.reference_path().to(ctx.device))  # (N, 2): the path itself, not its waypoints
+        path = densify(goal.reference_path().to(ctx.device), shape=cfg.path_shape)  # (N, 2): the path itself, not its waypoints
         t0 = time.perf_counter()
         pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
                                                          cfg.noise_scale, cfg.noise_alpha)

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["lookahead_subgoal", "densify", "CORRIDOR_M", "MIN_REACH_M", "DENSE_SPACING_M"]
+__all__ = ["lookahead_subgoal", "densify", "path_curve", "PATH_SHAPES", "CORRIDOR_M", "MIN_REACH_M",
+           "DENSE_SPACING_M"]
 
 # Corridor half-width (m): a robot radius (0.2 m) of deviation beside the path, plus slack for
 # the plan's own curvature; a corner is never cut by more than this.
@@ -49,10 +50,56 @@ def _distance_to(points: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(points[..., None, :] - closest, dim=-1).amin(-1)
 
 
-def densify(path: torch.Tensor, spacing: float = DENSE_SPACING_M) -> torch.Tensor:
-    """The polyline robot (origin) -> r_1 .. r_S resampled every ``spacing`` m of arc length (its
-    last point r_S kept): (S, 2) -> (N, 2), the origin first."""
+# How a follower reads the waypoints between them: "polyline" joins them by straight segments;
+# "spline" by the centripetal Catmull-Rom curve through them (Eq. catmull_rom). A global planner's
+# sparse waypoints are samples of a smooth route, and where it bends the chords between two samples
+# cut the inside of the bend (by up to ~0.7 m at a right angle with 2 m spacing) while the curve
+# through them stays nearer the route; centripetal parametrisation never loops or overshoots.
+PATH_SHAPES = ("polyline", "spline")
+_CURVE_SAMPLES = 16  # points per waypoint gap before the arc-length resampling
+
+
+def catmull_rom(pts: torch.Tensor, samples: int = _CURVE_SAMPLES) -> torch.Tensor:
+    """Eq. catmull_rom: the centripetal (alpha = 1/2) Catmull-Rom curve through pts (S, 2),
+    S >= 2, each gap [P_i, P_i+1] sampled at ``samples`` points (Barry-Goldman's pyramid)
+
+        t_{j+1} = t_j + |P_{j+1} - P_j|^(1/2),
+        A_j = lerp(P_j, P_{j+1}; t), B_j = lerp(A_j, A_{j+1}; t), C = lerp(B_1, B_2; t),
+
+    with reflected end points P_0 - (P_1 - P_0) and P_S + (P_S - P_S-1) (straight ends). Returns
+    ((S-1) * samples + 1, 2), P_1 first and P_S last."""
+    p = pts.float()
+    ext = torch.cat([2 * p[:1] - p[1:2], p, 2 * p[-1:] - p[-2:-1]])  # (S+2, 2)
+    knots = torch.cat([ext.new_zeros(1), torch.cumsum(
+        torch.linalg.vector_norm(torch.diff(ext, dim=0), dim=-1).clamp_min(1e-6).sqrt(), 0)])  # (S+2,)
+    p0, p1, p2, p3 = ext[:-3], ext[1:-2], ext[2:-1], ext[3:]  # (S-1, 2) each: the 4 control points of a gap
+    t0, t1, t2, t3 = (knots[i:knots.shape[0] - 3 + i, None, None] for i in range(4))  # (S-1, 1, 1) each
+    u = torch.arange(samples, device=p.device, dtype=p.dtype) / samples  # (n,)
+    t = t1 + u[None, :, None] * (t2 - t1)  # (S-1, n, 1)
+
+    def lerp(a, b, ta, tb):
+        return ((tb - t) * a[:, None] + (t - ta) * b[:, None]) / (tb - ta)
+
+    a1, a2, a3 = lerp(p0, p1, t0, t1), lerp(p1, p2, t1, t2), lerp(p2, p3, t2, t3)  # (S-1, n, 2)
+    b1 = ((t2 - t) * a1 + (t - t0) * a2) / (t2 - t0)
+    b2 = ((t3 - t) * a2 + (t - t1) * a3) / (t3 - t1)
+    c = ((t2 - t) * b1 + (t - t1) * b2) / (t2 - t1)  # (S-1, n, 2)
+    return torch.cat([c.reshape(-1, 2), p[-1:]])  # ((S-1)*n + 1, 2)
+
+
+def path_curve(path: torch.Tensor, shape: str = "polyline") -> torch.Tensor:
+    """The path a follower tracks: robot (origin) -> r_1 .. r_S as a polyline (S+1, 2) of its
+    waypoints, or of points on the curve through them (``shape="spline"``)."""
+    if shape not in PATH_SHAPES:
+        raise ValueError(f"path shape={shape!r} is invalid: expected one of {', '.join(PATH_SHAPES)}")
     pts = torch.cat([path.new_zeros(1, 2), path.float()])  # (S+1, 2)
+    return catmull_rom(pts) if shape == "spline" and pts.shape[0] > 2 else pts
+
+
+def densify(path: torch.Tensor, spacing: float = DENSE_SPACING_M, shape: str = "polyline") -> torch.Tensor:
+    """The path robot (origin) -> r_1 .. r_S (see :func:`path_curve`) resampled every ``spacing`` m
+    of arc length (its last point r_S kept): (S, 2) -> (N, 2), the origin first."""
+    pts = path_curve(path, shape)  # (S+1, 2) or the curve's points
     cum = torch.cat([pts.new_zeros(1), torch.cumsum(torch.linalg.vector_norm(torch.diff(pts, dim=0), dim=-1), 0)])
     if float(cum[-1]) < 1e-9:
         return pts[-1:]
