@@ -30,6 +30,21 @@ def record_command(dataset_json: dict) -> str:
     return shlex.join(args)
 
 
+def scrub_metadata(meta: dict[str, str], placeholders: dict[str, str]) -> dict[str, str]:
+    """``meta`` with the given paths (absolute or as typed) replaced by their placeholders and any
+    other absolute path by its last component: the demo's metadata reaches every client."""
+    from hydra_server.model.checkpoint import ABSOLUTE_PATH, redact_paths
+
+    out = {}
+    for k, v in meta.items():
+        for path, name in placeholders.items():
+            if path:
+                v = v.replace(str(Path(path).resolve()), name).replace(path, name)
+        out[k] = redact_paths(v)
+        assert not ABSOLUTE_PATH.search(out[k]), (k, out[k])
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, help="the hydra-train output")
@@ -68,6 +83,7 @@ def main(argv=None) -> int:
     })
     if args.eval:
         extra["closed_loop_eval"] = Path(args.eval).read_text()
+    extra = scrub_metadata(extra, {args.data: "DATA", args.checkpoint: "OUT", vae_source[len("checkpoint "):] if vae_source.startswith("checkpoint ") else "": "VAE.safetensors"})
     model = load_checkpoint(args.checkpoint)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     out = save_checkpoint(model, args.out, extra, dtype=torch.float16)

@@ -539,10 +539,15 @@ def test_metrics_http_endpoint_and_budget_violations():
 # --- CLI ---------------------------------------------------------------------------------------------
 def test_cli_loads_a_checkpoint(tmp_path):
     model = tiny_model(4)
-    path = save_checkpoint(model, tmp_path / "tiny.safetensors", {"dataset": "synthetic"})
+    path = save_checkpoint(model, tmp_path / "tiny.safetensors", {
+        "dataset": "synthetic", "command": "hydra-train --data /home/alice/robot_data --out /srv/runs/r1.safetensors",
+        "data": '{"dirs": ["/home/alice/robot_data"], "speed": "0.8 m/s", "split": "1/2"}'})
     loaded = cli.load_model(str(path), "cpu")
     assert loaded.trained is True and loaded.device == "cpu"
     assert loaded.metadata["dataset"] == "synthetic" and "model_config" not in loaded.metadata
+    # The training machine's folders never reach a client; file names and units stay.
+    assert loaded.metadata["command"] == "hydra-train --data robot_data --out r1.safetensors"
+    assert loaded.metadata["data"] == '{"dirs": ["robot_data"], "speed": "0.8 m/s", "split": "1/2"}'
     for a, b in zip(model.state_dict().values(), loaded.model.state_dict().values()):
         assert torch.equal(a, b)
     s = ServerThread(loaded.model, trained=loaded.trained, checkpoint_metadata=loaded.metadata, reflection=False)
@@ -562,6 +567,11 @@ def test_cli_preset_is_untrained_and_demo_not_shipped(caplog):
     if not cli.DEMO_CHECKPOINT.exists():
         with pytest.raises(cli.ModelLoadError, match="not shipped yet.*preset:small"):
             cli.load_model("demo", "cpu")
+    else:  # the shipped file itself names no folder of the machine that trained it
+        from hydra_server.model.checkpoint import ABSOLUTE_PATH, read_checkpoint_metadata
+
+        raw = read_checkpoint_metadata(cli.DEMO_CHECKPOINT)
+        assert [k for k, v in raw.items() if ABSOLUTE_PATH.search(v)] == []
     with pytest.raises(cli.ModelLoadError, match="unknown preset"):
         cli.load_model("preset:nope", "cpu")
     with pytest.raises(cli.ModelLoadError, match="not found"):

@@ -23,6 +23,7 @@ import dataclasses
 import json
 import logging
 import os
+import re
 import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Mapping
@@ -47,6 +48,8 @@ __all__ = [
     "read_checkpoint_metadata",
     "check_state_compatible",
     "looks_like_torch_save",
+    "redact_paths",
+    "ABSOLUTE_PATH",
 ]
 
 log = logging.getLogger(__name__)
@@ -71,6 +74,22 @@ _SAFETENSORS_DTYPES: dict[str, torch.dtype] = {
     }.items()
     if hasattr(torch, attr)
 }
+
+
+# An absolute filesystem path of two or more components (POSIX /a/b, ~/a, Windows C:\\a\\b), not
+# preceded by a word character (so units such as m/s and ratios such as 1/2 are left alone).
+ABSOLUTE_PATH = re.compile(r"(?<![\w.~/\\])(?:~|[A-Za-z]:)?[/\\](?:[\w.\-]+[/\\])+[\w.\-]*")
+
+
+def redact_paths(text: str) -> str:
+    """``text`` with every absolute path replaced by its last component: checkpoint metadata
+    travels to every client (GetModelInfo) and must not tell them the training machine's folders
+    or user names; the file names that remain still say which run it was."""
+    def last(m: re.Match) -> str:
+        parts = [p for p in re.split(r"[/\\]", m.group(0)) if p]
+        return parts[-1] if parts else m.group(0)
+
+    return ABSOLUTE_PATH.sub(last, text)
 
 
 class CheckpointError(ValueError):

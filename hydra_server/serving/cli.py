@@ -75,7 +75,7 @@ def load_model(spec: str, device: str = "auto", *, seed: int = 0) -> LoadedModel
                              f".safetensors file")
     import torch
 
-    from ..model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
+    from ..model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata, redact_paths
     from ..model.config import get_preset
     from ..model.hydra import HydraModel
 
@@ -96,7 +96,8 @@ def load_model(spec: str, device: str = "auto", *, seed: int = 0) -> LoadedModel
         model = load_checkpoint(path, device=dev)
     except CheckpointError as e:
         raise ModelLoadError(str(e)) from None
-    shown = {k: v for k, v in metadata.items() if k not in _METADATA_HIDDEN}
+    # Every client reads this (GetModelInfo): no folder of the machine that trained it.
+    shown = {k: redact_paths(v) for k, v in metadata.items() if k not in _METADATA_HIDDEN}
     # A checkpoint is trained unless its producer said otherwise.
     trained = metadata.get("trained", "true").lower() not in ("false", "0", "no")
     if not trained:
