@@ -6,6 +6,11 @@ to the training metadata how the data was recorded, so ``reproduce`` rebuilds th
 nothing: ``hydra-sim record ... && hydra-train ... && python scripts/make_demo.py ...``.
 
     python scripts/make_demo.py --checkpoint run.safetensors --data DATA_DIR [--eval eval_results/table.md]
+
+It refuses a checkpoint that misses a release gate (``hydra_server.model.health.RELEASE_GATES``:
+VAE PSNR, image-code usage and spread, image anchoring, the collision signal at obstacles), measured
+on the validation split of DATA_DIR (or ``--health-data``) and on simulated obstacle approaches;
+the health report is stored in the metadata.
 """
 from __future__ import annotations
 
@@ -51,15 +56,25 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True, help="the dataset folder it was trained on (holds dataset.json)")
     ap.add_argument("--eval", help="a Markdown evaluation table to store in the metadata (eval_table.py output)")
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--health-data", nargs="+", metavar="DIR",
+                    help="held-out demonstrations for the release gates (default: the validation split of --data)")
+    ap.add_argument("--sim-scenes", type=int, default=10, help="obstacle approaches for the collision-signal gate")
     args = ap.parse_args(argv)
 
     import torch
 
     from hydra_server.model.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 
+    from hydra_server.model.info import health
+
     meta = read_checkpoint_metadata(args.checkpoint)
     if meta.get("trained") != "true":
         raise SystemExit(f"{args.checkpoint}: not a trained checkpoint (metadata trained={meta.get('trained')!r})")
+    report = health(args.checkpoint, args.health_data or [args.data], split="all" if args.health_data else "val",
+                    sim_scenes=args.sim_scenes)
+    if report["release_gate_failures"]:
+        raise SystemExit(f"{args.checkpoint}: refused, it misses release gates: "
+                         + "; ".join(report["release_gate_failures"]))
     dataset = json.loads((Path(args.data) / "dataset.json").read_text())
     record = record_command(dataset)
     train = meta["reproduce"].replace(str(Path(args.data).resolve()), "DATA").replace(args.data, "DATA")
@@ -80,6 +95,7 @@ def main(argv=None) -> int:
         "data_recipe": record,
         "reproduce": f"{record} && {train} && python scripts/make_demo.py --checkpoint OUT --data DATA",
         "stored_dtype": "float16",
+        "health": json.dumps({k: v for k, v in report.items() if k != "checkpoint"}, sort_keys=True),
     })
     if args.eval:
         extra["closed_loop_eval"] = Path(args.eval).read_text()

@@ -1,0 +1,243 @@
+"""A checkpoint's health on demonstrations it did not train on: can it see, and does it know?
+
+Each measure is a pure function of the model and a batch of held-out windows; :func:`health_report`
+runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pass:
+
+- VAE PSNR = 10 log10(1 / MSE) of decode(encode(I)) against I, pixels in [0, 1];
+- per codebook: usage perplexity exp(H(p)) of the codes the unconditional prior picks (p their
+  histogram) and the mean pairwise cosine of the (unit) codebook entries;
+- image codes: between-slot variance (mean over samples of sum_d Var_slot e) and between-sample
+  variance (sum_d Var_sample e, per slot and step, averaged): zero for either when every slot,
+  or every scene, gets the same code;
+- det_image MSE / Var(latent patches) on the validation windows (1 = it predicts the mean frame);
+- offline ADE / FDE (Table offline_eval) of the prior and of goal-conditioned DLP plans against
+  the expert's future poses;
+- vision sensitivity: how far the prior's and DLP's plan end points move when the history's
+  frames are replaced by uniform grey (0 = the plan ignores the camera).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .geometry import integrate_deltas
+
+__all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "usage_perplexity", "mean_pairwise_cosine",
+           "code_variances", "displacement_errors", "health_report", "gate_failures", "gate_values",
+           "load_health_data"]
+
+# Thresholds a demo checkpoint must meet (scripts/make_demo.py refuses it otherwise): a VAE whose
+# latents keep what an obstacle looks like at 64 px (28 dB: edges and flat regions intact, where
+# 17-18 dB is a blur); at least 64 of the 512 image codes in real use and entries that point in
+# different directions (a cosine near 1 means one code in 512 disguises); image anchoring that
+# explains at least half the latent variance, so imagined futures differ from the mean frame; and
+# a collision signal (hydra_sim.probes) that fires on most simulated obstacle approaches, the
+# paper's claim that C_vq and C_ent are what keep DLP off obstacles.
+RELEASE_GATES: dict[str, tuple[str, float]] = {
+    "vae_psnr_db": (">=", 28.0),
+    "image_perplexity": (">=", 64.0),
+    "image_mean_cosine": ("<=", 0.5),
+    "det_image_mse_ratio": ("<=", 0.5),
+    "collision_signal_fraction": (">", 0.5),
+}
+
+
+@dataclass
+class HealthReport:
+    windows: int
+    vae_psnr_db: float
+    codebooks: dict[str, dict[str, float]]  # name -> perplexity, mean_cosine, size
+    image_between_slot_var: float
+    image_between_sample_var: float
+    det_image_mse_ratio: float
+    prior_ade_m: float
+    prior_fde_m: float
+    dlp_ade_m: float | None
+    dlp_fde_m: float | None
+    grey_prior_shift_m: float  # mean |end point (real frames) - end point (grey frames)| of the prior
+    grey_dlp_shift_m: float | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def image_perplexity(self) -> float:
+        return self.codebooks["image"]["perplexity"]
+
+    @property
+    def image_mean_cosine(self) -> float:
+        return self.codebooks["image"]["mean_cosine"]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def vae_psnr(vae, images: torch.Tensor) -> float:
+    """PSNR (dB) of the VAE's reconstruction of images (N, 3, S, S) in [0, 1], over all pixels."""
+    with torch.no_grad():
+        rec = vae.decode(vae.encode(images)).clamp(0, 1)
+    mse = float((rec.float() - images.float()).pow(2).mean())
+    return 10 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def usage_perplexity(codes: torch.Tensor, num_codes: int) -> float:
+    """exp(H(p)), p the histogram of ``codes`` (any shape) over ``num_codes`` entries."""
+    p = torch.bincount(codes.reshape(-1), minlength=num_codes).double()
+    p = p / p.sum().clamp_min(1)
+    return float(torch.exp(-(p * torch.log(p.clamp_min(1e-300))).sum()))
+
+
+def mean_pairwise_cosine(codebook: torch.Tensor) -> float:
+    """Mean cosine between distinct rows of ``codebook`` (V, D)."""
+    u = torch.nn.functional.normalize(codebook.double(), dim=-1)
+    g = u @ u.t()  # (V, V)
+    V = g.shape[0]
+    return float((g.sum() - g.diagonal().sum()) / max(V * (V - 1), 1))
+
+
+def code_variances(vectors: torch.Tensor) -> tuple[float, float]:
+    """(between-slot, between-sample) variance of image code vectors (N, h, P, D)."""
+    v = vectors.double()
+    between_slot = float(v.var(dim=2, correction=0).sum(-1).mean())  # Var over P, summed over D
+    between_sample = float(v.var(dim=0, correction=0).sum(-1).mean())  # Var over N, per (t, p)
+    return between_slot, between_sample
+
+
+def displacement_errors(pred_xy: torch.Tensor, true_xy: torch.Tensor) -> tuple[float, float]:
+    """ADE, FDE (m): mean over samples of the mean / final Euclidean error, (N, h, 2) each."""
+    d = torch.linalg.vector_norm(pred_xy.double() - true_xy.double(), dim=-1)  # (N, h)
+    return float(d.mean()), float(d[:, -1].mean())
+
+
+def _windows(dataset, limit: int, seed: int) -> torch.Tensor:
+    n = len(dataset)
+    g = torch.Generator().manual_seed(seed)
+    return torch.randperm(n, generator=g)[:min(limit, n)].sort().values
+
+
+def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64, dlp_windows: int = 8,
+                  seed: int = 0, batch_size: int = 16) -> HealthReport:
+    """All measures above. ``dataset`` a :class:`~hydra_server.training.gnm.GNMDataset` of
+    held-out trajectories with latents attached; ``frames`` (N, 3, S, S) in [0, 1] of the same
+    trajectories for the VAE's PSNR."""
+    from ..planning import DiscreteLatentPlanner, Goal, History
+    from ..planning.context import PlanningContext
+    from .tokenizer import patchify
+    from .training import compute_losses
+
+    if len(dataset) == 0:
+        raise ValueError("data: no window of K history and H future frames in the held-out trajectories")
+    model.eval()
+    c = model.config
+    H = c.horizon
+    idx = _windows(dataset, max_windows, seed)
+    image_codes, pose_codes, action_codes, image_vecs = [], [], [], []
+    prior_xy, true_xy, det_sq, patch_var = [], [], [], []
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for i in range(0, len(idx), batch_size):
+            b = dataset.batch(idx[i:i + batch_size])
+            B = b["hist_poses"].shape[0]
+            ctx = model.encode_history(b["hist_latents"], b["hist_poses"], b["hist_actions"])  # (B, H*P, d)
+            prior = model.decode_intents(ctx, model.intent_queries(batch_size=B, horizon=H))  # the goal-masked prior
+            image_codes.append(prior.image.codes)  # (B, H, P)
+            pose_codes.append(prior.pose.codes)
+            action_codes.append(prior.action.codes)
+            image_vecs.append(model.image_codebook.lookup(prior.image.codes))  # (B, H, P, D)
+            det = model.decode_deterministic(prior.pose.quantized, prior.action.quantized)
+            prior_xy.append(integrate_deltas(det.pose_deltas)[..., :2])  # (B, H, 2)
+            true_xy.append(b["fut_poses"][:, :H, :2])
+            losses = compute_losses(model, {**b, "target_horizon": H}, epoch=1.0 + c.curriculum_warmup_epochs,
+                                    generator=g)
+            patches = patchify(b["fut_latents"][:, :H], c.patch_size)
+            det_sq.append(float(losses["det_image"]) * B)
+            patch_var.append(float(patches.var(correction=0)) * B)
+    n = len(idx)
+    codebooks = {}
+    for name, codes, vq in (("image", image_codes, model.image_codebook), ("pose", pose_codes, model.pose_codebook),
+                            ("action", action_codes, model.action_codebook)):
+        codebooks[name] = {"size": vq.num_codes, "perplexity": usage_perplexity(torch.cat(codes), vq.num_codes),
+                           "mean_cosine": mean_pairwise_cosine(vq.codebook())}
+    slot_var, sample_var = code_variances(torch.cat(image_vecs))
+    prior_ade, prior_fde = displacement_errors(torch.cat(prior_xy), torch.cat(true_xy))
+
+    # Plans from single histories: DLP toward the expert's final pose, and both with grey frames.
+    planner = DiscreteLatentPlanner(model)
+    dlp_xy, dlp_true, prior_shift, dlp_shift = [], [], [], []
+    for j, w in enumerate(idx[:max(dlp_windows, 1)].tolist()):
+        b = dataset.batch([w])
+        lat = b["hist_latents"][0]
+        with torch.no_grad():
+            grey = model.encode_images(torch.full((1, c.context_length, 3, c.image_size, c.image_size), 0.5))[0]
+        ends = []
+        with torch.no_grad():
+            for latents in (lat, grey):
+                hist = History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=latents)
+                ends.append(PlanningContext(model, hist, H).prior_rollout.poses[0, -1, :2])
+        prior_shift.append(float(torch.linalg.vector_norm(ends[0] - ends[1])))
+        if j < dlp_windows:
+            goal = Goal(position=b["fut_poses"][0, H - 1, :2])
+            plans = [planner.plan(History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=latents),
+                                  goal, generator=torch.Generator().manual_seed(seed + j)) for latents in (lat, grey)]
+            dlp_xy.append(torch.as_tensor(plans[0].poses[:, :2]))
+            dlp_true.append(b["fut_poses"][0, :plans[0].poses.shape[0], :2])
+            dlp_shift.append(float(np.linalg.norm(plans[0].poses[-1, :2] - plans[1].poses[-1, :2])))
+    dlp_ade = dlp_fde = None
+    if dlp_xy:
+        dlp_ade, dlp_fde = displacement_errors(torch.stack(dlp_xy), torch.stack(dlp_true))
+    return HealthReport(
+        windows=n, vae_psnr_db=vae_psnr(model.vae, frames), codebooks=codebooks,
+        image_between_slot_var=slot_var, image_between_sample_var=sample_var,
+        det_image_mse_ratio=sum(det_sq) / max(sum(patch_var), 1e-12),
+        prior_ade_m=prior_ade, prior_fde_m=prior_fde, dlp_ade_m=dlp_ade, dlp_fde_m=dlp_fde,
+        grey_prior_shift_m=float(np.mean(prior_shift)), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None)
+
+
+_OPS = {">=": lambda v, t: v >= t, ">": lambda v, t: v > t, "<=": lambda v, t: v <= t}
+
+
+def gate_failures(values: dict[str, float], gates: dict[str, tuple[str, float]] = RELEASE_GATES) -> list[str]:
+    """The gates ``values`` misses, each as 'name=value (expected op threshold)'."""
+    out = []
+    for name, (op, threshold) in gates.items():
+        v = values.get(name)
+        ok = v is not None and math.isfinite(v) and _OPS[op](v, threshold)
+        if not ok:
+            out.append(f"{name}={v!r} (expected {op} {threshold})")
+    return out
+
+
+def gate_values(report: HealthReport | dict) -> dict[str, float]:
+    """The gated numbers of a report (or of its ``to_dict()`` / ``--json`` form)."""
+    d = report.to_dict() if isinstance(report, HealthReport) else report
+    probe = d.get("obstacle_probe")
+    return {"vae_psnr_db": d["vae_psnr_db"], "image_perplexity": d["codebooks"]["image"]["perplexity"],
+            "image_mean_cosine": d["codebooks"]["image"]["mean_cosine"],
+            "det_image_mse_ratio": d["det_image_mse_ratio"],
+            "collision_signal_fraction": (probe["collision_signal_fires"] / probe["scenes"]
+                                          if probe and probe["scenes"] else None)}
+
+
+def load_health_data(model, data_dirs: Sequence[str], *, split: str = "val", max_frames: int = 256,
+                     val_fraction: float = 0.1, split_seed: int = 0):
+    """(dataset with latents attached, frames (N, 3, S, S)) of the held-out trajectories in
+    ``data_dirs``: the trainer's validation split (``split="val"``) or every trajectory."""
+    from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectories, split_trajectories
+
+    if split not in ("val", "all"):
+        raise ValueError(f"split={split!r} is invalid: expected 'val' or 'all'")
+    trajs = load_trajectories(list(data_dirs), dt=model.config.dt)
+    if not trajs:
+        raise ValueError(f"data: no trajectory found in {', '.join(map(str, data_dirs))}")
+    if split == "val":
+        trajs = split_trajectories(trajs, val_fraction, split_seed)[1]
+    cache = LatentCache.build(model.vae, trajs, dtype=torch.float32)
+    dataset = GNMDataset(trajs, model.config, latent_cache=cache)
+    paths = [p for t in trajs for p in t.images]
+    step = max(1, len(paths) // max_frames)
+    imgs = load_frames(paths[::step][:max_frames], model.config.image_size)  # (N, S, S, 3) uint8
+    frames = torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 3, 1, 2).float() / 255.0
+    return dataset, frames

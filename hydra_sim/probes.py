@@ -1,0 +1,154 @@
+"""Vision probes on the simulator: does the model see an obstacle it is driving at?
+
+For scenes of the ``obstructed`` family the robot drives straight at the obstacle until straight
+on would touch it within ``hit_within`` seconds; its last K observations are the history. Then:
+
+- collision signal (Sec. "Latent Collision Detection", Fig. vq_energy_spike): C_vq and C_ent of
+  the teacher-forced futures "straight on" and "hard left/right" (Imagine's decode, no pixels);
+  the signal fires when straight on's C_vq exceeds both turns' by ``vq_ratio`` or its C_ent by
+  ``ent_margin`` nats;
+- vision sensitivity: how far the prior's plan end moves when the frames turn uniform grey, and
+  how far the prior turns away (its end's lateral offset) beside the expert's A* route at the same
+  arc length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["ObstacleApproach", "obstacle_approaches", "collision_signal", "probe_report"]
+
+SPEED = 0.6  # m/s: the demonstrations' mean forward speed
+TURN_RATE = 0.8  # rad/s of a "hard" turn: ~3.4 std of the demonstrations' yaw rate, inside the robot's limits
+
+
+@dataclass
+class ObstacleApproach:
+    seed: int
+    history: object  # hydra_server.planning.History
+    ahead_m: float  # free distance straight on (robot disc) at the history's last pose
+    expert_lateral_m: float  # the expert route's lateral offset at 1.8 m of arc, robot frame
+
+
+def _free_ahead(grid, x: float, y: float, yaw: float, limit: float = 6.0, step: float = 0.02) -> float:
+    s = np.arange(0.0, limit, step)
+    occ = grid.occupied(x + s * math.cos(yaw), y + s * math.sin(yaw))
+    return float(s[np.argmax(occ)]) if occ.any() else limit
+
+
+def obstacle_approaches(n: int, *, seed: int = 9000, context_length: int = 8, image_size: int = 64,
+                        hit_within: float = 3.0, max_seeds: int = 200) -> list[ObstacleApproach]:
+    """Histories of ``n`` obstructed scenes (seeds from ``seed``) driving straight at the obstacle,
+    ending where straight on touches it within ``hit_within`` s at SPEED (and not sooner than 1 s).
+    Fewer frames than K of approach are padded with the first, at rest."""
+    from hydra_server.model.geometry import to_frame
+    from hydra_server.planning import History
+
+    from .expert import ExpertParams, plan_path
+    from .scene import ROBOT_RADIUS, generate_scenario
+    from .world import SimWorld
+
+    out: list[ObstacleApproach] = []
+    for s in range(seed, seed + max_seeds):
+        if len(out) >= n:
+            break
+        scenario = generate_scenario("obstructed", s, start_yaw_offset=0.0)
+        grid = scenario.occupancy().inflate(ROBOT_RADIUS)
+        world = SimWorld(scenario, image_size=image_size)
+        try:
+            world.reset()
+            frames, poses, acts = [], [], []
+            while True:
+                x, y, yaw = world.world_pose()
+                ahead = _free_ahead(grid, x, y, yaw)
+                frames.append(world.render())
+                poses.append(world.pose())
+                if ahead <= SPEED * hit_within or ahead < SPEED:
+                    break
+                acts.append((SPEED, 0.0))
+                if world.step(SPEED, 0.0).collided:
+                    break
+            if not SPEED <= ahead <= SPEED * hit_within:
+                continue
+        finally:
+            world.close()
+        route = plan_path(dataclasses.replace(scenario, start=(float(x), float(y), float(yaw))), ExpertParams())
+        K = context_length
+        pad = max(0, K - len(frames))
+        frames = [frames[0]] * pad + frames[-K:]
+        poses = [poses[0]] * pad + poses[-K:]
+        acts = [(0.0, 0.0)] * (pad + 1) + acts  # a_{t-K}..a_{t-1}: at rest before the first move
+        acts = acts[-K:]
+        P = torch.as_tensor(np.array(poses), dtype=torch.float64)
+        rel = to_frame(P[None], P[-1][None])[0].float()  # (K, 3) in the robot frame at t
+        images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous()  # (K, 3, S, S) uint8
+        hist = History(poses=rel, actions=torch.tensor(acts, dtype=torch.float32), images=images)
+        out.append(ObstacleApproach(s, hist, ahead, _lateral_at(route, (x, y, yaw), 1.8)))
+    return out
+
+
+def _lateral_at(route, pose, arc: float) -> float:
+    """The route's lateral offset (m, left +) in the robot frame, ``arc`` m past its nearest point."""
+    if route is None:
+        return float("nan")
+    x, y, yaw = pose
+    d = np.hypot(route[:, 0] - x, route[:, 1] - y)
+    i = int(np.argmin(d))
+    seg = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(route[i:], axis=0).T))])
+    j = i + int(np.searchsorted(seg, arc).clip(0, len(seg) - 1))
+    dx, dy = route[j, 0] - x, route[j, 1] - y
+    return float(-math.sin(yaw) * dx + math.cos(yaw) * dy)
+
+
+@torch.no_grad()
+def collision_signal(model, history) -> dict[str, dict[str, float]]:
+    """Mean C_vq and C_ent over the horizon of the teacher-forced futures straight / left / right."""
+    from hydra_server.planning.costs import visual_entropy, visual_quantisation_error
+    from hydra_server.planning.types import pixels
+
+    H = model.config.horizon
+    lat = model.encode_images(pixels(history.images, "cpu")[None])  # (1, K, C, h, w)
+    ctx = model.encode_history(lat, history.poses[None].float(), history.actions[None].float())
+    out = {}
+    for name, w in (("straight", 0.0), ("left", TURN_RATE), ("right", -TURN_RATE)):
+        acts = torch.tensor([[SPEED, w]] * H, dtype=torch.float32)[None]  # (1, H, 2)
+        it = model.decode_intents(ctx, model.intent_queries(actions=acts))
+        out[name] = {"c_vq": float(visual_quantisation_error(it.image.error)[0].mean()),
+                     "c_ent": float(visual_entropy(it.image.logits)[0].mean())}
+    return out
+
+
+@torch.no_grad()
+def probe_report(model, n: int = 10, *, seed: int = 9000, vq_ratio: float = 1.2, ent_margin: float = 0.05) -> dict:
+    """The probes above over ``n`` scenes: per scene and summarised."""
+    from hydra_server.planning import History
+    from hydra_server.planning.context import PlanningContext
+
+    c = model.config
+    scenes = []
+    for a in obstacle_approaches(n, seed=seed, context_length=c.context_length, image_size=c.image_size):
+        sig = collision_signal(model, a.history)
+        turns_vq = max(sig["left"]["c_vq"], sig["right"]["c_vq"])
+        turns_ent = max(sig["left"]["c_ent"], sig["right"]["c_ent"])
+        fires = sig["straight"]["c_vq"] > vq_ratio * turns_vq or sig["straight"]["c_ent"] > turns_ent + ent_margin
+        grey = History(poses=a.history.poses, actions=a.history.actions,
+                       images=torch.full_like(a.history.images, 128))
+        ends = [PlanningContext(model, h, c.horizon).prior_rollout.poses[0, -1] for h in (a.history, grey)]
+        scenes.append({"seed": a.seed, "ahead_m": a.ahead_m, "signal": sig, "fires": bool(fires),
+                       "grey_prior_shift_m": float(torch.linalg.vector_norm(ends[0][:2] - ends[1][:2])),
+                       "prior_lateral_m": float(ends[0][1]), "expert_lateral_m": a.expert_lateral_m})
+    k = len(scenes)
+    return {
+        "scenes": k, "collision_signal_fires": sum(s["fires"] for s in scenes),
+        "grey_prior_shift_m": float(np.mean([s["grey_prior_shift_m"] for s in scenes])) if k else None,
+        "prior_turn_away_m": float(np.mean([abs(s["prior_lateral_m"]) for s in scenes])) if k else None,
+        "expert_turn_away_m": float(np.nanmean([abs(s["expert_lateral_m"]) for s in scenes])) if k else None,
+        "criteria": {"vq_ratio": vq_ratio, "ent_margin_nats": ent_margin, "speed": SPEED, "turn_rate": TURN_RATE},
+        "per_scene": scenes,
+    }
+

@@ -1,0 +1,164 @@
+"""Checkpoint health (hydra-model-info --health): each measure on cases with a known answer, the
+report and its release gates end to end on a tiny model, and the simulator's obstacle probes."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from hydra_server.model.health import (RELEASE_GATES, code_variances, displacement_errors, gate_failures,
+                                       gate_values, mean_pairwise_cosine, usage_perplexity, vae_psnr)
+
+
+def test_usage_perplexity_counts_the_codes_in_use():
+    assert usage_perplexity(torch.arange(8).repeat(5), 512) == pytest.approx(8.0)
+    assert usage_perplexity(torch.zeros(100, dtype=torch.long), 512) == pytest.approx(1.0)
+    skewed = torch.cat([torch.zeros(90, dtype=torch.long), torch.arange(1, 11)])
+    assert 1.0 < usage_perplexity(skewed, 512) < 11.0
+
+
+def test_mean_pairwise_cosine_of_collapsed_and_spread_codebooks():
+    assert mean_pairwise_cosine(torch.eye(16)) == pytest.approx(0.0, abs=1e-9)
+    collapsed = torch.ones(32, 8) + 1e-3 * torch.randn(32, 8, generator=torch.Generator().manual_seed(0))
+    assert mean_pairwise_cosine(collapsed) > 0.99
+    assert mean_pairwise_cosine(torch.tensor([[1.0, 0.0], [-1.0, 0.0]])) == pytest.approx(-1.0)
+
+
+def test_code_variances_separate_slots_from_samples():
+    g = torch.Generator().manual_seed(0)
+    same = torch.randn(1, 1, 1, 4, generator=g).expand(6, 3, 5, 4)  # one code everywhere
+    assert code_variances(same) == pytest.approx((0.0, 0.0), abs=1e-12)
+    per_slot = torch.randn(1, 1, 5, 4, generator=g).expand(6, 3, 5, 4)  # slots differ, scenes do not
+    slot, sample = code_variances(per_slot)
+    assert slot > 0.1 and sample == pytest.approx(0.0, abs=1e-12)
+    per_sample = torch.randn(6, 1, 1, 4, generator=g).expand(6, 3, 5, 4)
+    slot, sample = code_variances(per_sample)
+    assert slot == pytest.approx(0.0, abs=1e-12) and sample > 0.1
+
+
+def test_displacement_errors():
+    pred = torch.zeros(2, 4, 2)
+    true = torch.zeros(2, 4, 2)
+    true[0, :, 0] = torch.tensor([1.0, 1.0, 1.0, 3.0])
+    ade, fde = displacement_errors(pred, true)
+    assert ade == pytest.approx(6.0 / 8) and fde == pytest.approx(1.5)
+
+
+def test_vae_psnr_of_an_identity_and_a_blur():
+    class Identity(torch.nn.Module):
+        def encode(self, x):
+            return x
+
+        def decode(self, z):
+            return z
+
+    class Grey(Identity):
+        def decode(self, z):
+            return torch.full_like(z, 0.5)
+
+    x = torch.rand(4, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    assert vae_psnr(Identity(), x) > 100
+    mse = float((x - 0.5).pow(2).mean())
+    assert vae_psnr(Grey(), x) == pytest.approx(10 * math.log10(1 / mse))
+
+
+def test_gates_name_what_is_missed():
+    good = {"vae_psnr_db": 30.0, "image_perplexity": 100.0, "image_mean_cosine": 0.2, "det_image_mse_ratio": 0.3,
+            "collision_signal_fraction": 0.7}
+    assert gate_failures(good) == []
+    bad = {**good, "image_mean_cosine": 0.997, "collision_signal_fraction": None, "vae_psnr_db": float("nan")}
+    missed = gate_failures(bad)
+    assert len(missed) == 3 and any(m.startswith("image_mean_cosine=0.997 (expected <= 0.5)") for m in missed)
+    assert any(m.startswith("collision_signal_fraction=None") for m in missed)
+    assert gate_failures({**good, "collision_signal_fraction": 0.5}) != []  # "most" scenes: more than half
+    assert set(RELEASE_GATES) == set(good)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    from hydra_server.model.checkpoint import save_checkpoint
+    from hydra_server.model.config import get_preset
+    from hydra_server.model.hydra import HydraModel
+    from hydra_server.training.synthetic import write_synthetic_gnm
+
+    root = tmp_path_factory.mktemp("health")
+    write_synthetic_gnm(root / "data", n_trajectories=3, length=40, seed=0)
+    torch.manual_seed(0)
+    path = save_checkpoint(HydraModel(get_preset("tiny")).eval(), root / "tiny.safetensors", {"trained": "true"})
+    return path, root / "data"
+
+
+def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, capsys):
+    from hydra_server.model.info import main
+
+    path, data = tiny_checkpoint
+    assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "6",
+                 "--dlp-windows", "1", "--sim-scenes", "0", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["windows"] == 6 and d["data_split"] == "all" and d["checkpoint"] == "tiny.safetensors"
+    for name in ("image", "pose", "action"):
+        cb = d["codebooks"][name]
+        assert 1.0 <= cb["perplexity"] <= cb["size"] and -1.0 <= cb["mean_cosine"] <= 1.0
+    assert math.isfinite(d["vae_psnr_db"]) and d["det_image_mse_ratio"] > 0
+    assert d["prior_ade_m"] >= 0 and d["prior_fde_m"] >= 0 and d["dlp_ade_m"] is not None
+    assert d["grey_prior_shift_m"] >= 0 and d["grey_dlp_shift_m"] >= 0
+    # An untrained model passes no gate that needs training, and the probe was not run.
+    assert d.get("obstacle_probe") is None
+    assert any(m.startswith("vae_psnr_db=") for m in d["release_gate_failures"])
+    assert any(m.startswith("collision_signal_fraction=None") for m in d["release_gate_failures"])
+    assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "4",
+                 "--dlp-windows", "0", "--sim-scenes", "0"]) == 0
+    table = capsys.readouterr().out
+    assert "VAE PSNR" in table and "release gates: MISSED" in table
+
+
+def test_health_cli_errors_name_the_problem(tiny_checkpoint, tmp_path, capsys):
+    from hydra_server.model.info import main
+
+    path, _ = tiny_checkpoint
+    (tmp_path / "empty").mkdir()
+    assert main(["--health", str(path), "--data", str(tmp_path / "empty"), "--sim-scenes", "0"]) == 2
+    assert "no trajectory" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--health", str(path)])
+    assert "--health needs --data" in capsys.readouterr().err
+
+
+def test_obstacle_probe_on_the_simulator(tiny_model):
+    pytest.importorskip("pybullet")
+    from hydra_sim.probes import SPEED, collision_signal, obstacle_approaches, probe_report
+
+    (a,) = obstacle_approaches(1, context_length=tiny_model.config.context_length,
+                               image_size=tiny_model.config.image_size)
+    K = tiny_model.config.context_length
+    assert a.history.images.shape == (K, 3, tiny_model.config.image_size, tiny_model.config.image_size)
+    # Driving straight at the obstacle: it is 1-3 s ahead, the history's poses run straight up to the origin.
+    assert SPEED <= a.ahead_m <= 3 * SPEED
+    assert torch.equal(a.history.poses[-1], torch.zeros(3)) and float(a.history.poses[0, 0]) < 0
+    assert abs(float(a.history.poses[:, 1].abs().max())) < 1e-4
+    assert abs(a.expert_lateral_m) > 0.3  # the expert's route turns to pass the obstacle
+    sig = collision_signal(tiny_model, a.history)
+    assert set(sig) == {"straight", "left", "right"}
+    assert sig["straight"] != sig["left"]  # the commanded future changes the decode
+    r = probe_report(tiny_model, 1)
+    assert r["scenes"] == 1 and r["collision_signal_fires"] in (0, 1) and r["per_scene"][0]["seed"] == a.seed
+
+
+def test_make_demo_refuses_a_checkpoint_below_the_gates(tiny_checkpoint, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("make_demo", Path(__file__).parent.parent / "scripts" / "make_demo.py")
+    make_demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_demo)
+    path, data = tiny_checkpoint
+    out = tmp_path / "demo.safetensors"
+    with pytest.raises(SystemExit, match="refused, it misses release gates: vae_psnr_db="):
+        make_demo.main(["--checkpoint", str(path), "--data", str(data), "--out", str(out), "--sim-scenes", "0"])
+    assert not out.exists()
+    # What it would store: the data, output and VAE paths as placeholders, no other absolute path.
+    scrubbed = make_demo.scrub_metadata(
+        {"command": f"hydra-train --data {data} --out {path} --vae /home/bob/vae.safetensors",
+         "note": "0.8 m/s"}, {str(data): "DATA", str(path): "OUT", "/home/bob/vae.safetensors": "VAE.safetensors"})
+    assert scrubbed == {"command": "hydra-train --data DATA --out OUT --vae VAE.safetensors", "note": "0.8 m/s"}
