@@ -76,8 +76,12 @@ def test_resume_continues_exactly(first_run, data_dir, tmp_path):
     assert meta["steps"] == str(STEPS + 20)
     assert " && " in meta["reproduce"] and "--resume" in meta["reproduce"]
     assert float(meta["wall_time_s"]) > float(read_checkpoint_metadata(first_run.checkpoint)["wall_time_s"])
+    # A resumed run keeps its parent's curriculum layout (the first run's end); the straight run is
+    # given the same one.
+    layout = float(read_checkpoint_metadata(first_run.checkpoint)["schedule_epochs"])
+    assert meta["schedule_epochs"] == read_checkpoint_metadata(first_run.checkpoint)["schedule_epochs"]
     straight = train("tiny", [data_dir], tmp_path / "straight.safetensors", steps=STEPS + 20, vae_steps=40,
-                     warmup_steps=5, val_every=50, seed=0, **QUIET)
+                     warmup_steps=5, val_every=50, seed=0, schedule_epochs=layout, **QUIET)
     a = load_checkpoint(resumed.checkpoint).state_dict()
     b = load_checkpoint(straight.checkpoint).state_dict()
     for key in a:
@@ -92,6 +96,46 @@ def test_resume_continues_exactly(first_run, data_dir, tmp_path):
     assert ometa["steps"] == str(STEPS + 20) and "rng.loss_generator" in extra
     steps = {float(s["step"]) for s in opt.state_dict()["state"].values()}
     assert steps == {float(STEPS + 20)}
+
+
+def test_curriculum_is_laid_out_over_the_run_and_precision_recorded(first_run):
+    meta = read_checkpoint_metadata(first_run.checkpoint)
+    # Default: the run's own end, so the curriculum's warm-up (10 of 60 epochs) completes in it.
+    assert float(meta["schedule_epochs"]) == pytest.approx(float(meta["epochs"]), rel=1e-4)
+    assert meta["precision"] == "fp32"  # this CPU has neither AMX nor AVX512-BF16, or bf16 is the default
+    assert f"--schedule-epochs {meta['schedule_epochs']}" in meta["reproduce"] and "--precision fp32" in meta["reproduce"]
+
+
+def test_curriculum_clock_reaches_the_end_of_warmup():
+    from hydra_server.model.config import get_preset
+    from hydra_server.model.training import curriculum_probabilities
+
+    c = get_preset("small")
+    # 3 epochs laid out as the whole schedule: at half an epoch the curriculum is past warm-up.
+    scale = c.epochs / 3.0
+    done = curriculum_probabilities(1.0 + 0.5 * scale, c)
+    end = curriculum_probabilities(1.0 + c.curriculum_warmup_epochs, c)
+    assert done == pytest.approx(end)
+    assert curriculum_probabilities(1.0 + 0.5, c)["joint"] > end["joint"] + 0.05  # unscaled: still warming up
+
+
+def test_init_warm_starts_a_new_run(first_run, data_dir, tmp_path):
+    start = train(None, [data_dir], tmp_path / "init0.safetensors", steps=0, init=first_run.checkpoint, **QUIET)
+    a, b = load_checkpoint(start.checkpoint).state_dict(), load_checkpoint(first_run.checkpoint).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in b)  # 0 steps: exactly the init's weights, VAE included
+    tuned = train(None, [data_dir], tmp_path / "init.safetensors", steps=10, init=first_run.checkpoint,
+                  warmup_steps=2, **QUIET)
+    assert tuned.start_step == 0 and tuned.steps == 10 and not tuned.optimizer_restored
+    meta = read_checkpoint_metadata(tuned.checkpoint)
+    parent = read_checkpoint_metadata(first_run.checkpoint)["reproduce"]
+    assert meta["reproduce"].startswith(parent + " && ") and "--init" in meta["reproduce"]
+    assert "init checkpoint" in json.loads(meta["vae"])["source"] and meta["steps"] == "10"
+    assert not torch.equal(load_checkpoint(tuned.checkpoint).state_dict()["prediction_tokens"], b["prediction_tokens"])
+    with pytest.raises(TrainError, match="--init cannot be combined with --resume"):
+        train(None, [data_dir], tmp_path / "x.safetensors", steps=1, init=first_run.checkpoint,
+              resume=first_run.checkpoint, **QUIET)
+    with pytest.raises(TrainError, match="schedule_epochs=0"):
+        train("tiny", [data_dir], tmp_path / "x.safetensors", steps=1, schedule_epochs=0, **QUIET)
 
 
 def test_resume_without_optimizer_file_starts_fresh(first_run, data_dir, tmp_path):

@@ -20,6 +20,7 @@ target_horizon      int                 optional; else sampled in min_target_hor
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import TYPE_CHECKING
 
@@ -171,11 +172,15 @@ def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
 
 
 def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
-                   epoch: float = 1.0, generator: torch.Generator | None = None) -> dict[str, float]:
-    """One update: losses, backward, gradient clipping (1.0), AdamW step. Returns float losses."""
+                   epoch: float = 1.0, generator: torch.Generator | None = None,
+                   autocast=contextlib.nullcontext) -> dict[str, float]:
+    """One update: losses (under ``autocast()``, e.g. bf16 where the device runs it natively; the
+    weights, gradients and AdamW state stay fp32), backward, gradient clipping (1.0), AdamW step.
+    Returns float losses."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    losses = model.training_step(batch, epoch=epoch, generator=generator)
+    with autocast():
+        losses = model.training_step(batch, epoch=epoch, generator=generator)
     losses["loss"].backward()
     torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], model.config.grad_clip)
     optimizer.step()

@@ -79,6 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=_positive_float, help="wall-time budget of this run (VAE fit included)")
     p.add_argument("--steps", type=_non_negative_int, help="optimizer steps of this run")
     p.add_argument("--resume", metavar="FILE", help="continue from this checkpoint (and FILE.optim.safetensors)")
+    p.add_argument("--init", metavar="FILE",
+                   help="start from this checkpoint's weights (model and VAE), with a fresh optimizer and step count "
+                        "(fine-tuning, or a new schedule warm-started from the shipped demo)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="auto (default): bf16 autocast where the device runs bf16 natively (CUDA with bf16, CPUs "
+                        "with AMX/AVX512-BF16), else fp32")
+    p.add_argument("--schedule-epochs", type=_positive_float, metavar="E",
+                   help="epochs the infilling curriculum is laid out over (its warm-up takes the config's 10/60 "
+                        "share); default: this run's end with --steps, else the config's epochs")
     p.add_argument("--vae", metavar="FILE|DIR",
                    help="take the VAE from this hydra-nav checkpoint (or a local diffusers folder) "
                         "instead of fitting one")
@@ -115,6 +124,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("give --minutes or --steps")
     if args.resume is not None and args.vae is not None:
         parser.error("--vae cannot be combined with --resume (a resumed run keeps its checkpoint's VAE)")
+    if args.init is not None and (args.resume is not None or args.vae is not None):
+        parser.error("--init cannot be combined with --resume or --vae (it starts from the checkpoint's weights and VAE)")
     if args.lr_schedule == "cosine" and args.steps is None:
         parser.error("--lr-schedule cosine needs --steps")
     logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s")
@@ -122,14 +133,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         from .trainer import train
 
-        preset = args.preset if args.preset is not None else (None if args.resume else "small")
+        preset = args.preset if args.preset is not None else (None if args.resume or args.init else "small")
         result = train(preset, args.data, args.out, minutes=args.minutes, steps=args.steps, resume=args.resume,
                        vae=args.vae, seed=args.seed, device=args.device, batch_size=args.batch_size,
                        val_every=args.val_every, checkpoint_minutes=args.checkpoint_minutes,
                        vae_steps=args.vae_steps, vae_minutes=args.vae_minutes, vae_batch_size=args.vae_batch_size,
                        frame_step=args.frame_step, val_fraction=args.val_fraction, split_seed=args.split_seed,
                        schedule=args.lr_schedule, warmup_steps=args.warmup_steps, lr=args.lr,
-                       progress=not args.no_progress, command=command)
+                       progress=not args.no_progress, command=command, precision=args.precision,
+                       schedule_epochs=args.schedule_epochs, init=args.init)
     except (ValueError, OSError) as e:  # TrainError, GNMError, CheckpointError are ValueErrors
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2

@@ -14,8 +14,11 @@ What :func:`train` does, in order:
    training loop never runs the VAE.
 4. Trains with :func:`~hydra_server.model.training.build_optimizer` (AdamW, lr/weight decay from
    the config) and :func:`~hydra_server.model.training.optimizer_step` (gradient accumulation by
-   the config's ``grad_accum_steps`` when > 1). The curriculum epoch is
-   1 + samples seen / training windows. Learning-rate schedule: linear warmup over
+   the config's ``grad_accum_steps`` when > 1), under bf16 autocast where the device runs
+   it natively (``precision``). The curriculum epoch is 1 + (samples seen / training windows) x
+   epochs / ``schedule_epochs``: the curriculum is laid out over the planned run, so its warm-up
+   (the config's 10 of 60 epochs) completes however short the run. ``init`` warm-starts a new
+   run from a checkpoint's weights. Learning-rate schedule: linear warmup over
    ``warmup_steps`` (default 100), then constant (``schedule="constant"``, the default: a run
    bounded by minutes has no known end) or a cosine decay to 10 % of the peak at the last step
    (``schedule="cosine"``, needs ``steps``; on resume it spans step 0 to the new last step).
@@ -52,6 +55,7 @@ a mismatch, e.g. after a crash between the two, is reported and the optimizer st
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -74,6 +78,7 @@ from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
 from ..model.training import build_optimizer, compute_losses, optimizer_step
 from ..model.vae import VAEAdapter
+from ..serving.precision import autocast_context, resolve_precision
 from .gnm import GNMDataset, LatentCache, Trajectory, load_frames, load_trajectories, split_trajectories
 from .vae_fit import fit_vae
 
@@ -352,6 +357,18 @@ def _validate(model: HydraModel, dataset: GNMDataset, windows: torch.Tensor, bat
     return {k: v / count for k, v in sums.items()}
 
 
+def _start_from(path: Path, flag: str, config: HydraConfig | None) -> tuple[HydraModel, dict[str, str], HydraConfig]:
+    """(model, metadata, config) of the checkpoint a run resumes or starts from."""
+    try:
+        meta = read_checkpoint_metadata(path)
+        model = load_checkpoint(path)
+    except ValueError as e:
+        raise TrainError(f"{flag}: {e}") from None
+    if config is not None and config.name != model.config.name:
+        raise TrainError(f"{flag} {str(path)!r} holds preset {model.config.name!r}, not {config.name!r}")
+    return model, meta, model.config
+
+
 # --- the entry point -----------------------------------------------------------------------------
 def train(
     config: HydraConfig | str | None,
@@ -379,12 +396,23 @@ def train(
     progress: bool = True,
     command: str | None = None,
     log: Callable[[str], None] | None = None,
+    precision: str = "auto",
+    schedule_epochs: float | None = None,
+    init: str | os.PathLike[str] | None = None,
 ) -> TrainResult:
     """Train (or continue training) a Hydra model on GNM data and write ``out`` (see the module
     docstring). ``steps`` counts the optimizer steps of *this* call (a resumed run continues the
     step count); ``minutes`` bounds this call's wall time, VAE fit and caching included; give at
     least one. ``config`` is a HydraConfig or preset name (may be None with ``resume``: the
-    checkpoint's config is used)."""
+    checkpoint's config is used).
+
+    ``precision``: ``auto`` = bf16 autocast where the device runs bf16 natively (CUDA with bf16,
+    CPUs with AMX or AVX512-BF16), else fp32. ``schedule_epochs``: the length (epochs) the infilling
+    curriculum is laid out over -- its warm-up takes the config's share of it
+    (curriculum_warmup_epochs / epochs, the paper's 10 of 60) -- default the end of this run when
+    ``steps`` is given (resumed: the parent's), else the config's ``epochs``. ``init``: a
+    checkpoint whose weights (model and VAE) start this run; its optimizer, step count and
+    curriculum position do not carry over (unlike ``resume``)."""
     t_start = time.monotonic()
     emit = log or _default_log(progress)
     if steps is None and minutes is None:
@@ -397,6 +425,10 @@ def train(
         raise TrainError(f"val_every={val_every!r} is invalid: expected an integer >= 1")
     if schedule == "cosine" and steps is None:
         raise TrainError("the cosine schedule needs steps (a run bounded by minutes only has no known end)")
+    if schedule_epochs is not None and not (math.isfinite(schedule_epochs) and schedule_epochs > 0):
+        raise TrainError(f"schedule_epochs={schedule_epochs!r} is invalid: expected a number of epochs > 0")
+    if init is not None and resume is not None:
+        raise TrainError("--init cannot be combined with --resume: resume continues a run, init starts one")
     deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
     out = Path(out)
     if out.suffix != ".safetensors":
@@ -412,6 +444,7 @@ def train(
 
     # --- configuration, resumed state ----------------------------------------------------------
     resumed_meta: dict[str, str] = {}
+    init_meta: dict[str, str] = {}
     model: HydraModel | None = None
     if isinstance(config, str):
         config = get_preset(config)
@@ -419,14 +452,12 @@ def train(
         if vae is not None:
             raise TrainError("--vae cannot be combined with --resume: a resumed run keeps its checkpoint's VAE")
         resume = Path(resume)
-        try:
-            resumed_meta = read_checkpoint_metadata(resume)
-            model = load_checkpoint(resume)
-        except ValueError as e:
-            raise TrainError(f"--resume: {e}") from None
-        if config is not None and config.name != model.config.name:
-            raise TrainError(f"--resume {str(resume)!r} holds preset {model.config.name!r}, not {config.name!r}")
-        config = model.config
+        model, resumed_meta, config = _start_from(resume, "--resume", config)
+    if init is not None:
+        if vae is not None:
+            raise TrainError("--vae cannot be combined with --init: the run starts from the checkpoint's VAE")
+        init = Path(init)
+        model, init_meta, config = _start_from(init, "--init", config)
     if config is None:
         raise TrainError("give a preset (or resume from a checkpoint)")
     B = batch_size or config.batch_size
@@ -461,8 +492,9 @@ def train(
     torch.manual_seed(seed)
     if model is not None:
         adapter = model.vae
-        vae_info = {"source": f"resumed checkpoint {resume.resolve()}"}
-        prev_vae = resumed_meta.get("vae")
+        vae_info = {"source": f"resumed checkpoint {resume.resolve()}" if resume is not None
+                    else f"init checkpoint {Path(init).resolve()}"}
+        prev_vae = (resumed_meta or init_meta).get("vae")
         if prev_vae:
             try:
                 vae_info["parent"] = json.loads(prev_vae)
@@ -492,8 +524,7 @@ def train(
     config = config.replace(vae=adapter.vae_config)
 
     # --- model, cache, optimizer ---------------------------------------------------------------
-    fresh = model is None
-    if fresh:
+    if model is None:
         torch.manual_seed(seed)
         model = HydraModel(config, adapter)
     model = model.to(dev)
@@ -503,7 +534,7 @@ def train(
     val_set.attach_latents(cache)
     emit(f"latent cache: {len(cache)} frames encoded in {time.monotonic() - t_cache:.1f} s "
          f"({cache.latents.numel() * cache.latents.element_size() / 2**20:.1f} MiB on {dev})")
-    if fresh:  # a resumed model keeps the statistics it trained with
+    if resume is None and init is None:  # a resumed or warm-started model keeps the statistics it trained with
         fit_target_statistics(model, train_set)
     target_stats = {name: {"mean": [round(v, 6) for v in t.mean.tolist()], "std": [round(v, 6) for v in t.std.tolist()]}
                     for name, t in (("pose_deltas", model.pose_target), ("actions", model.action_target))}
@@ -538,6 +569,23 @@ def train(
             loss_gen.manual_seed(seed + start_step)
     total_steps = start_step + steps if steps is not None else None
     accum = max(1, config.grad_accum_steps)
+    try:
+        prec = resolve_precision(precision, dev)
+    except ValueError as e:
+        raise TrainError(f"--precision: {e}") from None
+    autocast = autocast_context(prec, dev)
+    if schedule_epochs is None:
+        if resume is not None and resumed_meta.get("schedule_epochs"):
+            schedule_epochs = float(resumed_meta["schedule_epochs"])
+        elif total_steps is not None:
+            schedule_epochs = total_steps * B * accum / len(train_set)
+        else:
+            schedule_epochs = float(config.epochs)
+    # The curriculum runs on a clock that reaches the config's last epoch at the schedule's end, so
+    # its warm-up completes in a run of any length (3 epochs of a 60-epoch schedule never left it).
+    curriculum_scale = config.epochs / max(schedule_epochs, 1e-9)
+    emit(f"precision {prec}; curriculum laid out over {schedule_epochs:.3g} epochs (warm-up done at epoch "
+         f"{config.curriculum_warmup_epochs / curriculum_scale:.3g})")
     sampler = _Sampler(len(train_set), seed)
     val_windows = (torch.linspace(0, len(val_set) - 1, min(len(val_set), VAL_BATCHES * B)).round().long()
                    if len(val_set) else torch.zeros(0, dtype=torch.long))
@@ -559,8 +607,9 @@ def train(
     def metadata(interrupted: bool) -> dict[str, str]:
         run_wall = time.monotonic() - t_start
         this = _reproduce_command(config, data_dirs, out, step - start_step, seed, B, frame_step, dev, resume,
-                                  vae, vae_report, schedule, warmup_steps, lr, val_fraction, split_seed)
-        parent = resumed_meta.get("reproduce") if resume is not None else None
+                                  vae, vae_report, schedule, warmup_steps, lr, val_fraction, split_seed,
+                                  prec, schedule_epochs, init)
+        parent = resumed_meta.get("reproduce") if resume is not None else init_meta.get("reproduce")
         meta = {
             "trained": "true", "preset": config.name,
             "command": command or f"(python API) {this}",
@@ -570,6 +619,7 @@ def train(
             "train_losses": json.dumps(running, sort_keys=True),
             "steps": str(step), "samples_seen": str(samples_seen),
             "epochs": f"{samples_seen / len(train_set):.6g}",
+            "schedule_epochs": f"{schedule_epochs:.9g}", "precision": prec,
             "wall_time_s": f"{prev_wall + run_wall:.3f}", "run_wall_time_s": f"{run_wall:.3f}",
             "vae": json.dumps(vae_info, sort_keys=True),
             "target_statistics": json.dumps(target_stats, sort_keys=True),
@@ -581,6 +631,8 @@ def train(
         }
         if resume is not None:
             meta["resumed_from"] = str(Path(resume).resolve())
+        if init is not None:
+            meta["init_from"] = str(Path(init).resolve())
         if interrupted:
             meta["interrupted"] = "true"
         return meta
@@ -609,17 +661,17 @@ def train(
     t_loop = time.monotonic()
     try:
         while (total_steps is None or step < total_steps) and time.monotonic() < deadline:
-            epoch = 1.0 + samples_seen / len(train_set)
+            epoch = 1.0 + samples_seen / len(train_set) * curriculum_scale  # the curriculum's epoch
             for group in optimizer.param_groups:
                 group["lr"] = base_lr * lr_factor(step, warmup_steps=warmup_steps, schedule=schedule,
                                                   total_steps=total_steps)
             if accum == 1:
                 batch = train_set.batch(sampler.indices(samples_seen, B), device=dev)
-                losses = optimizer_step(model, optimizer, batch, epoch=epoch, generator=loss_gen)
+                losses = optimizer_step(model, optimizer, batch, epoch=epoch, generator=loss_gen, autocast=autocast)
                 samples_seen += B
             else:
                 losses = _accumulated_step(model, optimizer, train_set, sampler, samples_seen, B, accum, epoch,
-                                           loss_gen, dev)
+                                           loss_gen, dev, autocast)
                 samples_seen += B * accum
             step += 1
             if not math.isfinite(losses["loss"]):
@@ -676,14 +728,15 @@ def fit_target_statistics(model: HydraModel, dataset: GNMDataset, max_windows: i
 
 def _accumulated_step(model: HydraModel, optimizer: torch.optim.Optimizer, dataset: GNMDataset, sampler: _Sampler,
                       samples_seen: int, B: int, accum: int, epoch: float, generator: torch.Generator,
-                      device: torch.device) -> dict[str, float]:
+                      device: torch.device, autocast=contextlib.nullcontext) -> dict[str, float]:
     """optimizer_step over ``accum`` micro-batches (the paper's 8 x 32): mean of the gradients."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
     sums: dict[str, float] = {}
     for i in range(accum):
         batch = dataset.batch(sampler.indices(samples_seen + i * B, B), device=device)
-        losses = model.training_step(batch, epoch=epoch, generator=generator)
+        with autocast():
+            losses = model.training_step(batch, epoch=epoch, generator=generator)
         (losses["loss"] / accum).backward()
         for k, v in losses.items():
             sums[k] = sums.get(k, 0.0) + float(v.detach()) / accum
@@ -709,11 +762,14 @@ def _default_log(progress: bool) -> Callable[[str], None]:
 
 def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path, steps: int, seed: int, B: int,
                        frame_step: int, device: torch.device, resume: Any, vae: Any, vae_report: Any, schedule: str,
-                       warmup_steps: int, lr: float | None, val_fraction: float, split_seed: int) -> str:
+                       warmup_steps: int, lr: float | None, val_fraction: float, split_seed: int,
+                       precision: str = "fp32", schedule_epochs: float | None = None, init: Any = None) -> str:
     parts = ["hydra-train", "--data", *[str(d.resolve()) for d in data_dirs], "--preset", config.name,
              "--out", str(out.resolve()), "--steps", str(steps), "--seed", str(seed), "--batch-size", str(B),
              "--frame-step", str(frame_step), "--device", device.type, "--lr-schedule", schedule,
-             "--warmup-steps", str(warmup_steps)]
+             "--warmup-steps", str(warmup_steps), "--precision", precision]
+    if schedule_epochs is not None:
+        parts += ["--schedule-epochs", f"{schedule_epochs:.9g}"]
     if lr is not None:
         parts += ["--lr", repr(float(lr))]
     if val_fraction != 0.1:
@@ -722,6 +778,8 @@ def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path
         parts += ["--split-seed", str(split_seed)]
     if resume is not None:
         parts += ["--resume", str(Path(resume).resolve())]
+    elif init is not None:
+        parts += ["--init", str(Path(init).resolve())]
     elif vae_report is not None:
         parts += ["--vae-steps", str(vae_report.steps), "--vae-batch-size", str(vae_report.batch_size)]
     elif isinstance(vae, (str, os.PathLike)):
