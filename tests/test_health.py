@@ -102,7 +102,8 @@ def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, 
         assert 1.0 <= cb["perplexity"] <= cb["size"] and -1.0 <= cb["mean_cosine"] <= 1.0
     assert math.isfinite(d["vae_psnr_db"]) and d["det_image_mse_ratio"] > 0
     assert d["prior_ade_m"] >= 0 and d["prior_fde_m"] >= 0 and d["dlp_ade_m"] is not None
-    assert d["grey_prior_shift_m"] >= 0 and d["grey_dlp_shift_m"] >= 0
+    assert d["grey_prior_shift_m"] >= 0 and d["grey_dlp_shift_m"] >= 0 and d["grey_memory_change"] > 0
+    assert 0 <= d["image_intent_mean_share"] <= 1
     # An untrained model passes no gate that needs training, and the probe was not run.
     assert d.get("obstacle_probe") is None
     assert any(m.startswith("vae_psnr_db=") for m in d["release_gate_failures"])

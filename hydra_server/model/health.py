@@ -13,7 +13,10 @@ runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pas
 - offline ADE / FDE (Table offline_eval) of the prior and of goal-conditioned DLP plans against
   the expert's future poses;
 - vision sensitivity: how far the prior's and DLP's plan end points move when the history's
-  frames are replaced by uniform grey (0 = the plan ignores the camera).
+  frames are replaced by uniform grey (0 = the plan ignores the camera), and how much the
+  encoder's memory changes then, |ctx - ctx_grey|^2 / Var(ctx);
+- image intent offset: |E z|^2 / E|z|^2 of the raw image intents (near 1: one shared direction,
+  so unit codes collapse onto it unless the quantiser centres them).
 """
 
 from __future__ import annotations
@@ -61,6 +64,8 @@ class HealthReport:
     dlp_fde_m: float | None
     grey_prior_shift_m: float  # mean |end point (real frames) - end point (grey frames)| of the prior
     grey_dlp_shift_m: float | None
+    grey_memory_change: float  # |ctx - ctx_grey|^2 / Var(ctx) of the encoder memory
+    image_intent_mean_share: float  # |E z|^2 / E|z|^2 of the raw image intents
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -136,13 +141,23 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     idx = _windows(dataset, max_windows, seed)
     image_codes, pose_codes, action_codes, image_vecs = [], [], [], []
     prior_xy, true_xy, det_sq, patch_var = [], [], [], []
+    z_sum, z_sq, mem_diff, mem_var = 0.0, 0.0, 0.0, 0.0
+    z_count = 0
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
+        grey_lat = model.encode_images(torch.full((1, c.context_length, 3, c.image_size, c.image_size), 0.5))  # (1, K, C, h, w)
         for i in range(0, len(idx), batch_size):
             b = dataset.batch(idx[i:i + batch_size])
             B = b["hist_poses"].shape[0]
             ctx = model.encode_history(b["hist_latents"], b["hist_poses"], b["hist_actions"])  # (B, H*P, d)
             prior = model.decode_intents(ctx, model.intent_queries(batch_size=B, horizon=H))  # the goal-masked prior
+            z = model.image_projection(prior.tokens).reshape(-1, c.code_dim)  # (B*H*P, D) raw image intents
+            z_sum = z_sum + z.sum(0)
+            z_sq += float(z.pow(2).sum())
+            z_count += z.shape[0]
+            ctx_grey = model.encode_history(grey_lat.expand(B, -1, -1, -1, -1), b["hist_poses"], b["hist_actions"])
+            mem_diff += float((ctx - ctx_grey).pow(2).mean()) * B
+            mem_var += float(ctx.var(correction=0)) * B
             image_codes.append(prior.image.codes)  # (B, H, P)
             pose_codes.append(prior.pose.codes)
             action_codes.append(prior.action.codes)
@@ -170,8 +185,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     for j, w in enumerate(idx[:max(dlp_windows, 1)].tolist()):
         b = dataset.batch([w])
         lat = b["hist_latents"][0]
-        with torch.no_grad():
-            grey = model.encode_images(torch.full((1, c.context_length, 3, c.image_size, c.image_size), 0.5))[0]
+        grey = grey_lat[0]
         ends = []
         with torch.no_grad():
             for latents in (lat, grey):
@@ -193,7 +207,9 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
         image_between_slot_var=slot_var, image_between_sample_var=sample_var,
         det_image_mse_ratio=sum(det_sq) / max(sum(patch_var), 1e-12),
         prior_ade_m=prior_ade, prior_fde_m=prior_fde, dlp_ade_m=dlp_ade, dlp_fde_m=dlp_fde,
-        grey_prior_shift_m=float(np.mean(prior_shift)), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None)
+        grey_prior_shift_m=float(np.mean(prior_shift)), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None,
+        grey_memory_change=mem_diff / max(mem_var, 1e-12),
+        image_intent_mean_share=float((z_sum / z_count).pow(2).sum()) / max(z_sq / z_count, 1e-12))
 
 
 _OPS = {">=": lambda v, t: v >= t, ">": lambda v, t: v > t, "<=": lambda v, t: v <= t}

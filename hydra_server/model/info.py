@@ -96,6 +96,8 @@ def _health_table(d: dict, failures: list[str]) -> str:
         f"{'prior ADE / FDE':<34}{d['prior_ade_m']:>10.3f} / {d['prior_fde_m']:.3f} m",
         f"{'DLP (goal = expert end) ADE / FDE':<34}{f(d['dlp_ade_m'], '10.3f')} / {f(d['dlp_fde_m'], '.3f')} m",
         f"{'grey frames move: prior / DLP end':<34}{d['grey_prior_shift_m']:>10.3f} / {f(d['grey_dlp_shift_m'], '.3f')} m",
+        f"{'grey frames change the memory':<34}{d['grey_memory_change']:>10.4f} of its variance",
+        f"{'image intents: mean-vector share':<34}{d['image_intent_mean_share']:>10.3f}",
     ]
     probe = d.get("obstacle_probe")
     if probe:

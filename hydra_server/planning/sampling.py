@@ -40,9 +40,11 @@ class SamplingConfig:
     # Eq. pathcost: 1 = strict path following; < 1 trusts the obstacle-avoiding prior more;
     # > 1 amplifies the path (the clamped prior term vanishes).
     omega: float = 1.0
-    # Eq. chamfer's w_prog: the reward spans [0, w_prog] over the path, so 1 weighs reaching the
-    # end like a metre of mean off-path distance -- progress matters without excusing a detour.
-    progress_weight: float = 1.0
+    # Eq. chamfer's w_prog: the reward spans [0, w_prog] over the path ahead, so per metre of
+    # progress it grows as the path ahead shortens; at 1 it outweighed the off-path distance near
+    # the goal and the winner cut the last bend toward it (tuning seeds, corridor at 2 m waypoints:
+    # w_prog 1 -> 7/10, 0.5 -> 10/10, 0.25 -> 9/10; obstructed goal, long distance, corner 10/10).
+    progress_weight: float = 0.5
     # The shared mechanism's optional smoothed Gaussian perturbation (see CFGConfig); off by default.
     noise_scale: float = 0.0
     noise_alpha: float = 0.3
