@@ -342,8 +342,10 @@ def test_lookahead_subgoal_follows_a_bend_and_never_cuts_it():
 
     assert _cuts((0, 0), BEND[-1], BOX)  # heading for the last waypoint drives through the box
     for reach in (0.5, 1.0, 2.0, 3.0, 6.0):
+        for shape in ("polyline", "spline"):
+            g = lookahead_subgoal(BEND, reach, shape=shape)
+            assert not _cuts((0, 0), g, BOX), (reach, shape, g)
         g = lookahead_subgoal(BEND, reach)
-        assert not _cuts((0, 0), g, BOX), (reach, g)
         # on the path, never much past the reach
         assert float(_distance_to(g[None], BEND)[0]) < 1e-5
         assert float(torch.linalg.vector_norm(g)) <= reach + 0.5 + 1e-6
@@ -368,7 +370,7 @@ def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, hist
     prior = ctx.prior_rollout.poses[0, :, :2]
     reach = max(0.5 * float(torch.linalg.vector_norm(torch.diff(torch.cat([torch.zeros(1, 2), prior]), dim=0),
                                                      dim=-1).sum()), MIN_REACH_M)  # reach_fraction 0.5
-    g = lookahead_subgoal(BEND, reach)
+    g = lookahead_subgoal(BEND, reach, shape="spline")  # CFGConfig.path_shape
     assert not _cuts((0, 0), g, BOX)
     poses = torch.as_tensor(plan.candidate_poses)
     # Eq. subgoal to g, plus the mean distance to the path itself (path_weight 1).

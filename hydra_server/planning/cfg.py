@@ -64,9 +64,10 @@ class CFGConfig:
     # stay on the path on the way, and a plan toward it could still cut the corner it lies behind.
     # 0 = Eq. subgoal alone (the paper's score).
     path_weight: float = 1.0
-    # How the path term joins the waypoints (subgoal.PATH_SHAPES): the curve through them stays
-    # nearer the route inside its bends (tuning seeds, corridor 7/10 -> 8/10). The subgoal's
-    # corridor test keeps the polyline: on the curve it pulled the subgoal nearer (5/10).
+    # How the subgoal and the path term join the waypoints (subgoal.PATH_SHAPES): the curve through
+    # them stays nearer the route inside its bends, where the chords lead the subgoal across the
+    # corner (tuning seeds at 2 m waypoints, fixed 0.22 s charge: corridor 6/10 -> 9/10, long
+    # distance seed 102 3/5 -> 4/5).
     path_shape: str = "spline"
     # Extrapolation only: omega = 1 decodes the path-conditioned intent itself; 0 = the prior.
     omega: float = 1.0
@@ -135,7 +136,7 @@ class CFGPathFollower(Planner):
                generator: torch.Generator | None) -> Plan:
         # A single pass: nothing to cut short, so the deadline never truncates it.
         cfg = self.config
-        subgoal = self.subgoal(ctx, goal, cfg.reach_fraction)
+        subgoal = self.subgoal(ctx, goal, cfg.reach_fraction, cfg.path_shape)
         t0 = time.perf_counter()
         if cfg.variant == "vocabulary":
             pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
@@ -167,9 +168,10 @@ class CFGPathFollower(Planner):
         return costs
 
     @staticmethod
-    def subgoal(ctx: PlanningContext, goal: Goal, reach_fraction: float = 0.5) -> torch.Tensor:
+    def subgoal(ctx: PlanningContext, goal: Goal, reach_fraction: float = 0.5,
+                path_shape: str = "polyline") -> torch.Tensor:
         """g: the goal position, else the path's lookahead subgoal at ``reach_fraction`` of the
-        prior's reach (2,)."""
+        prior's reach, on the path joined as ``path_shape`` (2,)."""
         if goal.position is not None:
             return goal.position.to(ctx.device)
         if goal.path is None:
@@ -177,7 +179,7 @@ class CFGPathFollower(Planner):
         prior = ctx.prior_rollout.poses[0, :, :2]  # (h, 2) where the unconditioned model would drive
         steps = torch.diff(torch.cat([prior.new_zeros(1, 2), prior]), dim=0)
         reach = max(reach_fraction * float(torch.linalg.vector_norm(steps, dim=-1).sum()), MIN_REACH_M)
-        return lookahead_subgoal(goal.path.to(ctx.device), reach)
+        return lookahead_subgoal(goal.path.to(ctx.device), reach, shape=path_shape)
 
     def _extrapolated_codes(self, ctx: PlanningContext, goal: Goal) -> tuple[torch.Tensor, torch.Tensor]:
         """z~_g for the pose and action intents, re-quantised with the request's masks -> codes (1, h) each."""

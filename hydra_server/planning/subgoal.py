@@ -107,15 +107,18 @@ def densify(path: torch.Tensor, spacing: float = DENSE_SPACING_M, shape: str = "
     return _point_at(pts, cum, s)
 
 
-def lookahead_subgoal(path: torch.Tensor, reach: float, corridor: float = CORRIDOR_M) -> torch.Tensor:
+def lookahead_subgoal(path: torch.Tensor, reach: float, corridor: float = CORRIDOR_M,
+                      shape: str = "polyline") -> torch.Tensor:
     """s* above: path (S, 2) waypoints in the robot frame (robot at the origin), nearest first;
-    ``reach`` L metres; ``corridor`` w metres -> the subgoal (2,). A single waypoint is the
-    subgoal itself."""
+    ``reach`` L metres; ``corridor`` w metres; ``shape`` how p(s) joins r_1 .. r_S (see
+    :func:`path_curve`) -> the subgoal (2,). A single waypoint is the subgoal itself."""
     pts = path.float()
     if pts.dim() != 2 or pts.shape[-1] != 2 or pts.shape[0] < 1:
         raise ValueError(f"path: expected shape (S >= 1, 2), got {tuple(pts.shape)}")
     if pts.shape[0] == 1:
         return pts[0]
+    if shape != "polyline":
+        pts = path_curve(pts, shape)[_CURVE_SAMPLES:]  # (N, 2) the curve from r_1 on
     cum = torch.cat([pts.new_zeros(1), torch.cumsum(torch.linalg.vector_norm(torch.diff(pts, dim=0), dim=-1), 0)])
     # s_0: the arc length of the path point nearest the robot, on a fine resampling.
     grid = torch.arange(0, float(cum[-1]) + _STEP_M, _STEP_M, device=pts.device).clamp_max(cum[-1])  # (N,)
