@@ -59,6 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--health-data", nargs="+", metavar="DIR",
                     help="held-out demonstrations for the release gates (default: the validation split of --data)")
     ap.add_argument("--sim-scenes", type=int, default=10, help="obstacle approaches for the collision-signal gate")
+    ap.add_argument("--windows", type=int, default=64, help="held-out windows the gates are measured on")
+    ap.add_argument("--dlp-windows", type=int, default=8, help="of those, how many DLP plans")
     args = ap.parse_args(argv)
 
     import torch
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
     if meta.get("trained") != "true":
         raise SystemExit(f"{args.checkpoint}: not a trained checkpoint (metadata trained={meta.get('trained')!r})")
     report = health(args.checkpoint, args.health_data or [args.data], split="all" if args.health_data else "val",
-                    sim_scenes=args.sim_scenes)
+                    windows=args.windows, dlp_windows=args.dlp_windows, sim_scenes=args.sim_scenes)
     if report["release_gate_failures"]:
         raise SystemExit(f"{args.checkpoint}: refused, it misses release gates: "
                          + "; ".join(report["release_gate_failures"]))

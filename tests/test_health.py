@@ -156,7 +156,8 @@ def test_make_demo_refuses_a_checkpoint_below_the_gates(tiny_checkpoint, tmp_pat
     path, data = tiny_checkpoint
     out = tmp_path / "demo.safetensors"
     with pytest.raises(SystemExit, match="refused, it misses release gates: vae_psnr_db="):
-        make_demo.main(["--checkpoint", str(path), "--data", str(data), "--out", str(out), "--sim-scenes", "0"])
+        make_demo.main(["--checkpoint", str(path), "--data", str(data), "--out", str(out), "--sim-scenes", "0",
+                        "--windows", "4", "--dlp-windows", "0"])
     assert not out.exists()
     # What it would store: the data, output and VAE paths as placeholders, no other absolute path.
     scrubbed = make_demo.scrub_metadata(

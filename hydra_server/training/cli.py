@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=_positive_float, help="wall-time budget of this run (VAE fit included)")
     p.add_argument("--steps", type=_non_negative_int, help="optimizer steps of this run")
     p.add_argument("--resume", metavar="FILE", help="continue from this checkpoint (and FILE.optim.safetensors)")
-    p.add_argument("--init", metavar="FILE",
+    p.add_argument("--init", metavar="FILE|demo",
                    help="start from this checkpoint's weights (model and VAE), with a fresh optimizer and step count "
                         "(fine-tuning, or a new schedule warm-started from the shipped demo)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
@@ -134,6 +134,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .trainer import train
 
         preset = args.preset if args.preset is not None else (None if args.resume or args.init else "small")
+        if args.init == "demo":
+            from ..serving.cli import DEMO_CHECKPOINT
+
+            args.init = str(DEMO_CHECKPOINT)
         result = train(preset, args.data, args.out, minutes=args.minutes, steps=args.steps, resume=args.resume,
                        vae=args.vae, seed=args.seed, device=args.device, batch_size=args.batch_size,
                        val_every=args.val_every, checkpoint_minutes=args.checkpoint_minutes,
