@@ -46,7 +46,8 @@ def scrub_metadata(meta: dict[str, str], placeholders: dict[str, str]) -> dict[s
             if path:
                 v = v.replace(str(Path(path).resolve()), name).replace(path, name)
         out[k] = redact_paths(v)
-        assert not ABSOLUTE_PATH.search(out[k]), (k, out[k])
+        if ABSOLUTE_PATH.search(out[k]):  # a path form redact_paths does not know
+            raise SystemExit(f"metadata {k!r} still names an absolute path: {out[k][:200]!r}")
     return out
 
 

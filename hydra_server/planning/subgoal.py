@@ -9,7 +9,9 @@ the path (so it never cuts a corner by more than the corridor's half-width):
     s* = max { s in [s_0, s_0 + L] : max_{q on [origin, p(s)]} dist(q, path) <= w },
 
 p(s) the path point at arc length s, s_0 the arc length of the path point nearest the robot,
-L the reach (the distance the robot covers in h steps), w the corridor half-width.
+L the reach (the distance the robot covers in h steps), w the corridor half-width. The path
+joins the waypoints by straight chords or by the curve through them (:func:`path_curve`), which
+is what the followers score against (Eq. chamfer's distances, CFG's path term).
 """
 
 from __future__ import annotations
