@@ -164,3 +164,30 @@ def test_make_demo_refuses_a_checkpoint_below_the_gates(tiny_checkpoint, tmp_pat
         {"command": f"hydra-train --data {data} --out {path} --vae /home/bob/vae.safetensors",
          "note": "0.8 m/s"}, {str(data): "DATA", str(path): "OUT", "/home/bob/vae.safetensors": "VAE.safetensors"})
     assert scrubbed == {"command": "hydra-train --data DATA --out OUT --vae VAE.safetensors", "note": "0.8 m/s"}
+
+
+def test_batched_prior_measures_match_the_planners_prior(tiny_checkpoint):
+    # The report decodes the prior for a batch of windows at once; a planner's PlanningContext
+    # decodes it for one history. Both must give the same plan, with real and with grey frames.
+    from hydra_server.model.checkpoint import load_checkpoint
+    from hydra_server.model.health import displacement_errors, health_report, load_health_data
+    from hydra_server.planning import History
+    from hydra_server.planning.context import PlanningContext
+
+    path, data = tiny_checkpoint
+    model = load_checkpoint(path).eval()
+    dataset, frames = load_health_data(model, [data], split="all")
+    report = health_report(model, dataset, frames=frames, max_windows=1, dlp_windows=0)
+    assert report.dlp_ade_m is None and report.grey_dlp_shift_m is None
+    (w,) = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))[:1].tolist()
+    b = dataset.batch([w])
+    c = model.config
+    grey = model.encode_images(torch.full((1, c.context_length, 3, c.image_size, c.image_size), 0.5))[0]
+    with torch.no_grad():
+        xy = [PlanningContext(model, History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=lat),
+                              c.horizon).prior_rollout.poses[:, :, :2] for lat in (b["hist_latents"][0], grey)]
+    ade, fde = displacement_errors(xy[0], b["fut_poses"][:, :c.horizon, :2])
+    assert ade > 0.01 and report.prior_ade_m == pytest.approx(ade, abs=1e-5)
+    assert report.prior_fde_m == pytest.approx(fde, abs=1e-5)
+    assert report.grey_prior_shift_m == pytest.approx(float(torch.linalg.vector_norm(xy[0][0, -1] - xy[1][0, -1])),
+                                                      abs=1e-5)

@@ -123,6 +123,10 @@ def test_init_warm_starts_a_new_run(first_run, data_dir, tmp_path):
     start = train(None, [data_dir], tmp_path / "init0.safetensors", steps=0, init=first_run.checkpoint, **QUIET)
     a, b = load_checkpoint(start.checkpoint).state_dict(), load_checkpoint(first_run.checkpoint).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in b)  # 0 steps: exactly the init's weights, VAE included
+    # A 0-step run keeps the config's curriculum layout, and its recipe stays runnable.
+    zero = read_checkpoint_metadata(start.checkpoint)
+    assert float(zero["schedule_epochs"]) == load_checkpoint(start.checkpoint).config.epochs
+    assert "--schedule-epochs 0 " not in zero["reproduce"]
     tuned = train(None, [data_dir], tmp_path / "init.safetensors", steps=10, init=first_run.checkpoint,
                   warmup_steps=2, **QUIET)
     assert tuned.start_step == 0 and tuned.steps == 10 and not tuned.optimizer_restored

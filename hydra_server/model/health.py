@@ -129,7 +129,6 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     held-out trajectories with latents attached; ``frames`` (N, 3, S, S) in [0, 1] of the same
     trajectories for the VAE's PSNR."""
     from ..planning import DiscreteLatentPlanner, Goal, History
-    from ..planning.context import PlanningContext
     from .tokenizer import patchify
     from .training import compute_losses
 
@@ -140,7 +139,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     H = c.horizon
     idx = _windows(dataset, max_windows, seed)
     image_codes, pose_codes, action_codes, image_vecs = [], [], [], []
-    prior_xy, true_xy, det_sq, patch_var = [], [], [], []
+    prior_xy, true_xy, det_sq, patch_var, prior_shift = [], [], [], [], []
     z_sum, z_sq, mem_diff, mem_var = 0.0, 0.0, 0.0, 0.0
     z_count = 0
     g = torch.Generator().manual_seed(seed)
@@ -158,12 +157,16 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
             ctx_grey = model.encode_history(grey_lat.expand(B, -1, -1, -1, -1), b["hist_poses"], b["hist_actions"])
             mem_diff += float((ctx - ctx_grey).pow(2).mean()) * B
             mem_var += float(ctx.var(correction=0)) * B
+            prior_grey = model.decode_intents(ctx_grey, model.intent_queries(batch_size=B, horizon=H))
             image_codes.append(prior.image.codes)  # (B, H, P)
             pose_codes.append(prior.pose.codes)
             action_codes.append(prior.action.codes)
             image_vecs.append(model.image_codebook.lookup(prior.image.codes))  # (B, H, P, D)
             det = model.decode_deterministic(prior.pose.quantized, prior.action.quantized)
-            prior_xy.append(integrate_deltas(det.pose_deltas)[..., :2])  # (B, H, 2)
+            xy = integrate_deltas(det.pose_deltas)[..., :2]  # (B, H, 2)
+            prior_xy.append(xy)
+            det_grey = model.decode_deterministic(prior_grey.pose.quantized, prior_grey.action.quantized)
+            prior_shift.append(torch.linalg.vector_norm(xy[:, -1] - integrate_deltas(det_grey.pose_deltas)[:, -1, :2], dim=-1))
             true_xy.append(b["fut_poses"][:, :H, :2])
             losses = compute_losses(model, {**b, "target_horizon": H}, epoch=1.0 + c.curriculum_warmup_epochs,
                                     generator=g)
@@ -179,26 +182,18 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     slot_var, sample_var = code_variances(torch.cat(image_vecs))
     prior_ade, prior_fde = displacement_errors(torch.cat(prior_xy), torch.cat(true_xy))
 
-    # Plans from single histories: DLP toward the expert's final pose, and both with grey frames.
+    # DLP toward the expert's final pose from single histories, with real and with grey frames.
     planner = DiscreteLatentPlanner(model)
-    dlp_xy, dlp_true, prior_shift, dlp_shift = [], [], [], []
-    for j, w in enumerate(idx[:max(dlp_windows, 1)].tolist()):
+    dlp_xy, dlp_true, dlp_shift = [], [], []
+    for j, w in enumerate(idx[:dlp_windows].tolist()):
         b = dataset.batch([w])
-        lat = b["hist_latents"][0]
-        grey = grey_lat[0]
-        ends = []
-        with torch.no_grad():
-            for latents in (lat, grey):
-                hist = History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=latents)
-                ends.append(PlanningContext(model, hist, H).prior_rollout.poses[0, -1, :2])
-        prior_shift.append(float(torch.linalg.vector_norm(ends[0] - ends[1])))
-        if j < dlp_windows:
-            goal = Goal(position=b["fut_poses"][0, H - 1, :2])
-            plans = [planner.plan(History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=latents),
-                                  goal, generator=torch.Generator().manual_seed(seed + j)) for latents in (lat, grey)]
-            dlp_xy.append(torch.as_tensor(plans[0].poses[:, :2]))
-            dlp_true.append(b["fut_poses"][0, :plans[0].poses.shape[0], :2])
-            dlp_shift.append(float(np.linalg.norm(plans[0].poses[-1, :2] - plans[1].poses[-1, :2])))
+        goal = Goal(position=b["fut_poses"][0, H - 1, :2])
+        plans = [planner.plan(History(poses=b["hist_poses"][0], actions=b["hist_actions"][0], latents=latents),
+                              goal, generator=torch.Generator().manual_seed(seed + j))
+                 for latents in (b["hist_latents"][0], grey_lat[0])]
+        dlp_xy.append(torch.as_tensor(plans[0].poses[:, :2]))
+        dlp_true.append(b["fut_poses"][0, :plans[0].poses.shape[0], :2])
+        dlp_shift.append(float(np.linalg.norm(plans[0].poses[-1, :2] - plans[1].poses[-1, :2])))
     dlp_ade = dlp_fde = None
     if dlp_xy:
         dlp_ade, dlp_fde = displacement_errors(torch.stack(dlp_xy), torch.stack(dlp_true))
@@ -207,7 +202,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
         image_between_slot_var=slot_var, image_between_sample_var=sample_var,
         det_image_mse_ratio=sum(det_sq) / max(sum(patch_var), 1e-12),
         prior_ade_m=prior_ade, prior_fde_m=prior_fde, dlp_ade_m=dlp_ade, dlp_fde_m=dlp_fde,
-        grey_prior_shift_m=float(np.mean(prior_shift)), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None,
+        grey_prior_shift_m=float(torch.cat(prior_shift).mean()), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None,
         grey_memory_change=mem_diff / max(mem_var, 1e-12),
         image_intent_mean_share=float((z_sum / z_count).pow(2).sum()) / max(z_sq / z_count, 1e-12))
 

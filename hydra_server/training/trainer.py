@@ -577,13 +577,13 @@ def train(
     if schedule_epochs is None:
         if resume is not None and resumed_meta.get("schedule_epochs"):
             schedule_epochs = float(resumed_meta["schedule_epochs"])
-        elif total_steps is not None:
+        elif total_steps:  # (a 0-step run, e.g. a VAE fit only, keeps the config's layout)
             schedule_epochs = total_steps * B * accum / len(train_set)
         else:
             schedule_epochs = float(config.epochs)
     # The curriculum runs on a clock that reaches the config's last epoch at the schedule's end, so
     # its warm-up completes in a run of any length (3 epochs of a 60-epoch schedule never left it).
-    curriculum_scale = config.epochs / max(schedule_epochs, 1e-9)
+    curriculum_scale = config.epochs / schedule_epochs
     emit(f"precision {prec}; curriculum laid out over {schedule_epochs:.3g} epochs (warm-up done at epoch "
          f"{config.curriculum_warmup_epochs / curriculum_scale:.3g})")
     sampler = _Sampler(len(train_set), seed)
