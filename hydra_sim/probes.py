@@ -7,6 +7,10 @@ on would touch it within ``hit_within`` seconds; its last K observations are the
   the teacher-forced futures "straight on" and "hard left/right" (Imagine's decode, no pixels);
   the signal fires when straight on's C_vq exceeds both turns' by ``vq_ratio`` or its C_ent by
   ``ent_margin`` nats;
+- collision runs (the figure's own protocol): the robot is driven straight on until it touches
+  the obstacle; at every step the model imagines the straight future from the frames so far, and
+  the run's signal fires when C_vq or C_ent over the last second before contact exceeds its 95th
+  percentile on the expert's own futures (:func:`hydra_server.model.health.health_report`);
 - vision sensitivity: how far the prior's plan end moves when the frames turn uniform grey, and
   how far the prior turns away (its end's lateral offset) beside the expert's A* route at the same
   arc length.
@@ -21,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["ObstacleApproach", "obstacle_approaches", "collision_signal", "probe_report"]
+__all__ = ["ObstacleApproach", "obstacle_approaches", "collision_signal", "probe_report", "CollisionRun",
+           "collision_runs", "run_signals", "collision_run_report"]
 
 SPEED = 0.6  # m/s: the demonstrations' mean forward speed
 TURN_RATE = 0.8  # rad/s of a "hard" turn: ~3.4 std of the demonstrations' yaw rate, inside the robot's limits
@@ -152,3 +157,96 @@ def probe_report(model, n: int = 10, *, seed: int = 9000, vq_ratio: float = 1.2,
         "per_scene": scenes,
     }
 
+
+
+@dataclass
+class CollisionRun:
+    seed: int
+    images: torch.Tensor  # (T, 3, S, S) uint8: the frame at each step, the last one at contact
+    poses: torch.Tensor  # (T, 3) world frame
+    actions: torch.Tensor  # (T, 2) the command executed after each frame
+    dt: float
+
+
+def collision_runs(n: int, *, seed: int = 9100, image_size: int = 64, max_seconds: float = 15.0,
+                   max_seeds: int = 200) -> list[CollisionRun]:
+    """``n`` recorded runs of obstructed scenes (seeds from ``seed``), driven straight on at SPEED
+    from the start pose until the robot touches the obstacle (runs that reach nothing within
+    ``max_seconds`` are skipped)."""
+    from .scene import generate_scenario
+    from .world import SimWorld
+
+    out: list[CollisionRun] = []
+    for s in range(seed, seed + max_seeds):
+        if len(out) >= n:
+            break
+        world = SimWorld(generate_scenario("obstructed", s, start_yaw_offset=0.0), image_size=image_size)
+        try:
+            world.reset()
+            frames, poses, hit = [], [], False
+            for _ in range(int(max_seconds / world.dt)):
+                frames.append(world.render())
+                poses.append(world.pose())
+                if world.step(SPEED, 0.0).collided:
+                    hit = True
+                    break
+            dt = world.dt
+        finally:
+            world.close()
+        if not hit:
+            continue
+        T = len(frames)
+        out.append(CollisionRun(s, torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous(),
+                                torch.as_tensor(np.array(poses), dtype=torch.float64),
+                                torch.tensor([[SPEED, 0.0]] * T, dtype=torch.float32), dt))
+    return out
+
+
+@torch.no_grad()
+def run_signals(model, run: CollisionRun) -> dict[str, torch.Tensor]:
+    """C_vq and C_ent (T,) at every step t of a run: the horizon mean over the teacher-forced future
+    "straight on" imagined from the K frames up to t (earlier steps padded with the first, at rest)."""
+    from hydra_server.model.geometry import to_frame
+    from hydra_server.planning.costs import visual_entropy, visual_quantisation_error
+    from hydra_server.planning.types import pixels
+
+    c = model.config
+    K, H = c.context_length, c.horizon
+    lat = model.encode_images(pixels(run.images, "cpu")[None])[0]  # (T, C, h, w), each frame once
+    T = lat.shape[0]
+    pad = K - 1
+    lat_p = torch.cat([lat[:1].expand(pad, -1, -1, -1), lat])  # (pad + T, C, h, w)
+    pose_p = torch.cat([run.poses[:1].expand(pad, -1), run.poses])
+    act_p = torch.cat([torch.zeros(pad + 1, 2), run.actions[:-1]])  # a_{t-1}: at rest before the first move
+    idx = torch.arange(T)[:, None] + torch.arange(K)[None]  # (T, K) the window ending at each step
+    hist_lat = lat_p[idx]  # (T, K, C, h, w)
+    hist_pose = to_frame(pose_p[idx], pose_p[idx[:, -1]]).float()  # (T, K, 3) in the robot frame at t
+    hist_act = act_p[idx]  # (T, K, 2)
+    ctx = model.encode_history(hist_lat, hist_pose, hist_act)
+    acts = torch.tensor([[SPEED, 0.0]] * H, dtype=torch.float32)[None].expand(T, -1, -1)  # (T, H, 2)
+    it = model.decode_intents(ctx, model.intent_queries(actions=acts))
+    return {"c_vq": visual_quantisation_error(it.image.error).mean(-1),
+            "c_ent": visual_entropy(it.image.logits).mean(-1)}
+
+
+@torch.no_grad()
+def collision_run_report(model, expert: dict[str, float], n: int = 10, *, seed: int = 9100,
+                         last_seconds: float = 1.0) -> dict:
+    """Over ``n`` collision runs: does C_vq or C_ent over the last ``last_seconds`` before contact
+    exceed the expert futures' 95th percentile (``expert``: ``c_vq_p95``, ``c_ent_p95``)?"""
+    per_run = []
+    for run in collision_runs(n, seed=seed, image_size=model.config.image_size):
+        sig = run_signals(model, run)
+        last = max(1, int(round(last_seconds / run.dt)) + 1)  # the steps within last_seconds of contact
+        peak = {k: float(v[-last:].max()) for k, v in sig.items()}
+        early = {k: float(v[:-last].median()) if len(v) > last else float("nan") for k, v in sig.items()}
+        fires_vq, fires_ent = peak["c_vq"] > expert["c_vq_p95"], peak["c_ent"] > expert["c_ent_p95"]
+        per_run.append({"seed": run.seed, "steps": len(run.images), "peak_last_s": peak, "median_before": early,
+                        "fires_vq": bool(fires_vq), "fires_ent": bool(fires_ent),
+                        "fires": bool(fires_vq or fires_ent),
+                        "c_vq": [round(float(x), 6) for x in sig["c_vq"]],
+                        "c_ent": [round(float(x), 5) for x in sig["c_ent"]]})
+    k = len(per_run)
+    return {"runs": k, "fires": sum(r["fires"] for r in per_run), "fires_vq": sum(r["fires_vq"] for r in per_run),
+            "fires_ent": sum(r["fires_ent"] for r in per_run), "expert_p95": dict(expert),
+            "last_seconds": last_seconds, "per_run": per_run}

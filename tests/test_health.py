@@ -65,13 +65,14 @@ def test_vae_psnr_of_an_identity_and_a_blur():
 
 def test_gates_name_what_is_missed():
     good = {"vae_psnr_db": 30.0, "image_perplexity": 100.0, "image_mean_cosine": 0.2, "det_image_mse_ratio": 0.3,
-            "collision_signal_fraction": 0.7}
+            "collision_signal_fraction": 0.7, "collision_run_fraction": 0.6}
     assert gate_failures(good) == []
     bad = {**good, "image_mean_cosine": 0.997, "collision_signal_fraction": None, "vae_psnr_db": float("nan")}
     missed = gate_failures(bad)
     assert len(missed) == 3 and any(m.startswith("image_mean_cosine=0.997 (expected <= 0.5)") for m in missed)
     assert any(m.startswith("collision_signal_fraction=None") for m in missed)
     assert gate_failures({**good, "collision_signal_fraction": 0.5}) != []  # "most" scenes: more than half
+    assert gate_failures({**good, "collision_run_fraction": 0.5}) != []
     assert set(RELEASE_GATES) == set(good)
 
 
@@ -104,6 +105,8 @@ def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, 
     assert d["prior_ade_m"] >= 0 and d["prior_fde_m"] >= 0 and d["dlp_ade_m"] is not None
     assert d["grey_prior_shift_m"] >= 0 and d["grey_dlp_shift_m"] >= 0 and d["grey_memory_change"] > 0
     assert 0 <= d["image_intent_mean_share"] <= 1
+    e = d["expert_signal"]  # the expert futures' C_vq / C_ent: a median below its 95th percentile
+    assert 0 <= e["c_vq_median"] <= e["c_vq_p95"] <= 2 and 0 <= e["c_ent_median"] <= e["c_ent_p95"]
     # An untrained model passes no gate that needs training, and the probe was not run.
     assert d.get("obstacle_probe") is None
     assert any(m.startswith("vae_psnr_db=") for m in d["release_gate_failures"])
@@ -144,6 +147,26 @@ def test_obstacle_probe_on_the_simulator(tiny_model):
     assert sig["straight"] != sig["left"]  # the commanded future changes the decode
     r = probe_report(tiny_model, 1)
     assert r["scenes"] == 1 and r["collision_signal_fires"] in (0, 1) and r["per_scene"][0]["seed"] == a.seed
+
+
+def test_collision_runs_end_in_contact_and_score_every_step(tiny_model):
+    pytest.importorskip("pybullet")
+    from hydra_sim.probes import collision_run_report, collision_runs, run_signals
+
+    (run,) = collision_runs(1, image_size=tiny_model.config.image_size)
+    T = len(run.images)
+    assert T >= 4 and run.poses.shape == (T, 3) and run.actions.shape == (T, 2)
+    # driven straight: the heading never changes, and the run moved forward until contact
+    assert float((run.poses[:, 2] - run.poses[0, 2]).abs().max()) < 1e-3
+    assert float(torch.linalg.vector_norm(run.poses[-1, :2] - run.poses[0, :2])) > 0.5
+    sig = run_signals(tiny_model, run)
+    assert sig["c_vq"].shape == (T,) and sig["c_ent"].shape == (T,)
+    assert not torch.allclose(sig["c_ent"][:1], sig["c_ent"][-1:])  # the frames change the decode
+    never = {"c_vq_p95": 10.0, "c_ent_p95": 1e9}  # a reference no signal can exceed
+    always = {"c_vq_p95": -1.0, "c_ent_p95": -1.0}
+    assert collision_run_report(tiny_model, never, 1)["fires"] == 0
+    r = collision_run_report(tiny_model, always, 1)
+    assert r["runs"] == 1 and r["fires"] == 1 and len(r["per_run"][0]["c_vq"]) == T
 
 
 def test_make_demo_refuses_a_checkpoint_below_the_gates(tiny_checkpoint, tmp_path):

@@ -142,6 +142,30 @@ def test_init_warm_starts_a_new_run(first_run, data_dir, tmp_path):
         train("tiny", [data_dir], tmp_path / "x.safetensors", steps=1, schedule_epochs=0, **QUIET)
 
 
+def test_recentre_refits_a_collapsed_image_codebook(data_dir, tmp_path):
+    from hydra_server.model.config import get_preset
+
+    plain = train(get_preset("tiny").replace(image_vq_centering=False), [data_dir], tmp_path / "plain.safetensors",
+                  steps=20, vae_steps=5, warmup_steps=2, **QUIET)
+    before = load_checkpoint(plain.checkpoint)
+    assert not before.config.image_vq_centering
+    out = train(None, [data_dir], tmp_path / "recentred.safetensors", steps=0, init=plain.checkpoint,
+                recentre_image_codes=True, **QUIET)
+    after = load_checkpoint(out.checkpoint)  # loads: the centring buffers are in the file
+    assert after.config.image_vq_centering and float(after.image_codebook.centre_ready) == 1.0
+    book = after.image_codebook.codebook()
+    n = len(book)
+    assert float((book @ book.t())[~torch.eye(n, dtype=torch.bool)].mean()) < 0.3
+    # everything but the image codebook is the init's
+    a, b = after.state_dict(), before.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in b if not k.startswith("image_codebook."))
+    meta = read_checkpoint_metadata(out.checkpoint)
+    assert "--recentre-image-codes" in meta["reproduce"]
+    assert json.loads(meta["recentred_image_codes"])["perplexity_after"] > 1
+    with pytest.raises(TrainError, match="--recentre-image-codes needs --init"):
+        train("tiny", [data_dir], tmp_path / "x.safetensors", steps=1, recentre_image_codes=True, **QUIET)
+
+
 def test_resume_without_optimizer_file_starts_fresh(first_run, data_dir, tmp_path):
     import shutil
 

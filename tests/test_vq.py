@@ -1,7 +1,8 @@
+import pytest
 import torch
 import torch.nn.functional as F
 
-from hydra_server.model.vq import VectorQuantizer, cosine_logits, quantisation_error
+from hydra_server.model.vq import VectorQuantizer, cosine_logits, quantisation_error, spherical_kmeans
 
 
 def _set_usage(vq, value):
@@ -162,3 +163,43 @@ def test_centre_is_frozen_at_inference_and_the_first_batch_sets_it():
     # The planner's logits and the forward pass match the same centred vectors.
     torch.testing.assert_close(out.z, F.normalize(z2 - before, dim=-1))
     torch.testing.assert_close(vq.logits(z2), out.logits)
+
+
+def _clusters(k=6, per=50, dim=8, offset=0.0, spread=0.05, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    centres = F.normalize(torch.randn(k, dim, generator=g), dim=-1)
+    pts = centres.repeat_interleave(per, 0) + spread * torch.randn(k * per, dim, generator=g)
+    return centres, pts + offset
+
+
+def test_spherical_kmeans_finds_separated_clusters():
+    centres, pts = _clusters()
+    codes, counts = spherical_kmeans(F.normalize(pts, dim=-1), 6, generator=torch.Generator().manual_seed(1))
+    # every true centre has a code within a few degrees, and every cluster is one code's
+    assert float((centres @ codes.t()).amax(dim=-1).min()) > 0.99
+    assert sorted(counts.tolist()) == [50] * 6
+    torch.testing.assert_close(codes.norm(dim=-1), torch.ones(6))
+    with pytest.raises(ValueError, match="cannot seed 7 codes"):
+        spherical_kmeans(F.normalize(pts[:6], dim=-1), 7)
+
+
+def test_initialise_centres_then_fits_the_spread_not_the_offset():
+    # Intents = a large shared offset + a clustered spread (the collapsed demo's image intents).
+    offset = 10.0 * F.normalize(torch.ones(8), dim=0)
+    _, pts = _clusters(k=6, per=50, offset=offset)
+    plain, centred = _vq(num=6), _vq(num=6, centre=True)
+    for vq in (plain, centred):
+        vq.initialise(pts, usage_total=300.0, generator=torch.Generator().manual_seed(0))
+    book = centred.codebook()
+    off_diag = (book @ book.t())[~torch.eye(6, dtype=torch.bool)]
+    assert float(off_diag.mean()) < 0.2  # spread-out codes
+    plain_book = plain.codebook()
+    assert float((plain_book @ plain_book.t())[~torch.eye(6, dtype=torch.bool)].mean()) > 0.9  # collapsed
+    assert float(centred.perplexity()) > 5.9 and float(centred.usage.sum()) == pytest.approx(300.0)
+    torch.testing.assert_close(centred.embedding_sum / centred.usage[:, None], centred.embedding)
+    # Quantising the same intents: six distinct codes, small error, and no code is restarted.
+    centred.train()
+    before = centred.embedding.clone()
+    out = centred(pts)
+    assert len(out.codes.unique()) == 6 and float(out.error.mean()) < 0.05
+    assert float((F.normalize(centred.embedding, dim=-1) * F.normalize(before, dim=-1)).sum(-1).min()) > 0.99

@@ -40,13 +40,15 @@ __all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "usage_perplexity", "mea
 # different directions (a cosine near 1 means one code in 512 disguises); image anchoring that
 # explains at least half the latent variance, so imagined futures differ from the mean frame; and
 # a collision signal (hydra_sim.probes) that fires on most simulated obstacle approaches, the
-# paper's claim that C_vq and C_ent are what keep DLP off obstacles.
+# paper's claim that C_vq and C_ent are what keep DLP off obstacles, both on the probes and on
+# recorded runs driven into obstacles (rising above the expert's own 95th percentile before contact).
 RELEASE_GATES: dict[str, tuple[str, float]] = {
     "vae_psnr_db": (">=", 28.0),
     "image_perplexity": (">=", 64.0),
     "image_mean_cosine": ("<=", 0.5),
     "det_image_mse_ratio": ("<=", 0.5),
     "collision_signal_fraction": (">", 0.5),
+    "collision_run_fraction": (">", 0.5),
 }
 
 
@@ -66,6 +68,9 @@ class HealthReport:
     grey_dlp_shift_m: float | None
     grey_memory_change: float  # |ctx - ctx_grey|^2 / Var(ctx) of the encoder memory
     image_intent_mean_share: float  # |E z|^2 / E|z|^2 of the raw image intents
+    # C_vq / C_ent (horizon means) of the expert's own teacher-forced futures: median and 95th
+    # percentile over the windows, the reference a collision run's signal must rise above.
+    expert_signal: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -129,6 +134,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     held-out trajectories with latents attached; ``frames`` (N, 3, S, S) in [0, 1] of the same
     trajectories for the VAE's PSNR."""
     from ..planning import DiscreteLatentPlanner, Goal, History
+    from ..planning.costs import visual_entropy, visual_quantisation_error
     from .tokenizer import patchify
     from .training import compute_losses
 
@@ -140,6 +146,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     idx = _windows(dataset, max_windows, seed)
     image_codes, pose_codes, action_codes, image_vecs = [], [], [], []
     prior_xy, true_xy, det_sq, patch_var, prior_shift = [], [], [], [], []
+    expert_vq, expert_ent = [], []
     z_sum, z_sq, mem_diff, mem_var = 0.0, 0.0, 0.0, 0.0
     z_count = 0
     g = torch.Generator().manual_seed(seed)
@@ -168,6 +175,9 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
             det_grey = model.decode_deterministic(prior_grey.pose.quantized, prior_grey.action.quantized)
             prior_shift.append(torch.linalg.vector_norm(xy[:, -1] - integrate_deltas(det_grey.pose_deltas)[:, -1, :2], dim=-1))
             true_xy.append(b["fut_poses"][:, :H, :2])
+            expert = model.decode_intents(ctx, model.intent_queries(actions=b["fut_actions"][:, :H]))
+            expert_vq.append(visual_quantisation_error(expert.image.error).mean(-1))  # (B,)
+            expert_ent.append(visual_entropy(expert.image.logits).mean(-1))
             losses = compute_losses(model, {**b, "target_horizon": H}, epoch=1.0 + c.curriculum_warmup_epochs,
                                     generator=g)
             patches = patchify(b["fut_latents"][:, :H], c.patch_size)
@@ -204,7 +214,16 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
         prior_ade_m=prior_ade, prior_fde_m=prior_fde, dlp_ade_m=dlp_ade, dlp_fde_m=dlp_fde,
         grey_prior_shift_m=float(torch.cat(prior_shift).mean()), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None,
         grey_memory_change=mem_diff / max(mem_var, 1e-12),
-        image_intent_mean_share=float((z_sum / z_count).pow(2).sum()) / max(z_sq / z_count, 1e-12))
+        image_intent_mean_share=float((z_sum / z_count).pow(2).sum()) / max(z_sq / z_count, 1e-12),
+        expert_signal=_signal_quantiles(torch.cat(expert_vq), torch.cat(expert_ent)))
+
+
+def _signal_quantiles(c_vq: torch.Tensor, c_ent: torch.Tensor) -> dict[str, float]:
+    out = {}
+    for name, v in (("c_vq", c_vq.float()), ("c_ent", c_ent.float())):
+        out[f"{name}_median"] = float(v.quantile(0.5))
+        out[f"{name}_p95"] = float(v.quantile(0.95))
+    return out
 
 
 _OPS = {">=": lambda v, t: v >= t, ">": lambda v, t: v > t, "<=": lambda v, t: v <= t}
@@ -225,11 +244,13 @@ def gate_values(report: HealthReport | dict) -> dict[str, float]:
     """The gated numbers of a report (or of its ``to_dict()`` / ``--json`` form)."""
     d = report.to_dict() if isinstance(report, HealthReport) else report
     probe = d.get("obstacle_probe")
+    runs = d.get("collision_runs")
     return {"vae_psnr_db": d["vae_psnr_db"], "image_perplexity": d["codebooks"]["image"]["perplexity"],
             "image_mean_cosine": d["codebooks"]["image"]["mean_cosine"],
             "det_image_mse_ratio": d["det_image_mse_ratio"],
             "collision_signal_fraction": (probe["collision_signal_fires"] / probe["scenes"]
-                                          if probe and probe["scenes"] else None)}
+                                          if probe and probe["scenes"] else None),
+            "collision_run_fraction": runs["fires"] / runs["runs"] if runs and runs["runs"] else None}
 
 
 def load_health_data(model, data_dirs: Sequence[str], *, split: str = "val", max_frames: int = 256,

@@ -107,6 +107,12 @@ def _health_table(d: dict, failures: list[str]) -> str:
             f"{'at obstacles: prior / expert turn':<34}{probe['prior_turn_away_m']:>10.3f} / "
             f"{probe['expert_turn_away_m']:.3f} m lateral",
         ]
+    runs = d.get("collision_runs")
+    if runs:
+        e = runs["expert_p95"]
+        lines.append(f"{'collision runs: signal > expert p95':<34}{runs['fires']:>10} of {runs['runs']} runs "
+                     f"(C_vq {runs['fires_vq']}, C_ent {runs['fires_ent']}; p95 {e['c_vq_p95']:.4f} / "
+                     f"{e['c_ent_p95']:.3f} nats)")
     lines.append("release gates: " + ("all met" if not failures else "MISSED " + "; ".join(failures)))
     return "\n".join(lines)
 
@@ -131,10 +137,13 @@ def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int
         try:
             from hydra_sim.probes import probe_report
         except ImportError as e:  # the simulator is an optional extra
-            d["obstacle_probe"] = None
+            d["obstacle_probe"] = d["collision_runs"] = None
             print(f"hydra-model-info: obstacle probes skipped ({e}); pip install 'hydra-nav[sim]'", file=sys.stderr)
         else:
+            from hydra_sim.probes import collision_run_report
+
             d["obstacle_probe"] = probe_report(model, sim_scenes)
+            d["collision_runs"] = collision_run_report(model, report.expert_signal, sim_scenes)
     d["release_gate_failures"] = gate_failures(gate_values(d))
     return d
 

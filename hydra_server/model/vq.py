@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error"]
+__all__ = ["VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error", "spherical_kmeans"]
 
 
 def cosine_logits(z_unit: torch.Tensor, codes_unit: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -37,6 +37,42 @@ def cosine_logits(z_unit: torch.Tensor, codes_unit: torch.Tensor, temperature: f
 def quantisation_error(z_unit: torch.Tensor, codes_unit: torch.Tensor) -> torch.Tensor:
     """C_vq's per-intent term: cosine distance to the nearest code, 1 - max_c cos(z, e_c)."""
     return 1.0 - (z_unit @ codes_unit.t()).amax(dim=-1)
+
+
+def spherical_kmeans(x_unit: torch.Tensor, k: int, *, iters: int = 20,
+                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spherical k-means (Dhillon & Modha 2001) on unit vectors (N, D) -> (codes (k, D), counts (k,)).
+
+    Eq. skmeans: c_j = normalise(sum_{i: a_i = j} x_i) with a_i = argmax_j cos(x_i, c_j), the
+    cosine analogue of Lloyd's iteration, so the codes are the centres the VQ's cosine matching
+    and EMA update converge to. Seeded by k-means++ on the cosine distance; a centre left without
+    members is reseeded on the point it matches worst. Needs N >= k.
+    """
+    n, _ = x_unit.shape
+    if n < k:
+        raise ValueError(f"spherical_kmeans: {n} points cannot seed {k} codes (need at least k)")
+    x = x_unit.float()
+    first = int(torch.randint(0, n, (1,), generator=generator))
+    centres = [x[first]]
+    best = x @ x[first]  # (N,) cosine to the nearest chosen centre
+    for _ in range(1, k):  # k-means++: pick with probability proportional to the cosine distance
+        weight = (1.0 - best).clamp_min(0.0) + 1e-12
+        pick = int(torch.multinomial(weight, 1, generator=generator))
+        centres.append(x[pick])
+        best = torch.maximum(best, x @ x[pick])
+    c = torch.stack(centres)  # (k, D)
+    for _ in range(iters):
+        sim = x @ c.t()  # (N, k)
+        score, assign = sim.max(dim=-1)
+        sums = torch.zeros_like(c).index_add_(0, assign, x)  # (k, D)
+        counts = torch.bincount(assign, minlength=k)
+        empty = (counts == 0).nonzero().flatten()
+        if len(empty):
+            worst = score.argsort()[:len(empty)]  # the worst-matched points seed the empty centres
+            sums[empty] = x[worst]
+        c = F.normalize(sums, dim=-1)
+    counts = torch.bincount((x @ c.t()).argmax(dim=-1), minlength=k)
+    return c, counts
 
 
 @dataclass
@@ -145,6 +181,23 @@ class VectorQuantizer(nn.Module):
         # restarted again, and will be released if nothing picks them.
         self.embedding_sum[dead] = fresh
         self.usage[dead] = 1.0
+
+    @torch.no_grad()
+    def initialise(self, intents: torch.Tensor, *, usage_total: float, iters: int = 20,
+                   generator: torch.Generator | None = None) -> None:
+        """Set the codebook (and the centring mean) from raw intents (..., D) by spherical k-means:
+        every code starts where the data is, not on random intents of one batch. ``usage_total``:
+        the intents one training batch quantises, the sum the EMA usage settles at, split by the
+        clusters' shares (never below the dead threshold, or the next step would restart it)."""
+        flat = intents.detach().reshape(-1, self.dim).float()  # (N, D)
+        if self.centre:
+            self.intent_mean.copy_(flat.mean(0))
+            self.centre_ready.fill_(1.0)
+        codes, counts = spherical_kmeans(self.unit(flat), self.num_codes, iters=iters, generator=generator)
+        usage = (counts.float() / counts.sum() * usage_total).clamp_min(2 * self.dead_threshold)
+        self.embedding.copy_(codes.to(self.embedding))
+        self.usage.copy_(usage.to(self.usage))
+        self.embedding_sum.copy_(self.embedding * self.usage[:, None])
 
     def perplexity(self) -> torch.Tensor:
         """exp(entropy) of the EMA code usage: how many codes are effectively in use."""

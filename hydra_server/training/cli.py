@@ -82,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", metavar="FILE|demo",
                    help="start from this checkpoint's weights (model and VAE), with a fresh optimizer and step count "
                         "(fine-tuning, or a new schedule warm-started from the shipped demo)")
+    p.add_argument("--recentre-image-codes", action="store_true",
+                   help="with --init: centre the image quantiser and refit its codebook by k-means on the model's "
+                        "centred image intents (for checkpoints trained without centring, such as the demo)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="auto (default): bf16 autocast where the device runs bf16 natively (CUDA with bf16, CPUs "
                         "with AMX/AVX512-BF16), else fp32")
@@ -126,6 +129,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--vae cannot be combined with --resume (a resumed run keeps its checkpoint's VAE)")
     if args.init is not None and (args.resume is not None or args.vae is not None):
         parser.error("--init cannot be combined with --resume or --vae (it starts from the checkpoint's weights and VAE)")
+    if args.recentre_image_codes and args.init is None:
+        parser.error("--recentre-image-codes needs --init")
     if args.lr_schedule == "cosine" and args.steps is None:
         parser.error("--lr-schedule cosine needs --steps")
     logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s")
@@ -145,7 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        frame_step=args.frame_step, val_fraction=args.val_fraction, split_seed=args.split_seed,
                        schedule=args.lr_schedule, warmup_steps=args.warmup_steps, lr=args.lr,
                        progress=not args.no_progress, command=command, precision=args.precision,
-                       schedule_epochs=args.schedule_epochs, init=args.init)
+                       schedule_epochs=args.schedule_epochs, init=args.init,
+                       recentre_image_codes=args.recentre_image_codes)
     except (ValueError, OSError) as e:  # TrainError, GNMError, CheckpointError are ValueErrors
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2

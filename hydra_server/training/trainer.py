@@ -78,6 +78,7 @@ from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
 from ..model.training import build_optimizer, compute_losses, optimizer_step
 from ..model.vae import VAEAdapter
+from ..model.vq import VectorQuantizer
 from ..serving.precision import autocast_context, resolve_precision
 from .gnm import GNMDataset, LatentCache, Trajectory, load_frames, load_trajectories, split_trajectories
 from .vae_fit import fit_vae
@@ -357,6 +358,49 @@ def _validate(model: HydraModel, dataset: GNMDataset, windows: torch.Tensor, bat
     return {k: v / count for k, v in sums.items()}
 
 
+RECENTRE_BATCHES = 8  # 8 x 32 windows x 12 steps x 16 slots = 49k intents for 512 codes
+
+
+@torch.no_grad()
+def recentre_image_codebook(model: HydraModel, dataset: GNMDataset, batch_size: int, device: torch.device,
+                            *, seed: int = 0, batches: int = RECENTRE_BATCHES) -> dict[str, float]:
+    """Turn on ``image_vq_centering`` for a model trained without it and refit its image codebook.
+
+    Without centring, cosine matching sees the intents' shared offset and the codes collapse onto
+    it (the demo: 87 % of every image intent is one vector, code cosine 0.997). Centring alone
+    would leave 512 codes fitted to the offset; so the codes are refitted by spherical k-means
+    (Eq. skmeans) on the model's own centred image intents, decoded on training windows for both
+    ends of the infilling curriculum (goal-masked, and poses and actions given). Returns what was
+    done, for the checkpoint's metadata."""
+    c = model.config
+    old = model.image_codebook
+    perplexity_before = float(old.perplexity())
+    was_training = model.training
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    windows = torch.randperm(len(dataset), generator=g)[:batches * batch_size]
+    zs = []
+    for i in range(0, len(windows), batch_size):
+        b = dataset.batch(windows[i:i + batch_size], device=device)
+        n = len(b["hist_poses"])
+        ctx = model.encode_history(b["hist_latents"], b["hist_poses"], b["hist_actions"])  # (n, H*P, d)
+        for queries in (model.intent_queries(batch_size=n, horizon=c.horizon),
+                        model.intent_queries(b["fut_poses"][:, :c.horizon], b["fut_actions"][:, :c.horizon])):
+            tokens = model.decode_intents(ctx, queries).tokens  # (n, h, P, d)
+            zs.append(model.image_projection(tokens).reshape(-1, c.code_dim).float().cpu())  # (n*h*P, D)
+    model.train(was_training)
+    z = torch.cat(zs)  # (N, D)
+    mu = z.mean(0)
+    fresh = VectorQuantizer(c.image_codebook_size, c.code_dim, decay=old.decay, commitment=old.beta,
+                            temperature=old.temperature, dead_threshold=old.dead_threshold, centre=True)
+    fresh.initialise(z, usage_total=float(batch_size * c.horizon * c.tokens_per_frame), generator=g)
+    model.image_codebook = fresh.to(device)
+    model.config = model.config.replace(image_vq_centering=True)
+    return {"perplexity_before": perplexity_before, "perplexity_after": float(fresh.perplexity()),
+            "mean_share": float(mu.pow(2).sum() / z.pow(2).sum(-1).mean()), "intents": float(len(z)),
+            "windows": float(len(windows))}
+
+
 def _start_from(path: Path, flag: str, config: HydraConfig | None) -> tuple[HydraModel, dict[str, str], HydraConfig]:
     """(model, metadata, config) of the checkpoint a run resumes or starts from."""
     try:
@@ -399,6 +443,7 @@ def train(
     precision: str = "auto",
     schedule_epochs: float | None = None,
     init: str | os.PathLike[str] | None = None,
+    recentre_image_codes: bool = False,
 ) -> TrainResult:
     """Train (or continue training) a Hydra model on GNM data and write ``out`` (see the module
     docstring). ``steps`` counts the optimizer steps of *this* call (a resumed run continues the
@@ -412,7 +457,9 @@ def train(
     (curriculum_warmup_epochs / epochs, the paper's 10 of 60) -- default the end of this run when
     ``steps`` is given (resumed: the parent's), else the config's ``epochs``. ``init``: a
     checkpoint whose weights (model and VAE) start this run; its optimizer, step count and
-    curriculum position do not carry over (unlike ``resume``)."""
+    curriculum position do not carry over (unlike ``resume``). ``recentre_image_codes`` (with
+    ``init``): turn the image quantiser's centring on and refit its codebook by spherical k-means on
+    the warm-started model's own centred image intents (see :func:`recentre_image_codebook`)."""
     t_start = time.monotonic()
     emit = log or _default_log(progress)
     if steps is None and minutes is None:
@@ -427,6 +474,9 @@ def train(
         raise TrainError("the cosine schedule needs steps (a run bounded by minutes only has no known end)")
     if schedule_epochs is not None and not (math.isfinite(schedule_epochs) and schedule_epochs > 0):
         raise TrainError(f"schedule_epochs={schedule_epochs!r} is invalid: expected a number of epochs > 0")
+    if recentre_image_codes and init is None:
+        raise TrainError("--recentre-image-codes needs --init: it refits a warm-started model's image codebook "
+                         "(a fresh model's config centres already, a resumed run keeps its codebook)")
     if init is not None and resume is not None:
         raise TrainError("--init cannot be combined with --resume: resume continues a run, init starts one")
     deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
@@ -536,6 +586,13 @@ def train(
          f"({cache.latents.numel() * cache.latents.element_size() / 2**20:.1f} MiB on {dev})")
     if resume is None and init is None:  # a resumed or warm-started model keeps the statistics it trained with
         fit_target_statistics(model, train_set)
+    recentred: dict[str, float] | None = None
+    if recentre_image_codes:
+        recentred = recentre_image_codebook(model, train_set, B, dev, seed=seed)
+        config = model.config
+        emit(f"image codebook refitted on centred intents: perplexity {recentred['perplexity_before']:.1f} -> "
+             f"{recentred['perplexity_after']:.1f}, mean-intent share {recentred['mean_share']:.3f}, "
+             f"{int(recentred['intents'])} intents")
     target_stats = {name: {"mean": [round(v, 6) for v in t.mean.tolist()], "std": [round(v, 6) for v in t.std.tolist()]}
                     for name, t in (("pose_deltas", model.pose_target), ("actions", model.action_target))}
     emit(f"target statistics: {json.dumps(target_stats)}")
@@ -608,7 +665,7 @@ def train(
         run_wall = time.monotonic() - t_start
         this = _reproduce_command(config, data_dirs, out, step - start_step, seed, B, frame_step, dev, resume,
                                   vae, vae_report, schedule, warmup_steps, lr, val_fraction, split_seed,
-                                  prec, schedule_epochs, init)
+                                  prec, schedule_epochs, init, recentre_image_codes)
         parent = resumed_meta.get("reproduce") if resume is not None else init_meta.get("reproduce")
         meta = {
             "trained": "true", "preset": config.name,
@@ -633,6 +690,8 @@ def train(
             meta["resumed_from"] = str(Path(resume).resolve())
         if init is not None:
             meta["init_from"] = str(Path(init).resolve())
+        if recentred is not None:
+            meta["recentred_image_codes"] = json.dumps(recentred, sort_keys=True)
         if interrupted:
             meta["interrupted"] = "true"
         return meta
@@ -763,7 +822,8 @@ def _default_log(progress: bool) -> Callable[[str], None]:
 def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path, steps: int, seed: int, B: int,
                        frame_step: int, device: torch.device, resume: Any, vae: Any, vae_report: Any, schedule: str,
                        warmup_steps: int, lr: float | None, val_fraction: float, split_seed: int,
-                       precision: str = "fp32", schedule_epochs: float | None = None, init: Any = None) -> str:
+                       precision: str = "fp32", schedule_epochs: float | None = None, init: Any = None,
+                       recentre_image_codes: bool = False) -> str:
     parts = ["hydra-train", "--data", *[str(d.resolve()) for d in data_dirs], "--preset", config.name,
              "--out", str(out.resolve()), "--steps", str(steps), "--seed", str(seed), "--batch-size", str(B),
              "--frame-step", str(frame_step), "--device", device.type, "--lr-schedule", schedule,
@@ -780,6 +840,8 @@ def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path
         parts += ["--resume", str(Path(resume).resolve())]
     elif init is not None:
         parts += ["--init", str(Path(init).resolve())]
+        if recentre_image_codes:
+            parts += ["--recentre-image-codes"]
     elif vae_report is not None:
         parts += ["--vae-steps", str(vae_report.steps), "--vae-batch-size", str(vae_report.batch_size)]
     elif isinstance(vae, (str, os.PathLike)):
