@@ -295,3 +295,44 @@ def test_latent_cache_serves_the_vae_latents(gnm_dir, tiny_config):
     torch.testing.assert_close(latents["hist_latents"].reshape(want.shape), want, atol=2e-3, rtol=2e-3)
     torch.testing.assert_close(latents["fut_poses"], images["fut_poses"])
     assert math.isfinite(float(latents["fut_latents"].sum()))
+
+
+def test_latent_store_reuses_latents_and_notices_changes(tmp_path, tiny_config):
+    import os
+
+    from hydra_server.model.vae import VAEAdapter
+
+    write_synthetic_gnm(tmp_path / "data", n_trajectories=3, length=12, seed=2)
+    torch.manual_seed(0)
+    vae = VAEAdapter(tiny_config.vae, tiny_config.image_size)
+    trajs = load_trajectories([tmp_path / "data"])
+    store = tmp_path / "store"
+    first = LatentCache.build(vae, trajs, batch_size=5, store=store, dtype=torch.float32)
+    plain = LatentCache.build(vae, trajs, batch_size=16, dtype=torch.float32)
+    torch.testing.assert_close(first.latents, plain.latents)  # batches across trajectories, rows in place
+    files = sorted((store).rglob("*.safetensors"))
+    assert len(files) == 3
+
+    calls = []
+    real_encode = vae.encode
+
+    def counting(images):
+        calls.append(len(images))
+        return real_encode(images)
+
+    vae.encode = counting
+    again = LatentCache.build(vae, trajs, batch_size=5, store=store, dtype=torch.float32)
+    assert calls == [] and torch.equal(again.latents, first.latents)  # nothing encoded twice
+    # A changed frame re-encodes its trajectory only; a corrupt file is encoded again, not trusted.
+    frame = trajs[1].images[3]
+    os.utime(frame, ns=(os.stat(frame).st_atime_ns, os.stat(frame).st_mtime_ns + 10**9))
+    from hydra_server.training.latent_store import LatentStore
+
+    LatentStore(store, vae)._file(trajs[0].key).write_bytes(b"not a safetensors file")
+    third = LatentCache.build(vae, trajs, batch_size=64, store=store, dtype=torch.float32)
+    assert sum(calls) == 2 * 12 and torch.equal(third.latents, first.latents)
+    # Another VAE gets its own latents.
+    torch.manual_seed(1)
+    other = VAEAdapter(tiny_config.vae, tiny_config.image_size)
+    LatentCache.build(other, trajs, store=store)
+    assert len({p.parent for p in store.rglob("*.safetensors")}) == 2

@@ -254,7 +254,7 @@ def gate_values(report: HealthReport | dict) -> dict[str, float]:
 
 
 def load_health_data(model, data_dirs: Sequence[str], *, split: str = "val", max_frames: int = 256,
-                     val_fraction: float = 0.1, split_seed: int = 0):
+                     val_fraction: float = 0.1, split_seed: int = 0, latent_store=None):
     """(dataset with latents attached, frames (N, 3, S, S)) of the held-out trajectories in
     ``data_dirs``: the trainer's validation split (``split="val"``) or every trajectory."""
     from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectories, split_trajectories
@@ -266,7 +266,7 @@ def load_health_data(model, data_dirs: Sequence[str], *, split: str = "val", max
         raise ValueError(f"data: no trajectory found in {', '.join(map(str, data_dirs))}")
     if split == "val":
         trajs = split_trajectories(trajs, val_fraction, split_seed)[1]
-    cache = LatentCache.build(model.vae, trajs, dtype=torch.float32)
+    cache = LatentCache.build(model.vae, trajs, dtype=torch.float32, store=latent_store)
     dataset = GNMDataset(trajs, model.config, latent_cache=cache)
     paths = [p for t in trajs for p in t.images]
     step = max(1, len(paths) // max_frames)

@@ -118,7 +118,7 @@ def _health_table(d: dict, failures: list[str]) -> str:
 
 
 def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int = 64, dlp_windows: int = 8,
-           sim_scenes: int = 10, seed: int = 0) -> dict:
+           sim_scenes: int = 10, seed: int = 0, latent_store: str | None = None) -> dict:
     """:func:`~.health.health_report` of a checkpoint file (or ``demo``) on the trajectories in
     ``data``, plus ``sim_scenes`` obstacle probes (:mod:`hydra_sim.probes`, when the simulator is
     installed), as a JSON-serialisable dict with its release-gate failures."""
@@ -129,7 +129,7 @@ def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int
     path = DEMO_CHECKPOINT if checkpoint == "demo" else checkpoint
     model = load_checkpoint(path, device="cpu").eval()
     with torch.no_grad():
-        dataset, frames = load_health_data(model, data, split=split)
+        dataset, frames = load_health_data(model, data, split=split, latent_store=latent_store)
     report = health_report(model, dataset, frames=frames, max_windows=windows, dlp_windows=dlp_windows, seed=seed)
     d = {"checkpoint": checkpoint if checkpoint == "demo" else str(checkpoint).rsplit("/", 1)[-1],
          "data_split": split, **report.to_dict()}
@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dlp-windows", type=int, default=8, help="--health: of those, how many DLP plans (~1 s each)")
     ap.add_argument("--sim-scenes", type=int, default=10,
                     help="--health: simulated obstacle approaches to probe (0: none; needs hydra-nav[sim])")
+    ap.add_argument("--latent-cache", metavar="DIR", help="--health: reuse (and keep) the frames' latents in DIR")
     args = ap.parse_args(argv)
     if args.health:
         if not args.data:
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"{args.sim_scenes}: expected >= 1 / >= 0 / >= 0")
         try:
             d = health(args.health, args.data, split=args.split, windows=args.windows, dlp_windows=args.dlp_windows,
-                       sim_scenes=args.sim_scenes)
+                       sim_scenes=args.sim_scenes, latent_store=args.latent_cache)
         except (ValueError, OSError) as e:
             print(f"hydra-model-info: {e}", file=sys.stderr)
             return 2

@@ -111,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split-seed", type=_non_negative_int, default=0, help="seed of the train/val split hash")
     p.add_argument("--checkpoint-minutes", type=_positive_float, default=10.0,
                    help="save a checkpoint this often (default 10)")
+    p.add_argument("--latent-cache", metavar="DIR",
+                   help="keep each trajectory's VAE latents in DIR and reuse them in later runs with the same VAE "
+                        "(encoding the frames is the slowest part of starting a CPU run)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -151,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                        schedule=args.lr_schedule, warmup_steps=args.warmup_steps, lr=args.lr,
                        progress=not args.no_progress, command=command, precision=args.precision,
                        schedule_epochs=args.schedule_epochs, init=args.init,
-                       recentre_image_codes=args.recentre_image_codes)
+                       recentre_image_codes=args.recentre_image_codes, latent_store=args.latent_cache)
     except (ValueError, OSError) as e:  # TrainError, GNMError, CheckpointError are ValueErrors
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2

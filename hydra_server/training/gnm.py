@@ -500,26 +500,54 @@ class LatentCache:
     @torch.no_grad()
     def build(cls, vae: "VAEAdapter", trajectories: Iterable[Trajectory], *, batch_size: int = 64,
               device: str | torch.device | None = None, dtype: torch.dtype = torch.float16, workers: int = 2,
-              progress: Callable[[int, int], None] | None = None) -> "LatentCache":
-        """Encode every frame once with the frozen VAE (posterior mean x scaling factor)."""
+              progress: Callable[[int, int], None] | None = None,
+              store: str | os.PathLike[str] | None = None) -> "LatentCache":
+        """Encode every frame once with the frozen VAE (posterior mean x scaling factor).
+        ``store``: a directory of latents on disk (:mod:`.latent_store`): trajectories found there
+        are read instead of encoded, and the ones encoded are added."""
+        from .latent_store import LatentStore
+
         trajectories = list(trajectories)
         device = torch.device(device) if device is not None else next(vae.parameters()).device
-        paths: list[Path] = []
+        disk = LatentStore(store, vae) if store is not None else None
         offsets, lengths = {}, {}
+        unique: list[Trajectory] = []
+        total = 0
         for t in trajectories:
             if t.key in offsets:
                 continue
-            offsets[t.key], lengths[t.key] = len(paths), len(t)
-            paths.extend(t.images)
+            offsets[t.key], lengths[t.key] = total, len(t)
+            total += len(t)
+            unique.append(t)
         C, h, w = vae.latent_shape
-        latents = torch.empty((len(paths), C, h, w), dtype=dtype, device=device)
+        latents = torch.empty((total, C, h, w), dtype=dtype, device=device)
+        missing: list[Trajectory] = []
+        for t in unique:
+            stored = disk.get(t.key, t.images) if disk is not None else None
+            if stored is None:
+                missing.append(t)
+            else:
+                latents[offsets[t.key]:offsets[t.key] + len(t)] = stored.to(device=device, dtype=dtype)
+        # Encode what the store lacks, in batches that span trajectories (64 frames per pass).
+        paths = [p for t in missing for p in t.images]
+        encoded = torch.empty((len(paths), C, h, w), dtype=torch.float32) if disk is not None else None
+        where = [offsets[t.key] + i for t in missing for i in range(len(t))]  # row of each path in latents
         vae_device = next(vae.parameters()).device
         for start in range(0, len(paths), batch_size):
             chunk = paths[start:start + batch_size]
             images = _to_float_images(load_frames(chunk, vae.image_size, workers)).to(vae_device)
-            latents[start:start + len(chunk)] = vae.encode(images).to(device=device, dtype=dtype)
+            z = vae.encode(images)  # (n, C, h, w)
+            rows = torch.as_tensor(where[start:start + len(chunk)], device=device)
+            latents[rows] = z.to(device=device, dtype=dtype)
+            if encoded is not None:
+                encoded[start:start + len(chunk)] = z.float().cpu()
             if progress is not None:
                 progress(start + len(chunk), len(paths))
+        if disk is not None:
+            start = 0
+            for t in missing:
+                disk.put(t.key, t.images, encoded[start:start + len(t)])
+                start += len(t)
         return cls(latents, offsets, lengths)
 
     def __len__(self) -> int:

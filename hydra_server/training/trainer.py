@@ -444,6 +444,7 @@ def train(
     schedule_epochs: float | None = None,
     init: str | os.PathLike[str] | None = None,
     recentre_image_codes: bool = False,
+    latent_store: str | os.PathLike[str] | None = None,
 ) -> TrainResult:
     """Train (or continue training) a Hydra model on GNM data and write ``out`` (see the module
     docstring). ``steps`` counts the optimizer steps of *this* call (a resumed run continues the
@@ -459,7 +460,9 @@ def train(
     checkpoint whose weights (model and VAE) start this run; its optimizer, step count and
     curriculum position do not carry over (unlike ``resume``). ``recentre_image_codes`` (with
     ``init``): turn the image quantiser's centring on and refit its codebook by spherical k-means on
-    the warm-started model's own centred image intents (see :func:`recentre_image_codebook`)."""
+    the warm-started model's own centred image intents (see :func:`recentre_image_codebook`).
+    ``latent_store``: a directory that keeps each trajectory's latents on disk for later runs with
+    the same VAE (:mod:`.latent_store`)."""
     t_start = time.monotonic()
     emit = log or _default_log(progress)
     if steps is None and minutes is None:
@@ -579,7 +582,7 @@ def train(
         model = HydraModel(config, adapter)
     model = model.to(dev)
     t_cache = time.monotonic()
-    cache = LatentCache.build(model.vae, trajectories, device=dev, batch_size=64)
+    cache = LatentCache.build(model.vae, trajectories, device=dev, batch_size=64, store=latent_store)
     train_set.attach_latents(cache)
     val_set.attach_latents(cache)
     emit(f"latent cache: {len(cache)} frames encoded in {time.monotonic() - t_cache:.1f} s "
