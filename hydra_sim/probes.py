@@ -10,7 +10,8 @@ on would touch it within ``hit_within`` seconds; its last K observations are the
 - collision runs (the figure's own protocol): the robot is driven straight on until it touches
   the obstacle; at every step the model imagines the straight future from the frames so far, and
   the run's signal fires when C_vq or C_ent over the last second before contact exceeds its 95th
-  percentile on the expert's own futures (:func:`hydra_server.model.health.health_report`);
+  percentile on the expert's own futures (:func:`hydra_server.model.health.health_report`), by
+  at least what DLP's cost normalisation can see;
 - vision sensitivity: how far the prior's plan end moves when the frames turn uniform grey, and
   how far the prior turns away (its end's lateral offset) beside the expert's A* route at the same
   arc length.
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 __all__ = ["ObstacleApproach", "obstacle_approaches", "collision_signal", "probe_report", "CollisionRun",
-           "collision_runs", "run_signals", "collision_run_report"]
+           "collision_runs", "run_signals", "rise_thresholds", "collision_run_report"]
 
 SPEED = 0.6  # m/s: the demonstrations' mean forward speed
 TURN_RATE = 0.8  # rad/s of a "hard" turn: ~3.4 std of the demonstrations' yaw rate, inside the robot's limits
@@ -229,18 +230,31 @@ def run_signals(model, run: CollisionRun) -> dict[str, torch.Tensor]:
             "c_ent": visual_entropy(it.image.logits).mean(-1)}
 
 
+def rise_thresholds(model, expert: dict[str, float]) -> dict[str, float]:
+    """The level a run's C_vq / C_ent must pass: the expert futures' 95th percentile, and at least
+    their median plus the smallest spread DLP's normalisation acts on (its floor, per step of the
+    discounted horizon sum): a rise below that floor is noise to the planner."""
+    from hydra_server.planning.costs import NORMALISE_FLOORS, KPCWeights, discount
+
+    per_step = float(discount(KPCWeights().gamma, model.config.horizon).sum())
+    return {k: max(expert[f"{k}_p95"], expert[f"{k}_median"] + NORMALISE_FLOORS[k.removeprefix("c_")] / per_step)
+            for k in ("c_vq", "c_ent")}
+
+
 @torch.no_grad()
 def collision_run_report(model, expert: dict[str, float], n: int = 10, *, seed: int = 9100,
                          last_seconds: float = 1.0) -> dict:
     """Over ``n`` collision runs: does C_vq or C_ent over the last ``last_seconds`` before contact
-    exceed the expert futures' 95th percentile (``expert``: ``c_vq_p95``, ``c_ent_p95``)?"""
+    rise past :func:`rise_thresholds` of the expert futures (``expert``: ``c_vq_median``,
+    ``c_vq_p95``, ``c_ent_median``, ``c_ent_p95``)?"""
+    level = rise_thresholds(model, expert)
     per_run = []
     for run in collision_runs(n, seed=seed, image_size=model.config.image_size):
         sig = run_signals(model, run)
         last = max(1, int(round(last_seconds / run.dt)) + 1)  # the steps within last_seconds of contact
         peak = {k: float(v[-last:].max()) for k, v in sig.items()}
         early = {k: float(v[:-last].median()) if len(v) > last else float("nan") for k, v in sig.items()}
-        fires_vq, fires_ent = peak["c_vq"] > expert["c_vq_p95"], peak["c_ent"] > expert["c_ent_p95"]
+        fires_vq, fires_ent = peak["c_vq"] > level["c_vq"], peak["c_ent"] > level["c_ent"]
         per_run.append({"seed": run.seed, "steps": len(run.images), "peak_last_s": peak, "median_before": early,
                         "fires_vq": bool(fires_vq), "fires_ent": bool(fires_ent),
                         "fires": bool(fires_vq or fires_ent),
@@ -248,5 +262,5 @@ def collision_run_report(model, expert: dict[str, float], n: int = 10, *, seed: 
                         "c_ent": [round(float(x), 5) for x in sig["c_ent"]]})
     k = len(per_run)
     return {"runs": k, "fires": sum(r["fires"] for r in per_run), "fires_vq": sum(r["fires_vq"] for r in per_run),
-            "fires_ent": sum(r["fires_ent"] for r in per_run), "expert_p95": dict(expert),
+            "fires_ent": sum(r["fires_ent"] for r in per_run), "expert": dict(expert), "thresholds": level,
             "last_seconds": last_seconds, "per_run": per_run}

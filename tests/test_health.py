@@ -162,11 +162,18 @@ def test_collision_runs_end_in_contact_and_score_every_step(tiny_model):
     sig = run_signals(tiny_model, run)
     assert sig["c_vq"].shape == (T,) and sig["c_ent"].shape == (T,)
     assert not torch.allclose(sig["c_ent"][:1], sig["c_ent"][-1:])  # the frames change the decode
-    never = {"c_vq_p95": 10.0, "c_ent_p95": 1e9}  # a reference no signal can exceed
-    always = {"c_vq_p95": -1.0, "c_ent_p95": -1.0}
+    never = {"c_vq_p95": 10.0, "c_ent_p95": 1e9, "c_vq_median": 0.0, "c_ent_median": 0.0}  # unreachable
+    always = {"c_vq_p95": -1.0, "c_ent_p95": -1.0, "c_vq_median": -1.0, "c_ent_median": -1e3}
     assert collision_run_report(tiny_model, never, 1)["fires"] == 0
     r = collision_run_report(tiny_model, always, 1)
     assert r["runs"] == 1 and r["fires"] == 1 and len(r["per_run"][0]["c_vq"]) == T
+    # A rise within DLP's normalisation floor above the expert median does not count, however
+    # far it is above a noise-level 95th percentile.
+    from hydra_sim.probes import rise_thresholds
+
+    e = {"c_vq_p95": 1e-4, "c_vq_median": 9e-5, "c_ent_p95": 6.23771, "c_ent_median": 6.23770}
+    level = rise_thresholds(tiny_model, e)
+    assert level["c_vq"] > 5e-4 and level["c_ent"] > 6.2377 + 5e-3
 
 
 def test_make_demo_refuses_a_checkpoint_below_the_gates(tiny_checkpoint, tmp_path):

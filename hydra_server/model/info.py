@@ -109,10 +109,10 @@ def _health_table(d: dict, failures: list[str]) -> str:
         ]
     runs = d.get("collision_runs")
     if runs:
-        e = runs["expert_p95"]
-        lines.append(f"{'collision runs: signal > expert p95':<34}{runs['fires']:>10} of {runs['runs']} runs "
-                     f"(C_vq {runs['fires_vq']}, C_ent {runs['fires_ent']}; p95 {e['c_vq_p95']:.4f} / "
-                     f"{e['c_ent_p95']:.3f} nats)")
+        e = runs["thresholds"]
+        lines.append(f"{'collision runs: signal rises':<34}{runs['fires']:>10} of {runs['runs']} runs "
+                     f"(C_vq {runs['fires_vq']}, C_ent {runs['fires_ent']}; above {e['c_vq']:.4f} / "
+                     f"{e['c_ent']:.3f} nats)")
     lines.append("release gates: " + ("all met" if not failures else "MISSED " + "; ".join(failures)))
     return "\n".join(lines)
 
