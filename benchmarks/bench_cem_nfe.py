@@ -17,7 +17,7 @@ from collections import defaultdict
 
 import torch
 
-from hydra_server.bench import build_planners, random_history
+from hydra_server.benchmarking.workloads import build_planners, random_history
 from hydra_server.model.config import get_preset
 from hydra_server.model.hydra import HydraModel
 from hydra_server.planning.cem import CEMConfig, CEMPlanner

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
-    from hydra_server.bench import random_history
+    from hydra_server.benchmarking.workloads import random_history
     from hydra_server.model import HydraModel, get_preset
     from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
     from hydra_server.planning.types import Goal

@@ -190,7 +190,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     from hydra_server.planning import CFGPathFollower, CodeMotionTable, DiscreteLatentPlanner, MPPIPlanner
     from hydra_server.planning import SamplingPathFollower
-    from hydra_server.serving.cli import load_model
+    from hydra_server.model.loading import load_model
 
     model = load_model(args.checkpoint, "cpu").model
     motion = CodeMotionTable(model)

@@ -28,9 +28,9 @@ def main(argv=None) -> int:
 
     from hydra_server.model.checkpoint import load_checkpoint
     from hydra_server.model.health import load_health_data
-    from hydra_server.serving.cli import DEMO_CHECKPOINT
+    from hydra_server.model.loading import checkpoint_path
 
-    model = load_checkpoint(DEMO_CHECKPOINT if args.checkpoint == "demo" else args.checkpoint).eval()
+    model = load_checkpoint(checkpoint_path(args.checkpoint)).eval()
     c = model.config
     dataset, _ = load_health_data(model, args.data, split=args.split, max_frames=1)
     g = torch.Generator().manual_seed(0)

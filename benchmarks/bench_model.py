@@ -19,7 +19,7 @@ import time
 import torch
 
 from hydra_server.model import HydraModel, get_preset
-from hydra_server.model.training import compute_losses
+from hydra_server.training.objective import compute_losses
 
 
 def _time(fn, repeats: int, warmup: int = 2) -> float:

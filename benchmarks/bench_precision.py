@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from hydra_server.bench import build_planners, random_history
+from hydra_server.benchmarking.workloads import build_planners, random_history
 from hydra_server.model.config import get_preset
 from hydra_server.model.hydra import HydraModel
 from hydra_server.planning.types import Goal

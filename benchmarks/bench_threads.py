@@ -28,7 +28,7 @@ def _case(case: str, preset: str, repeats: int, threads: int | None) -> dict:
     import numpy as np
     import torch
 
-    from hydra_server.bench import random_history
+    from hydra_server.benchmarking.workloads import random_history
     from hydra_server.model import HydraModel, get_preset
     from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
     from hydra_server.planning.types import Goal

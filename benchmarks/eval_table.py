@@ -21,11 +21,12 @@ import time
 from pathlib import Path
 
 from hydra_client import HydraClient
+from hydra_client.requests import PLANNERS as SEARCH_PLANNERS
 from hydra_sim.cli import charge_latency
 from hydra_sim.evaluate import ABLATIONS, EXECUTORS, FOLLOW_MODES, MAX_TIME, OUTCOMES, REFERENCES, evaluate
 from hydra_sim.scene import FAMILIES, FOLLOW_FAMILIES
 
-PLANNERS = ("dlp", "cem", "mppi") + REFERENCES
+PLANNERS = tuple(SEARCH_PLANNERS) + REFERENCES
 SCENARIOS = FAMILIES + FOLLOW_FAMILIES
 # Path-following rows: follow-MODE follows the expert's route (hydra_sim.evaluate, --waypoint-spacing).
 FOLLOWERS = tuple(f"follow-{m}" for m in FOLLOW_MODES)
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
 
         torch.set_num_threads(args.threads)
 
-    from hydra_server.serving.cli import load_model
+    from hydra_server.model.loading import load_model
     from hydra_server.serving.server import create_server
 
     if args.plot:

@@ -31,6 +31,7 @@ import urllib.request
 import numpy as np
 
 from hydra_client import HydraClient, HydraError, observation
+from hydra_server.benchmarking.timing import percentile
 
 
 def _free_port() -> int:
@@ -45,12 +46,6 @@ def _rss_mib(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
-
-
-def _pct(xs, q):
-    if not xs:
-        return float("nan")
-    return float(np.percentile(np.asarray(xs), q))
 
 
 def _scrape(port: int) -> str:
@@ -237,10 +232,10 @@ def main(argv=None) -> int:
         "candidates": args.candidates,
         "drive_plans": sum(s.plans_accepted for s in sts),
         "drive_plans_per_s": round(sum(s.plans_accepted for s in sts) / elapsed, 2),
-        "drive_latency_ms": {q: round(_pct(drive_lat, p) * 1e3, 1) for q, p in (("p50", 50), ("p95", 95),
+        "drive_latency_ms": {q: round(percentile(drive_lat, p) * 1e3, 1) for q, p in (("p50", 50), ("p95", 95),
                                                                                 ("p99", 99))},
         "unary_plans": len(plan_lat), "unary_plans_per_s": round(len(plan_lat) / elapsed, 2),
-        "unary_latency_ms": {q: round(_pct(plan_lat, p) * 1e3, 1) for q, p in (("p50", 50), ("p95", 95),
+        "unary_latency_ms": {q: round(percentile(plan_lat, p) * 1e3, 1) for q, p in (("p50", 50), ("p95", 95),
                                                                                 ("p99", 99))},
         "observations_sent": sum(s.observations_sent for s in sts),
         "server_observations_dropped": int(_metric_sum(text, "hydra_observations_dropped_total")),

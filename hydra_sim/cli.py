@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from hydra_client.requests import PLANNERS
 from hydra_sim.scene import ALL_FAMILIES, FAMILIES, FOLLOW_FAMILIES
 
 
@@ -60,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--quiet", action="store_true")
     ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server")
     ev.add_argument("--server", help="HOST:PORT of a running hydra-server (not needed for expert/pursuit)")
-    ev.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi", "expert", "pursuit"),
+    ev.add_argument("--planner", default="dlp", choices=(*PLANNERS, "expert", "pursuit"),
                     help="expert = A* on the map (ceiling), pursuit = straight at the goal without a map (floor)")
     ev.add_argument("--scenario", default="obstructed", choices=FAMILIES + FOLLOW_FAMILIES)
     ev.add_argument("--follow", choices=("cfg", "sampling", "dlp"),

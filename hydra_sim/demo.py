@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from hydra_client import HydraClient
+from hydra_client.requests import PLANNERS
 from hydra_sim.evaluate import run_trial
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS
 
@@ -130,7 +131,7 @@ def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="hydra-demo", description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="demo", help="FILE, preset:NAME or demo (the shipped checkpoint)")
-    ap.add_argument("--planner", default="dlp", choices=("dlp", "cem", "mppi"))
+    ap.add_argument("--planner", default="dlp", choices=tuple(PLANNERS))
     ap.add_argument("--seed", type=int, default=7, help="obstructed scene seed")
     ap.add_argument("--out", default="hydra-demo.png")
     ap.add_argument("--device", default="auto")
@@ -139,7 +140,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     try:
-        from hydra_server.serving.cli import ModelLoadError, load_model
+        from hydra_server.model.loading import ModelLoadError, load_model
         from hydra_server.serving.server import create_server
     except ImportError as e:  # pragma: no cover - needs the [server] extra
         raise SystemExit(f"hydra-demo needs the server extra (pip install 'hydra-nav[server]'): {e}")

@@ -22,7 +22,7 @@ def tiny_model(tiny_config):
 
 
 def make_batch(config, batch_size=2, seed=0):
-    """A synthetic batch with the layout of hydra_server.model.training (metric, robot frame)."""
+    """A synthetic batch with the layout of hydra_server.training.objective (metric, robot frame)."""
     import torch
 
     g = torch.Generator().manual_seed(seed)

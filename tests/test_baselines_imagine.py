@@ -320,7 +320,7 @@ def test_imagine_validates_its_inputs_before_the_first_frame(model, history):
 # --- hydra-bench ------------------------------------------------------------------------------
 
 def test_bench_reports_times_and_ratios(tmp_path, capsys):
-    from hydra_server.bench import main
+    from hydra_server.benchmarking.cli import main
 
     out = tmp_path / "bench.json"
     # The plan-time section only (tests/test_bench.py runs every section); one thread: see there.
@@ -337,7 +337,7 @@ def test_bench_reports_times_and_ratios(tmp_path, capsys):
 
 
 def test_bench_runs_without_dlp(tmp_path):
-    from hydra_server.bench import main
+    from hydra_server.benchmarking.cli import main
 
     out = tmp_path / "bench.json"
     assert main(["--preset", "tiny", "--repeats", "1", "--planners", "cem,mppi", "--no-tune-malloc",

@@ -32,7 +32,7 @@ def _model(preset):
 
 @pytest.fixture(scope="module")
 def quick_report(tmp_path_factory, one_thread):
-    from hydra_server.bench import main
+    from hydra_server.benchmarking.cli import main
 
     out = tmp_path_factory.mktemp("bench") / "bench.json"
     assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--json", str(out)]) == 0
@@ -121,7 +121,7 @@ def test_analytic_decoder_pass_equals_flop_counter(preset, batch, h):
 
 
 def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
-    from hydra_server.bench import random_history
+    from hydra_server.benchmarking.workloads import random_history
     from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
     from hydra_server.planning.types import Goal
 
@@ -140,7 +140,7 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
 
 
 def test_compile_flag_warms_the_dlp_shapes_before_timing(tmp_path, one_thread, capsys):
-    from hydra_server.bench import main
+    from hydra_server.benchmarking.cli import main
 
     out = tmp_path / "bench.json"
     assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--sections", "planners", "--planners", "dlp",
@@ -153,7 +153,7 @@ def test_compile_flag_warms_the_dlp_shapes_before_timing(tmp_path, one_thread, c
 
 
 def test_precision_flag_runs_sections_and_roofline_in_bf16(tmp_path, one_thread):
-    from hydra_server.bench import main
+    from hydra_server.benchmarking.cli import main
 
     out = tmp_path / "bench.json"
     assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--sections",

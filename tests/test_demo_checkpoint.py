@@ -12,7 +12,7 @@ pytest.importorskip("torch", reason="the server needs torch (the [server] extra)
 pytest.importorskip("pybullet", reason="the scene renderer needs the [sim] extra")
 
 from hydra_client import HydraClient, observation  # noqa: E402
-from hydra_server.serving import cli  # noqa: E402
+from hydra_server.model import loading  # noqa: E402
 from hydra_server.serving.server import create_server  # noqa: E402
 from hydra_sim.scene import generate_scenario  # noqa: E402
 from hydra_sim.world import SimWorld  # noqa: E402
@@ -20,11 +20,11 @@ from hydra_sim.world import SimWorld  # noqa: E402
 
 @pytest.fixture(scope="module")
 def demo():
-    return cli.load_model("demo", "cpu")
+    return loading.load_model("demo", "cpu")
 
 
 def test_demo_is_shipped_small_and_trained(demo):
-    assert cli.DEMO_CHECKPOINT.stat().st_size < 40 * 2**20
+    assert loading.DEMO_CHECKPOINT.stat().st_size < 40 * 2**20
     assert demo.trained is True and demo.model.config.name == "small"
     meta = demo.metadata
     assert meta["stored_dtype"] == "float16"

@@ -9,7 +9,7 @@ pytest.importorskip("onnxscript")
 pytest.importorskip("onnxruntime")
 
 from hydra_client._proto import hydra_pb2 as pb  # noqa: E402
-from hydra_server.bench import build_planners, random_history  # noqa: E402
+from hydra_server.benchmarking.workloads import build_planners, random_history  # noqa: E402
 from hydra_server.model.onnx_runtime import OnnxModelError, export_onnx, main, use_onnxruntime  # noqa: E402
 from hydra_server.planning.types import Goal  # noqa: E402
 from test_server import TIMEOUT, ServerThread, floats, goal, history, tiny_model  # noqa: E402

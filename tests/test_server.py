@@ -31,7 +31,7 @@ from hydra_client._proto import hydra_pb2_grpc as pbg
 from hydra_server.model.checkpoint import save_checkpoint
 from hydra_server.model.config import get_preset
 from hydra_server.model.hydra import HydraModel
-from hydra_server.serving import cli
+from hydra_server.model import loading
 from hydra_server.serving.server import create_server
 
 K, H = 3, 4  # the tiny preset's context length and horizon
@@ -542,7 +542,7 @@ def test_cli_loads_a_checkpoint(tmp_path):
     path = save_checkpoint(model, tmp_path / "tiny.safetensors", {
         "dataset": "synthetic", "command": "hydra-train --data /home/alice/robot_data --out /srv/runs/r1.safetensors",
         "data": '{"dirs": ["/home/alice/robot_data"], "speed": "0.8 m/s", "split": "1/2"}'})
-    loaded = cli.load_model(str(path), "cpu")
+    loaded = loading.load_model(str(path), "cpu")
     assert loaded.trained is True and loaded.device == "cpu"
     assert loaded.metadata["dataset"] == "synthetic" and "model_config" not in loaded.metadata
     # The training machine's folders never reach a client; file names and units stay.
@@ -561,21 +561,21 @@ def test_cli_loads_a_checkpoint(tmp_path):
 
 def test_cli_preset_is_untrained_and_demo_not_shipped(caplog):
     with caplog.at_level(logging.WARNING, logger="hydra_server"):
-        loaded = cli.load_model("preset:tiny", "cpu")
+        loaded = loading.load_model("preset:tiny", "cpu")
     assert loaded.trained is False and loaded.model.config.name == "tiny"
     assert any(r.levelno == logging.WARNING and "untrained" in r.getMessage().lower() for r in caplog.records)
-    if not cli.DEMO_CHECKPOINT.exists():
-        with pytest.raises(cli.ModelLoadError, match="not shipped yet.*preset:small"):
-            cli.load_model("demo", "cpu")
+    if not loading.DEMO_CHECKPOINT.exists():
+        with pytest.raises(loading.ModelLoadError, match="not shipped yet.*preset:small"):
+            loading.load_model("demo", "cpu")
     else:  # the shipped file itself names no folder of the machine that trained it
         from hydra_server.model.checkpoint import ABSOLUTE_PATH, read_checkpoint_metadata
 
-        raw = read_checkpoint_metadata(cli.DEMO_CHECKPOINT)
+        raw = read_checkpoint_metadata(loading.DEMO_CHECKPOINT)
         assert [k for k, v in raw.items() if ABSOLUTE_PATH.search(v)] == []
-    with pytest.raises(cli.ModelLoadError, match="unknown preset"):
-        cli.load_model("preset:nope", "cpu")
-    with pytest.raises(cli.ModelLoadError, match="not found"):
-        cli.load_model("/nonexistent/model.safetensors", "cpu")
+    with pytest.raises(loading.ModelLoadError, match="unknown preset"):
+        loading.load_model("preset:nope", "cpu")
+    with pytest.raises(loading.ModelLoadError, match="not found"):
+        loading.load_model("/nonexistent/model.safetensors", "cpu")
 
 
 def test_cli_serves_and_exits_cleanly_on_sigterm():

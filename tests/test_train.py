@@ -89,7 +89,7 @@ def test_resume_continues_exactly(first_run, data_dir, tmp_path):
 
     # The optimizer file holds the AdamW state at step 170, tensors only.
     model = load_checkpoint(resumed.checkpoint)
-    from hydra_server.model.training import build_optimizer
+    from hydra_server.training.objective import build_optimizer
 
     opt = build_optimizer(model)
     ometa, extra = load_optimizer_state(opt, model, optimizer_path(resumed.checkpoint))
@@ -108,7 +108,7 @@ def test_curriculum_is_laid_out_over_the_run_and_precision_recorded(first_run):
 
 def test_curriculum_clock_reaches_the_end_of_warmup():
     from hydra_server.model.config import get_preset
-    from hydra_server.model.training import curriculum_probabilities
+    from hydra_server.training.objective import curriculum_probabilities
 
     c = get_preset("small")
     # 3 epochs laid out as the whole schedule: at half an epoch the curriculum is past warm-up.
@@ -176,7 +176,7 @@ def test_resume_without_optimizer_file_starts_fresh(first_run, data_dir, tmp_pat
 
 
 def test_optimizer_state_round_trip(tiny_model, tiny_batch, tmp_path):
-    from hydra_server.model.training import build_optimizer, optimizer_step
+    from hydra_server.training.objective import build_optimizer, optimizer_step
 
     opt = build_optimizer(tiny_model)
     optimizer_step(tiny_model, opt, tiny_batch, generator=torch.Generator().manual_seed(0))

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from hydra_server.model.training import (build_optimizer, compute_losses, curriculum_probabilities,
+from hydra_server.training.objective import (build_optimizer, compute_losses, curriculum_probabilities,
                                          optimizer_step, sample_mask_states)
 
 

@@ -1,4 +1,4 @@
-"""The ``hydra-bench`` harness, split by what each part measures (the CLI is :mod:`hydra_server.bench`):
+"""The ``hydra-bench`` harness (the command is :mod:`.cli`), split by what each part measures:
 
 - :mod:`.flops`: the analytic matmul-FLOP count of one DLP plan from the model's shapes, a
   ``FlopCounterMode`` cross-check that also counts the CPU attention kernel, and the measured
@@ -7,4 +7,7 @@
   outside the planner, and the DLP stage breakdown built from those calls.
 - :mod:`.serving`: a loopback gRPC server in a background thread, the Plan-over-gRPC overhead, R
   concurrent robots, and the robot-side cost of building a request.
+- :mod:`.workloads`: the paper's search budget, a synthetic history and the planners (through
+  :mod:`hydra_server.planning.registry`, as the server builds them).
+- :mod:`.timing`: the device barrier and percentile every benchmark times with.
 """

@@ -41,6 +41,8 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
+from .timing import sync
+
 __all__ = ["ATTENTION_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
            "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops", "dlp_plan_flops",
            "matmul_gflops"]
@@ -169,11 +171,6 @@ def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_g
 
 # --- hardware --------------------------------------------------------------------------------
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repeats: int = 5,
                   dtype: torch.dtype = torch.float32) -> dict:
     """Best-of-``repeats`` throughput of one n x n x n ``torch.mm`` in ``dtype`` (float32, or
@@ -187,13 +184,13 @@ def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repe
     out = torch.empty(n, n, device=dev, dtype=dtype)
     for _ in range(2):
         torch.mm(a, b, out=out)
-    _sync(dev)
+    sync(dev)
     best = float("inf")
     for _ in range(max(1, repeats)):
-        _sync(dev)
+        sync(dev)
         t0 = time.perf_counter()
         torch.mm(a, b, out=out)
-        _sync(dev)
+        sync(dev)
         best = min(best, time.perf_counter() - t0)
     rep = {"gflops": 2 * n ** 3 / best / 1e9, "n": n, "best_ms": best * 1e3, "repeats": repeats,
            "dtype": str(dtype).removeprefix("torch."), "threads": torch.get_num_threads()}

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import torch
 
 from .flops import counting
+from .timing import sync
 
 __all__ = ["Call", "ModelProbe", "dlp_stages", "PROBED_METHODS"]
 
@@ -87,10 +88,6 @@ class ModelProbe:
         self._depth = 0
         self._counter = None
 
-    def _sync(self) -> None:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-
     def _flops_now(self) -> int:
         return int(self._counter.get_total_flops()) if self._counter is not None else 0
 
@@ -100,10 +97,10 @@ class ModelProbe:
                 return fn(*args, **kwargs)
             self._depth += 1
             try:
-                self._sync()
+                sync(self.device)
                 f0, t0 = self._flops_now(), time.perf_counter()
                 out = fn(*args, **kwargs)
-                self._sync()
+                sync(self.device)
                 t1, f1 = time.perf_counter(), self._flops_now()
             finally:
                 self._depth -= 1

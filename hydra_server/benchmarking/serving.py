@@ -37,14 +37,12 @@ import time
 import numpy as np
 import torch
 
+from .timing import percentile
+
 __all__ = ["LoopbackServer", "synthetic_observations", "plan_request", "grpc_overhead", "concurrency",
            "client_cost"]
 
 GOAL_XY = (6.0, 1.0)
-
-
-def _pct(xs, q: float) -> float:
-    return float(np.percentile(np.asarray(xs, dtype=float), q)) if len(xs) else float("nan")
 
 
 class LoopbackServer:
@@ -181,7 +179,7 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
         # after sitting idle as long as a plan takes (threads parked, caches cold): the part of
         # the overhead that is the host's wake-up, not this server's work.
         floor, floor_idle = [], []
-        for gap, out in ((0.0, floor), (min(1.0, _pct(remote, 50) / 1e3), floor_idle)):
+        for gap, out in ((0.0, floor), (min(1.0, percentile(remote, 50) / 1e3), floor_idle)):
             for _ in range(3 if gap else 20):
                 if gap:
                     time.sleep(gap)
@@ -190,30 +188,30 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
                 out.append((time.perf_counter() - t0) * 1e3)
     paired = [r - lo for lo, r in zip(local, remote)]
     transport = [r - s for r, s in zip(remote, server_total)]
-    p50_l, p50_r = _pct(local, 50), _pct(remote, 50)
+    p50_l, p50_r = percentile(local, 50), percentile(remote, 50)
     return {
         "repeats": repeats, "iterations_done": sorted(iters),
         "request_bytes": req.ByteSize(),
         "in_process_ms": local, "grpc_ms": remote, "server_total_ms": server_total,
-        "in_process_ms_p50": p50_l, "in_process_ms_p95": _pct(local, 95),
-        "grpc_ms_p50": p50_r, "grpc_ms_p95": _pct(remote, 95),
-        "server_total_ms_p50": _pct(server_total, 50),
+        "in_process_ms_p50": p50_l, "in_process_ms_p95": percentile(local, 95),
+        "grpc_ms_p50": p50_r, "grpc_ms_p95": percentile(remote, 95),
+        "server_total_ms_p50": percentile(server_total, 50),
         # Headline: the median of the per-pair differences (each pair ran back to back, so load
         # drift between pairs cancels); on a busy machine it is steadier than the next one.
-        "overhead_ms_p50": _pct(paired, 50),
-        "overhead_pct": 100.0 * _pct(paired, 50) / p50_l if p50_l > 0 else None,
+        "overhead_ms_p50": percentile(paired, 50),
+        "overhead_pct": 100.0 * percentile(paired, 50) / p50_l if p50_l > 0 else None,
         # Round trip minus the server's decode and model-worker job for the same call: what the
         # RPC adds (serialisation both ways, HTTP/2, handler, hand-offs to the decode pool and the
         # worker, reply packing). Exact per call, so it resolves a 2 ms budget that the paired
         # difference of two ~0.3 s plans (run-to-run noise of several ms) cannot.
         "overhead_per_call_ms": per_call,
-        "overhead_per_call_ms_p50": _pct(per_call, 50),
-        "overhead_per_call_ms_p95": _pct(per_call, 95),
-        "empty_rpc_ms_p50": _pct(floor, 50), "empty_rpc_after_idle_ms_p50": _pct(floor_idle, 50),
+        "overhead_per_call_ms_p50": percentile(per_call, 50),
+        "overhead_per_call_ms_p95": percentile(per_call, 95),
+        "empty_rpc_ms_p50": percentile(floor, 50), "empty_rpc_after_idle_ms_p50": percentile(floor_idle, 50),
         # The difference of the two medians.
         "overhead_median_diff_ms": p50_r - p50_l,
         # Client round trip minus the server's own receive-to-reply time: serialisation + HTTP/2.
-        "transport_ms_p50": _pct(transport, 50),
+        "transport_ms_p50": percentile(transport, 50),
     }
 
 
@@ -266,9 +264,9 @@ def _robots_level(server: LoopbackServer, R: int, per_robot: int, call) -> dict:
     return {
         "robots": R, "plans": len(pooled), "plans_per_robot": per_robot, "wall_s": wall,
         "plans_per_s": len(pooled) / wall if wall > 0 else float("nan"),
-        "latency_ms_p50": _pct(pooled, 50), "latency_ms_p95": _pct(pooled, 95),
-        "robot_latency_ms_p50": [_pct(xs, 50) for xs in lat],
-        "server_queue_ms_p50": _pct(queue_ms, 50), "server_total_ms_p50": _pct(server_ms, 50),
+        "latency_ms_p50": percentile(pooled, 50), "latency_ms_p95": percentile(pooled, 95),
+        "robot_latency_ms_p50": [percentile(xs, 50) for xs in lat],
+        "server_queue_ms_p50": percentile(queue_ms, 50), "server_total_ms_p50": percentile(server_ms, 50),
     }
 
 

@@ -136,7 +136,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     from ..planning import DiscreteLatentPlanner, Goal, History
     from ..planning.costs import visual_entropy, visual_quantisation_error
     from .tokenizer import patchify
-    from .training import compute_losses
+    from ..training.objective import compute_losses
 
     if len(dataset) == 0:
         raise ValueError("data: no window of K history and H future frames in the held-out trajectories")

@@ -230,14 +230,6 @@ class HydraModel(nn.Module):
                                                generator)  # (B*h, P, patch_dim)
         return unpatchify(patches.reshape(B, h, P, c.patch_dim), c.patch_size, c.latent_channels)
 
-    # --- training -----------------------------------------------------------------------------
-    def training_step(self, batch: dict[str, torch.Tensor], epoch: float = 1.0,
-                      generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Losses for one batch; see :func:`hydra_server.model.training.compute_losses`."""
-        from .training import compute_losses
-
-        return compute_losses(self, batch, epoch=epoch, generator=generator)
-
     # --- bookkeeping --------------------------------------------------------------------------
     def trainable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)

@@ -122,11 +122,11 @@ def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int
     """:func:`~.health.health_report` of a checkpoint file (or ``demo``) on the trajectories in
     ``data``, plus ``sim_scenes`` obstacle probes (:mod:`hydra_sim.probes`, when the simulator is
     installed), as a JSON-serialisable dict with its release-gate failures."""
-    from ..serving.cli import DEMO_CHECKPOINT
     from .checkpoint import load_checkpoint
     from .health import gate_failures, gate_values, health_report, load_health_data
+    from .loading import checkpoint_path
 
-    path = DEMO_CHECKPOINT if checkpoint == "demo" else checkpoint
+    path = checkpoint_path(checkpoint)
     model = load_checkpoint(path, device="cpu").eval()
     with torch.no_grad():
         dataset, frames = load_health_data(model, data, split=split, latent_store=latent_store)

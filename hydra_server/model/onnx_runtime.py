@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="DIR")
     ap.add_argument("--opset", type=int, default=None)
     args = ap.parse_args(argv)
-    from ..serving.cli import ModelLoadError, load_model
+    from .loading import ModelLoadError, load_model
 
     try:
         loaded = load_model(args.checkpoint, "cpu")

@@ -20,89 +20,13 @@ import asyncio
 import logging
 import signal
 import sys
-from dataclasses import dataclass, field
-from pathlib import Path
 
+from ..model.loading import LoadedModel, ModelLoadError, load_model
 from .worker import run_in_fresh_thread
 
-__all__ = ["main", "load_model", "LoadedModel", "resolve_device", "DEMO_CHECKPOINT"]
+__all__ = ["main"]
 
 log = logging.getLogger("hydra_server")
-
-DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "demo.safetensors"
-# Checkpoint metadata not echoed in ModelInfo: the configs are large JSON the other fields already
-# describe.
-_METADATA_HIDDEN = ("model_config", "vae_config")
-
-
-class ModelLoadError(Exception):
-    """The --checkpoint/--device arguments do not give a usable model (message says why)."""
-
-
-@dataclass
-class LoadedModel:
-    model: object  # HydraModel, on its device, eval mode
-    trained: bool
-    source: str  # what was loaded, for logs
-    device: str
-    metadata: dict[str, str] = field(default_factory=dict)
-
-
-def resolve_device(name: str) -> str:
-    """``auto`` -> ``cuda`` when available else ``cpu``; ``cuda`` without CUDA is an error."""
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ModelLoadError(f"--device {name}: CUDA is not available on this machine (use --device cpu)")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise ModelLoadError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
-    return name
-
-
-def load_model(spec: str, device: str = "auto", *, seed: int = 0) -> LoadedModel:
-    """``--checkpoint`` -> a model ready to serve.
-
-    - ``preset:NAME``: a randomly initialised preset (seeded, so runs are reproducible); reported
-      as untrained everywhere (ModelInfo.trained false, a WARNING here).
-    - ``demo``: the checkpoint shipped at ``hydra_server/assets/demo.safetensors``.
-    - anything else: a ``.safetensors`` checkpoint file (never a pickle; see model.checkpoint).
-    """
-    if spec == "demo" and not DEMO_CHECKPOINT.is_file():  # checked first: no torch import to say so
-        raise ModelLoadError(f"--checkpoint demo: the demo checkpoint is not shipped yet ({DEMO_CHECKPOINT} "
-                             f"does not exist); use --checkpoint preset:small for an untrained model, or a "
-                             f".safetensors file")
-    import torch
-
-    from ..model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata, redact_paths
-    from ..model.config import get_preset
-    from ..model.hydra import HydraModel
-
-    dev = resolve_device(device)
-    if spec.startswith("preset:"):
-        name = spec[len("preset:"):]
-        try:
-            config = get_preset(name)
-        except ValueError as e:
-            raise ModelLoadError(f"--checkpoint {spec}: {e}") from None
-        torch.manual_seed(seed)
-        model = HydraModel(config).to(dev).eval()
-        log.warning("serving preset %r with RANDOM weights: plans are meaningless (untrained model)", name)
-        return LoadedModel(model, False, spec, dev, {"source": spec, "trained": "false"})
-    path = DEMO_CHECKPOINT if spec == "demo" else Path(spec)
-    try:
-        metadata = read_checkpoint_metadata(path)
-        model = load_checkpoint(path, device=dev)
-    except CheckpointError as e:
-        raise ModelLoadError(str(e)) from None
-    # Every client reads this (GetModelInfo): no folder of the machine that trained it.
-    shown = {k: redact_paths(v) for k, v in metadata.items() if k not in _METADATA_HIDDEN}
-    # A checkpoint is trained unless its producer said otherwise.
-    trained = metadata.get("trained", "true").lower() not in ("false", "0", "no")
-    if not trained:
-        log.warning("checkpoint %s says it is untrained (metadata trained=%s)", path, metadata.get("trained"))
-    return LoadedModel(model, trained, str(path), dev, shown)
 
 
 def _parser() -> argparse.ArgumentParser:

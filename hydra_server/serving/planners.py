@@ -1,15 +1,10 @@
 """Request options -> a configured planner: which planner, its N/B/horizon/weights, code
 constraints and seed (proto ``PlanOptions``, ``FollowMode``, ``omega``).
 
-Zero/unset option fields keep each planner's defaults (the paper's N=3, B=18, H). Limits are
+Zero/unset option fields keep each planner's defaults; the planner itself comes from
+:mod:`hydra_server.planning.registry`, which says which options apply to which planner. Limits are
 checked here, in the handler, so a bad request is INVALID_ARGUMENT before it takes a queue slot.
-Which options apply to which planner:
-
-- DLP: iterations, candidates, horizon, weights (Eq. kpc), constraints, seed.
-- CEM / MPPI baselines: iterations, candidates, horizon, constraints, seed (their costs have no
-  KPC weights: the baselines are measured as published, so ``weights`` is ignored).
-- CFG / SAMPLING path following: candidates, horizon, constraints, seed, omega; a single pass, so
-  ``iterations`` and ``weights`` do not apply.
+Constraints and the seed apply to every planner.
 """
 
 from __future__ import annotations
@@ -24,13 +19,13 @@ from hydra_client._proto import hydra_pb2
 from ..planning.base import Planner
 from ..planning.costs import KPCWeights
 from ..planning.motion import CodeConstraints, CodeMotionTable
+from ..planning.registry import FOLLOWERS, PLANNERS, build_planner
 from .wire import WireError, check_enum
 
 __all__ = ["PlannerFactory", "PlannerChoice", "PLANNERS", "FOLLOW_MODES", "MAX_ITERATIONS", "MAX_CANDIDATES",
            "MAX_CANDIDATE_EVALUATIONS"]
 
-PLANNERS = ("dlp", "cem", "mppi")
-FOLLOW_MODES = ("cfg", "sampling")
+FOLLOW_MODES = FOLLOWERS
 # Request-size limits: far above the paper's 3 x 18 (DLP) and 33 (path following), low enough
 # that one request cannot hold the model worker for minutes or exhaust device memory.
 MAX_ITERATIONS = 64
@@ -120,10 +115,9 @@ class PlannerFactory:
         except ValueError as e:
             raise WireError(field, str(e)) from None
 
-    @staticmethod
-    def _build(cls, config_cls, model, motion, field: str, **kw):
+    def _build(self, name: str, field: str, **overrides) -> Planner:
         try:
-            return cls(model, config_cls(**{k: v for k, v in kw.items() if v is not None}), motion)
+            return build_planner(name, self.model, self.motion, **overrides)
         except ValueError as e:  # the planner configs name their own field (e.g. "dlp.horizon=...")
             raise WireError(field, str(e)) from None
 
@@ -134,17 +128,11 @@ class PlannerFactory:
         c = self._common(options, field)
         args = dict(iterations=c["iterations"], candidates=c["candidates"], horizon=c["horizon"])
         if kind == hydra_pb2.PLANNER_CEM:
-            from ..planning.cem import CEMConfig, CEMPlanner
-            if args["candidates"] is not None:  # keep the default elite fraction valid for small B
-                args["elites"] = max(1, min(CEMConfig.elites, args["candidates"] // 2 or 1))
-            planner = self._build(CEMPlanner, CEMConfig, self.model, self.motion, field, **args)
+            planner = self._build("cem", field, **args)
         elif kind == hydra_pb2.PLANNER_MPPI:
-            from ..planning.mppi import MPPIConfig, MPPIPlanner
-            planner = self._build(MPPIPlanner, MPPIConfig, self.model, self.motion, field, **args)
+            planner = self._build("mppi", field, **args)
         else:
-            from ..planning.dlp import DLPConfig, DiscreteLatentPlanner
-            planner = self._build(DiscreteLatentPlanner, DLPConfig, self.model, self.motion, field,
-                                  weights=self._weights(options, f"{field}.weights"), **args)
+            planner = self._build("dlp", field, weights=self._weights(options, f"{field}.weights"), **args)
         return PlannerChoice(planner, c["constraints"], c["generator"], c["budget_s"])
 
     def for_follow(self, mode: int, omega: float, options: hydra_pb2.PlanOptions, *, mode_field: str = "mode",
@@ -156,12 +144,6 @@ class PlannerFactory:
             raise WireError(omega_field, f"expected a guidance scale in (0, {MAX_OMEGA:g}] (0 = default 1.0), "
                                          f"got {omega}")
         c = self._common(options, field)
-        args = dict(num_candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
-        if kind == hydra_pb2.FOLLOW_MODE_CFG:
-            from ..planning.cfg import CFGConfig, CFGPathFollower
-            planner = self._build(CFGPathFollower, CFGConfig, self.model, self.motion, field, **args)
-        else:
-            from ..planning.sampling import SamplingConfig, SamplingPathFollower
-            planner = self._build(SamplingPathFollower, SamplingConfig, self.model, self.motion,
-                                  field, **args)
+        planner = self._build("cfg" if kind == hydra_pb2.FOLLOW_MODE_CFG else "sampling", field,
+                              candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
         return PlannerChoice(planner, c["constraints"], c["generator"], c["budget_s"])

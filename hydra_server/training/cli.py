@@ -143,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         preset = args.preset if args.preset is not None else (None if args.resume or args.init else "small")
         if args.init == "demo":
-            from ..serving.cli import DEMO_CHECKPOINT
+            from ..model.loading import DEMO_CHECKPOINT
 
             args.init = str(DEMO_CHECKPOINT)
         result = train(preset, args.data, args.out, minutes=args.minutes, steps=args.steps, resume=args.resume,

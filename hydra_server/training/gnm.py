@@ -52,7 +52,7 @@ future frames t+1..t+H, so t runs over K..T-H (t >= K because the history's firs
 a_{t-K} is the command executed after frame t-K). Poses are expressed in the robot frame of
 frame t (:func:`hydra_server.model.geometry.to_frame`): the newest history pose is the origin.
 History actions are a_{t-K}..a_{t-1}, future actions a_t..a_{t+H-1}; the batch keys are exactly
-those of :mod:`hydra_server.model.training`. As in GNM's data processing, a window in which the
+those of :mod:`hydra_server.training.objective`. As in GNM's data processing, a window in which the
 robot drives backwards (a future step's forward displacement below -0.05 m) is dropped; the
 dataset counts them (:attr:`GNMDataset.dropped_backward`).
 
@@ -681,7 +681,7 @@ class GNMDataset(torch.utils.data.Dataset):
 
     def batch(self, indices: Sequence[int] | torch.Tensor, device: str | torch.device | None = None
               ) -> dict[str, torch.Tensor]:
-        """Windows ``indices`` as one batch in the layout of :mod:`hydra_server.model.training`."""
+        """Windows ``indices`` as one batch in the layout of :mod:`hydra_server.training.objective`."""
         K, H = self.K, self.H
         g, hist, fut = self._frame_indices(indices)
         out = self.kinematics(indices)

@@ -12,8 +12,8 @@ What :func:`train` does, in order:
    so a checkpoint rebuilds exactly this VAE.
 3. Encodes every frame once into an in-memory :class:`~.gnm.LatentCache` (float16), so the
    training loop never runs the VAE.
-4. Trains with :func:`~hydra_server.model.training.build_optimizer` (AdamW, lr/weight decay from
-   the config) and :func:`~hydra_server.model.training.optimizer_step` (gradient accumulation by
+4. Trains with :func:`~hydra_server.training.objective.build_optimizer` (AdamW, lr/weight decay from
+   the config) and :func:`~hydra_server.training.objective.optimizer_step` (gradient accumulation by
    the config's ``grad_accum_steps`` when > 1), under bf16 autocast where the device runs
    it natively (``precision``). The curriculum epoch is 1 + (samples seen / training windows) x
    epochs / ``schedule_epochs``: the curriculum is laid out over the planned run, so its warm-up
@@ -23,7 +23,7 @@ What :func:`train` does, in order:
    bounded by minutes has no known end) or a cosine decay to 10 % of the peak at the last step
    (``schedule="cosine"``, needs ``steps``; on resume it spans step 0 to the new last step).
 5. Every ``val_every`` steps (and before the first and after the last), computes the validation
-   losses: :func:`~hydra_server.model.training.compute_losses` in eval mode (no dropout, no EMA
+   losses: :func:`~hydra_server.training.objective.compute_losses` in eval mode (no dropout, no EMA
    codebook updates), under ``no_grad``, on a fixed set of validation windows, with a generator
    reseeded each time and the end-of-curriculum mask distribution, so successive numbers are
    comparable.
@@ -76,11 +76,12 @@ from ..model.checkpoint import load_checkpoint, read_checkpoint_metadata, save_c
 from ..model.config import PRESETS, HydraConfig, get_preset
 from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
-from ..model.training import build_optimizer, compute_losses, optimizer_step
+from ..model.loading import resolve_device
 from ..model.vae import VAEAdapter
 from ..model.vq import VectorQuantizer
 from ..serving.precision import autocast_context, resolve_precision
 from .gnm import GNMDataset, LatentCache, Trajectory, load_frames, load_trajectories, split_trajectories
+from .objective import build_optimizer, compute_losses, optimizer_step
 from .vae_fit import fit_vae
 
 __all__ = ["TrainResult", "train", "optimizer_path", "save_optimizer_state", "load_optimizer_state",
@@ -129,17 +130,6 @@ class TrainResult:
 
 
 # --- small helpers ---------------------------------------------------------------------------------
-def resolve_device(device: str | torch.device = "auto") -> torch.device:
-    if str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise TrainError(f"device={str(device)!r}: CUDA is not available on this machine")
-    if dev.type not in ("cpu", "cuda"):
-        raise TrainError(f"device={str(device)!r} is not supported: expected auto, cpu or cuda")
-    return dev
-
-
 def optimizer_path(checkpoint: str | os.PathLike[str]) -> Path:
     """``OUT.safetensors`` -> ``OUT.optim.safetensors``."""
     p = Path(checkpoint)
@@ -798,7 +788,7 @@ def _accumulated_step(model: HydraModel, optimizer: torch.optim.Optimizer, datas
     for i in range(accum):
         batch = dataset.batch(sampler.indices(samples_seen + i * B, B), device=device)
         with autocast():
-            losses = model.training_step(batch, epoch=epoch, generator=generator)
+            losses = compute_losses(model, batch, epoch=epoch, generator=generator)
         (losses["loss"] / accum).backward()
         for k, v in losses.items():
             sums[k] = sums.get(k, 0.0) + float(v.detach()) / accum

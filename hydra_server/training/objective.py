@@ -27,13 +27,13 @@ from typing import TYPE_CHECKING
 import torch
 import torch.nn.functional as F
 
-from .flow import flow_matching_loss, flow_path
-from .geometry import poses_to_deltas
-from .tokenizer import patchify
+from ..model.flow import flow_matching_loss, flow_path
+from ..model.geometry import poses_to_deltas
+from ..model.tokenizer import patchify
 
 if TYPE_CHECKING:
-    from .config import HydraConfig
-    from .hydra import HydraModel
+    from ..model.config import HydraConfig
+    from ..model.hydra import HydraModel
 
 __all__ = ["MASK_STATES", "curriculum_probabilities", "sample_mask_states", "compute_losses", "build_optimizer",
            "optimizer_step"]
@@ -180,7 +180,7 @@ def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch:
     model.train()
     optimizer.zero_grad(set_to_none=True)
     with autocast():
-        losses = model.training_step(batch, epoch=epoch, generator=generator)
+        losses = compute_losses(model, batch, epoch=epoch, generator=generator)
     losses["loss"].backward()
     torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], model.config.grad_clip)
     optimizer.step()

@@ -13,19 +13,19 @@ planner decodes, not on the weights) and one device:
 2. **stages**: DLP's plan split into VAE encode, history encode, prior decode, each search
    iteration (its batched decoder pass, and the scoring around it), the winner's flow decode;
    timed from outside the planner by wrapping the model methods it calls
-   (:mod:`.benchmarking.probe`), synchronising CUDA around each.
+   (:mod:`.probe`), synchronising CUDA around each.
 3. **sweep**: DLP plan time against B (6, 18, 54), N (1, 3, 6) and h (1/3, 2/3 and all of the
    preset's horizon: 4, 8, 12 for H = 12), one factor at a time around N x B x h above, with a
    least-squares line per factor (ms per candidate / iteration / step, and the intercept).
 4. **roofline**: the matmul FLOPs of one DLP plan counted analytically from the model's shapes
-   (:mod:`.benchmarking.flops`), cross-checked against ``FlopCounterMode`` over the same plan,
+   (:mod:`.flops`), cross-checked against ``FlopCounterMode`` over the same plan,
    divided by the float32 matmul rate measured here -> ``roofline_ms``; ``roofline_ratio`` =
    p50 plan time / roofline_ms (1 = every FLOP at matmul peak).
 5. **grpc**: the same DLP request in-process and over loopback gRPC, interleaved;
    ``grpc_overhead_ms_p50`` = the median over calls of round trip - (server decode + model-worker
    job), the same work the in-process path does, from the same call; the median of the per-pair
    differences (``grpc.overhead_ms_p50``) estimates the same thing through two plans' noise
-   (:mod:`.benchmarking.serving`).
+   (:mod:`.serving`).
 6. **concurrency**: R = 1, 2, 4, 8 robots (threads) calling Plan back to back on one in-process
    server: plans/s and per-plan latency p50/p95.
 7. **client**: robot-side cost of an observation (JPEG of an S x S frame) and of building and
@@ -51,75 +51,17 @@ import time
 import numpy as np
 import torch
 
-from .serving.worker import run_in_fresh_thread
+from ..model.loading import ModelLoadError, resolve_device
+from ..planning.registry import PLANNERS, build_planner
+from ..serving.worker import run_in_fresh_thread
+from .timing import percentile, sync
+from .workloads import PAPER_CANDIDATES, PAPER_HORIZON, PAPER_ITERATIONS, build_planners, random_history
 
-__all__ = ["build_planners", "random_history", "run_bench", "format_report", "main", "SECTIONS", "PLANNERS"]
+__all__ = ["run_bench", "format_report", "main", "SECTIONS"]
 
-# Table global_planning: the same search budget for every planner.
-PAPER_ITERATIONS, PAPER_CANDIDATES, PAPER_HORIZON = 3, 18, 12
-PLANNERS = ("dlp", "cem", "mppi")
 SECTIONS = ("planners", "stages", "sweep", "roofline", "grpc", "concurrency", "client")
 DLP_SECTIONS = ("stages", "sweep", "roofline", "grpc", "concurrency")
 STAGES = ("setup", "vae_encode", "history_encode", "prior_decode", "search", "flow_decode", "finish")
-
-
-def random_history(config, device, generator: torch.Generator, images: bool = False):
-    """K random latents (or, with ``images``, K random frames in [0, 1], which the plan then
-    VAE-encodes) with a straight 0.5 m/s drive as the pose/action history (robot frame at t)."""
-    from .planning.types import History
-
-    K, C, L, dt = config.context_length, config.latent_channels, config.latent_size, config.dt
-    v = 0.5
-    x = -v * dt * torch.arange(K - 1, -1, -1, dtype=torch.float32)  # (K,) last = origin
-    poses = torch.stack([x, torch.zeros(K), torch.zeros(K)], dim=-1)  # (K, 3)
-    actions = torch.tensor([[v, 0.0]]).expand(K, 2).clone()  # (K, 2)
-    if images:
-        S = config.image_size
-        frames = torch.rand(K, 3, S, S, generator=generator)
-        return History(poses=poses.to(device), actions=actions.to(device), images=frames.to(device))
-    latents = torch.randn(K, C, L, L, generator=generator)
-    return History(poses=poses.to(device), actions=actions.to(device), latents=latents.to(device))
-
-
-def build_planners(model, names, iterations: int, candidates: int, horizon: int) -> dict:
-    """The requested planners on one model, sharing one code motion table. DLP is imported lazily:
-    the baselines do not depend on it."""
-    from .planning.motion import CodeMotionTable
-
-    motion = CodeMotionTable(model)
-    out = {}
-    for name in names:
-        if name == "dlp":
-            out[name] = _dlp(model, iterations, candidates, horizon, motion)
-        elif name == "cem":
-            from .planning.cem import CEMConfig, CEMPlanner
-
-            out[name] = CEMPlanner(model, CEMConfig(iterations=iterations, candidates=candidates,
-                                                    horizon=horizon, elites=min(4, candidates)), motion=motion)
-        elif name == "mppi":
-            from .planning.mppi import MPPIConfig, MPPIPlanner
-
-            # VertiFormer's MPPI runs one iteration (Table global_planning), whatever N the others use.
-            out[name] = MPPIPlanner(model, MPPIConfig(candidates=candidates, horizon=horizon), motion=motion)
-        else:
-            raise ValueError(f"planners: unknown planner {name!r}: expected some of {', '.join(PLANNERS)}")
-    return out
-
-
-def _dlp(model, iterations: int, candidates: int, horizon: int, motion=None):
-    from .planning.dlp import DiscreteLatentPlanner, DLPConfig
-
-    return DiscreteLatentPlanner(model, DLPConfig(iterations=iterations, candidates=candidates, horizon=horizon),
-                                 motion=motion)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _pct(xs, q: float) -> float:
-    return float(np.percentile(np.asarray(xs, dtype=float), q))
 
 
 def _time_plans(planner, history, goal, dev, repeats: int, warmup: int, seed: int):
@@ -127,10 +69,10 @@ def _time_plans(planner, history, goal, dev, repeats: int, warmup: int, seed: in
     gen = torch.Generator().manual_seed(seed)
     runs, plan = [], None
     for r in range(warmup + repeats):
-        _sync(dev)
+        sync(dev)
         t0 = time.perf_counter()
         plan = planner.plan(history, goal, generator=gen)
-        _sync(dev)
+        sync(dev)
         if r >= warmup:
             runs.append((time.perf_counter() - t0) * 1e3)
     return runs, plan
@@ -144,18 +86,18 @@ def _log(progress, msg: str) -> None:
 # --- sections ------------------------------------------------------------------------------------
 
 def _stages(model, planner, history, goal, dev, repeats: int, warmup: int, seed: int) -> dict:
-    """Median stage times over ``repeats`` probed plans (see :mod:`.benchmarking.probe`)."""
-    from .benchmarking.probe import ModelProbe, dlp_stages
+    """Median stage times over ``repeats`` probed plans (see :mod:`.probe`)."""
+    from .probe import ModelProbe, dlp_stages
 
     gen = torch.Generator().manual_seed(seed)
     runs = []
     with ModelProbe(model) as probe:
         for r in range(warmup + repeats):
             probe.reset()
-            _sync(dev)
+            sync(dev)
             t0 = time.perf_counter()
             plan = planner.plan(history, goal, generator=gen)
-            _sync(dev)
+            sync(dev)
             t1 = time.perf_counter()
             if r >= warmup:
                 runs.append(dlp_stages(probe.calls, t0, t1, plan.iterations_done))
@@ -175,7 +117,7 @@ def _count_plan(model, planner, history, goal, seed: int) -> dict:
     stock FlopCounterMode's total of the same plan (which misses CPU attention)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from .benchmarking.probe import ModelProbe, dlp_stages
+    from .probe import ModelProbe, dlp_stages
 
     with ModelProbe(model, count_flops=True) as probe:
         t0 = time.perf_counter()
@@ -193,8 +135,8 @@ def _count_plan(model, planner, history, goal, seed: int) -> dict:
 def _roofline(model, planner, history, goal, dev, seed: int, *, iterations: int, candidates: int, horizon: int,
               horizon_cap: int, image_goal: bool, matmul_n: int | None, matmul_repeats: int,
               matmul_dtype: torch.dtype = torch.float32) -> dict:
-    from .benchmarking.flops import dlp_plan_flops, matmul_gflops
-    from .model.config import get_preset
+    from ..model.config import get_preset
+    from .flops import dlp_plan_flops, matmul_gflops
 
     counted = _count_plan(model, planner, history, goal, seed)
     cs = counted["stages"]
@@ -231,8 +173,8 @@ def _sweep(model, history, goal, dev, *, base: tuple[int, int, int], grid: dict,
 
     def point(N, B, h):
         if (N, B, h) not in cache:
-            runs, _ = _time_plans(_dlp(model, N, B, h), history, goal, dev, repeats, warmup, seed)
-            cache[(N, B, h)] = (_pct(runs, 50), _pct(runs, 95))
+            runs, _ = _time_plans(build_planner("dlp", model, iterations=N, candidates=B, horizon=h), history, goal, dev, repeats, warmup, seed)
+            cache[(N, B, h)] = (percentile(runs, 50), percentile(runs, 95))
         return cache[(N, B, h)]
 
     N0, B0, h0 = base
@@ -279,9 +221,9 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     ``quick`` shrinks what ``repeats``/``warmup`` do not cover: a 2 x 2 x 2 sweep, R in (1, 2)
     with 4 plans per level, 3 gRPC pairs, a 512^3 matmul on CPU.
     """
-    from .model.config import get_preset
-    from .model.hydra import HydraModel
-    from .planning.types import Goal
+    from ..model.config import get_preset
+    from ..model.hydra import HydraModel
+    from ..planning.types import Goal
 
     if not (isinstance(repeats, int) and repeats >= 1):
         raise ValueError(f"repeats={repeats!r} is invalid: expected an integer >= 1")
@@ -290,10 +232,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     bad = [s for s in sections if s not in SECTIONS]
     if bad:
         raise ValueError(f"sections: unknown section(s) {', '.join(bad)}: expected some of {', '.join(SECTIONS)}")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device='cuda' is invalid: CUDA is not available")
-    from .serving.precision import autocast_context, resolve_precision
+    dev = resolve_device(device)
+    from ..serving.precision import autocast_context, resolve_precision
 
     config = get_preset(preset)
     prec = resolve_precision(precision, dev)
@@ -339,7 +279,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
         if "planners" in todo or run_dlp:
             built = build_planners(model, planners if "planners" in todo else ["dlp"], iterations, candidates, h)
         if compile:
-            from .serving.compile import compile_decoder
+            from ..serving.compile import compile_decoder
 
             _log(progress, "compiling the intent decoder")
             cd = compile_decoder(model)
@@ -353,8 +293,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
                 _log(progress, f"planner {name}")
                 times[name], plan = _time_plans(planner, history, goal, dev, repeats, warmup, seed)
                 iters_done[name] = plan.iterations_done
-        p50 = {k: _pct(v, 50) for k, v in times.items()}
-        p95 = {k: _pct(v, 95) for k, v in times.items()}
+        p50 = {k: percentile(v, 50) for k, v in times.items()}
+        p95 = {k: percentile(v, 95) for k, v in times.items()}
 
         def ratio(other):
             return p50[other] / p50["dlp"] if "dlp" in p50 and other in p50 and p50["dlp"] > 0 else None
@@ -387,7 +327,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
             if "dlp" in p50:
                 dlp_ms = p50["dlp"]
             else:  # the planners section was not run: time DLP here
-                dlp_ms = _pct(_time_plans(dlp, history, goal, dev, repeats, warmup, seed)[0], 50)
+                dlp_ms = percentile(_time_plans(dlp, history, goal, dev, repeats, warmup, seed)[0], 50)
             roof["plan_time_ms_p50"] = dlp_ms
             roof["roofline_ratio"] = dlp_ms / roof["roofline_ms"]
             roof["achieved_gflops"] = roof["flops"] / (dlp_ms * 1e6)
@@ -423,7 +363,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
 
     # 5./6. gRPC overhead and concurrency, on one loopback server
     if "grpc" in todo or "concurrency" in todo:
-        from .benchmarking.serving import LoopbackServer, concurrency, grpc_overhead
+        from .serving import LoopbackServer, concurrency, grpc_overhead
 
         robots = tuple(robots or ((1, 2) if quick else (1, 2, 4, 8)))
         _log(progress, "starting the loopback server")
@@ -443,7 +383,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
 
     # 7. client
     if "client" in todo:
-        from .benchmarking.serving import client_cost
+        from .serving import client_cost
 
         _log(progress, "client cost")
         rep["client"] = client_cost(config, repeats=5 if quick else 50, iterations=iterations,
@@ -645,11 +585,13 @@ def main(argv: list[str] | None = None) -> int:
             robots = []
         if not robots or min(robots) < 1:
             ap.error("--robots: expected comma-separated integers >= 1")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        ap.error("--device cuda: CUDA is not available")
+    try:
+        resolve_device(args.device)
+    except ModelLoadError as e:
+        ap.error(str(e))
     malloc = None
     if not args.no_tune_malloc:  # as hydra-server runs (process-wide, so not undone at return)
-        from .serving.malloc import tune_malloc
+        from ..serving.malloc import tune_malloc
 
         malloc = tune_malloc()
     threads_before = torch.get_num_threads()
