@@ -2,7 +2,7 @@
 
     python benchmarks/link_faults.py [--preset tiny] [--threads 1] [--json FILE]
 
-Each fault runs once, in a fresh session (tests/faultproxy.py: TCP proxy, Drive reorder proxy,
+Each fault runs once, in a fresh session (hydra_server/benchmarking/faultproxy.py: TCP proxy, Drive reorder proxy,
 simulated robot at 40 Hz with observations at 4 Hz, deadman 1 m/s^2, 2 rad/s^2, link timeout
 0.5 s): drive until plans flow, inject the fault, hold it until the command is zero (or a fixed
 time for faults that should not stop the robot), clear it, wait for the robot to move again.
@@ -28,10 +28,9 @@ os.environ.setdefault("GRPC_VERBOSITY", "ERROR")  # transport INFO lines (e.g. G
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-
-from faultproxy import FaultProxy, ReorderProxy, ReplyTap, Robot, ServerThread, wait_until  # noqa: E402
 from hydra_client import Deadman, HydraClient  # noqa: E402
+from hydra_server.benchmarking.faultproxy import (  # noqa: E402
+    FaultProxy, ReorderProxy, ReplyTap, Robot, ServerThread, wait_until)
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
 

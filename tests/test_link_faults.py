@@ -1,6 +1,6 @@
 """Link faults between a real DriveSession and a real hydra-server (tiny model), on loopback.
 
-The faults are injected by tests/faultproxy.py: a TCP proxy (stall, drop, delay, refuse) and a
+The faults are injected by hydra_server/benchmarking/faultproxy.py: a TCP proxy (stall, drop, delay, refuse) and a
 gRPC-level Drive proxy that swaps reply pairs (reorder). A simulated robot (faultproxy.Robot)
 drives at 40 Hz with observations at 4 Hz; faultproxy.ReplyTap records each reply's arrival and
 what the session did with it, and the robot records every chunk the blender held at a command, so
@@ -21,8 +21,9 @@ pytest.importorskip("hydra_server.serving.server", reason="hydra_server.serving.
 
 import torch  # noqa: E402
 
-from faultproxy import FaultProxy, ReorderProxy, ReplyTap, Robot, ServerThread, wait_until  # noqa: E402
 from hydra_client import Deadman, HydraClient  # noqa: E402
+from hydra_server.benchmarking.faultproxy import (  # noqa: E402
+    FaultProxy, ReorderProxy, ReplyTap, Robot, ServerThread, wait_until)
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
 

@@ -10,4 +10,6 @@
 - :mod:`.workloads`: the paper's search budget, a synthetic history and the planners (through
   :mod:`hydra_server.planning.registry`, as the server builds them).
 - :mod:`.timing`: the device barrier and percentile every benchmark times with.
+- :mod:`.faultproxy`: link faults (stall, drop, delay, refuse, reorder) between a client and a
+  real server on loopback, for the link-fault tests and ``benchmarks/link_faults.py``.
 """

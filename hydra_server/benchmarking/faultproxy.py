@@ -1,4 +1,5 @@
-"""Link-fault injection between a hydra client and a hydra-server, on loopback (test helper).
+"""Link-fault injection between a hydra client and a hydra-server, on loopback (for the link-fault
+tests and benchmarks/link_faults.py).
 
 Two proxies, both run in background threads and are controlled from the test's thread:
 
