@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import signal
 import sys
@@ -80,16 +81,10 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-async def _serve(args, loaded: LoadedModel) -> None:
+async def _serve(config, loaded: LoadedModel, grace: float) -> None:
     from .server import HydraServer
 
-    server = HydraServer(loaded.model, host=args.host, port=args.port, max_queue=args.max_queue,
-                         max_message_mb=args.max_message_mb, latency_budget_ms=args.latency_budget_ms,
-                         reflection=not args.no_reflection, metrics_port=args.metrics_port or None,
-                         metrics_host=args.metrics_host, trained=loaded.trained,
-                         checkpoint_metadata=loaded.metadata, device=loaded.device,
-                         robot_ids=args.robot_ids, credentials=args.credentials, tokens=args.token_table,
-                         limits=args.limits, precision=args.precision, compile=args.compile)
+    server = HydraServer(loaded.model, config)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -98,50 +93,50 @@ async def _serve(args, loaded: LoadedModel) -> None:
     log.info("hydra-server ready: %s on %s (%s, %s), port %d", loaded.source, loaded.device,
              "trained" if loaded.trained else "UNTRAINED", server.service.precision, server.port)
     await stop.wait()
-    log.info("signal received: draining for up to %.1f s", args.grace)
-    await server.stop(grace=args.grace)
+    log.info("signal received: draining for up to %.1f s", grace)
+    await server.stop(grace=grace)
+
+
+def _config(args):
+    """The flags -> a :class:`~.config.ServerConfig` (security files read, listen policy checked);
+    ValueError naming the bad option."""
+    from .auth import AuthError, check_listen_policy, load_tokens, server_credentials
+    from .config import ServerConfig
+    from .limits import ServingLimits
+
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise AuthError("--tls-cert and --tls-key go together")
+    if args.tls_client_ca is not None and args.tls_cert is None:
+        raise AuthError("--tls-client-ca needs --tls-cert/--tls-key (mutual TLS is TLS first)")
+    credentials = (server_credentials(args.tls_cert, args.tls_key, args.tls_client_ca)
+                   if args.tls_cert is not None else None)
+    tokens = load_tokens(args.tokens) if args.tokens is not None else None
+    check_listen_policy(args.host, tls=credentials is not None, tokens=tokens is not None, insecure=args.insecure)
+    limits = ServingLimits(max_streams_per_client=args.max_streams_per_client, max_streams=args.max_streams,
+                           max_observation_hz=args.max_observation_hz)
+    return ServerConfig(host=args.host, port=args.port, max_queue=args.max_queue, max_message_mb=args.max_message_mb,
+                        latency_budget_ms=args.latency_budget_ms, reflection=not args.no_reflection,
+                        metrics_port=args.metrics_port or None, metrics_host=args.metrics_host,
+                        robot_ids=tuple(r for r in args.robot_ids.split(",") if r), credentials=credentials,
+                        tokens=tokens, limits=limits, precision=args.precision, compile=args.compile)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(stream=sys.stderr, level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    for name, v in (("--max-queue", args.max_queue), ("--max-message-mb", args.max_message_mb),
-                    ("--latency-budget-ms", args.latency_budget_ms)):
-        if not v > 0:
-            log.error("%s=%s is invalid: expected > 0", name, v)
-            return 2
     if args.grace < 0:
         log.error("--grace=%s is invalid: expected >= 0", args.grace)
         return 2
     if args.compile and args.runtime == "onnxruntime":
         log.error("--compile applies to the torch runtime; --runtime onnxruntime runs exported graphs")
         return 2
-    try:  # validated before the model loads, which can take a while
-        from .metrics import validate_robot_ids
-
-        args.robot_ids = validate_robot_ids(r for r in args.robot_ids.split(",") if r)
-    except ValueError as e:
-        log.error("--robot-ids: %s", e)
-        return 2
-    try:  # security and limits, also before the model loads
-        from .auth import AuthError, check_listen_policy, load_tokens, server_credentials
-        from .limits import ServingLimits
-
-        if (args.tls_cert is None) != (args.tls_key is None):
-            raise AuthError("--tls-cert and --tls-key go together")
-        if args.tls_client_ca is not None and args.tls_cert is None:
-            raise AuthError("--tls-client-ca needs --tls-cert/--tls-key (mutual TLS is TLS first)")
-        args.credentials = (server_credentials(args.tls_cert, args.tls_key, args.tls_client_ca)
-                            if args.tls_cert is not None else None)
-        args.token_table = load_tokens(args.tokens) if args.tokens is not None else None
-        check_listen_policy(args.host, tls=args.credentials is not None, tokens=args.token_table is not None,
-                            insecure=args.insecure)
-        args.limits = ServingLimits(max_streams_per_client=args.max_streams_per_client, max_streams=args.max_streams,
-                                    max_observation_hz=args.max_observation_hz)
+    try:  # every server option, validated before the model loads (which can take a while)
+        config = _config(args)
     except ValueError as e:  # AuthError is a ValueError
         log.error("%s", e)
         return 2
+
     def prepare() -> LoadedModel:
         loaded = load_model(args.checkpoint, "cpu" if args.runtime == "onnxruntime" and args.device == "auto"
                             else args.device)
@@ -162,9 +157,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.runtime == "onnxruntime":
             if args.precision == "bf16":
                 log.warning("--precision bf16 ignored: ONNX Runtime runs the exported fp32 graphs")
-            args.precision = "fp32"
+            config = dataclasses.replace(config, precision="fp32")
             log.info("encoder, decoder and heads on ONNX Runtime (%s)", args.onnx_dir or "exported at start-up")
-        asyncio.run(_serve(args, loaded))
+        config = dataclasses.replace(config, trained=loaded.trained, checkpoint_metadata=loaded.metadata,
+                                     device=loaded.device)
+        asyncio.run(_serve(config, loaded, args.grace))
     except (ModelLoadError, OSError, ValueError) as e:  # ValueError: e.g. --precision bf16 on a GPU without it
         log.error("%s", e)
         return 1

@@ -1,11 +1,12 @@
 """The gRPC server around one model: HydraPlanner, grpc.health.v1, reflection, metrics.
 
-    server = HydraServer(model, port=0)
+    server = HydraServer(model, ServerConfig(port=0))
     port = await server.start()      # binds, warms up, then health SERVING
     ...
     await server.stop(grace=5.0)     # health NOT_SERVING, drain in-flight calls, stop the worker
 
-or ``server, port = await create_server(model, ...)``.
+or ``server, port = await create_server(model, config)`` (or ``create_server(model, port=0, ...)``
+with :class:`~.config.ServerConfig` fields).
 
 Health (service names ``""`` and ``"hydra.v1.HydraPlanner"``): NOT_SERVING from bind until the
 warm-up plan has run, SERVING after, NOT_SERVING again as soon as draining begins (before the
@@ -14,6 +15,7 @@ listener closes, so a load balancer that watches health stops sending new calls 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -25,8 +27,8 @@ from google.protobuf import message_factory
 
 from hydra_client._proto import hydra_pb2
 
-from .auth import TokenAuthInterceptor, TokenTable
-from .limits import ServingLimits
+from .auth import TokenAuthInterceptor
+from .config import ServerConfig
 from .metrics import ServerMetrics
 from .service import HydraPlannerService, Undecodable
 from .worker import ModelWorker
@@ -77,48 +79,16 @@ class HydraServer:
 
     Args:
         model: a HydraModel (put in eval mode here) on its device.
-        host, port: where to listen (port 0 = any free port; :meth:`start` returns the bound one).
-        max_queue: requests allowed to wait for the model worker (RESOURCE_EXHAUSTED past it).
-        max_message_mb: largest request/reply message in MiB (RESOURCE_EXHAUSTED past it).
-        latency_budget_ms: a plan slower than this counts in ``hydra_latency_budget_violations_total``.
-        reflection: serve grpc.reflection (lets grpcurl and friends discover the API).
-        metrics_port: serve Prometheus /metrics here (0 = any free port, None = off);
-            ``metrics_host`` defaults to ``host``.
-        trained, checkpoint_metadata, device: reported by GetModelInfo (device defaults to the model's).
-        robot_ids: robot ids allowed as a metric label (others are labelled ``other``).
-        credentials: ``grpc.ServerCredentials`` (TLS or mutual TLS, see .auth.server_credentials);
-            None = a plaintext port. The listen policy is the CLI's (.auth.check_listen_policy).
-        tokens: per-robot bearer tokens (.auth.TokenTable); None = no authentication.
-        limits: stream and Drive observation-rate limits (.limits.ServingLimits).
-        precision: "auto", "fp32" or "bf16" for every model call (.precision).
-        compile: torch.compile the intent decoder for the default request's shapes at warm-up
-            (.compile; other shapes run eager). Off by default: on CPU it did not pay.
+        config: where to listen, limits, security and what GetModelInfo reports (.config).
     """
 
-    def __init__(self, model, *, host: str = "127.0.0.1", port: int = 0, max_queue: int = 8,
-                 max_message_mb: float = 16, latency_budget_ms: float = 1000, reflection: bool = True,
-                 metrics_port: int | None = None, metrics_host: str | None = None, trained: bool = True,
-                 checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
-                 robot_ids: tuple[str, ...] = (), credentials: grpc.ServerCredentials | None = None,
-                 tokens: TokenTable | None = None, limits: ServingLimits | None = None,
-                 precision: str = "fp32", compile: bool = False):
-        if not max_message_mb > 0:
-            raise ValueError(f"max_message_mb={max_message_mb!r} is invalid: expected > 0")
-        if not latency_budget_ms > 0:
-            raise ValueError(f"latency_budget_ms={latency_budget_ms!r} is invalid: expected > 0")
+    def __init__(self, model, config: ServerConfig | None = None):
+        self.config = config = config if config is not None else ServerConfig()
         self.model = model.eval()
-        self.host, self.requested_port = host, port
-        self.max_message_bytes = int(max_message_mb * 1024 * 1024)
-        self.reflection = reflection
-        self.metrics_port_requested = metrics_port
-        self.metrics_host = metrics_host if metrics_host is not None else host
-        self.metrics = ServerMetrics(latency_budget_s=latency_budget_ms / 1000.0, robot_ids=robot_ids,
-                                     queue_capacity=max_queue)
-        self.worker = ModelWorker(max_queue, on_depth=self.metrics.queue_depth.set)
-        self.service = HydraPlannerService(model, self.worker, self.metrics, trained=trained,
-                                           checkpoint_metadata=checkpoint_metadata, device=device,
-                                           tokens=tokens, limits=limits, precision=precision, compile=compile)
-        self.credentials, self.tokens = credentials, tokens
+        self.metrics = ServerMetrics(latency_budget_s=config.latency_budget_ms / 1000.0, robot_ids=config.robot_ids,
+                                     queue_capacity=config.max_queue)
+        self.worker = ModelWorker(config.max_queue, on_depth=self.metrics.queue_depth.set)
+        self.service = HydraPlannerService(model, self.worker, self.metrics, config)
         self.health = health_aio.HealthServicer()
         self.port: int | None = None
         self.metrics_port: int | None = None
@@ -132,27 +102,28 @@ class HydraServer:
     async def start(self, *, warm_up: bool = True) -> int:
         """Bind and start serving (health NOT_SERVING), then warm up and flip to SERVING.
         ``warm_up=False`` leaves it NOT_SERVING until :meth:`warm_up` is awaited. Returns the port."""
-        options = [("grpc.max_receive_message_length", self.max_message_bytes),
-                   ("grpc.max_send_message_length", self.max_message_bytes),
+        cfg = self.config
+        options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
+                   ("grpc.max_send_message_length", cfg.max_message_bytes),
                    # Robots ping every second to detect half-open links (hydra_client's channel
                    # options); gRPC's default policy would answer that with GOAWAY "too many pings".
                    ("grpc.http2.min_recv_ping_interval_without_data_ms", 500),
                    ("grpc.http2.max_ping_strikes", 0),
                    ("grpc.keepalive_permit_without_calls", 1)]
-        interceptors = [TokenAuthInterceptor(self.tokens, on_denied=self.metrics.observe_auth_denied)] \
-            if self.tokens is not None else []
+        interceptors = [TokenAuthInterceptor(cfg.tokens, on_denied=self.metrics.observe_auth_denied)] \
+            if cfg.tokens is not None else []
         server = grpc.aio.server(options=options, interceptors=interceptors)
         add_planner_service(self.service, server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
-        if self.reflection:
+        if cfg.reflection:
             from grpc_reflection.v1alpha import reflection
             reflection.enable_server_reflection(
                 (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
                 server)
-        address = f"{self.host}:{self.requested_port}"
+        address = f"{cfg.host}:{cfg.port}"
         try:
-            port = (server.add_secure_port(address, self.credentials) if self.credentials is not None
+            port = (server.add_secure_port(address, cfg.credentials) if cfg.credentials is not None
                     else server.add_insecure_port(address))
         except RuntimeError as e:
             raise OSError(f"cannot listen on {address}: {e}") from None
@@ -160,11 +131,12 @@ class HydraServer:
             raise OSError(f"cannot listen on {address}")
         await server.start()
         self._server, self.port = server, port
-        if self.metrics_port_requested is not None:
-            self.metrics_port = self.metrics.start_http(self.metrics_port_requested, self.metrics_host)
-        log.info("listening on %s:%d (%s%s)%s", self.host, port, "TLS" if self.credentials is not None else "plaintext",
-                 f", {len(self.tokens)} robot tokens" if self.tokens is not None else "",
-                 f", metrics on http://{self.metrics_host}:{self.metrics_port}/metrics" if self.metrics_port else "")
+        if cfg.metrics_port is not None:
+            self.metrics_port = self.metrics.start_http(cfg.metrics_port, cfg.metrics_listen_host)
+        log.info("listening on %s:%d (%s%s)%s", cfg.host, port, "TLS" if cfg.credentials is not None else "plaintext",
+                 f", {len(cfg.tokens)} robot tokens" if cfg.tokens is not None else "",
+                 f", metrics on http://{cfg.metrics_listen_host}:{self.metrics_port}/metrics" if self.metrics_port
+                 else "")
         if warm_up:
             try:
                 await self.warm_up()
@@ -205,19 +177,14 @@ class HydraServer:
             await self._server.wait_for_termination()
 
 
-async def create_server(model, *, host: str = "127.0.0.1", port: int = 0, max_queue: int = 8,
-                        max_message_mb: float = 16, latency_budget_ms: float = 1000, reflection: bool = True,
-                        metrics_port: int | None = None, trained: bool = True,
-                        checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
-                        warm_up: bool = True, robot_ids: tuple[str, ...] = (),
-                        metrics_host: str | None = None, credentials: grpc.ServerCredentials | None = None,
-                        tokens: TokenTable | None = None, limits: ServingLimits | None = None,
-                        precision: str = "fp32", compile: bool = False) -> tuple[HydraServer, int]:
-    """Build, start and (unless ``warm_up=False``) warm up a :class:`HydraServer`; returns it and its port."""
-    server = HydraServer(model, host=host, port=port, max_queue=max_queue, max_message_mb=max_message_mb,
-                         latency_budget_ms=latency_budget_ms, reflection=reflection, metrics_port=metrics_port,
-                         trained=trained, checkpoint_metadata=checkpoint_metadata, device=device,
-                         robot_ids=robot_ids, metrics_host=metrics_host, credentials=credentials,
-                         tokens=tokens, limits=limits, precision=precision, compile=compile)
+async def create_server(model, config: ServerConfig | None = None, *, warm_up: bool = True,
+                        **fields) -> tuple[HydraServer, int]:
+    """Build, start and (unless ``warm_up=False``) warm up a :class:`HydraServer`; returns it and its
+    port. ``fields`` are :class:`~.config.ServerConfig` fields, over ``config`` when given."""
+    if config is None:
+        config = ServerConfig(**fields)
+    elif fields:
+        config = dataclasses.replace(config, **fields)
+    server = HydraServer(model, config)
     port = await server.start(warm_up=warm_up)
     return server, port

@@ -60,8 +60,9 @@ from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
 
 from ..planning.types import Deadline
 from . import wire
-from .auth import TokenTable, authenticated_robot
-from .limits import LimitExceeded, RateLimiter, ServingLimits, StreamSlots
+from .auth import authenticated_robot
+from .config import ServerConfig
+from .limits import LimitExceeded, RateLimiter, StreamSlots
 from .precision import autocast_context, resolve_precision
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
@@ -213,21 +214,18 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         model: a HydraModel in eval mode on its device (owned by ``worker`` from now on).
         worker: the model worker every model call goes through.
         metrics: this server's metrics.
-        trained, checkpoint_metadata, device: reported by GetModelInfo.
+        server_config: what GetModelInfo reports (trained, checkpoint_metadata, device), the
+            bearer tokens (here they tie a request's robot_id to its token), the stream and
+            observation-rate limits, the precision every model call runs under, and compile.
         decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
-        tokens: the bearer tokens the interceptor checks (None = no authentication); here they
-            tie a request's robot_id to its token.
-        limits: stream and observation-rate limits (.limits).
-        precision: "fp32" or "bf16" (resolved, see .precision): every model call runs under it.
     """
 
-    def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics, *, trained: bool = True,
-                 checkpoint_metadata: dict[str, str] | None = None, device: str | None = None,
-                 decode_threads: int = 2, tokens: TokenTable | None = None,
-                 limits: ServingLimits | None = None, precision: str = "fp32", compile: bool = False):
+    def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics,
+                 server_config: ServerConfig | None = None, *, decode_threads: int = 2):
+        sc = server_config if server_config is not None else ServerConfig()
         self.model = model
-        self.tokens = tokens
-        self.limits = limits or ServingLimits()
+        self.tokens = sc.tokens
+        self.limits = sc.limits
         self._slots = StreamSlots(self.limits)
         self._tail_s: dict[str, float] = {}  # planner class -> EMA of search-end-to-reply seconds
         self.config = model.config
@@ -238,12 +236,12 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self._sessions: set[_DriveSession] = set()
         self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="hydra-decode")
         c = self.config
-        self.device = device or str(next(model.parameters()).device)
-        self.precision = resolve_precision(precision, self.device)
+        self.device = sc.device or str(next(model.parameters()).device)
+        self.precision = resolve_precision(sc.precision, self.device)
         self._autocast = autocast_context(self.precision, self.device)
         # Compiled for the shapes warm_up reaches, eager for any other (see .compile).
         self.compiled = None
-        if compile:
+        if sc.compile:
             from .compile import compile_decoder
 
             self.compiled = compile_decoder(model)
@@ -252,10 +250,10 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             context_length=c.context_length, horizon=c.horizon, image_size=c.image_size,
             image_codebook_size=c.image_codebook_size, pose_codebook_size=c.pose_codebook_size,
             action_codebook_size=c.action_codebook_size, planners=list(PLANNERS), follow_modes=list(FOLLOW_MODES),
-            trained=bool(trained), proto_version=PROTO_VERSION, device=self.device,
-            checkpoint_metadata=dict(checkpoint_metadata or {}))
+            trained=bool(sc.trained), proto_version=PROTO_VERSION, device=self.device,
+            checkpoint_metadata=dict(sc.checkpoint_metadata))
         metrics.set_device(self.device)
-        metrics.set_model_info({"preset": c.name, "device": self.device, "trained": str(bool(trained)).lower(),
+        metrics.set_model_info({"preset": c.name, "device": self.device, "trained": str(bool(sc.trained)).lower(),
                                 "proto_version": PROTO_VERSION, "precision": self.precision,
                                 "compile": self.compiled.mode if self.compiled is not None else "off",
                                 "context_length": c.context_length,

@@ -1,0 +1,72 @@
+"""Everything one server is told: where it listens, what it serves, its limits and security.
+
+``hydra-server`` builds one :class:`ServerConfig` from its flags before the model loads, so a bad
+option fails fast; the server and the servicer read it as given. Validated once, here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from .limits import ServingLimits
+from .metrics import validate_robot_ids
+
+__all__ = ["ServerConfig"]
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 0  # 0 = any free port
+    # Requests allowed to wait for the model worker (RESOURCE_EXHAUSTED past it).
+    max_queue: int = 8
+    # Largest request/reply message in MiB (RESOURCE_EXHAUSTED past it).
+    max_message_mb: float = 16
+    # A plan slower than this counts in hydra_latency_budget_violations_total.
+    latency_budget_ms: float = 1000
+    # grpc.reflection lets grpcurl and friends discover the API.
+    reflection: bool = True
+    metrics_port: int | None = None  # Prometheus /metrics (0 = any free port, None = off)
+    metrics_host: str | None = None  # None = host
+    # Robot ids allowed as the 'robot' metric label (others are labelled 'other').
+    robot_ids: tuple[str, ...] = ()
+    # grpc.ServerCredentials (TLS or mutual TLS, see .auth); None = a plaintext port.
+    credentials: Any = None
+    tokens: Any = None  # .auth.TokenTable of per-robot bearer tokens; None = no authentication
+    limits: ServingLimits = field(default_factory=ServingLimits)
+    # "auto", "fp32" or "bf16" for every model call (checked when resolved on the device, .precision).
+    precision: str = "fp32"
+    # torch.compile the intent decoder for the default request's shapes at warm-up (.compile).
+    compile: bool = False
+    # Reported by GetModelInfo; device None = the model's.
+    trained: bool = True
+    checkpoint_metadata: Mapping[str, str] = field(default_factory=dict)
+    device: str | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.max_queue, int) and not isinstance(self.max_queue, bool) and self.max_queue >= 1):
+            raise ValueError(f"max_queue={self.max_queue!r} is invalid: expected an integer >= 1")
+        for name in ("max_message_mb", "latency_budget_ms"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}={v!r} is invalid: expected > 0")
+        for name in ("port", "metrics_port"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and 0 <= v <= 65535):
+                raise ValueError(f"{name}={v!r} is invalid: expected a port in 0..65535")
+        if self.limits is None:  # None = the defaults, as for every other optional field
+            object.__setattr__(self, "limits", ServingLimits())
+        if not isinstance(self.limits, ServingLimits):
+            raise ValueError(f"limits={self.limits!r} is invalid: expected a ServingLimits")
+        object.__setattr__(self, "robot_ids", validate_robot_ids(self.robot_ids))
+        object.__setattr__(self, "checkpoint_metadata", dict(self.checkpoint_metadata or {}))
+
+    @property
+    def max_message_bytes(self) -> int:
+        return int(self.max_message_mb * 1024 * 1024)
+
+    @property
+    def metrics_listen_host(self) -> str:
+        return self.metrics_host if self.metrics_host is not None else self.host
