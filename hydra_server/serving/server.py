@@ -30,7 +30,8 @@ from hydra_client._proto import hydra_pb2
 from .auth import TokenAuthInterceptor
 from .config import ServerConfig
 from .metrics import ServerMetrics
-from .service import HydraPlannerService, Undecodable
+from .service import HydraPlannerService
+from .status import Undecodable
 from .worker import ModelWorker
 
 __all__ = ["HydraServer", "create_server", "SERVICE_NAME"]

@@ -5,20 +5,8 @@ the event loop never waits on a JPEG decoder), builds the planner for its option
 one function to the :class:`~.worker.ModelWorker`, which owns the model; the handler awaits the
 result and packs the reply. Nothing on the event loop touches the model or blocks.
 
-Status codes (proto/hydra/v1/hydra.proto):
-
-- INVALID_ARGUMENT ``"field: message"`` for anything wrong in the request (the field is named);
-- RESOURCE_EXHAUSTED when the worker queue is full, a serving limit is reached (open streams per
-  client, Drive observation rate; see .limits) or the device ran out of memory for this request
-  (gRPC itself answers it for over-size messages);
-- UNAUTHENTICATED without a known bearer token when the server has tokens (interceptor, .auth);
-  PERMISSION_DENIED when a request's robot_id is not its token's robot;
-- DEADLINE_EXCEEDED when the call's deadline passed while it waited for the worker;
-- UNAVAILABLE while the server drains;
-- INTERNAL ``"internal error (request id X)"`` for anything unexpected; the traceback is logged
-  server-side with the same id. A success always carries a plan (never an empty reply).
-
-Every call, whatever its status, carries its request id in the trailing metadata
+A failure becomes a status in :mod:`.status`; a success always carries a plan (never an empty
+reply). Every call, whatever its status, carries its request id in the trailing metadata
 (``hydra-request-id``); tracebacks and internal details stay in the server log.
 
 Time budget of a plan: ``min(options.budget_ms from receipt, the call's deadline)``, less a
@@ -28,17 +16,7 @@ so a slow or loaded device stops its search early enough to still answer in time
 stops at an iteration boundary near it and returns its best plan so far
 (``iterations_done < iterations_requested``).
 
-Drive (latest observation wins): the session keeps the last K observations; whenever the worker
-is free for this session and an observation newer than the last planned one is held, it plans
-on the newest. An observation superseded before a plan started is dropped (counted in every
-DriveResponse and in ``hydra_observations_dropped_total``) but stays in the K-window as
-context. A plan never reuses an observation as its newest, so ``observation_stamp`` strictly
-increases along a session. FRAME_ROBOT goals and paths are anchored at the pose of the newest
-observation held when they arrive (or the first one after) and re-expressed for every later
-plan, so a goal stays put in the world as the robot drives; without odometry poses they stay
-relative to the robot. When the client half-closes, a pending observation is still planned on,
-then the stream ends with OK. When the server drains, a session ends with UNAVAILABLE after its
-current plan.
+Drive sessions run in :mod:`.drive`.
 """
 
 from __future__ import annotations
@@ -49,7 +27,6 @@ import logging
 import math
 import time
 import uuid
-from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -62,12 +39,15 @@ from ..planning.types import Deadline
 from . import wire
 from .auth import authenticated_robot
 from .config import ServerConfig
-from .limits import LimitExceeded, RateLimiter, StreamSlots
-from .precision import autocast_context, resolve_precision
+from .drive import DriveSession, run_session
+from .limits import StreamSlots
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
+from .precision import autocast_context, resolve_precision
+from .status import (ROBOT_ID_MAX, Draining, NonFinitePlan, PermissionDenied, decoded, grpc_status, robot_label,
+                     validation)
 from .wire import WireError
-from .worker import DeadlineExpired, ModelWorker, QueueFull, WorkerStopped
+from .worker import ModelWorker
 
 __all__ = ["HydraPlannerService", "MAX_IMAGINE_STEPS", "MAX_IMAGINE_NFE", "PROTO_VERSION"]
 
@@ -83,61 +63,7 @@ _RESERVE_FRACTION, _RESERVE_MAX_S = 0.1, 0.05
 # ... or this multiple of the measured tail (flow decode + packing + hand-off): the slowest recent
 # one, decaying toward faster ones with weight _TAIL_EMA.
 _TAIL_MARGIN, _TAIL_EMA = 1.5, 0.3
-_ROBOT_ID_MAX = 64
-# A Drive session's first plan waits for a quiet gap this long in the observation stream (a
-# reconnect's replay arrives back to back, ~1 ms apart), at most _SETTLE_MAX_S: a new session
-# pays 20 ms once, and a replaying one gets its first plan on the newest observation.
-_SETTLE_QUIET_S, _SETTLE_MAX_S = 0.02, 0.1
 
-
-class Draining(Exception):
-    """The server is shutting down and takes no new calls."""
-
-
-class Undecodable:
-    """What the server's request deserializer hands over for bytes that are not a valid message
-    of the method's type (see server.add_planner_service): INVALID_ARGUMENT, not UNKNOWN."""
-
-    def __init__(self, type_name: str):
-        self.type_name = type_name
-
-    def error(self) -> WireError:
-        return WireError("request", f"not a valid {self.type_name} message (corrupt or truncated protobuf bytes)")
-
-
-def _decoded(request):
-    """``request``, or the WireError for an :class:`Undecodable`."""
-    if isinstance(request, Undecodable):
-        raise request.error()
-    return request
-
-
-class NonFinitePlan(RuntimeError):
-    """A planner produced NaN/inf: never sent to a robot as a plan (INTERNAL, logged)."""
-
-
-class PermissionDenied(Exception):
-    """An authenticated client asked to act as another robot."""
-
-
-def _is_out_of_memory(e: BaseException) -> bool:
-    """A device (CUDA) or host allocation failure: that request was too big for what is free now,
-    not a server bug; the next, smaller or later, request can succeed."""
-    if isinstance(e, torch.OutOfMemoryError):
-        return True
-    return isinstance(e, RuntimeError) and ("out of memory" in str(e) or "can't allocate memory" in str(e))
-
-
-@contextlib.contextmanager
-def _validation():
-    """Request validation: any ValueError raised here is the client's (INVALID_ARGUMENT); the same
-    exception from inside the worker would be a server bug (INTERNAL)."""
-    try:
-        yield
-    except WireError:
-        raise
-    except ValueError as e:
-        raise WireError("request", str(e)) from e
 
 
 def _check_finite_plan(plan) -> None:
@@ -148,10 +74,6 @@ def _check_finite_plan(plan) -> None:
         bad.append("cost terms")
     if bad:
         raise NonFinitePlan(f"planner {plan.planner!r} produced non-finite {', '.join(bad)}")
-
-
-def _robot(robot_id: str) -> str:
-    return repr(robot_id[:_ROBOT_ID_MAX]) if robot_id else "-"
 
 
 def _call_deadline(context) -> float | None:
@@ -174,39 +96,6 @@ def _planner_deadline(received: float, call_deadline: float | None, budget_s: fl
         reserve = max(min(_RESERVE_MAX_S, _RESERVE_FRACTION * span), min(_TAIL_MARGIN * tail_s, 0.5 * span))
         ends.append(call_deadline - reserve)
     return Deadline(None) if not ends else Deadline(at=min(ends))
-
-
-class _DriveSession:
-    """State of one Drive stream, shared by its reader task and its planning loop (both on the
-    event loop)."""
-
-    def __init__(self, context_length: int, rate: RateLimiter):
-        self.window: deque[wire.ObservationEntry] = deque(maxlen=context_length)
-        self.rate = rate
-        self.received_at = 0.0  # perf_counter() when the newest observation arrived
-        self.received_mono = 0.0  # the same instant on the monotonic clock (deadlines)
-        self.has_new = False  # an observation newer than the last planned one is held
-        self.received = 0
-        self.dropped = 0
-        self.options = hydra_pb2.PlanOptions()
-        self.robot_id = ""
-        self.spec: wire.TargetSpec | None = None  # the goal or path
-        self.anchored = True  # False: a FRAME_ROBOT target still waiting for a pose to anchor at
-        self.follow: tuple[int, float] | None = None  # (mode, omega) for a path; None = a goal
-        self.choice: PlannerChoice | None = None
-        self.closed = False
-        self.error: BaseException | None = None
-        self.wake = asyncio.Event()
-
-    def newest_pose(self) -> np.ndarray | None:
-        return self.window[-1].pose if self.window else None
-
-    def set_target(self, spec: wire.TargetSpec, follow: tuple[int, float] | None) -> None:
-        # Anchor a FRAME_ROBOT target at the newest pose held now, or at the next plan's.
-        pose = self.newest_pose()
-        self.spec = spec.anchored(pose)
-        self.anchored = pose is not None or spec.frame != hydra_pb2.FRAME_ROBOT
-        self.follow = follow
 
 
 class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
@@ -233,7 +122,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self.metrics = metrics
         self.factory = PlannerFactory(model)
         self.draining = False
-        self._sessions: set[_DriveSession] = set()
+        self.sessions: set[DriveSession] = set()  # open Drive sessions (drained on shutdown)
         self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="hydra-decode")
         c = self.config
         self.device = sc.device or str(next(model.parameters()).device)
@@ -264,41 +153,17 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         """New calls get UNAVAILABLE; open Drive sessions end (UNAVAILABLE) after their current
         plan, so robots reconnect elsewhere at once instead of at the end of the grace period."""
         self.draining = True
-        for session in self._sessions:
+        for session in self.sessions:
             session.wake.set()
 
     def close(self) -> None:
         self._decode_pool.shutdown(wait=False, cancel_futures=True)
 
     # --- plumbing --------------------------------------------------------------------------------
-    async def _decode(self, fn, *args):
+    async def decode(self, fn, *args):
         """Run a decoding/validation function on the CPU pool (off the event loop)."""
-        with _validation():
+        with validation():
             return await asyncio.get_running_loop().run_in_executor(self._decode_pool, fn, *args)
-
-    def _status(self, e: BaseException, rpc: str, rid: str) -> tuple[grpc.StatusCode, str]:
-        if isinstance(e, WireError):
-            log.info("%s %s: invalid argument: %s", rpc, rid, e)
-            return grpc.StatusCode.INVALID_ARGUMENT, str(e)
-        if isinstance(e, (QueueFull, LimitExceeded)):
-            log.warning("%s %s: %s", rpc, rid, e)
-            return grpc.StatusCode.RESOURCE_EXHAUSTED, str(e)
-        if isinstance(e, PermissionDenied):
-            log.warning("%s %s: %s", rpc, rid, e)
-            return grpc.StatusCode.PERMISSION_DENIED, str(e)
-        if _is_out_of_memory(e):
-            log.error("%s %s: out of memory: %s", rpc, rid, e)
-            if torch.cuda.is_available():
-                torch.cuda.empty_cache()  # give the cached blocks back before the next request
-            return (grpc.StatusCode.RESOURCE_EXHAUSTED,
-                    f"out of memory on the server's device for this request (request id {rid}); "
-                    f"retry later or with fewer candidates/iterations")
-        if isinstance(e, DeadlineExpired):
-            return grpc.StatusCode.DEADLINE_EXCEEDED, str(e)
-        if isinstance(e, (Draining, WorkerStopped)):
-            return grpc.StatusCode.UNAVAILABLE, "server is draining (shutting down); retry on another server"
-        log.error("%s %s: internal error", rpc, rid, exc_info=e)
-        return grpc.StatusCode.INTERNAL, f"internal error (request id {rid})"
 
     @contextlib.asynccontextmanager
     async def _rpc(self, rpc: str, context):
@@ -320,13 +185,13 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         except grpc.aio.AbortError:
             raise
         except Exception as e:  # noqa: BLE001 -- every failure becomes a status, never a crash
-            code, message = self._status(e, rpc, rid)
+            code, message = grpc_status(e, rpc, rid)
             await context.abort(code, message)
         finally:
             gauge.dec()
             self.metrics.observe_request(rpc, code.name, time.perf_counter() - t0)
 
-    def _robot(self, claimed: str, context, field: str = "robot_id") -> str:
+    def authorize(self, claimed: str, context, field: str = "robot_id") -> str:
         """The robot a request acts for: with tokens, its token's robot (a different non-empty
         ``claimed`` id is PERMISSION_DENIED); without, what it claims."""
         if self.tokens is None:
@@ -335,7 +200,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         if robot is None:  # the interceptor lets no such call through; never trust a claim
             raise PermissionDenied("authorization: no valid bearer token")
         if claimed and claimed != robot:
-            raise PermissionDenied(f"{field}: {claimed[:_ROBOT_ID_MAX]!r} is not the robot this token belongs to")
+            raise PermissionDenied(f"{field}: {claimed[:ROBOT_ID_MAX]!r} is not the robot this token belongs to")
         return robot
 
     def _client_key(self, context) -> str:
@@ -363,7 +228,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
                 "encode": t.get("encode", 0.0) * 1e3, "search": t.get("search", 0.0) * 1e3,
                 "decode": t.get("decode", 0.0) * 1e3, "total": (time.perf_counter() - received) * 1e3}
 
-    async def _run_plan(self, rpc: str | None, choice: PlannerChoice, entries: list[wire.ObservationEntry],
+    async def run_plan(self, rpc: str | None, choice: PlannerChoice, entries: list[wire.ObservationEntry],
                         goal, *, received: float, received_mono: float, call_deadline: float | None,
                         decode_s: float, rid: str, omit_candidates: bool,
                         robot_id: str = "") -> hydra_pb2.PlanResponse:
@@ -419,39 +284,39 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
     async def Plan(self, request: hydra_pb2.PlanRequest, context) -> hydra_pb2.PlanResponse:
         received, received_mono = time.perf_counter(), time.monotonic()
         async with self._rpc("Plan", context) as rid:
-            request = _decoded(request)
-            robot = self._robot(request.robot_id, context)
+            request = decoded(request)
+            robot = self.authorize(request.robot_id, context)
             call_deadline = _call_deadline(context)
-            with _validation():
+            with validation():
                 choice = self.factory.for_plan(request.options)
-            entries, goal, decode_s = await self._decode(self._decode_plan_request, request)
-            resp = await self._run_plan("Plan", choice, entries, goal, received=received, received_mono=received_mono,
+            entries, goal, decode_s = await self.decode(self._decode_plan_request, request)
+            resp = await self.run_plan("Plan", choice, entries, goal, received=received, received_mono=received_mono,
                                         call_deadline=call_deadline, decode_s=decode_s, rid=rid,
                                         omit_candidates=request.options.omit_candidates, robot_id=robot)
-            log.debug("Plan %s robot=%s planner=%s %.1f ms", rid, _robot(robot), resp.planner,
+            log.debug("Plan %s robot=%s planner=%s %.1f ms", rid, robot_label(robot), resp.planner,
                       resp.timing.total_ms)
             return resp
 
     async def FollowPath(self, request: hydra_pb2.FollowPathRequest, context) -> hydra_pb2.PlanResponse:
         received, received_mono = time.perf_counter(), time.monotonic()
         async with self._rpc("FollowPath", context) as rid:
-            request = _decoded(request)
-            robot = self._robot(request.robot_id, context)
+            request = decoded(request)
+            robot = self.authorize(request.robot_id, context)
             call_deadline = _call_deadline(context)
-            with _validation():
+            with validation():
                 choice = self.factory.for_follow(request.mode, request.omega, request.options)
-            entries, goal, decode_s = await self._decode(self._decode_follow_request, request)
-            resp = await self._run_plan("FollowPath", choice, entries, goal, received=received,
+            entries, goal, decode_s = await self.decode(self._decode_follow_request, request)
+            resp = await self.run_plan("FollowPath", choice, entries, goal, received=received,
                                         received_mono=received_mono, call_deadline=call_deadline, decode_s=decode_s,
                                         rid=rid, omit_candidates=request.options.omit_candidates,
                                         robot_id=robot)
-            log.debug("FollowPath %s robot=%s mode=%s %.1f ms", rid, _robot(robot), resp.planner,
+            log.debug("FollowPath %s robot=%s mode=%s %.1f ms", rid, robot_label(robot), resp.planner,
                       resp.timing.total_ms)
             return resp
 
     async def GetModelInfo(self, request: hydra_pb2.GetModelInfoRequest, context) -> hydra_pb2.ModelInfo:
         async with self._rpc("GetModelInfo", context):
-            _decoded(request)
+            decoded(request)
             return self.model_info
 
     # --- Imagine (server streaming) ----------------------------------------------------------------
@@ -476,7 +341,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
     async def Imagine(self, request: hydra_pb2.ImagineRequest, context):
         async with self._rpc("Imagine", context) as rid, self._stream_slot(context):
-            request = _decoded(request)
+            request = decoded(request)
             async with contextlib.aclosing(self._imagine(request, context, rid)) as frames:
                 async for frame in frames:
                     yield frame
@@ -486,7 +351,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
 
         c, model = self.config, self.model
         call_deadline = _call_deadline(context)
-        entries, actions = await self._decode(self._decode_imagine_request, request)
+        entries, actions = await self.decode(self._decode_imagine_request, request)
         nfe, fmt = request.nfe or None, request.format
         generator = torch.Generator().manual_seed(int(request.seed)) if request.seed else None
         stamp0 = entries[-1].stamp
@@ -537,129 +402,12 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         async with self._rpc("Drive", context) as rid, self._stream_slot(context):
             self.metrics.drive_sessions.inc()
             try:
-                async with contextlib.aclosing(self._drive(request_iterator, context, rid)) as responses:
+                session = run_session(self, request_iterator, context, rid, _call_deadline(context))
+                async with contextlib.aclosing(session) as responses:
                     async for resp in responses:
                         yield resp
             finally:
                 self.metrics.drive_sessions.dec()
-
-    def _drive_choice(self, s: _DriveSession) -> PlannerChoice:
-        """The planner for the session's options and target kind (validates the options)."""
-        with _validation():
-            if s.follow is not None:
-                mode, omega = s.follow
-                return self.factory.for_follow(mode, omega, s.options, mode_field="path.mode",
-                                               omega_field="path.omega", field="config.options")
-            return self.factory.for_plan(s.options, field="config.options")
-
-    async def _drive_reader(self, request_iterator, s: _DriveSession, context) -> None:
-        c = self.config
-        try:
-            async for req in request_iterator:
-                kind = _decoded(req).WhichOneof("update")
-                if kind == "observation":
-                    if not s.rate.allow():  # before decoding: refusing must stay cheap
-                        lim = self.limits
-                        raise LimitExceeded(f"observation: more than {lim.max_observation_hz:g} observations/s "
-                                            f"(burst {lim.observation_burst}) in this Drive session; send at "
-                                            f"most that rate (the model plans at {1.0 / c.dt:g} Hz)")
-                    entry = await self._decode(wire.decode_observation, req.observation, c.image_size, "observation")
-                    if s.window and not entry.stamp > s.window[-1].stamp:
-                        raise WireError("observation.stamp", f"stamps must strictly increase within a session: "
-                                                             f"{entry.stamp} follows {s.window[-1].stamp}")
-                    s.window.append(entry)
-                    s.received += 1
-                    self.metrics.observations_received.inc()
-                    if s.has_new:  # the previous one was never planned on: superseded
-                        s.dropped += 1
-                        self.metrics.observations_dropped.inc()
-                    s.has_new, s.received_at, s.received_mono = True, time.perf_counter(), time.monotonic()
-                elif kind == "config":
-                    s.options = req.config.options
-                    s.robot_id = self._robot(req.config.robot_id, context, field="config.robot_id")
-                    s.choice = self._drive_choice(s)  # validates now, not at the next plan
-                elif kind == "goal":
-                    spec = await self._decode(wire.goal_spec, req.goal, c.image_size)
-                    s.set_target(spec, None)
-                    s.choice = self._drive_choice(s)
-                elif kind == "path":
-                    p = req.path
-                    with _validation():
-                        spec = wire.path_spec(p.path, None, p.frame, field="path.path", frame_field="path.frame")
-                    s.set_target(spec, (p.mode, p.omega))
-                    s.choice = self._drive_choice(s)
-                else:
-                    raise WireError("update", "expected an observation, goal, path or config")
-                s.wake.set()
-        except asyncio.CancelledError:
-            raise
-        except Exception as e:  # noqa: BLE001 -- handed to the planning loop, which ends the call with it
-            s.error = e
-        finally:
-            s.closed = True
-            s.wake.set()
-
-    async def _drive(self, request_iterator, context, rid: str):
-        c = self.config
-        s = _DriveSession(c.context_length, RateLimiter(self.limits.max_observation_hz, self.limits.observation_burst))
-        s.robot_id = self._robot("", context)
-        reader = asyncio.create_task(self._drive_reader(request_iterator, s, context))
-        call_deadline = _call_deadline(context)
-        plans = 0
-        self._sessions.add(s)
-        log.info("Drive %s: session opened", rid)
-        try:
-            while True:
-                await s.wake.wait()
-                s.wake.clear()
-                if s.error is not None:
-                    raise s.error
-                if self.draining:
-                    raise Draining()
-                if s.has_new and s.spec is not None:
-                    if plans == 0:
-                        await self._settle(s)
-                    entries = list(s.window)  # snapshot: later arrivals do not change this plan
-                    newest = entries[-1]
-                    s.has_new = False  # this observation is now planned on, never again
-                    if not s.anchored and newest.pose is not None:
-                        s.spec, s.anchored = s.spec.anchored(newest.pose), True
-                    with _validation():
-                        goal = s.spec.resolve(newest.pose)
-                    rid_plan = f"{rid}-{plans}"
-                    plan = await self._run_plan(
-                        "Drive", s.choice, entries, goal, received=s.received_at, received_mono=s.received_mono,
-                        call_deadline=call_deadline, decode_s=newest.decode_seconds, rid=rid_plan,
-                        omit_candidates=s.options.omit_candidates, robot_id=s.robot_id)
-                    plans += 1
-                    yield hydra_pb2.DriveResponse(plan=plan, observations_received=s.received,
-                                                  observations_dropped=s.dropped)
-                    s.wake.set()  # re-check at once: observations may have arrived meanwhile
-                    continue
-                if s.closed:
-                    if s.error is not None:
-                        raise s.error
-                    break
-        finally:
-            self._sessions.discard(s)
-            reader.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await reader
-            log.info("Drive %s robot=%s: session closed after %d plans, %d observations (%d dropped)", rid,
-                     _robot(s.robot_id), plans, s.received, s.dropped)
-
-    @staticmethod
-    async def _settle(s: _DriveSession) -> None:
-        """Before a session's first plan, let a burst of observations land: a reconnecting client
-        re-sends its last K observations back to back, and planning on the first (oldest) of them
-        would produce a plan the client must discard as stale. Waits until the stream has been
-        quiet for _SETTLE_QUIET_S, at most _SETTLE_MAX_S (once per session)."""
-        t_end = time.monotonic() + _SETTLE_MAX_S
-        while not s.closed and s.error is None:
-            quiet = time.monotonic() - s.received_mono
-            if quiet >= _SETTLE_QUIET_S or time.monotonic() >= t_end:
-                return
-            await asyncio.sleep(min(_SETTLE_QUIET_S - quiet, max(0.0, t_end - time.monotonic())) + 1e-3)
 
     # --- warm-up -----------------------------------------------------------------------------------
     async def warm_up(self) -> float:
@@ -671,7 +419,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         goal = wire.TargetSpec(np.array([[1.0, 0.0]]), False, hydra_pb2.FRAME_ROBOT).resolve(np.zeros(3))
 
         async def plan(options: hydra_pb2.PlanOptions) -> None:
-            await self._run_plan(None, self.factory.for_plan(options), entries, goal, received=time.perf_counter(),
+            await self.run_plan(None, self.factory.for_plan(options), entries, goal, received=time.perf_counter(),
                                  received_mono=time.monotonic(), call_deadline=None, decode_s=0.0, rid="warmup",
                                  omit_candidates=True)
 
