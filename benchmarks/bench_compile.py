@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
     from hydra_server.planning.types import Goal
     from hydra_server.serving.compile import compile_decoder
-    from hydra_server.serving.precision import autocast_context
+    from hydra_server.model.precision import autocast_context
     from hydra_server.serving.worker import run_in_fresh_thread
 
     if args.threads:

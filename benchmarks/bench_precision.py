@@ -18,7 +18,7 @@ from hydra_server.benchmarking.workloads import build_planners, random_history
 from hydra_server.model.config import get_preset
 from hydra_server.model.hydra import HydraModel
 from hydra_server.planning.types import Goal
-from hydra_server.serving.precision import autocast_context, fast_bf16
+from hydra_server.model.precision import autocast_context, fast_bf16
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""Deadman: the robot never keeps moving on a stale plan or a dead link (DESIGN.md §6).
+"""Deadman: the robot never keeps moving on a stale plan or a dead link (docs/DESIGN.md §6).
 
 Every control tick the caller hands over the blended command (None when no valid chunk covers
 now) and whether the link is alive. While both are good the command passes through unchanged.

@@ -1,6 +1,6 @@
 """numpy <-> hydra.v1 protobuf conversion for the robot side.
 
-Conventions (proto/hydra/v1/hydra.proto, DESIGN.md §2):
+Conventions (proto/hydra/v1/hydra.proto, docs/DESIGN.md §2):
 
 - Units are SI: metres, radians, seconds, m/s, rad/s; angles counter-clockwise positive.
 - Images on the robot side are ``uint8`` arrays of shape (H, W, 3) in **RGB** order. OpenCV works

@@ -1,4 +1,4 @@
-"""bf16 autocast serving (hydra_server.serving.precision): resolution per device, tolerance
+"""bf16 autocast serving (hydra_server.model.precision): resolution per device, tolerance
 against fp32, and every RPC's planner running under it."""
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from hydra_client._proto import hydra_pb2 as pb
-from hydra_server.serving.precision import autocast_context, fast_bf16, resolve_precision
+from hydra_server.model.precision import autocast_context, fast_bf16, resolve_precision
 from test_server import FAST, TIMEOUT, ServerThread, floats, goal, history, tiny_model
 
 

@@ -1,41 +1,23 @@
 """``hydra-bench``: where a plan's time goes, measured against the paper and the hardware limit.
 
-One run, on one model (random weights: plan *time* depends on the architecture and on what each
-planner decodes, not on the weights) and one device:
+One run, on one random-weight model (plan time depends on the architecture, not the weights) and
+one device, with the planners the server builds (:mod:`.workloads`). Sections:
 
-1. **planners**: p50/p95 plan time of DLP against the CEM (NWM) and MPPI (VertiFormer) baselines
-   with the same N iterations x B candidates x h steps (Table global_planning: 3 x 18 x 12, h
-   capped at the preset's horizon), and DLP's speedups ``dlp_cem_ratio`` = p50(CEM) / p50(DLP)
-   (the paper's ">500x" is NWM's >500 s over DLP's ~0.9 s) and ``dlp_mppi_ratio`` = p50(MPPI) /
-   p50(DLP) (~0.7 / 0.9 in the paper). The history is K random frames, so every plan includes
-   the VAE encode a served request pays; the goal has a position and a visible goal view, so
-   every cost term of every planner runs.
+1. **planners**: p50/p95 plan time of DLP, CEM (NWM) and MPPI (VertiFormer) at the same N x B x h
+   (Table global_planning: 3 x 18 x 12), and DLP's speed-ups over them.
 2. **stages**: DLP's plan split into VAE encode, history encode, prior decode, each search
-   iteration (its batched decoder pass, and the scoring around it), the winner's flow decode;
-   timed from outside the planner by wrapping the model methods it calls
-   (:mod:`.probe`), synchronising CUDA around each.
-3. **sweep**: DLP plan time against B (6, 18, 54), N (1, 3, 6) and h (1/3, 2/3 and all of the
-   preset's horizon: 4, 8, 12 for H = 12), one factor at a time around N x B x h above, with a
-   least-squares line per factor (ms per candidate / iteration / step, and the intercept).
-4. **roofline**: the matmul FLOPs of one DLP plan counted analytically from the model's shapes
-   (:mod:`.flops`), cross-checked against ``FlopCounterMode`` over the same plan,
-   divided by the float32 matmul rate measured here -> ``roofline_ms``; ``roofline_ratio`` =
-   p50 plan time / roofline_ms (1 = every FLOP at matmul peak).
-5. **grpc**: the same DLP request in-process and over loopback gRPC, interleaved;
-   ``grpc_overhead_ms_p50`` = the median over calls of round trip - (server decode + model-worker
-   job), the same work the in-process path does, from the same call; the median of the per-pair
-   differences (``grpc.overhead_ms_p50``) estimates the same thing through two plans' noise
-   (:mod:`.serving`).
-6. **concurrency**: R = 1, 2, 4, 8 robots (threads) calling Plan back to back on one in-process
-   server: plans/s and per-plan latency p50/p95.
-7. **client**: robot-side cost of an observation (JPEG of an S x S frame) and of building and
-   serialising a PlanRequest of K observations.
+   iteration and the winner's flow decode (:mod:`.probe`).
+3. **sweep**: DLP plan time against B, N and h, one factor at a time, with a line per factor.
+4. **roofline**: one plan's matmul FLOPs, analytic and counted, over the measured matmul rate
+   (:mod:`.flops`).
+5. **grpc**: the same request in-process and over loopback gRPC, interleaved (:mod:`.serving`).
+6. **concurrency**: R robots calling Plan back to back on one server.
+7. **client**: the robot-side cost of an observation and of a PlanRequest.
 
     hydra-bench --preset small --repeats 5 --json bench.json
     hydra-bench --quick                      # smoke run: 1 repeat, small sweep, R in 1, 2
 
-``--sections`` runs a subset; the DLP sections (all but planners and client) need DLP among
-``--planners``.
+``--sections`` runs a subset; all but planners and client need DLP among ``--planners``.
 """
 
 from __future__ import annotations
@@ -233,7 +215,7 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     if bad:
         raise ValueError(f"sections: unknown section(s) {', '.join(bad)}: expected some of {', '.join(SECTIONS)}")
     dev = resolve_device(device)
-    from ..serving.precision import autocast_context, resolve_precision
+    from ..model.precision import autocast_context, resolve_precision
 
     config = get_preset(preset)
     prec = resolve_precision(precision, dev)

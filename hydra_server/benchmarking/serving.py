@@ -121,7 +121,7 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
 
     from ..planning.dlp import DiscreteLatentPlanner, DLPConfig
     from ..serving import wire
-    from ..serving.precision import autocast_context
+    from ..model.precision import autocast_context
 
     autocast = autocast_context(precision, next(model.parameters()).device)
     c = model.config

@@ -2,7 +2,7 @@
 
 Every default carries the reason it has that value. Paper values come from the Hydra paper's
 Table "hyperparameters" (App. "Architecture and Implementation Details"); the rest are choices
-this project fixes where the paper is silent (see ``../shared/DESIGN.md`` §3).
+this project fixes where the paper is silent (see ``docs/DESIGN.md`` §3).
 
 Presets (trainable parameters, VAE excluded; ``hydra-model-info --preset NAME`` prints them):
 

@@ -1,6 +1,6 @@
 """Planar (SE(2)) pose algebra in the robot frame, as pure tensor functions.
 
-Conventions (``../shared/DESIGN.md`` §2): a pose is ``(x, y, yaw)`` in metres and radians; the
+Conventions (``docs/DESIGN.md`` §2): a pose is ``(x, y, yaw)`` in metres and radians; the
 robot frame at time t has the current pose at the origin, heading along +x, y to the left,
 yaw counter-clockwise. Nothing here normalises by robot speed (App. "The Flaw of Action
 Normalization").

@@ -1,4 +1,4 @@
-"""The Hydra World Action Model (Sec. "Hydra"; DESIGN.md §3).
+"""The Hydra World Action Model (Sec. "Hydra"; docs/DESIGN.md §3).
 
 Data flow and shapes (B batch, K history, h <= H future steps, P tokens per frame, d model width,
 D code width, C x h_l x w_l VAE latent):
@@ -68,7 +68,7 @@ class HydraModel(nn.Module):
         d, D = c.d_model, c.code_dim
         self.vae = vae if vae is not None else VAEAdapter(c.vae, c.image_size)
         self.tokenizer = EarlyFusionTokenizer(c)
-        # H*P learnable prediction tokens (DESIGN.md §3): one per future step and spatial slot, so
+        # H*P learnable prediction tokens (docs/DESIGN.md §3): one per future step and spatial slot, so
         # each slot of the context can specialise. With these the paper preset lands on 143.2 M.
         self.prediction_tokens = nn.Parameter(torch.randn(c.horizon, c.tokens_per_frame, d) * 0.02)
         self.encoder = HistoryEncoder(d, c.n_heads, c.ff_dim, c.encoder_layers, c.dropout, c.attention_dropout)

@@ -1,6 +1,6 @@
 """Unicycle kinematics between a plan's pose path and its (v, w) commands.
 
-The action space is the unicycle's (v m/s, w rad/s), held for dt per step (DESIGN.md §2). The
+The action space is the unicycle's (v m/s, w rad/s), held for dt per step (docs/DESIGN.md §2). The
 robot must execute the path the planner scored, so every planner derives its action chunk from
 its executed poses with :func:`unicycle_actions` (Eq. arc): the command of step k is the constant
 (v, w) arc that starts at the pose the previous commands reach and ends on waypoint k. Integrated

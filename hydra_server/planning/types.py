@@ -1,6 +1,6 @@
 """Plain data types shared by every planner: the observation history, the goal, the plan.
 
-Frames and units (DESIGN.md §2): poses are (x m, y m, yaw rad) in the robot frame at the newest
+Frames and units (docs/DESIGN.md §2): poses are (x m, y m, yaw rad) in the robot frame at the newest
 observation (origin, heading +x, y left); actions are (v m/s, w rad/s); images are float
 (3, S, S) in [0, 1] or uint8 (3, S, S) in 0..255 at the model's image size; latents are scaled VAE
 latents (C, h, w).

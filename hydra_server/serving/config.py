@@ -36,7 +36,7 @@ class ServerConfig:
     credentials: Any = None
     tokens: Any = None  # .auth.TokenTable of per-robot bearer tokens; None = no authentication
     limits: ServingLimits = field(default_factory=ServingLimits)
-    # "auto", "fp32" or "bf16" for every model call (checked when resolved on the device, .precision).
+    # "auto", "fp32" or "bf16" for every model call (checked when resolved on the device, model.precision).
     precision: str = "fp32"
     # torch.compile the intent decoder for the default request's shapes at warm-up (.compile).
     compile: bool = False

@@ -35,6 +35,7 @@ import torch
 
 from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
 
+from ..model.precision import autocast_context, resolve_precision
 from ..planning.types import Deadline
 from . import wire
 from .auth import authenticated_robot
@@ -43,7 +44,6 @@ from .drive import DriveSession, run_session
 from .limits import StreamSlots
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
-from .precision import autocast_context, resolve_precision
 from .status import (ROBOT_ID_MAX, Draining, NonFinitePlan, PermissionDenied, decoded, grpc_status, robot_label,
                      validation)
 from .wire import WireError

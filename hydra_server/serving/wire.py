@@ -37,6 +37,7 @@ import torch
 from hydra_client._proto import hydra_pb2
 
 from ..model.geometry import to_frame
+from ..model.images import MAX_ASPECT, to_model_size, within_aspect
 from ..planning.types import Goal, History, Plan
 
 __all__ = [
@@ -50,8 +51,6 @@ __all__ = [
 # Largest accepted image side in pixels: a 4096^2 RGB frame is 48 MiB decoded, already far
 # beyond any robot camera stream; bigger headers are refused before decoding (decompression bombs).
 MAX_IMAGE_SIDE = 4096
-# Aspect ratios within 4:3 either way are resized to the model's square input; beyond, refused.
-MAX_ASPECT = 4.0 / 3.0
 # A reference path of more than 1000 waypoints is not a local path (at 4 Hz and H = 12 the planner
 # sees 3 s of it); it also bounds the O(T*S) Chamfer cost.
 MAX_PATH_POINTS = 1000
@@ -140,7 +139,7 @@ def _check_size(field: str, w: int, h: int) -> None:
         raise WireError(field, f"image size {w}x{h} is empty")
     if w > MAX_IMAGE_SIDE or h > MAX_IMAGE_SIDE:
         raise WireError(field, f"image size {w}x{h} exceeds the limit of {MAX_IMAGE_SIDE} px a side")
-    if max(w, h) / min(w, h) > MAX_ASPECT + 1e-9:
+    if not within_aspect(w, h):
         raise WireError(field, f"image size {w}x{h} has an aspect ratio beyond 4:3 (either way); "
                                f"crop it toward square before sending")
 
@@ -182,8 +181,7 @@ def decode_image(msg: hydra_pb2.Image, size: int, field: str) -> torch.Tensor:
         rgb = np.frombuffer(raw.rgb, np.uint8).reshape(h, w, 3)
     else:
         raise WireError(field, "expected encoded bytes or a raw image, got neither")
-    if rgb.shape[0] != size or rgb.shape[1] != size:
-        rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+    rgb = to_model_size(rgb, size)
     # np.require copies a read-only (frombuffer) array: torch warns on non-writable memory.
     return torch.from_numpy(np.require(rgb, requirements=("C", "W"))).permute(2, 0, 1)  # (S, S, 3) -> (3, S, S)
 

@@ -1,6 +1,6 @@
 """GNM-format navigation datasets (the GNM / ViNT / NoMaD corpus layout) as Hydra training windows.
 
-Layout (DESIGN.md §2): a dataset directory holds one folder per trajectory::
+Layout (docs/DESIGN.md §2): a dataset directory holds one folder per trajectory::
 
     DATASET/
       some_trajectory/
@@ -97,6 +97,7 @@ import numpy as np
 import torch
 
 from ..model.geometry import to_frame
+from ..model.images import MAX_ASPECT, centre_crop, to_model_size
 
 if TYPE_CHECKING:
     from ..model.config import HydraConfig
@@ -116,8 +117,6 @@ log = logging.getLogger(__name__)
 MAX_PKL_BYTES = 16 * 1024 * 1024
 # actions.npy: 2 float64 a frame; the same frame bound.
 MAX_ACTIONS_BYTES = 16 * 1024 * 1024
-# Widest aspect ratio kept; wider frames are centre-cropped to it (the server's limit, wire.py).
-MAX_ASPECT = 4.0 / 3.0
 # GNM's filter: a window is dropped when any future step moves backwards by more than 5 cm.
 BACKWARD_THRESHOLD_M = 0.05
 # Largest |yaw change| per step used in the arc correction (beyond it the factor is capped).
@@ -446,17 +445,7 @@ def load_image(path: str | os.PathLike[str], size: int) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise GNMError(f"{path}: not a readable image (corrupt, truncated or not a JPEG)")
-    h, w = bgr.shape[:2]
-    if w > h * MAX_ASPECT:
-        cw = int(round(h * MAX_ASPECT))
-        x0 = (w - cw) // 2
-        bgr = bgr[:, x0:x0 + cw]
-    elif h > w * MAX_ASPECT:
-        ch = int(round(w * MAX_ASPECT))
-        y0 = (h - ch) // 2
-        bgr = bgr[y0:y0 + ch]
-    if bgr.shape[0] != size or bgr.shape[1] != size:
-        bgr = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)
+    bgr = to_model_size(centre_crop(bgr), size)
     return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
 

@@ -1,7 +1,7 @@
 """Training objective: flow losses + VQ commitment + deterministic anchoring MSE, with the
 paper's infilling curriculum (App. "Infilling Curriculum Strategy") and variable target horizon.
 
-Batch layout (all float32 unless noted; frames of the robot at time t, see DESIGN.md §2):
+Batch layout (all float32 unless noted; frames of the robot at time t, see docs/DESIGN.md §2):
 
 ==================  ==================  ================================================
 key                 shape               meaning

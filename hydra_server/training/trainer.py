@@ -77,9 +77,9 @@ from ..model.config import PRESETS, HydraConfig, get_preset
 from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
 from ..model.loading import resolve_device
+from ..model.precision import autocast_context, resolve_precision
 from ..model.vae import VAEAdapter
 from ..model.vq import VectorQuantizer
-from ..serving.precision import autocast_context, resolve_precision
 from .gnm import GNMDataset, LatentCache, Trajectory, load_frames, load_trajectories, split_trajectories
 from .objective import build_optimizer, compute_losses, optimizer_step
 from .vae_fit import fit_vae

@@ -2,7 +2,7 @@
 
 The paper uses the frozen Stable Diffusion VAE at 224²; the small presets (64², 8x downsampling)
 need a VAE of their own, trained once on the same images and then frozen inside the model like
-SD's (DESIGN.md §3). The recipe is SD's autoencoder objective without the perceptual and GAN
+SD's (docs/DESIGN.md §3). The recipe is SD's autoencoder objective without the perceptual and GAN
 terms, which a CPU budget cannot afford:
 
     loss = L1(x̂, x) + MSE(x̂, x) + kl_weight * KL(q(z|x) || N(0, I))

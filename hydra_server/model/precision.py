@@ -1,13 +1,13 @@
-"""Reduced precision for serving: bf16 autocast where the hardware runs it fast.
+"""Reduced precision for every model call (serving, training, benchmarks): bf16 autocast where
+the hardware runs it fast.
 
 ``--precision`` ``fp32`` (the reference), ``bf16`` (autocast to bfloat16: matmuls and attention in
 bf16, reductions and the VQ/cost arithmetic that autocast keeps in fp32 stay fp32, and the
 winner's flow decode into executed commands runs fp32 regardless), or ``auto``
 (default): bf16 on CUDA devices with bf16 support and on CPUs with AMX or AVX512-BF16, else fp32.
 
-Measured (benchmarks/bench_precision.py, ``small``, 3 x 18 x 12, 2 CPU threads of a Xeon with AMX):
-DLP fp32 336 ms -> bf16 215 ms (1.57x), MPPI 121 -> 74 ms (1.63x), same plan (max action difference
-0.000 / 0.001). Tolerance against fp32 (tests/test_precision.py):
+Speed-ups are measured by benchmarks/bench_precision.py (benchmarks/results/bench_small_cpu.md).
+Tolerance against fp32 (tests/test_precision.py):
 context tokens, pose logits and decoded poses/actions agree within 5 % of their scale. A code
 choice can still flip where two candidates' costs lie within bf16 rounding of each other.
 """
