@@ -44,6 +44,7 @@ __all__ = [
     "FORMAT_VERSION",
     "VAE_PREFIX",
     "save_checkpoint",
+    "atomic_save_safetensors",
     "load_checkpoint",
     "read_checkpoint_metadata",
     "check_state_compatible",
@@ -167,6 +168,15 @@ def save_checkpoint(
             value = value.to(dtype)
         tensors[key] = value
 
+    atomic_save_safetensors(tensors, path, metadata)
+    return path
+
+
+def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike[str],
+                            metadata: dict[str, str]) -> None:
+    """Write ``tensors`` to ``path`` so that a reader sees the old file or the whole new one, never
+    a torn write (a temporary name, fsync, rename), with the mode the umask gives any new file."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     # safetensors writes its files with mode 0600, which would hide the checkpoint from a server
     # running as another user; give it the mode the umask gives any new file instead.
@@ -181,7 +191,6 @@ def save_checkpoint(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return path
 
 
 def _check_same_vae(vae: VAEAdapter, folder: Path, config: HydraConfig) -> None:

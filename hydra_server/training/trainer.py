@@ -64,7 +64,6 @@ import os
 import shlex
 import sys
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -72,7 +71,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from ..model.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
+from ..model.checkpoint import atomic_save_safetensors, load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from ..model.config import PRESETS, HydraConfig, get_preset
 from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
@@ -150,25 +149,6 @@ def lr_factor(step: int, *, warmup_steps: int, schedule: str, total_steps: int |
     return f
 
 
-def _atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
-    from safetensors.torch import save_file
-
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    # safetensors creates files 0600; give this one the mode the umask gives any new file (as
-    # save_checkpoint does), so a resume under another account can read it.
-    os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
-    mode = tmp.stat().st_mode & 0o777
-    try:
-        save_file(tensors, str(tmp), metadata=metadata)
-        os.chmod(tmp, mode)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _save_checkpoint(model: HydraModel, out: Path, meta: dict[str, str]) -> None:
     """save_checkpoint (atomic: a reader sees the old file or the new one)."""
     save_checkpoint(model, out, meta)
@@ -201,7 +181,7 @@ def save_optimizer_state(optimizer: torch.optim.Optimizer, model: torch.nn.Modul
     meta = {"format": OPTIM_FORMAT, "format_version": OPTIM_FORMAT_VERSION, "optimizer": type(optimizer).__name__,
             "param_groups": json.dumps(groups)}
     meta.update(metadata or {})
-    _atomic_save_safetensors(tensors, path, meta)
+    atomic_save_safetensors(tensors, path, meta)
     return path
 
 
