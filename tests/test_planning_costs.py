@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from hydra_server.planning.costs import (KPCWeights, discount, geometric_goal_cost, kpc_cost, prior_nll,
+from hydra_server.planning.costs import (KPCWeights, discount, geometric_goal_cost, kpc_cost, kpc_reference, prior_nll,
                                          visual_entropy, visual_goal_cost, visual_quantisation_error)
 from hydra_server.planning.motion import CodeConstraints, CodeMotionTable
 from hydra_server.planning.noise import (ema_smooth, gumbel_smoothing, gumbel_temperature, topk_gumbel_max,
@@ -29,6 +29,56 @@ def test_kpc_against_hand_computed_values():
     assert float(t["total"][1]) == pytest.approx(2 + 1.0 + 0.375 + 0.3)
     assert float(t["img"][1]) == pytest.approx(1.0) and float(t["vq"][0]) == pytest.approx(0.3)
     torch.testing.assert_close(t["geo"] + t["img"] + t["prior"] + t["ent"] + t["vq"], t["total"])
+
+
+def test_a_shared_reference_scores_every_candidate_set_on_one_scale():
+    w = KPCWeights()
+    T = 4
+    g = torch.Generator().manual_seed(0)
+
+    def cands(B, ent_varies):
+        ent = 5.0 + (torch.rand(B, 1, generator=g) if ent_varies else torch.zeros(B, 1)).expand(B, T)
+        return dict(c_geo=torch.rand(B, generator=g) * 2, c_img=torch.zeros(B, T),
+                    c_prior=torch.rand(B, T, generator=g) * 3, c_ent=ent.clone(),
+                    c_vq=torch.rand(B, T, generator=g) * 0.01 if ent_varies else torch.full((B, T), 0.004))
+    prior, search = cands(6, False), cands(6, True)
+    # Alone, a set whose safety terms do not vary pays none of them, however high they are.
+    alone = kpc_cost(**prior, weights=w)
+    assert float(alone["ent"].abs().max()) == 0.0 and float(alone["vq"].abs().max()) == 0.0
+    # On a shared reference, the same candidate costs the same in whichever set it is scored.
+    both = {k: torch.cat([prior[k], search[k]]) for k in prior}
+    ref = kpc_reference(**both, weights=w)
+    joint = kpc_cost(**both, weights=w, reference=ref)["total"]
+    torch.testing.assert_close(kpc_cost(**prior, weights=w, reference=ref)["total"], joint[:6])
+    torch.testing.assert_close(kpc_cost(**search, weights=w, reference=ref)["total"], joint[6:])
+    # and a reference of the set itself is what kpc_cost does without one
+    torch.testing.assert_close(kpc_cost(**search, weights=w, reference=kpc_reference(**search, weights=w))["total"],
+                               kpc_cost(**search, weights=w)["total"])
+    torch.testing.assert_close(kpc_cost(**prior, weights=w, reference=ref)["ent"],
+                               w.ent * ref["geo"][1] * (prior["c_ent"] * discount(w.gamma, T)).sum(-1).sub(ref["ent"][0])
+                               / ref["ent"][1])
+
+
+def test_dlp_scores_the_prior_iteration_on_the_search_scale(tiny_model, monkeypatch):
+    import hydra_server.planning.dlp as dlp
+    from hydra_server.planning import DiscreteLatentPlanner, Goal, History
+
+    calls, refs = [], []
+    real_cost, real_ref = dlp.kpc_cost, dlp.kpc_reference
+    monkeypatch.setattr(dlp, "kpc_cost", lambda **kw: calls.append(kw) or real_cost(**kw))
+    monkeypatch.setattr(dlp, "kpc_reference", lambda **kw: refs.append(real_ref(**kw)) or refs[-1])
+    c = tiny_model.config
+    K = c.context_length
+    hist = History(poses=torch.zeros(K, 3), actions=torch.zeros(K, 2), images=torch.rand(K, 3, c.image_size, c.image_size))
+    planner = DiscreteLatentPlanner(tiny_model, dlp.DLPConfig(iterations=3, candidates=5))
+    plan = planner.plan(hist, Goal(position=torch.tensor([2.0, 0.5])), generator=torch.Generator().manual_seed(0))
+    costs = torch.as_tensor(plan.candidate_costs)
+    assert costs.shape == (15,) and len(refs) == 1  # one reference for the whole search
+    # iteration 0 (scored alone first, then again), 1 and 2 all on that reference
+    assert [kw.get("reference") is refs[0] for kw in calls] == [False, True, True, True]
+    first = {k: v for k, v in calls[0].items() if k != "reference"}
+    torch.testing.assert_close(costs[:5], real_cost(**first, reference=refs[0])["total"])
+    assert plan.cost_terms["total"] == pytest.approx(float(costs.min()), rel=1e-5, abs=1e-5)
 
 
 def test_term_functions():

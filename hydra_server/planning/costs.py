@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["GOAL_COSTS", "TURN_RADIUS", "goal_reach_cost", "NORMALISE_FLOORS", "KPCWeights", "spread", "normalise_term", "discount", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
+__all__ = ["GOAL_COSTS", "TURN_RADIUS", "goal_reach_cost", "NORMALISE_FLOORS", "KPCWeights", "spread", "discount", "kpc_reference", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
            "visual_quantisation_error", "kpc_cost", "subgoal_tracking_cost", "chamfer_path_cost",
            "prior_deviation", "path_cost"]
 
@@ -150,28 +150,46 @@ def spread(term: torch.Tensor, floor: float) -> torch.Tensor:
     return term.std(correction=0).clamp_min(floor) if term.numel() > 1 else term.new_tensor(floor)
 
 
-def normalise_term(term: torch.Tensor, scale: torch.Tensor | float, floor: float) -> torch.Tensor:
-    """C~ = scale (C - min_b C) / max(std_b C, floor): one candidate set's term (B,) on the scale
-    ``scale`` (KPCWeights' per-iteration normalisation)."""
-    return scale * (term - term.min()) / spread(term, floor)
+def _discounted_terms(c_img, c_prior, c_ent, c_vq, gamma: float) -> dict[str, torch.Tensor]:
+    """sum_t gamma^t C_k^(t) of each non-geometric term: (B, T) -> (B,)."""
+    g = discount(gamma, c_img.shape[1], c_img.device)
+    return {"img": (g * c_img).sum(-1).float(), "prior": (g * c_prior).sum(-1).float(),
+            "ent": (g * c_ent).sum(-1).float(), "vq": (g * c_vq).sum(-1).float()}
+
+
+def kpc_reference(*, c_geo: torch.Tensor, c_img: torch.Tensor, c_prior: torch.Tensor, c_ent: torch.Tensor,
+                  c_vq: torch.Tensor, weights: KPCWeights) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """The normalisation of :func:`kpc_cost` taken from one candidate set (shapes as there):
+    per term (offset min_b C_k, spread max(std_b C_k, floor_k)); "geo" gives s_geo.
+
+    Scoring several candidate sets against one reference puts them on one scale: with each set
+    normalised by its own min and spread, a set whose safety terms do not vary (DLP's iteration
+    0, every candidate the prior's decode) pays no safety cost at all, and so beat every
+    perturbed candidate that steered around an obstacle."""
+    raw = _discounted_terms(c_img, c_prior, c_ent, c_vq, weights.gamma)
+    ref = {"geo": (c_geo.float().min(), spread(c_geo.float(), NORMALISE_FLOORS["geo"]))}
+    ref.update({k: (v.min(), spread(v, NORMALISE_FLOORS[k])) for k, v in raw.items()})
+    return ref
 
 
 def kpc_cost(*, c_geo: torch.Tensor, c_img: torch.Tensor, c_prior: torch.Tensor, c_ent: torch.Tensor,
-             c_vq: torch.Tensor, weights: KPCWeights) -> dict[str, torch.Tensor]:
+             c_vq: torch.Tensor, weights: KPCWeights,
+             reference: dict[str, tuple[torch.Tensor, torch.Tensor]] | None = None) -> dict[str, torch.Tensor]:
     """Eq. kpc: J = C_geo + sum_t gamma^t (l_img C_img + l_prior C_prior + l_ent C_ent + l_vq C_vq),
-    each discounted sum normalised across the B candidates when ``weights.normalize`` (see
-    :class:`KPCWeights`).
+    each discounted sum normalised when ``weights.normalize`` (see :class:`KPCWeights`): by the
+    B candidates' own min and spread, or by a fixed ``reference`` (:func:`kpc_reference`),
+    C~_k = s_geo (C_k - offset_k) / spread_k.
 
     c_geo (B,); the others (B, T). Returns each weighted, discounted term per candidate (B,) and
     ``total``; the terms add up to the total.
     """
-    T = c_img.shape[1]
-    g = discount(weights.gamma, T, c_img.device)
-    raw = {"img": (g * c_img).sum(-1), "prior": (g * c_prior).sum(-1), "ent": (g * c_ent).sum(-1),
-           "vq": (g * c_vq).sum(-1)}
+    raw = _discounted_terms(c_img, c_prior, c_ent, c_vq, weights.gamma)
     if weights.normalize:
-        s_geo = spread(c_geo.float(), NORMALISE_FLOORS["geo"])
-        raw = {k: normalise_term(v.float(), s_geo, NORMALISE_FLOORS[k]) for k, v in raw.items()}
+        if reference is None:
+            reference = kpc_reference(c_geo=c_geo, c_img=c_img, c_prior=c_prior, c_ent=c_ent, c_vq=c_vq,
+                                      weights=weights)
+        s_geo = reference["geo"][1]
+        raw = {k: s_geo * (v - reference[k][0]) / reference[k][1] for k, v in raw.items()}
     terms = {"geo": c_geo.float(), **{k: getattr(weights, k) * v for k, v in raw.items()}}
     terms["total"] = terms["geo"] + terms["img"] + terms["prior"] + terms["ent"] + terms["vq"]
     return terms

@@ -19,8 +19,9 @@ masked) and keep its logits for C_prior; then N iterations over B candidates:
   scores); its commands are the arcs through them (:func:`.kinematics.unicycle_actions`) and its
   action codes the codes nearest those commands, so C_prior scores the pose and action codes of
   the very motion the robot would execute, not an independent action draw.
-- Candidates are ranked by Eq. kpc, each term normalised per iteration (``KPCWeights.normalize``);
-  the global best over all iterations wins; the intent moves with momentum toward the best
+- Candidates are ranked by Eq. kpc, each term normalised (``KPCWeights.normalize``) on one
+  scale for the whole search: iteration 0's own until a perturbed iteration exists, then that of
+  iterations 0 and 1 together, on which iteration 0 is scored again; the global best wins; the intent moves with momentum toward the best
   candidate's commands ("momentum update toward P_b*").
 
 The winner is executed as it was scored: its poses and the commands that realise them
@@ -38,8 +39,8 @@ import torch
 
 from .base import Planner
 from .context import PlanningContext
-from .costs import (GOAL_COSTS, KPCWeights, geometric_goal_cost, kpc_cost, prior_nll, visual_entropy,
-                    visual_goal_cost, visual_quantisation_error)
+from .costs import (GOAL_COSTS, KPCWeights, geometric_goal_cost, kpc_cost, kpc_reference, prior_nll,
+                    visual_entropy, visual_goal_cost, visual_quantisation_error)
 from .kinematics import integrate_unicycle, unicycle_actions
 from .noise import ema_gain, ema_smooth, gumbel_noise, gumbel_smoothing, gumbel_temperature, topk_gumbel_max
 from .types import Deadline, Goal, Plan
@@ -111,6 +112,17 @@ class DLPConfig:
 class DiscreteLatentPlanner(Planner):
     name = "dlp"
 
+    @staticmethod
+    def _keep_best(cands: dict, terms: dict, iteration: int, best: dict | None) -> dict:
+        """The better of ``best`` and this candidate set's lowest total."""
+        total = terms["total"]
+        b = int(total.argmin())
+        if best is not None and float(total[b]) >= best["total"]:
+            return best
+        return {"total": float(total[b]), "terms": {k: v[b] for k, v in terms.items()},
+                "pose_codes": cands["pose_codes"][b:b + 1], "action_codes": cands["action_codes"][b:b + 1],
+                "poses": cands["poses"][b:b + 1], "actions": cands["actions"][b:b + 1], "iteration": iteration}
+
     def __init__(self, model, config: DLPConfig | None = None, motion=None):
         super().__init__(model, motion)
         self.config = config or DLPConfig()
@@ -135,6 +147,8 @@ class DiscreteLatentPlanner(Planner):
 
         best: dict | None = None
         cand_poses, cand_costs = [], []
+        scored: list[dict] = []  # per iteration: the cost inputs and candidates, to score again
+        reference = None  # the shared normalisation, fixed once a perturbed iteration exists
         done, last_iter = 0, 0.0
         for i in range(cfg.iterations):
             # Anytime: never start an iteration expected to end past the deadline (one always runs).
@@ -167,22 +181,28 @@ class DiscreteLatentPlanner(Planner):
             if goal_lat is not None:
                 pred_lat = m.decode_deterministic(m.pose_codebook.lookup(pose_codes), m.action_codebook.lookup(action_codes),
                                                   it.image.quantized.expand(B, -1, -1, -1)).latents  # (B, h, C, h_l, w_l)
-            terms = kpc_cost(
+            inputs = dict(
                 c_geo=geometric_goal_cost(poses, goal_xy, cfg.goal_cost),
                 c_img=visual_goal_cost(pred_lat, goal_lat, True) if pred_lat is not None else poses.new_zeros(B, h),
                 c_prior=prior_nll(prior.pose.logits, pose_codes) + prior_nll(prior.action.logits, action_codes),
                 c_ent=visual_entropy(it.image.logits).expand(B, -1),
                 c_vq=visual_quantisation_error(it.image.error).expand(B, -1),
-                weights=cfg.weights,
             )
-            total = terms["total"]
+            scored.append({"inputs": inputs, "pose_codes": pose_codes, "action_codes": action_codes,
+                           "poses": poses, "actions": actions})
             cand_poses.append(poses)
-            cand_costs.append(total)
-            b = int(total.argmin())
-            if best is None or float(total[b]) < best["total"]:
-                best = {"total": float(total[b]), "terms": {k: v[b] for k, v in terms.items()},
-                        "pose_codes": pose_codes[b:b + 1], "action_codes": action_codes[b:b + 1],
-                        "poses": poses[b:b + 1], "actions": actions[b:b + 1], "iteration": i}
+            if i == 1 and cfg.weights.normalize:
+                # One scale for every iteration from here on, from the prior's candidates and the
+                # widest search together; iteration 0 is scored again on it, so the prior's own
+                # future pays its C_ent and C_vq like any other (normalised alone it paid none).
+                both = {k: torch.cat([scored[0]["inputs"][k], inputs[k]]) for k in inputs}
+                reference = kpc_reference(**both, weights=cfg.weights)
+                terms0 = kpc_cost(**scored[0]["inputs"], weights=cfg.weights, reference=reference)
+                cand_costs[0] = terms0["total"]
+                best = self._keep_best(scored[0], terms0, 0, None)
+            terms = kpc_cost(**inputs, weights=cfg.weights, reference=reference)
+            cand_costs.append(terms["total"])
+            best = self._keep_best(scored[i], terms, i, best)
             # Momentum update of the intent toward the best candidate's commands.
             intent = intent + cfg.momentum * (best["actions"] - intent)
             done += 1
