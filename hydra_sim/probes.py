@@ -48,10 +48,16 @@ def _free_ahead(grid, x: float, y: float, yaw: float, limit: float = 6.0, step: 
 
 
 def obstacle_approaches(n: int, *, seed: int = 9000, context_length: int = 8, image_size: int = 64,
-                        hit_within: float = 3.0, max_seeds: int = 200) -> list[ObstacleApproach]:
+                        hit_within: float = 3.0, max_seeds: int = 200,
+                        family: str = "obstructed") -> list[ObstacleApproach]:
     """Histories of ``n`` obstructed scenes (seeds from ``seed``) driving straight at the obstacle,
     ending where straight on touches it within ``hit_within`` s at SPEED (and not sooner than 1 s).
-    Fewer frames than K of approach are padded with the first, at rest."""
+    Fewer frames than K of approach are padded with the first, at rest. ``family="unobstructed"``
+    is the free-space control: K frames of the same straight drive, with nothing within
+    ``hit_within`` s ahead at the end."""
+    if family not in ("obstructed", "unobstructed"):
+        raise ValueError(f"family={family!r} is invalid: expected 'obstructed' or 'unobstructed'")
+    free = family == "unobstructed"
     from hydra_server.model.geometry import to_frame
     from hydra_server.planning import History
 
@@ -63,7 +69,7 @@ def obstacle_approaches(n: int, *, seed: int = 9000, context_length: int = 8, im
     for s in range(seed, seed + max_seeds):
         if len(out) >= n:
             break
-        scenario = generate_scenario("obstructed", s, start_yaw_offset=0.0)
+        scenario = generate_scenario(family, s, start_yaw_offset=0.0)
         grid = scenario.occupancy().inflate(ROBOT_RADIUS)
         world = SimWorld(scenario, image_size=image_size)
         try:
@@ -74,12 +80,12 @@ def obstacle_approaches(n: int, *, seed: int = 9000, context_length: int = 8, im
                 ahead = _free_ahead(grid, x, y, yaw)
                 frames.append(world.render())
                 poses.append(world.pose())
-                if ahead <= SPEED * hit_within or ahead < SPEED:
+                if (len(frames) >= context_length) if free else (ahead <= SPEED * hit_within or ahead < SPEED):
                     break
                 acts.append((SPEED, 0.0))
                 if world.step(SPEED, 0.0).collided:
                     break
-            if not SPEED <= ahead <= SPEED * hit_within:
+            if (ahead <= SPEED * hit_within) if free else not SPEED <= ahead <= SPEED * hit_within:
                 continue
         finally:
             world.close()
@@ -130,18 +136,28 @@ def collision_signal(model, history) -> dict[str, dict[str, float]]:
 
 
 @torch.no_grad()
-def probe_report(model, n: int = 10, *, seed: int = 9000, vq_ratio: float = 1.2, ent_margin: float = 0.05) -> dict:
+def probe_report(model, n: int = 10, *, seed: int = 9000, control_seed: int = 9500, vq_ratio: float = 1.2,
+                 ent_margin: float = 0.05) -> dict:
     """The probes above over ``n`` scenes: per scene and summarised."""
     from hydra_server.planning import History
     from hydra_server.planning.context import PlanningContext
 
     c = model.config
+
+    def fires_on(sig) -> bool:
+        turns_vq = max(sig["left"]["c_vq"], sig["right"]["c_vq"])
+        turns_ent = max(sig["left"]["c_ent"], sig["right"]["c_ent"])
+        return sig["straight"]["c_vq"] > vq_ratio * turns_vq or sig["straight"]["c_ent"] > turns_ent + ent_margin
+
+    # The control: the same comparison with nothing ahead. A signal that fires there as often
+    # prefers turning to straight on, whatever the camera shows: it is no obstacle detector.
+    control = [fires_on(collision_signal(model, a.history))
+               for a in obstacle_approaches(n, seed=control_seed, context_length=c.context_length,
+                                            image_size=c.image_size, family="unobstructed")]
     scenes = []
     for a in obstacle_approaches(n, seed=seed, context_length=c.context_length, image_size=c.image_size):
         sig = collision_signal(model, a.history)
-        turns_vq = max(sig["left"]["c_vq"], sig["right"]["c_vq"])
-        turns_ent = max(sig["left"]["c_ent"], sig["right"]["c_ent"])
-        fires = sig["straight"]["c_vq"] > vq_ratio * turns_vq or sig["straight"]["c_ent"] > turns_ent + ent_margin
+        fires = fires_on(sig)
         grey = History(poses=a.history.poses, actions=a.history.actions,
                        images=torch.full_like(a.history.images, 128))
         ends = [PlanningContext(model, h, c.horizon).prior_rollout.poses[0, -1] for h in (a.history, grey)]
@@ -151,6 +167,7 @@ def probe_report(model, n: int = 10, *, seed: int = 9000, vq_ratio: float = 1.2,
     k = len(scenes)
     return {
         "scenes": k, "collision_signal_fires": sum(s["fires"] for s in scenes),
+        "control_scenes": len(control), "control_fires": sum(control),
         "grey_prior_shift_m": float(np.mean([s["grey_prior_shift_m"] for s in scenes])) if k else None,
         "prior_turn_away_m": float(np.mean([abs(s["prior_lateral_m"]) for s in scenes])) if k else None,
         "expert_turn_away_m": float(np.nanmean([abs(s["expert_lateral_m"]) for s in scenes])) if k else None,

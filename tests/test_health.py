@@ -65,7 +65,8 @@ def test_vae_psnr_of_an_identity_and_a_blur():
 
 def test_gates_name_what_is_missed():
     good = {"vae_psnr_db": 30.0, "image_perplexity": 100.0, "image_mean_cosine": 0.2, "det_image_mse_ratio": 0.3,
-            "collision_signal_fraction": 0.7, "collision_run_fraction": 0.6}
+            "collision_signal_fraction": 0.7, "collision_run_fraction": 0.6,
+            "collision_signal_control_fraction": 0.1}
     assert gate_failures(good) == []
     bad = {**good, "image_mean_cosine": 0.997, "collision_signal_fraction": None, "vae_psnr_db": float("nan")}
     missed = gate_failures(bad)
@@ -73,6 +74,7 @@ def test_gates_name_what_is_missed():
     assert any(m.startswith("collision_signal_fraction=None") for m in missed)
     assert gate_failures({**good, "collision_signal_fraction": 0.5}) != []  # "most" scenes: more than half
     assert gate_failures({**good, "collision_run_fraction": 0.5}) != []
+    assert gate_failures({**good, "collision_signal_control_fraction": 0.3}) != []
     assert set(RELEASE_GATES) == set(good)
 
 
@@ -147,6 +149,13 @@ def test_obstacle_probe_on_the_simulator(tiny_model):
     assert sig["straight"] != sig["left"]  # the commanded future changes the decode
     r = probe_report(tiny_model, 1)
     assert r["scenes"] == 1 and r["collision_signal_fires"] in (0, 1) and r["per_scene"][0]["seed"] == a.seed
+    assert r["control_scenes"] == 1 and r["control_fires"] in (0, 1)
+    # the free-space control drives K frames straight with nothing within 3 s ahead
+    (free,) = obstacle_approaches(1, seed=9500, context_length=K, image_size=tiny_model.config.image_size,
+                                  family="unobstructed")
+    assert free.ahead_m > 3 * SPEED and float(free.history.poses[0, 0]) < 0
+    with pytest.raises(ValueError, match="family='corner'"):
+        obstacle_approaches(1, family="corner")
 
 
 def test_collision_runs_end_in_contact_and_score_every_step(tiny_model):

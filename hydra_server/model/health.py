@@ -49,6 +49,9 @@ RELEASE_GATES: dict[str, tuple[str, float]] = {
     "det_image_mse_ratio": ("<=", 0.5),
     "collision_signal_fraction": (">", 0.5),
     "collision_run_fraction": (">", 0.5),
+    # ... and that is about the obstacle: with nothing ahead, straight on must not look like a
+    # collision too (a model that merely prefers turns would pass the probe).
+    "collision_signal_control_fraction": ("<=", 0.2),
 }
 
 
@@ -250,7 +253,9 @@ def gate_values(report: HealthReport | dict) -> dict[str, float]:
             "det_image_mse_ratio": d["det_image_mse_ratio"],
             "collision_signal_fraction": (probe["collision_signal_fires"] / probe["scenes"]
                                           if probe and probe["scenes"] else None),
-            "collision_run_fraction": runs["fires"] / runs["runs"] if runs and runs["runs"] else None}
+            "collision_run_fraction": runs["fires"] / runs["runs"] if runs and runs["runs"] else None,
+            "collision_signal_control_fraction": (probe["control_fires"] / probe["control_scenes"]
+                                                  if probe and probe.get("control_scenes") else None)}
 
 
 def load_health_data(model, data_dirs: Sequence[str], *, split: str = "val", max_frames: int = 256,

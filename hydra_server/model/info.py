@@ -103,6 +103,7 @@ def _health_table(d: dict, failures: list[str]) -> str:
     if probe:
         lines += [
             f"{'at obstacles: collision signal fires':<34}{probe['collision_signal_fires']:>10} of {probe['scenes']} scenes",
+            f"{'free space (control): it fires':<34}{probe['control_fires']:>10} of {probe['control_scenes']} scenes",
             f"{'at obstacles: grey frames move prior':<34}{probe['grey_prior_shift_m']:>10.3f} m",
             f"{'at obstacles: prior / expert turn':<34}{probe['prior_turn_away_m']:>10.3f} / "
             f"{probe['expert_turn_away_m']:.3f} m lateral",
