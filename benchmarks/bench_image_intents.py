@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from hydra_server.model.checkpoint import load_checkpoint
-    from hydra_server.model.health import load_health_data
+    from hydra_server.benchmarking.health import load_health_data
     from hydra_server.model.loading import checkpoint_path
 
     model = load_checkpoint(checkpoint_path(args.checkpoint)).eval()

@@ -10,8 +10,9 @@ on would touch it within ``hit_within`` seconds; its last K observations are the
 - collision runs (the figure's own protocol): the robot is driven straight on until it touches
   the obstacle; at every step the model imagines the straight future from the frames so far, and
   the run's signal fires when C_vq or C_ent over the last second before contact exceeds its 95th
-  percentile on the expert's own futures (:func:`hydra_server.model.health.health_report`), by
-  at least what DLP's cost normalisation can see;
+  percentile on the expert's own futures
+  (:func:`hydra_server.benchmarking.health.health_report`), by at least what DLP's cost
+  normalisation can see;
 - vision sensitivity: how far the prior's plan end moves when the frames turn uniform grey, and
   how far the prior turns away (its end's lateral offset) beside the expert's A* route at the same
   arc length.

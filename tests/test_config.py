@@ -33,7 +33,9 @@ def test_small_preset_is_small():
 
 
 def test_model_info_cli_json(capsys):
-    assert info.main(["--preset", "tiny", "--json"]) == 0
+    from hydra_server.benchmarking.model_info import main
+
+    assert main(["--preset", "tiny", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["preset"] == "tiny" and out["trainable_parameters"] > 0
     assert {"encoder", "decoder", "visual_flow_head", "pose_flow_head", "action_flow_head"} <= set(out["components"])

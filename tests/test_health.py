@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from hydra_server.model.health import (RELEASE_GATES, code_variances, displacement_errors, gate_failures,
-                                       gate_values, mean_pairwise_cosine, usage_perplexity, vae_psnr)
+from hydra_server.benchmarking.health import (RELEASE_GATES, code_variances, displacement_errors, gate_failures,
+                                              gate_values, mean_pairwise_cosine, usage_perplexity, vae_psnr)
 
 
 def test_usage_perplexity_counts_the_codes_in_use():
@@ -93,7 +93,7 @@ def tiny_checkpoint(tmp_path_factory):
 
 
 def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, capsys):
-    from hydra_server.model.info import main
+    from hydra_server.benchmarking.model_info import main
 
     path, data = tiny_checkpoint
     assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "6",
@@ -120,7 +120,7 @@ def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, 
 
 
 def test_health_cli_errors_name_the_problem(tiny_checkpoint, tmp_path, capsys):
-    from hydra_server.model.info import main
+    from hydra_server.benchmarking.model_info import main
 
     path, _ = tiny_checkpoint
     (tmp_path / "empty").mkdir()
@@ -209,7 +209,7 @@ def test_batched_prior_measures_match_the_planners_prior(tiny_checkpoint):
     # The report decodes the prior for a batch of windows at once; a planner's PlanningContext
     # decodes it for one history. Both must give the same plan, with real and with grey frames.
     from hydra_server.model.checkpoint import load_checkpoint
-    from hydra_server.model.health import displacement_errors, health_report, load_health_data
+    from hydra_server.benchmarking.health import displacement_errors, health_report, load_health_data
     from hydra_server.planning import History
     from hydra_server.planning.context import PlanningContext
 

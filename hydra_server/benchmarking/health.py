@@ -17,6 +17,10 @@ runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pas
   encoder's memory changes then, |ctx - ctx_grey|^2 / Var(ctx);
 - image intent offset: |E z|^2 / E|z|^2 of the raw image intents (near 1: one shared direction,
   so unit codes collapse onto it unless the quantiser centres them).
+
+It runs planners and the training objective, so it sits in ``benchmarking``, the layer that may
+import ``model``, ``planning`` and ``training`` (docs/DESIGN.md, Layout); ``hydra-model-info
+--health`` (:mod:`.model_info`) prints it.
 """
 
 from __future__ import annotations
@@ -28,7 +32,12 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .geometry import integrate_deltas
+from ..model.geometry import integrate_deltas
+from ..model.tokenizer import patchify
+from ..planning import DiscreteLatentPlanner, Goal, History
+from ..planning.costs import visual_entropy, visual_quantisation_error
+from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectories, split_trajectories
+from ..training.objective import compute_losses
 
 __all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "usage_perplexity", "mean_pairwise_cosine",
            "code_variances", "displacement_errors", "health_report", "gate_failures", "gate_values",
@@ -136,11 +145,6 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     """All measures above. ``dataset`` a :class:`~hydra_server.training.gnm.GNMDataset` of
     held-out trajectories with latents attached; ``frames`` (N, 3, S, S) in [0, 1] of the same
     trajectories for the VAE's PSNR."""
-    from ..planning import DiscreteLatentPlanner, Goal, History
-    from ..planning.costs import visual_entropy, visual_quantisation_error
-    from .tokenizer import patchify
-    from ..training.objective import compute_losses
-
     if len(dataset) == 0:
         raise ValueError("data: no window of K history and H future frames in the held-out trajectories")
     model.eval()
@@ -262,8 +266,6 @@ def load_health_data(model, data_dirs: Sequence[str], *, split: str = "val", max
                      val_fraction: float = 0.1, split_seed: int = 0, latent_store=None):
     """(dataset with latents attached, frames (N, 3, S, S)) of the held-out trajectories in
     ``data_dirs``: the trainer's validation split (``split="val"``) or every trajectory."""
-    from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectories, split_trajectories
-
     if split not in ("val", "all"):
         raise ValueError(f"split={split!r} is invalid: expected 'val' or 'all'")
     trajs = load_trajectories(list(data_dirs), dt=model.config.dt)

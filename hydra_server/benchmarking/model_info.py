@@ -1,0 +1,125 @@
+"""``hydra-model-info``: a preset's architecture and per-component parameter counts, or, with
+``--health CHECKPOINT --data DIR``, a trained checkpoint's health (:mod:`.health`).
+
+The description is :func:`hydra_server.model.info.describe`; the health report runs planners and
+the training objective, so the command lives here, in the layer that may import them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+from ..model.config import get_preset, preset_names
+from ..model.info import _table, describe
+
+__all__ = ["health", "main"]
+
+
+def _health_table(d: dict, failures: list[str]) -> str:
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    lines = [f"health of {d['checkpoint']} on {d['windows']} held-out windows ({d['data_split']} split)",
+             f"{'VAE PSNR':<34}{d['vae_psnr_db']:>10.2f} dB"]
+    for name, cb in d["codebooks"].items():
+        lines.append(f"{name + ' codes: perplexity / mean cos':<34}{cb['perplexity']:>10.1f} / {cb['mean_cosine']:.3f}"
+                     f"  (of {cb['size']})")
+    lines += [
+        f"{'image codes: var between slots':<34}{d['image_between_slot_var']:>10.4f}",
+        f"{'image codes: var between samples':<34}{d['image_between_sample_var']:>10.4f}",
+        f"{'det_image MSE / latent variance':<34}{d['det_image_mse_ratio']:>10.3f}",
+        f"{'prior ADE / FDE':<34}{d['prior_ade_m']:>10.3f} / {d['prior_fde_m']:.3f} m",
+        f"{'DLP (goal = expert end) ADE / FDE':<34}{f(d['dlp_ade_m'], '10.3f')} / {f(d['dlp_fde_m'], '.3f')} m",
+        f"{'grey frames move: prior / DLP end':<34}{d['grey_prior_shift_m']:>10.3f} / {f(d['grey_dlp_shift_m'], '.3f')} m",
+        f"{'grey frames change the memory':<34}{d['grey_memory_change']:>10.4f} of its variance",
+        f"{'image intents: mean-vector share':<34}{d['image_intent_mean_share']:>10.3f}",
+    ]
+    probe = d.get("obstacle_probe")
+    if probe:
+        lines += [
+            f"{'at obstacles: collision signal fires':<34}{probe['collision_signal_fires']:>10} of {probe['scenes']} scenes",
+            f"{'free space (control): it fires':<34}{probe['control_fires']:>10} of {probe['control_scenes']} scenes",
+            f"{'at obstacles: grey frames move prior':<34}{probe['grey_prior_shift_m']:>10.3f} m",
+            f"{'at obstacles: prior / expert turn':<34}{probe['prior_turn_away_m']:>10.3f} / "
+            f"{probe['expert_turn_away_m']:.3f} m lateral",
+        ]
+    runs = d.get("collision_runs")
+    if runs:
+        e = runs["thresholds"]
+        lines.append(f"{'collision runs: signal rises':<34}{runs['fires']:>10} of {runs['runs']} runs "
+                     f"(C_vq {runs['fires_vq']}, C_ent {runs['fires_ent']}; above {e['c_vq']:.4f} / "
+                     f"{e['c_ent']:.3f} nats)")
+    lines.append("release gates: " + ("all met" if not failures else "MISSED " + "; ".join(failures)))
+    return "\n".join(lines)
+
+
+def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int = 64, dlp_windows: int = 8,
+           sim_scenes: int = 10, seed: int = 0, latent_store: str | None = None) -> dict:
+    """:func:`~.health.health_report` of a checkpoint file (or ``demo``) on the trajectories in
+    ``data``, plus ``sim_scenes`` obstacle probes (:mod:`hydra_sim.probes`, when the simulator is
+    installed), as a JSON-serialisable dict with its release-gate failures."""
+    from ..model.checkpoint import load_checkpoint
+    from ..model.loading import checkpoint_path
+    from .health import gate_failures, gate_values, health_report, load_health_data
+
+    path = checkpoint_path(checkpoint)
+    model = load_checkpoint(path, device="cpu").eval()
+    with torch.no_grad():
+        dataset, frames = load_health_data(model, data, split=split, latent_store=latent_store)
+    report = health_report(model, dataset, frames=frames, max_windows=windows, dlp_windows=dlp_windows, seed=seed)
+    d = {"checkpoint": checkpoint if checkpoint == "demo" else str(checkpoint).rsplit("/", 1)[-1],
+         "data_split": split, **report.to_dict()}
+    if sim_scenes > 0:
+        try:
+            from hydra_sim.probes import probe_report
+        except ImportError as e:  # the simulator is an optional extra
+            d["obstacle_probe"] = d["collision_runs"] = None
+            print(f"hydra-model-info: obstacle probes skipped ({e}); pip install 'hydra-nav[sim]'", file=sys.stderr)
+        else:
+            from hydra_sim.probes import collision_run_report
+
+            d["obstacle_probe"] = probe_report(model, sim_scenes)
+            d["collision_runs"] = collision_run_report(model, report.expert_signal, sim_scenes)
+    d["release_gate_failures"] = gate_failures(gate_values(d))
+    return d
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="hydra-model-info", description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper", choices=preset_names())
+    ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ap.add_argument("--health", metavar="CHECKPOINT", help="report a trained checkpoint's health (file or demo)")
+    ap.add_argument("--data", nargs="+", metavar="DIR", help="--health: GNM-format demonstrations")
+    ap.add_argument("--split", default="val", choices=("val", "all"),
+                    help="--health: the trainer's validation split of DIR (default) or every trajectory")
+    ap.add_argument("--windows", type=int, default=64, help="--health: held-out windows to score")
+    ap.add_argument("--dlp-windows", type=int, default=8, help="--health: of those, how many DLP plans (~1 s each)")
+    ap.add_argument("--sim-scenes", type=int, default=10,
+                    help="--health: simulated obstacle approaches to probe (0: none; needs hydra-nav[sim])")
+    ap.add_argument("--latent-cache", metavar="DIR", help="--health: reuse (and keep) the frames' latents in DIR")
+    args = ap.parse_args(argv)
+    if args.health:
+        if not args.data:
+            ap.error("--health needs --data DIR (held-out demonstrations)")
+        if args.windows < 1 or args.dlp_windows < 0 or args.sim_scenes < 0:
+            ap.error(f"--windows {args.windows} / --dlp-windows {args.dlp_windows} / --sim-scenes "
+                     f"{args.sim_scenes}: expected >= 1 / >= 0 / >= 0")
+        try:
+            d = health(args.health, args.data, split=args.split, windows=args.windows, dlp_windows=args.dlp_windows,
+                       sim_scenes=args.sim_scenes, latent_store=args.latent_cache)
+        except (ValueError, OSError) as e:
+            print(f"hydra-model-info: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(d, indent=2) if args.json else _health_table(d, d["release_gate_failures"]))
+        return 0
+    info = describe(get_preset(args.preset))
+    print(json.dumps(info, indent=2) if args.json else _table(info))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
