@@ -19,7 +19,8 @@ def test_model_config_needs_no_torch():
               "assert get_preset('tiny').horizon > 0\nassert 'HydraConfig' in m.__all__")
 
 
-@pytest.mark.parametrize("module", ["hydra_server.training.cli", "hydra_server.serving.cli"])
+@pytest.mark.parametrize("module", ["hydra_server.training.cli", "hydra_server.training.data_cli",
+                                    "hydra_server.serving.cli"])
 def test_command_help_needs_no_torch(module):
     _no_torch("import contextlib, io, importlib\n"
               f"cli = importlib.import_module({module!r})\n"

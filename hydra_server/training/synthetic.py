@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 import os
-import pickle
 from pathlib import Path
 
-import cv2
 import numpy as np
+
+from .gnm_writer import write_frame, write_poses
 
 __all__ = ["unicycle_rollout", "render_frame", "write_trajectory", "write_synthetic_gnm"]
 
@@ -78,13 +78,8 @@ def write_trajectory(folder: str | os.PathLike[str], poses: np.ndarray, *, actio
     folder.mkdir(parents=True, exist_ok=True)
     world = world if world is not None else _world(0)
     for t, pose in enumerate(poses):
-        cv2.imwrite(str(folder / f"{t}.jpg"), render_frame(pose, world, width, height),
-                    [cv2.IMWRITE_JPEG_QUALITY, 95])
-    with open(folder / "traj_data.pkl", "wb") as f:
-        pickle.dump({"position": np.ascontiguousarray(poses[:, :2]), "yaw": np.ascontiguousarray(poses[:, 2])}, f,
-                    protocol=pickle_protocol)
-    if actions is not None:
-        np.save(folder / "actions.npy", np.asarray(actions, np.float64))
+        write_frame(folder, t, render_frame(pose, world, width, height))
+    write_poses(folder, poses, actions, pickle_protocol)
     return folder
 
 

@@ -1,0 +1,205 @@
+"""hydra-data convert-bag on real bags written with rosbags' own writers (ROS 1, ROS 2 sqlite3 and
+MCAP): a robot drives a known unicycle path, and the GNM folders must load, hold the 4 Hz frames,
+the path's poses and the commanded (v, w); gaps and reversals split, bad bags fail clearly."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from hydra_server.training import data_cli  # noqa: E402
+from hydra_server.training.bags import BagConfig, convert_bag, convert_bags  # noqa: E402
+
+T0 = 1000.0  # bag start, seconds
+
+
+def _cmd(t):
+    """Piecewise-constant command, changing every 2 s: (v, w)."""
+    piece = np.floor(np.asarray(t) / 2.0).astype(int)
+    return np.stack([0.4 + 0.1 * (piece % 3), 0.3 * np.sin(piece)], axis=-1)
+
+
+def _path(cmd, duration, dt=0.001):
+    """Times and poses (x, y, yaw) of the robot under ``cmd`` (fine Euler steps, mid-step yaw)."""
+    t = np.arange(0, duration + dt / 2, dt)
+    a = cmd(t)
+    yaw = np.concatenate([[0.0], np.cumsum(a[:-1, 1] * dt)])
+    mid = yaw[:-1] + a[:-1, 1] * dt / 2
+    x = np.concatenate([[0.0], np.cumsum(a[:-1, 0] * dt * np.cos(mid))])
+    y = np.concatenate([[0.0], np.cumsum(a[:-1, 0] * dt * np.sin(mid))])
+    return t, np.stack([x, y, yaw], axis=1)
+
+
+def _stamp(ts, t):
+    ns = int(round((T0 + t) * 1e9))
+    return ts.types["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), ns
+
+
+def write_bag(path, fmt="sqlite3", *, cmd=_cmd, duration=20.0, image_rate=10.0, odom_rate=50.0, cmd_rate=10.0,
+              size=32, compressed=False, stamped=False, drop_images=None, topics=None):
+    """A bag of the robot driving ``cmd``: images, odometry and commands; returns the path's (t, poses)."""
+    ts = get_typestore(Stores.ROS1_NOETIC if fmt == "ros1" else Stores.ROS2_HUMBLE)
+    T = ts.types
+    tp = {"image": "/camera/image_raw", "odom": "/odom", "cmd": "/cmd_vel", **(topics or {})}
+
+    def header(t):
+        stamp, _ = _stamp(ts, t)
+        extra = {"seq": 0} if fmt == "ros1" else {}
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id="base", **extra)
+
+    t_path, poses = _path(cmd, duration)
+    msgs = []  # (t, key, msgtype, message)
+    for i in range(int(round(duration * image_rate)) + 1):
+        t = i / image_rate
+        if drop_images and drop_images[0] < t < drop_images[1]:
+            continue
+        img = np.full((size, size, 3), (i * 5) % 200 + 20, np.uint8)
+        if compressed:
+            data = np.frombuffer(cv2.imencode(".jpg", img)[1].tobytes(), np.uint8)
+            m = T["sensor_msgs/msg/CompressedImage"](header=header(t), format="jpeg", data=data)
+            msgs.append((t, "image", "sensor_msgs/msg/CompressedImage", m))
+        else:
+            m = T["sensor_msgs/msg/Image"](header=header(t), height=size, width=size, encoding="rgb8",
+                                           is_bigendian=0, step=size * 3, data=img.reshape(-1))
+            msgs.append((t, "image", "sensor_msgs/msg/Image", m))
+    for i in range(int(round(duration * odom_rate)) + 1):
+        t = i / odom_rate
+        x, y, yaw = poses[min(int(round(t / 0.001)), len(poses) - 1)]
+        pose = T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+        zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        m = T["nav_msgs/msg/Odometry"](
+            header=header(t), child_frame_id="base_link",
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](
+                twist=T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)))
+        msgs.append((t, "odom", "nav_msgs/msg/Odometry", m))
+    for i in range(int(round(duration * cmd_rate)) + 1):
+        t = i / cmd_rate
+        v, w = cmd(t)
+        tw = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=float(v), y=0.0, z=0.0),
+                                          angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=float(w)))
+        if stamped:
+            msgs.append((t, "cmd", "geometry_msgs/msg/TwistStamped",
+                         T["geometry_msgs/msg/TwistStamped"](header=header(t), twist=tw)))
+        else:
+            msgs.append((t, "cmd", "geometry_msgs/msg/Twist", tw))
+    msgs.sort(key=lambda m: m[0])
+    types = {k: next(m[2] for m in msgs if m[1] == k) for k in ("image", "odom", "cmd")}
+    if fmt == "ros1":
+        writer, ser = Writer1(path), ts.serialize_ros1
+    else:
+        plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+        writer, ser = Writer2(path, version=9, storage_plugin=plugin), ts.serialize_cdr
+    with writer:
+        conns = {k: writer.add_connection(tp[k], types[k], typestore=ts) for k in types}
+        for t, key, msgtype, m in msgs:
+            writer.write(conns[key], _stamp(ts, t)[1], ser(m, msgtype))
+    return t_path, poses
+
+
+def _load(out):
+    from hydra_server.training.gnm import load_trajectories
+
+    return load_trajectories([out], dt=0.25)
+
+
+@pytest.mark.parametrize("fmt,compressed,stamped", [("ros1", False, False), ("sqlite3", True, False),
+                                                    ("mcap", False, True)])
+def test_converted_bag_loads_with_the_path_and_commands(tmp_path, fmt, compressed, stamped):
+    bag = tmp_path / ("run.bag" if fmt == "ros1" else "run")
+    t_path, poses = write_bag(bag, fmt, compressed=compressed, stamped=stamped)
+    summary = convert_bags([bag], tmp_path / "out")
+    assert summary["segments"] == 1 and summary["frames"] == 81  # 20 s at 4 Hz, both ends
+    (traj,) = _load(tmp_path / "out")
+    assert len(traj) == 81 and traj.actions_source == "actions.npy"
+    ticks = np.arange(81) * 0.25
+    expected = poses[np.round(ticks / 0.001).astype(int)]
+    np.testing.assert_allclose(traj.poses[:, :2], expected[:, :2], atol=1e-3)
+    np.testing.assert_allclose(traj.poses[:, 2], expected[:, 2], atol=1e-3)
+    np.testing.assert_allclose(traj.actions, _cmd(ticks), atol=1e-9)
+    # Frame k is the image at or before tick k: image floor(2.5 k), whose grey level encodes its index.
+    for k in (0, 1, 7, 80):
+        grey = cv2.imread(str(traj.images[k]), cv2.IMREAD_GRAYSCALE)
+        assert grey.shape == (32, 32)
+        assert abs(float(grey.mean()) - ((int(2.5 * k) * 5) % 200 + 20)) < 3
+    info = json.loads((tmp_path / "out" / "dataset.json").read_text())
+    assert info["bags"][0]["trajectories"] == ["run_0"] and info["frames"] == 81
+
+
+def test_an_image_gap_splits_into_two_trajectories(tmp_path):
+    write_bag(tmp_path / "gap", drop_images=(8.0, 10.5))
+    s = convert_bag(tmp_path / "gap", tmp_path / "out")
+    # Ticks 0..8 s (33 frames) and 10.5..20 s (39 frames); the ticks in between have no fresh image.
+    assert s["trajectories"] == ["gap_0", "gap_1"] and s["segment_frames"] == [33, 39]
+    assert s["dropped"]["ticks_without_image"] == 9
+    assert [len(t) for t in _load(tmp_path / "out")] == [33, 39]
+
+
+def test_a_reversal_splits(tmp_path):
+    def cmd(t):
+        t = np.asarray(t)
+        return np.stack([np.where((t >= 10) & (t < 12), -0.5, 0.5), np.zeros_like(t, float)], axis=-1)
+
+    write_bag(tmp_path / "rev", cmd=cmd, duration=22.0)
+    s = convert_bag(tmp_path / "rev", tmp_path / "out", BagConfig())
+    # Forward to 10 s (41 frames), backward 10..12 s (single-frame pieces, dropped), forward 12..22 s.
+    assert s["segment_frames"] == [41, 41]
+    assert s["dropped"]["backward_steps"] == 8 and s["dropped"]["short_segments"] == 7
+
+
+def test_no_usable_segment_writes_nothing(tmp_path, capsys):
+    write_bag(tmp_path / "short", duration=3.0)
+    out = tmp_path / "out"
+    assert data_cli.main(["convert-bag", str(tmp_path / "short"), "--out", str(out)]) == 0
+    assert "no usable segment" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["dataset.json"]
+    assert json.loads((out / "dataset.json").read_text())["bags_without_segments"] == [str(tmp_path / "short")]
+
+
+def test_missing_topic_names_it(tmp_path, capsys):
+    write_bag(tmp_path / "b", duration=2.0, topics={"odom": "/wheel_odom"})
+    with pytest.raises(ValueError, match=r"odometry topic '/odom' is missing .*/wheel_odom"):
+        convert_bag(tmp_path / "b", tmp_path / "out")
+    assert data_cli.main(["convert-bag", str(tmp_path / "b"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'/odom' is missing" in err and str(tmp_path / "b") in err
+    assert data_cli.main(["convert-bag", str(tmp_path / "b"), "--out", str(tmp_path / "o2"),
+                          "--odom-topic", "/wheel_odom"]) == 0
+
+
+def test_wrong_type_and_unreadable_bag(tmp_path, capsys):
+    write_bag(tmp_path / "b", duration=2.0, topics={"image": "/odom", "odom": "/camera/image_raw"})
+    with pytest.raises(ValueError, match=r"b: image topic '/camera/image_raw' has type nav_msgs/msg/Odometry, expected sensor_msgs"):
+        convert_bag(tmp_path / "b", tmp_path / "out")
+    (tmp_path / "junk.bag").write_bytes(b"not a bag")
+    assert data_cli.main(["convert-bag", str(tmp_path / "junk.bag"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "junk.bag: cannot read bag" in err
+
+
+def test_config_names_the_bad_field():
+    with pytest.raises(ValueError, match=r"BagConfig.rate=0"):
+        BagConfig(rate=0)
+    with pytest.raises(ValueError, match=r"BagConfig.min_frames=1"):
+        BagConfig(min_frames=1)
+
+
+def test_the_trainer_reads_a_converted_bag(tmp_path):
+    pytest.importorskip("torch")
+    from hydra_server.training.trainer import train
+
+    write_bag(tmp_path / "run", "mcap", duration=12.0, size=32)
+    convert_bags([tmp_path / "run"], tmp_path / "data")
+    train("tiny", [tmp_path / "data"], tmp_path / "ckpt.safetensors", steps=2, vae_steps=2, progress=False,
+          log=lambda m: None)
+    assert (tmp_path / "ckpt.safetensors").stat().st_size > 0
