@@ -54,6 +54,8 @@ SERVER_METRICS = {
     "hydra_plan_iterations_completed_total": ("counter", {"planner"}),
     "hydra_plan_anytime_cutoffs_total": ("counter", {"planner"}),
     "hydra_candidates_evaluated_total": ("counter", {"planner"}),
+    "hydra_recording_dropped_total": ("counter", set()),
+    "hydra_recording_errors_total": ("counter", set()),
     "hydra_plan_elite_cost": ("gauge", {"planner", "term"}),
     "hydra_model_info": ("info", ANY),
     "hydra_model_parameters": ("gauge", set()),

@@ -77,6 +77,13 @@ def _parser() -> argparse.ArgumentParser:
     lim.add_argument("--max-streams", type=int, default=64, help="open streams over all clients (default 64)")
     lim.add_argument("--max-observation-hz", type=float, default=20.0,
                      help="Drive observations per second per session (default 20)")
+    rec = ap.add_argument_group("recording (Foxglove MCAP)")
+    rec.add_argument("--record", default=None, metavar="DIR",
+                     help="write every plan (frame, poses, goal, candidates, stats) to MCAP files in DIR")
+    rec.add_argument("--record-max-mb", type=float, default=256,
+                     help="start a new file past this size in MiB (default 256)")
+    rec.add_argument("--record-max-files", type=int, default=8,
+                     help="files kept in DIR, the oldest deleted past it (default 8)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return ap
 
@@ -118,7 +125,9 @@ def _config(args):
                         latency_budget_ms=args.latency_budget_ms, reflection=not args.no_reflection,
                         metrics_port=args.metrics_port or None, metrics_host=args.metrics_host,
                         robot_ids=tuple(r for r in args.robot_ids.split(",") if r), credentials=credentials,
-                        tokens=tokens, limits=limits, precision=args.precision, compile=args.compile)
+                        tokens=tokens, limits=limits, precision=args.precision, compile=args.compile,
+                        record_dir=args.record, record_max_mb=args.record_max_mb,
+                        record_max_files=args.record_max_files)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,7 @@ option fails fast; the server and the servicer read it as given. Validated once,
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -44,6 +45,11 @@ class ServerConfig:
     trained: bool = True
     checkpoint_metadata: Mapping[str, str] = field(default_factory=dict)
     device: str | None = None
+    # --record: every plan written to MCAP files here (None = off), rotated at record_max_mb,
+    # at most record_max_files kept (.recorder).
+    record_dir: str | os.PathLike | None = None
+    record_max_mb: float = 256
+    record_max_files: int = 8
 
     def __post_init__(self):
         if not (isinstance(self.max_queue, int) and not isinstance(self.max_queue, bool) and self.max_queue >= 1):
@@ -52,6 +58,15 @@ class ServerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}={v!r} is invalid: expected > 0")
+        if self.record_dir is not None and not (isinstance(self.record_dir, (str, os.PathLike))
+                                                and str(self.record_dir)):
+            raise ValueError(f"record_dir={self.record_dir!r} is invalid: expected a directory path or None")
+        v = self.record_max_mb
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise ValueError(f"record_max_mb={v!r} is invalid: expected > 0")
+        v = self.record_max_files
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+            raise ValueError(f"record_max_files={v!r} is invalid: expected an integer >= 1")
         for name in ("port", "metrics_port"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int) and 0 <= v <= 65535):

@@ -26,6 +26,10 @@ hydra_plan_iterations_requested_total      counter    planner                sea
 hydra_plan_iterations_completed_total      counter    planner                search iterations done
 hydra_plan_anytime_cutoffs_total           counter    planner                plans cut short by deadline
 hydra_candidates_evaluated_total           counter    planner                candidate trajectories scored
+hydra_recording_dropped_total              counter                           plan records dropped (``--record``
+                                                                             queue full)
+hydra_recording_errors_total               counter                           writer failures (each one ends
+                                                                             recording)
 hydra_plan_elite_cost                      gauge      planner, term          the last plan's elite terms
 hydra_model_info                           gauge (1)  preset, device, ...    the loaded model
 hydra_model_parameters                     gauge                             trainable parameters
@@ -147,6 +151,10 @@ class ServerMetrics:
                                        ("planner",), registry=r)
         self.candidates = Counter("hydra_candidates_evaluated", "Candidate trajectories scored", ("planner",),
                                   registry=r)
+        self.recording_dropped = Counter("hydra_recording_dropped",
+                                         "Plan records dropped because the recorder's queue was full", registry=r)
+        self.recording_errors = Counter("hydra_recording_errors", "Recorder failures (each one ends recording)",
+                                        registry=r)
         self.auth_denied = Counter("hydra_auth_denied", "Calls refused for a missing or unknown bearer token",
                                    ("rpc",), registry=r)
         self.elite_cost = Gauge("hydra_plan_elite_cost", "Cost terms of the last plan's elite", ("planner", "term"),

@@ -15,6 +15,7 @@ listener closes, so a load balancer that watches health stops sending new calls 
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import logging
 import time
@@ -89,7 +90,14 @@ class HydraServer:
         self.metrics = ServerMetrics(latency_budget_s=config.latency_budget_ms / 1000.0, robot_ids=config.robot_ids,
                                      queue_capacity=config.max_queue)
         self.worker = ModelWorker(config.max_queue, on_depth=self.metrics.queue_depth.set)
-        self.service = HydraPlannerService(model, self.worker, self.metrics, config)
+        self.recorder = None
+        if config.record_dir is not None:
+            from .recorder import Recorder  # foxglove-sdk only when recording
+
+            self.recorder = Recorder(config.record_dir, max_mb=config.record_max_mb,
+                                     max_files=config.record_max_files, on_drop=self.metrics.recording_dropped.inc,
+                                     on_error=self.metrics.recording_errors.inc)
+        self.service = HydraPlannerService(model, self.worker, self.metrics, config, recorder=self.recorder)
         self.health = health_aio.HealthServicer()
         self.port: int | None = None
         self.metrics_port: int | None = None
@@ -170,6 +178,11 @@ class HydraServer:
             await self._server.stop(grace)
         await self.worker.stop(timeout=max(1.0, grace or 0.0), drain=False)
         self.service.close()
+        if self.recorder is not None:
+            # Off the event loop: writing what is queued and closing the file may take a moment.
+            await asyncio.get_running_loop().run_in_executor(None, self.recorder.close)
+            log.info("recording: %d plans written, %d dropped%s", self.recorder.written, self.recorder.dropped,
+                     f", stopped by {self.recorder.failed}" if self.recorder.failed else "")
         self.metrics.stop_http()
         log.info("stopped after %.1f s of draining", time.perf_counter() - t0)
 

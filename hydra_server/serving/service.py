@@ -44,6 +44,7 @@ from .drive import DriveSession, run_session
 from .limits import StreamSlots
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
+from .recorder import plan_record
 from .status import (ROBOT_ID_MAX, Draining, NonFinitePlan, PermissionDenied, decoded, grpc_status, robot_label,
                      validation)
 from .wire import WireError
@@ -107,10 +108,11 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             bearer tokens (here they tie a request's robot_id to its token), the stream and
             observation-rate limits, the precision every model call runs under, and compile.
         decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
+        recorder: a :class:`~.recorder.Recorder` every answered plan is handed to (None = off).
     """
 
     def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics,
-                 server_config: ServerConfig | None = None, *, decode_threads: int = 2):
+                 server_config: ServerConfig | None = None, *, decode_threads: int = 2, recorder=None):
         sc = server_config if server_config is not None else ServerConfig()
         self.model = model
         self.tokens = sc.tokens
@@ -120,6 +122,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self.config = model.config
         self.worker = worker
         self.metrics = metrics
+        self.recorder = recorder
         self.factory = PlannerFactory(model)
         self.draining = False
         self.sessions: set[DriveSession] = set()  # open Drive sessions (drained on shutdown)
@@ -262,6 +265,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         if rpc is not None:
             self.metrics.observe_plan(rpc, plan, {k: v / 1e3 for k, v in timing.items()}, timing["total"] / 1e3,
                                       robot_id=robot_id)
+            if self.recorder is not None:
+                self.recorder.submit(plan_record(rpc, rid, robot_id, entries, goal, plan, timing))
         return resp
 
     def _decode_plan_request(self, request: hydra_pb2.PlanRequest):

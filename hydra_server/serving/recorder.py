@@ -1,0 +1,336 @@
+"""``hydra-server --record DIR``: every plan the server answers, written to MCAP files Foxglove opens.
+
+One record per plan (Plan, FollowPath, Drive), all on one timeline (log time = the server's wall
+clock when the reply was packed):
+
+==================  ========================  ==========================================
+channel             schema                    what
+==================  ========================  ==========================================
+/hydra/camera       foxglove.CompressedImage  the newest observation frame (JPEG)
+/hydra/robot        foxglove.SceneUpdate      pose history and goal, frame ``base_link``
+/hydra/candidates   foxglove.SceneUpdate      candidates coloured by cost rank (green
+                                              low, red high); the winner thick and blue
+/hydra/plan_stats   hydra.PlanStats (JSON)    actions, cost terms, timing: plottable
+==================  ========================  ==========================================
+
+The planning side only copies a few small arrays into a bounded queue (:meth:`Recorder.submit`);
+JPEG encoding and writing happen on the recorder's own thread. A full queue drops the record
+(counted), so a slow disk never stalls a plan. Files rotate at ``max_mb`` and at most
+``max_files`` ``hydra-*.mcap`` files are kept in the directory, earlier runs' included (oldest
+deleted), so the disk used stays bounded across restarts. A writer error disables recording with one logged error;
+replies never notice.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["PlanRecord", "Recorder", "plan_record", "CHANNELS", "FRAME"]
+
+log = logging.getLogger(__name__)
+
+FRAME = "base_link"  # the robot frame at the newest observation: what every planned pose is in
+CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats")
+_STATS_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "rpc": {"type": "string"}, "planner": {"type": "string"}, "robot_id": {"type": "string"},
+        "request_id": {"type": "string"},
+        "iterations_done": {"type": "integer"}, "iterations_requested": {"type": "integer"},
+        "v": {"type": "array", "items": {"type": "number"}},
+        "w": {"type": "array", "items": {"type": "number"}},
+        "v0": {"type": "number"}, "w0": {"type": "number"},
+        "cost": {"type": "object", "additionalProperties": {"type": "number"}},
+        "timing_ms": {"type": "object", "additionalProperties": {"type": "number"}},
+        "candidates": {"type": "integer"},
+    },
+}
+_JPEG_QUALITY = 85
+# A JPEG-sized chunk at most: the file size on disk follows the records closely, so the size
+# cap holds to about one chunk.
+_CHUNK_BYTES = 1 << 20
+
+
+@dataclass
+class PlanRecord:
+    """What one plan leaves in the recording; every array a copy the planning side will not touch."""
+
+    log_time_ns: int
+    rpc: str
+    request_id: str
+    robot_id: str
+    planner: str
+    image: np.ndarray | None  # (3, S, S) uint8 RGB, the newest observation frame
+    history_poses: np.ndarray  # (k, 3) odometry-frame poses of the history, oldest first (known ones)
+    newest_pose: np.ndarray | None  # (3,) odometry pose of the newest observation (None = unknown)
+    goal_points: np.ndarray | None  # (n, 2) robot frame: the goal position, or the path
+    poses: np.ndarray  # (h, 3) the winner, robot frame
+    actions: np.ndarray  # (h, 2) v, w
+    candidate_poses: np.ndarray  # (M, h, 3)
+    candidate_costs: np.ndarray  # (M,)
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    timing_ms: dict[str, float] = field(default_factory=dict)
+    iterations_done: int = 0
+    iterations_requested: int = 0
+
+
+def plan_record(rpc: str, request_id: str, robot_id: str, entries, goal, plan, timing_ms: dict) -> PlanRecord:
+    """The record of one answered plan: ``entries`` the decoded observations it planned on
+    (``wire.ObservationEntry``, newest last), ``goal`` its planning Goal. Copies only: the newest
+    frame (3 x S x S bytes) and a few small arrays; nothing here encodes or writes."""
+    newest = entries[-1]
+    image = newest.image.numpy().copy() if newest.image is not None else None
+    known = [e.pose for e in entries if e.pose is not None]
+    goal_points = None
+    if goal.path is not None:
+        goal_points = goal.path.numpy().astype(np.float64)
+    elif goal.position is not None:
+        goal_points = goal.position.numpy().astype(np.float64).reshape(1, 2)
+    return PlanRecord(
+        log_time_ns=time.time_ns(), rpc=rpc, request_id=request_id, robot_id=robot_id, planner=plan.planner,
+        image=image, history_poses=np.array(known, dtype=np.float64).reshape(-1, 3),
+        newest_pose=None if newest.pose is None else np.array(newest.pose, dtype=np.float64),
+        goal_points=goal_points, poses=np.array(plan.poses), actions=np.array(plan.actions),
+        candidate_poses=np.array(plan.candidate_poses), candidate_costs=np.array(plan.candidate_costs),
+        cost_terms=dict(plan.cost_terms), timing_ms=dict(timing_ms), iterations_done=int(plan.iterations_done),
+        iterations_requested=int(plan.iterations_requested))
+
+
+def _robot_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Odometry poses (k, 3) in the robot frame at ``origin``."""
+    c, s = math.cos(origin[2]), math.sin(origin[2])
+    d = poses[:, :2] - origin[:2]
+    x, y = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    yaw = (poses[:, 2] - origin[2] + math.pi) % (2 * math.pi) - math.pi
+    return np.stack([x, y, yaw], axis=1)
+
+
+def _cost_colour(t: float):
+    """0 -> green, 1 -> red, through yellow."""
+    from foxglove.messages import Color
+
+    return Color(r=min(1.0, 2 * t), g=min(1.0, 2 * (1 - t)), b=0.0, a=0.8)
+
+
+def _points(poses: np.ndarray, z: float = 0.0) -> list:
+    from foxglove.messages import Point3
+
+    return [Point3(x=float(p[0]), y=float(p[1]), z=z) for p in poses]
+
+
+def _yaw_pose(x: float, y: float, yaw: float, z: float = 0.0):
+    from foxglove.messages import Pose, Quaternion, Vector3
+
+    return Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2),
+                                                                       w=math.cos(yaw / 2)))
+
+
+class _McapFiles:
+    """The channels of one recording and its rotating files: ``hydra-<start>-<k>.mcap`` in
+    ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept."""
+
+    def __init__(self, directory: Path, max_bytes: int, max_files: int):
+        import foxglove
+        from foxglove import channels
+
+        self.directory, self.max_bytes, self.max_files = directory, max_bytes, max_files
+        self.start = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        self.index = 0
+        # Earlier runs' files count against max_files too, oldest first.
+        self.kept: list[Path] = sorted(directory.glob("hydra-*.mcap"), key=lambda p: p.stat().st_mtime) \
+            if directory.is_dir() else []
+        # Its own context: the channels go to this recording's files only, never to a global sink.
+        self.context = foxglove.Context()
+        self.camera = channels.CompressedImageChannel(CHANNELS[0], context=self.context)
+        self.robot = channels.SceneUpdateChannel(CHANNELS[1], context=self.context)
+        self.candidates = channels.SceneUpdateChannel(CHANNELS[2], context=self.context)
+        self.stats = foxglove.Channel(CHANNELS[3], context=self.context, schema=foxglove.Schema(
+            name="hydra.PlanStats", encoding="jsonschema", data=json.dumps(_STATS_SCHEMA).encode()),
+            message_encoding="json")
+        self.writer = None
+        self.path: Path | None = None
+
+    def open(self) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPWriteOptions
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.path = self.directory / f"hydra-{self.start}-{self.index}.mcap"
+        self.index += 1
+        # No compression threads of its own: the planner's cores stay the planner's.
+        options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
+                                   compression_threads=0)
+        self.writer = foxglove.open_mcap(self.path, context=self.context, writer_options=options)
+        self.kept.append(self.path)
+        while len(self.kept) > self.max_files:
+            old = self.kept.pop(0)
+            old.unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            writer, self.writer = self.writer, None
+            writer.close()
+
+    def write(self, r: PlanRecord) -> None:
+        from foxglove.messages import (ArrowPrimitive, CompressedImage, LinePrimitive, LinePrimitiveLineType,
+                                       SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3, Color)
+
+        if self.writer is None:
+            self.open()
+        t = r.log_time_ns
+        stamp = Timestamp(sec=t // 1_000_000_000, nsec=t % 1_000_000_000)
+        if r.image is not None:
+            bgr = cv2.cvtColor(np.ascontiguousarray(r.image.transpose(1, 2, 0)), cv2.COLOR_RGB2BGR)
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
+            if ok:
+                self.camera.log(CompressedImage(timestamp=stamp, frame_id="camera", data=buf.tobytes(),
+                                                format="jpeg"), log_time=t)
+        # Pose history and goal, in the robot frame at the newest observation.
+        lines, spheres, arrows = [], [], []
+        if r.newest_pose is not None and len(r.history_poses):
+            past = _robot_frame(r.history_poses, r.newest_pose)
+            lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.02, points=_points(past),
+                                       color=Color(r=0.6, g=0.6, b=0.6, a=1.0)))
+            arrows += [ArrowPrimitive(pose=_yaw_pose(float(p[0]), float(p[1]), float(p[2])), shaft_length=0.15,
+                                      shaft_diameter=0.02, head_length=0.06, head_diameter=0.05,
+                                      color=Color(r=0.3, g=0.3, b=1.0, a=1.0)) for p in past]
+        else:
+            arrows.append(ArrowPrimitive(pose=_yaw_pose(0.0, 0.0, 0.0), shaft_length=0.15, shaft_diameter=0.02,
+                                         head_length=0.06, head_diameter=0.05, color=Color(r=0.3, g=0.3, b=1.0, a=1)))
+        if r.goal_points is not None and len(r.goal_points):
+            gp = np.concatenate([r.goal_points, np.zeros((len(r.goal_points), 1))], axis=1)
+            if len(gp) > 1:
+                lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.03, points=_points(gp),
+                                           color=Color(r=1.0, g=0.0, b=1.0, a=0.8)))
+            end = gp[-1]
+            spheres.append(SpherePrimitive(pose=_yaw_pose(float(end[0]), float(end[1]), 0.0),
+                                           size=Vector3(x=0.2, y=0.2, z=0.2), color=Color(r=1.0, g=0.0, b=1.0, a=1.0)))
+        self.robot.log(SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id=FRAME, id="robot", lines=lines,
+                                                         spheres=spheres, arrows=arrows)]), log_time=t)
+        # Candidates: cost rank -> colour (ranks, so one outlier does not turn the rest green).
+        cand = []
+        costs = np.asarray(r.candidate_costs, dtype=np.float64).reshape(-1)
+        if len(costs) and r.candidate_poses.ndim == 3:
+            order = np.argsort(np.argsort(np.where(np.isfinite(costs), costs, np.inf)))
+            span = max(1, len(costs) - 1)
+            origin = np.zeros((1, 3))
+            cand = [LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.01,
+                                  points=_points(np.concatenate([origin, p])), color=_cost_colour(order[i] / span))
+                    for i, p in enumerate(r.candidate_poses)]
+        winner = LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.05,
+                               points=_points(np.concatenate([np.zeros((1, 3)), r.poses]), z=0.01),
+                               color=Color(r=0.0, g=0.5, b=1.0, a=1.0))
+        self.candidates.log(SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id=FRAME, id="candidates",
+                                                              lines=cand + [winner])]), log_time=t)
+        v, w = [float(a[0]) for a in r.actions], [float(a[1]) for a in r.actions]
+        self.stats.log({"rpc": r.rpc, "planner": r.planner, "robot_id": r.robot_id, "request_id": r.request_id,
+                        "iterations_done": r.iterations_done, "iterations_requested": r.iterations_requested,
+                        "v": v, "w": w, "v0": v[0] if v else 0.0, "w0": w[0] if w else 0.0,
+                        "cost": {k: float(x) for k, x in r.cost_terms.items()},
+                        "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
+                        "candidates": int(len(costs))}, log_time=t)
+        if self.path.stat().st_size >= self.max_bytes:
+            self.close()  # the next record opens the next file
+
+
+class Recorder:
+    """The background writer. ``submit`` never blocks; ``close`` flushes and closes the file.
+
+    Args:
+        directory: where the ``.mcap`` files go (created).
+        max_mb: rotate to a new file past this size (MiB).
+        max_files: files kept; the oldest is deleted past it.
+        queue_size: records waiting for the writer; a full queue drops (``dropped``, ``on_drop``).
+        on_drop, on_error: callbacks (metrics) for a dropped record and the one writer failure.
+    """
+
+    def __init__(self, directory: str | os.PathLike, *, max_mb: float = 256, max_files: int = 8,
+                 queue_size: int = 64, on_drop=None, on_error=None):
+        self.directory = Path(directory)
+        self.max_bytes = max(1, int(max_mb * 1024 * 1024))
+        self.max_files = max_files
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._on_drop, self._on_error = on_drop, on_error
+        self.dropped = 0
+        self.written = 0
+        self.failed: str | None = None  # the error that disabled recording
+        self._files: _McapFiles | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hydra-recorder", daemon=True)
+        self._thread.start()
+
+    @property
+    def enabled(self) -> bool:
+        return self.failed is None and not self._stop.is_set()
+
+    @property
+    def files(self) -> list[Path]:
+        return list(self._files.kept) if self._files is not None else []
+
+    def submit(self, record: PlanRecord) -> bool:
+        """Queue one record for writing; False when dropped (queue full) or recording is off."""
+        if not self.enabled:
+            return False
+        try:
+            self._queue.put_nowait(record)
+            return True
+        except queue.Full:
+            self.dropped += 1
+            if self._on_drop is not None:
+                self._on_drop()
+            return False
+
+    def _write(self, record: PlanRecord) -> None:
+        if self._files is None:
+            self._files = _McapFiles(self.directory, self.max_bytes, self.max_files)
+        self._files.write(record)
+
+    def _fail(self, e: BaseException) -> None:
+        self.failed = f"{type(e).__name__}: {e}"
+        log.error("recording to %s disabled: %s", self.directory, self.failed)
+        if self._on_error is not None:
+            self._on_error()
+        # Free what is queued: nothing more will be written.
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+
+    def _run(self) -> None:
+        while True:
+            try:
+                record = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                if self._stop.is_set():
+                    break
+                continue
+            if self.failed is not None:
+                continue
+            try:
+                self._write(record)
+                self.written += 1
+            except Exception as e:  # noqa: BLE001 -- any writer failure ends recording, never serving
+                self._fail(e)
+        if self._files is not None:
+            try:
+                self._files.close()
+            except Exception as e:  # noqa: BLE001
+                if self.failed is None:
+                    self._fail(e)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Write what is queued (for up to ``timeout`` seconds), then close the file. Idempotent."""
+        self._stop.set()
+        self._thread.join(timeout)

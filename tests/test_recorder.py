@@ -1,0 +1,202 @@
+"""``--record``: plans written to MCAP a Foxglove reader opens, bounded, never stalling a reply.
+
+A real server (tiny model) answers real HydraClient calls; the files are read back with the
+``mcap`` reader, independent of the writer.
+"""
+
+import json
+import os
+import threading
+import time
+from collections import Counter
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("foxglove", reason="recording needs foxglove-sdk (the [server] extra)")
+from mcap.reader import make_reader  # noqa: E402
+
+import torch  # noqa: E402
+
+from hydra_client import HydraClient, observation  # noqa: E402
+from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
+from hydra_server.model.config import get_preset  # noqa: E402
+from hydra_server.model.hydra import HydraModel  # noqa: E402
+from hydra_server.serving import recorder as recorder_mod  # noqa: E402
+from hydra_server.serving.config import ServerConfig  # noqa: E402
+from hydra_server.serving.recorder import CHANNELS, PlanRecord, Recorder  # noqa: E402
+
+TIMEOUT = 20.0
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return HydraModel(get_preset("tiny")).eval()
+
+
+def history(n=3, size=16, seed=0):
+    rng = np.random.default_rng(seed)
+    t = time.monotonic()
+    return [observation(t - (n - 1 - i) * 0.25, rng.integers(0, 255, (size, size, 3), dtype=np.uint8),
+                        (0.1 * i, 0.05 * i, 0.1 * i), (0.4, 0.0)) for i in range(n)]
+
+
+def serve_and_plan(model, n_plans, **fields):
+    """Start a recording server, make ``n_plans`` Plan calls (and one FollowPath), stop it."""
+    srv = ServerThread(model, **fields)
+    client = HydraClient(srv.address, timeout=TIMEOUT, robot_id="rec")
+    try:
+        for i in range(n_plans):
+            p = client.plan(history(seed=i), goal_xy=(2.0, 0.5), iterations=2, candidates=4, seed=i + 1)
+            assert np.isfinite(p.actions).all()
+        client.follow_path(history(), path=[(0.5, 0.0), (1.0, 0.2)], mode="cfg", candidates=4)
+    finally:
+        client.close()
+        srv.stop(grace=1.0)
+    return srv.server
+
+
+def read(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        msgs = [(sch, ch, msg) for sch, ch, msg in reader.iter_messages(log_time_order=True)]
+    return msgs
+
+
+def test_plans_recorded_per_channel(model, tmp_path):
+    server = serve_and_plan(model, 3, record_dir=str(tmp_path))
+    files = sorted(tmp_path.glob("hydra-*.mcap"))
+    assert len(files) == 1 and server.recorder.written == 4 and server.recorder.dropped == 0
+    msgs = read(files[0])
+    counts = Counter(ch.topic for _, ch, _ in msgs)
+    assert counts == {c: 4 for c in CHANNELS}  # 3 Plan + 1 FollowPath, the warm-up not recorded
+    schemas = {ch.topic: (sch.name, sch.encoding, ch.message_encoding) for sch, ch, _ in msgs}
+    assert schemas["/hydra/camera"] == ("foxglove.CompressedImage", "protobuf", "protobuf")
+    assert schemas["/hydra/robot"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
+    assert schemas["/hydra/candidates"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
+    assert schemas["/hydra/plan_stats"] == ("hydra.PlanStats", "jsonschema", "json")
+    # One timeline: each plan's four messages share its log time.
+    times = Counter(msg.log_time for _, _, msg in msgs)
+    assert len(times) == 4 and set(times.values()) == {4}
+    stats = [json.loads(msg.data) for _, ch, msg in msgs if ch.topic == "/hydra/plan_stats"]
+    assert [s["rpc"] for s in stats] == ["Plan"] * 3 + ["FollowPath"]
+    for s in stats:
+        assert len(s["v"]) == len(s["w"]) == 4 and "total" in s["cost"] and s["timing_ms"]["total"] > 0
+        assert s["candidates"] >= 1 and s["robot_id"] == "rec"
+    for _, ch, msg in msgs:
+        if ch.topic == "/hydra/camera":  # the JPEG inside the protobuf message decodes to the S x S frame
+            start, end = msg.data.index(b"\xff\xd8"), msg.data.rindex(b"\xff\xd9") + 2
+            img = cv2.imdecode(np.frombuffer(msg.data[start:end], np.uint8), cv2.IMREAD_COLOR)
+            assert img.shape == (16, 16, 3)
+
+
+def test_drive_plans_recorded(model, tmp_path):
+    srv = ServerThread(model, record_dir=str(tmp_path))
+    client = HydraClient(srv.address, timeout=TIMEOUT)
+    session = client.drive(goal_xy=(3.0, 0.0), goal_frame="odom", iterations=1, candidates=4)
+    rng = np.random.default_rng(0)
+    try:
+        end = time.monotonic() + TIMEOUT
+        i = 0
+        while session.stats().plans_accepted < 2 and time.monotonic() < end:
+            now = time.monotonic()
+            session.send_observation(observation(now, rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
+                                                 (0.1 * i, 0.0, 0.0), (0.3, 0.0)))
+            i += 1
+            time.sleep(0.25)
+        assert session.stats().plans_accepted >= 2
+    finally:
+        session.close()
+        client.close()
+        srv.stop(grace=1.0)
+    stats = [json.loads(msg.data) for f in tmp_path.glob("*.mcap") for _, ch, msg in read(f)
+             if ch.topic == "/hydra/plan_stats"]
+    assert len(stats) == srv.server.recorder.written >= 2 and {s["rpc"] for s in stats} == {"Drive"}
+
+
+def test_rotation_and_retention(model, tmp_path):
+    stale = tmp_path / "hydra-20000101T000000-0.mcap"  # an earlier run's file counts too
+    stale.write_bytes(b"old")
+    os.utime(stale, (0, 0))
+    server = serve_and_plan(model, 6, record_dir=str(tmp_path), record_max_mb=0.004, record_max_files=2)
+    rec = server.recorder
+    assert rec.written == 7 and rec.failed is None
+    files = sorted(tmp_path.glob("hydra-*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
+    assert len(files) == 2 and not stale.exists()  # rotated more than twice, the oldest deleted
+    assert int(files[-1].stem.rsplit("-", 1)[1]) >= 2
+    kept = sum(Counter(ch.topic for _, ch, _ in read(f))["/hydra/plan_stats"] for f in files)
+    assert 1 <= kept < 7
+    for f in files:  # each file stands alone: its own schemas and channels
+        assert {ch.topic for _, ch, _ in read(f)} == set(CHANNELS)
+
+
+def test_unwritable_dir_disables_recording_not_serving(model, tmp_path, caplog):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    server = serve_and_plan(model, 3, record_dir=str(blocker / "rec"))
+    rec = server.recorder
+    assert rec.failed is not None and rec.written == 0
+    assert server.metrics.recording_errors._value.get() == 1
+    assert sum("recording to" in r.getMessage() for r in caplog.records if r.levelname == "ERROR") == 1
+
+
+def test_writer_error_midway(model, tmp_path, monkeypatch):
+    calls = [0]
+    original = recorder_mod._McapFiles.write
+
+    def flaky(self, r):
+        calls[0] += 1
+        if calls[0] == 2:
+            raise OSError(28, "No space left on device")
+        return original(self, r)
+
+    monkeypatch.setattr(recorder_mod._McapFiles, "write", flaky)
+    server = serve_and_plan(model, 4, record_dir=str(tmp_path))  # every reply still checked
+    rec = server.recorder
+    assert rec.written == 1 and "No space left" in rec.failed
+    assert server.metrics.recording_errors._value.get() == 1
+    assert Counter(ch.topic for _, ch, _ in read(next(tmp_path.glob("*.mcap")))) == {c: 1 for c in CHANNELS}
+
+
+def _record(i=0):
+    return PlanRecord(log_time_ns=time.time_ns(), rpc="Plan", request_id=str(i), robot_id="", planner="dlp",
+                      image=np.zeros((3, 16, 16), np.uint8), history_poses=np.zeros((1, 3)),
+                      newest_pose=np.zeros(3), goal_points=np.ones((1, 2)), poses=np.zeros((4, 3)),
+                      actions=np.zeros((4, 2)), candidate_poses=np.zeros((2, 4, 3)),
+                      candidate_costs=np.array([1.0, 2.0]))
+
+
+def test_full_queue_drops_without_blocking(tmp_path, monkeypatch):
+    release = threading.Event()
+    monkeypatch.setattr(recorder_mod.Recorder, "_write", lambda self, r: release.wait(10))
+    drops = []
+    rec = Recorder(tmp_path, queue_size=4, on_drop=lambda: drops.append(1))
+    try:
+        t0 = time.perf_counter()
+        accepted = [rec.submit(_record(i)) for i in range(200)]
+        elapsed = time.perf_counter() - t0
+        assert elapsed < 0.1  # 200 submits against a stuck writer: no waiting
+        assert sum(accepted) <= 5 and rec.dropped == 200 - sum(accepted) == len(drops)
+    finally:
+        release.set()
+        rec.close()
+    assert rec.written == sum(accepted)
+
+
+@pytest.mark.parametrize("field,value", [("record_max_mb", 0), ("record_max_mb", float("nan")),
+                                         ("record_max_files", 0), ("record_max_files", 1.5),
+                                         ("record_dir", ""), ("record_dir", 3)])
+def test_config_validation(field, value):
+    with pytest.raises(ValueError, match=rf"{field}={value!r}"):
+        ServerConfig(**{field: value})
+
+
+def test_cli_flags():
+    from hydra_server.serving.cli import _config, _parser
+
+    cfg = _config(_parser().parse_args(["--checkpoint", "demo", "--record", "/tmp/r", "--record-max-mb", "8",
+                                        "--record-max-files", "3"]))
+    assert (cfg.record_dir, cfg.record_max_mb, cfg.record_max_files) == ("/tmp/r", 8, 3)
+    assert ServerConfig().record_dir is None
