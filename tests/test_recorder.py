@@ -4,6 +4,7 @@ A real server (tiny model) answers real HydraClient calls; the files are read ba
 ``mcap`` reader, independent of the writer.
 """
 
+import io
 import json
 import os
 import threading
@@ -158,6 +159,27 @@ def test_writer_error_midway(model, tmp_path, monkeypatch):
     assert rec.written == 1 and "No space left" in rec.failed
     assert server.metrics.recording_errors._value.get() == 1
     assert Counter(ch.topic for _, ch, _ in read(next(tmp_path.glob("*.mcap")))) == {c: 1 for c in CHANNELS}
+
+
+class FullDisk(io.BytesIO):
+    """A file that takes ``room`` bytes, then fails as a full disk does."""
+
+    def __init__(self, room):
+        super().__init__()
+        self.room = room
+
+    def write(self, b):
+        if self.tell() + len(b) > self.room:
+            raise OSError(28, "No space left on device")
+        return super().write(b)
+
+
+def test_disk_full_midway(model, tmp_path, monkeypatch):
+    monkeypatch.setattr(recorder_mod, "_create", lambda path: FullDisk(6000))
+    server = serve_and_plan(model, 4, record_dir=str(tmp_path))  # every reply still checked
+    rec = server.recorder
+    assert rec.failed is not None and 1 <= rec.written < 5, (rec.written, rec.failed)
+    assert server.metrics.recording_errors._value.get() == 1
 
 
 def _record(i=0):

@@ -136,6 +136,11 @@ def _yaw_pose(x: float, y: float, yaw: float, z: float = 0.0):
                                                                        w=math.cos(yaw / 2)))
 
 
+def _create(path: Path):
+    """A new file to write (never an existing one: ``x``)."""
+    return open(path, "xb")
+
+
 class _McapFiles:
     """The channels of one recording and its rotating files: ``hydra-<start>-<k>.mcap`` in
     ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept."""
@@ -159,6 +164,7 @@ class _McapFiles:
             name="hydra.PlanStats", encoding="jsonschema", data=json.dumps(_STATS_SCHEMA).encode()),
             message_encoding="json")
         self.writer = None
+        self.file = None
         self.path: Path | None = None
 
     def open(self) -> None:
@@ -171,7 +177,13 @@ class _McapFiles:
         # No compression threads of its own: the planner's cores stay the planner's.
         options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
                                    compression_threads=0)
-        self.writer = foxglove.open_mcap(self.path, context=self.context, writer_options=options)
+        # The writer gets a file object of ours: its tell() is the size on disk, for rotation.
+        self.file = _create(self.path)
+        try:
+            self.writer = foxglove.open_mcap(self.file, context=self.context, writer_options=options)
+        except BaseException:
+            self.file.close()
+            raise
         self.kept.append(self.path)
         while len(self.kept) > self.max_files:
             old = self.kept.pop(0)
@@ -180,7 +192,10 @@ class _McapFiles:
     def close(self) -> None:
         if self.writer is not None:
             writer, self.writer = self.writer, None
-            writer.close()
+            try:
+                writer.close()
+            finally:
+                self.file.close()
 
     def write(self, r: PlanRecord) -> None:
         from foxglove.messages import (ArrowPrimitive, CompressedImage, LinePrimitive, LinePrimitiveLineType,
@@ -240,7 +255,10 @@ class _McapFiles:
                         "cost": {k: float(x) for k, x in r.cost_terms.items()},
                         "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
                         "candidates": int(len(costs))}, log_time=t)
-        if self.path.stat().st_size >= self.max_bytes:
+        # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
+        # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
+        self.writer.flush()
+        if self.file.tell() >= self.max_bytes:
             self.close()  # the next record opens the next file
 
 
