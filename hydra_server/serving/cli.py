@@ -9,6 +9,8 @@
 
 A non-loopback --host needs TLS (--tls-cert/--tls-key; --tls-client-ca adds mutual TLS) or
 --tokens (per-robot bearer tokens, see .auth), or an explicit --insecure.
+--foxglove-port N serves live view (Foxglove WebSocket, no authentication) on 127.0.0.1; another
+--foxglove-host needs --insecure.
 SIGTERM/SIGINT drain (health NOT_SERVING, calls in flight get ``--grace`` seconds) and exit 0.
 Logs go to stderr. Nothing is fetched from the network: a checkpoint is a local file.
 """
@@ -84,6 +86,13 @@ def _parser() -> argparse.ArgumentParser:
                      help="start a new file past this size in MiB (default 256)")
     rec.add_argument("--record-max-files", type=int, default=8,
                      help="files kept in DIR, the oldest deleted past it (default 8)")
+    rec.add_argument("--foxglove-port", type=int, default=None, metavar="N",
+                     help="serve the same channels live over Foxglove's WebSocket protocol on port N (0 = any "
+                          "free port); works with or without --record. The WebSocket has NO authentication: "
+                          "anyone who reaches it sees the camera and plans")
+    rec.add_argument("--foxglove-host", default="127.0.0.1",
+                     help="live view listen address (default 127.0.0.1); a non-loopback address needs --insecure, "
+                          "since neither TLS nor --tokens protects it")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return ap
 
@@ -107,7 +116,7 @@ async def _serve(config, loaded: LoadedModel, grace: float) -> None:
 def _config(args):
     """The flags -> a :class:`~.config.ServerConfig` (security files read, listen policy checked);
     ValueError naming the bad option."""
-    from .auth import AuthError, check_listen_policy, load_tokens, server_credentials
+    from .auth import AuthError, check_listen_policy, is_loopback, load_tokens, server_credentials
     from .config import ServerConfig
     from .limits import ServingLimits
 
@@ -119,6 +128,11 @@ def _config(args):
                    if args.tls_cert is not None else None)
     tokens = load_tokens(args.tokens) if args.tokens is not None else None
     check_listen_policy(args.host, tls=credentials is not None, tokens=tokens is not None, insecure=args.insecure)
+    if args.foxglove_port is not None and not is_loopback(args.foxglove_host) and not args.insecure:
+        covered = " (--tokens/TLS protect the gRPC port only)" if credentials is not None or tokens is not None else ""
+        raise AuthError(f"refusing live view on {args.foxglove_host!r}: the Foxglove WebSocket has no authentication"
+                        f"{covered}, so any host that can reach it sees the camera and plans. Use the default "
+                        f"loopback --foxglove-host (and an SSH tunnel), or --insecure on a network you trust")
     limits = ServingLimits(max_streams_per_client=args.max_streams_per_client, max_streams=args.max_streams,
                            max_observation_hz=args.max_observation_hz)
     return ServerConfig(host=args.host, port=args.port, max_queue=args.max_queue, max_message_mb=args.max_message_mb,
@@ -127,7 +141,8 @@ def _config(args):
                         robot_ids=tuple(r for r in args.robot_ids.split(",") if r), credentials=credentials,
                         tokens=tokens, limits=limits, precision=args.precision, compile=args.compile,
                         record_dir=args.record, record_max_mb=args.record_max_mb,
-                        record_max_files=args.record_max_files)
+                        record_max_files=args.record_max_files, foxglove_port=args.foxglove_port,
+                        foxglove_host=args.foxglove_host)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,6 +50,10 @@ class ServerConfig:
     record_dir: str | os.PathLike | None = None
     record_max_mb: float = 256
     record_max_files: int = 8
+    # --foxglove-port: the recorder's channels served live over Foxglove's WebSocket protocol
+    # (0 = any free port, None = off). It has no authentication: loopback unless told otherwise.
+    foxglove_port: int | None = None
+    foxglove_host: str = "127.0.0.1"
 
     def __post_init__(self):
         if not (isinstance(self.max_queue, int) and not isinstance(self.max_queue, bool) and self.max_queue >= 1):
@@ -67,9 +71,11 @@ class ServerConfig:
         v = self.record_max_files
         if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
             raise ValueError(f"record_max_files={v!r} is invalid: expected an integer >= 1")
-        for name in ("port", "metrics_port"):
+        if not (isinstance(self.foxglove_host, str) and self.foxglove_host):
+            raise ValueError(f"foxglove_host={self.foxglove_host!r} is invalid: expected a listen address")
+        for name in ("port", "metrics_port", "foxglove_port"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, int) and 0 <= v <= 65535):
+            if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 65535):
                 raise ValueError(f"{name}={v!r} is invalid: expected a port in 0..65535")
         if self.limits is None:  # None = the defaults, as for every other optional field
             object.__setattr__(self, "limits", ServingLimits())

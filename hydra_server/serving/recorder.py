@@ -19,6 +19,10 @@ JPEG encoding and writing happen on the recorder's own thread. A full queue drop
 ``max_files`` ``hydra-*.mcap`` files are kept in the directory, earlier runs' included (oldest
 deleted), so the disk used stays bounded across restarts. A writer error disables recording with one logged error;
 replies never notice.
+
+``--foxglove-port N``: the same channels, in the same context, also go to a Foxglove WebSocket
+server (live view) started with the recorder; with no directory nothing is written to disk. The
+WebSocket has no authentication of its own: it binds loopback unless told otherwise.
 """
 
 from __future__ import annotations
@@ -145,7 +149,7 @@ class _McapFiles:
     """The channels of one recording and its rotating files: ``hydra-<start>-<k>.mcap`` in
     ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept."""
 
-    def __init__(self, directory: Path, max_bytes: int, max_files: int):
+    def __init__(self, directory: Path | None, max_bytes: int, max_files: int):
         import foxglove
         from foxglove import channels
 
@@ -154,8 +158,9 @@ class _McapFiles:
         self.index = 0
         # Earlier runs' files count against max_files too, oldest first.
         self.kept: list[Path] = sorted(directory.glob("hydra-*.mcap"), key=lambda p: p.stat().st_mtime) \
-            if directory.is_dir() else []
-        # Its own context: the channels go to this recording's files only, never to a global sink.
+            if directory is not None and directory.is_dir() else []
+        # Its own context: the channels go to this recording's files (and live view) only, never to a
+        # global sink.
         self.context = foxglove.Context()
         self.camera = channels.CompressedImageChannel(CHANNELS[0], context=self.context)
         self.robot = channels.SceneUpdateChannel(CHANNELS[1], context=self.context)
@@ -201,7 +206,7 @@ class _McapFiles:
         from foxglove.messages import (ArrowPrimitive, CompressedImage, LinePrimitive, LinePrimitiveLineType,
                                        SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3, Color)
 
-        if self.writer is None:
+        if self.writer is None and self.directory is not None:
             self.open()
         t = r.log_time_ns
         stamp = Timestamp(sec=t // 1_000_000_000, nsec=t % 1_000_000_000)
@@ -257,25 +262,32 @@ class _McapFiles:
                         "candidates": int(len(costs))}, log_time=t)
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
         # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
-        self.writer.flush()
-        if self.file.tell() >= self.max_bytes:
-            self.close()  # the next record opens the next file
+        if self.writer is not None:
+            self.writer.flush()
+            if self.file.tell() >= self.max_bytes:
+                self.close()  # the next record opens the next file
 
 
 class Recorder:
-    """The background writer. ``submit`` never blocks; ``close`` flushes and closes the file.
+    """The background writer. ``submit`` never blocks; ``close`` flushes and closes the file and
+    stops live view.
 
     Args:
-        directory: where the ``.mcap`` files go (created).
+        directory: where the ``.mcap`` files go (created); None = no files (live view only).
         max_mb: rotate to a new file past this size (MiB).
         max_files: files kept; the oldest is deleted past it.
         queue_size: records waiting for the writer; a full queue drops (``dropped``, ``on_drop``).
         on_drop, on_error: callbacks (metrics) for a dropped record and the one writer failure.
+        live_port: serve the channels over Foxglove's WebSocket protocol on this port (0 = any free
+            port, read back as ``live_port`` after start; None = off), bound to ``live_host``.
     """
 
-    def __init__(self, directory: str | os.PathLike, *, max_mb: float = 256, max_files: int = 8,
-                 queue_size: int = 64, on_drop=None, on_error=None):
-        self.directory = Path(directory)
+    def __init__(self, directory: str | os.PathLike | None, *, max_mb: float = 256, max_files: int = 8,
+                 queue_size: int = 64, on_drop=None, on_error=None, live_port: int | None = None,
+                 live_host: str = "127.0.0.1"):
+        if directory is None and live_port is None:
+            raise ValueError("a Recorder needs a directory or a live_port")
+        self.directory = Path(directory) if directory is not None else None
         self.max_bytes = max(1, int(max_mb * 1024 * 1024))
         self.max_files = max_files
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -284,6 +296,19 @@ class Recorder:
         self.written = 0
         self.failed: str | None = None  # the error that disabled recording
         self._files: _McapFiles | None = None
+        self._live = None  # foxglove.WebSocketServer
+        self.live_port: int | None = None
+        if live_port is not None:
+            import foxglove
+
+            # The channels exist before any plan, so a viewer that connects first sees them advertised.
+            self._files = _McapFiles(self.directory, self.max_bytes, self.max_files)
+            try:
+                self._live = foxglove.start_server(name="hydra-server", host=live_host, port=live_port,
+                                                   context=self._files.context)
+            except RuntimeError as e:  # FoxgloveError: a port in use, an address not ours
+                raise OSError(f"live view on {live_host}:{live_port}: {e}") from e
+            self.live_port = self._live.port
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="hydra-recorder", daemon=True)
         self._thread.start()
@@ -316,7 +341,7 @@ class Recorder:
 
     def _fail(self, e: BaseException) -> None:
         self.failed = f"{type(e).__name__}: {e}"
-        log.error("recording to %s disabled: %s", self.directory, self.failed)
+        log.error("recording to %s disabled: %s", self.directory or "live view", self.failed)
         if self._on_error is not None:
             self._on_error()
         # Free what is queued: nothing more will be written.
@@ -349,6 +374,10 @@ class Recorder:
                     self._fail(e)
 
     def close(self, timeout: float = 10.0) -> None:
-        """Write what is queued (for up to ``timeout`` seconds), then close the file. Idempotent."""
+        """Write what is queued (for up to ``timeout`` seconds), close the file, stop live view.
+        Idempotent."""
         self._stop.set()
         self._thread.join(timeout)
+        if self._live is not None:
+            live, self._live = self._live, None
+            live.stop()

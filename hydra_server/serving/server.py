@@ -91,12 +91,15 @@ class HydraServer:
                                      queue_capacity=config.max_queue)
         self.worker = ModelWorker(config.max_queue, on_depth=self.metrics.queue_depth.set)
         self.recorder = None
-        if config.record_dir is not None:
-            from .recorder import Recorder  # foxglove-sdk only when recording
+        if config.record_dir is not None or config.foxglove_port is not None:
+            from .recorder import Recorder  # foxglove-sdk only when recording or live view
 
             self.recorder = Recorder(config.record_dir, max_mb=config.record_max_mb,
                                      max_files=config.record_max_files, on_drop=self.metrics.recording_dropped.inc,
-                                     on_error=self.metrics.recording_errors.inc)
+                                     on_error=self.metrics.recording_errors.inc, live_port=config.foxglove_port,
+                                     live_host=config.foxglove_host)
+            if self.recorder.live_port is not None:
+                log.info("live view (Foxglove WebSocket) on ws://%s:%d", config.foxglove_host, self.recorder.live_port)
         self.service = HydraPlannerService(model, self.worker, self.metrics, config, recorder=self.recorder)
         self.health = health_aio.HealthServicer()
         self.port: int | None = None
