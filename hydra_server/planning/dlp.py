@@ -147,7 +147,7 @@ class DiscreteLatentPlanner(Planner):
 
         best: dict | None = None
         cand_poses, cand_costs = [], []
-        scored: list[dict] = []  # per iteration: the cost inputs and candidates, to score again
+        first: dict | None = None  # iteration 0's cost inputs and candidates, scored again at iteration 1
         reference = None  # the shared normalisation, fixed once a perturbed iteration exists
         done, last_iter = 0, 0.0
         for i in range(cfg.iterations):
@@ -188,21 +188,22 @@ class DiscreteLatentPlanner(Planner):
                 c_ent=visual_entropy(it.image.logits).expand(B, -1),
                 c_vq=visual_quantisation_error(it.image.error).expand(B, -1),
             )
-            scored.append({"inputs": inputs, "pose_codes": pose_codes, "action_codes": action_codes,
-                           "poses": poses, "actions": actions})
+            cands = {"pose_codes": pose_codes, "action_codes": action_codes, "poses": poses, "actions": actions}
+            if i == 0:
+                first = {"inputs": inputs, **cands}
             cand_poses.append(poses)
             if i == 1 and cfg.weights.normalize:
                 # One scale for every iteration from here on, from the prior's candidates and the
                 # widest search together; iteration 0 is scored again on it, so the prior's own
                 # future pays its C_ent and C_vq like any other (normalised alone it paid none).
-                both = {k: torch.cat([scored[0]["inputs"][k], inputs[k]]) for k in inputs}
+                both = {k: torch.cat([first["inputs"][k], inputs[k]]) for k in inputs}
                 reference = kpc_reference(**both, weights=cfg.weights)
-                terms0 = kpc_cost(**scored[0]["inputs"], weights=cfg.weights, reference=reference)
+                terms0 = kpc_cost(**first["inputs"], weights=cfg.weights, reference=reference)
                 cand_costs[0] = terms0["total"]
-                best = self._keep_best(scored[0], terms0, 0, None)
+                best = self._keep_best(first, terms0, 0, None)
             terms = kpc_cost(**inputs, weights=cfg.weights, reference=reference)
             cand_costs.append(terms["total"])
-            best = self._keep_best(scored[i], terms, i, best)
+            best = self._keep_best(cands, terms, i, best)
             # Momentum update of the intent toward the best candidate's commands.
             intent = intent + cfg.momentum * (best["actions"] - intent)
             done += 1

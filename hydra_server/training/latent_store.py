@@ -21,8 +21,9 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+
+from ..model.checkpoint import atomic_save_safetensors
 
 __all__ = ["vae_digest", "frames_signature", "LatentStore"]
 
@@ -62,13 +63,11 @@ class LatentStore:
         if not f.is_file():
             return None
         try:
-            from safetensors import safe_open
-
             with safe_open(str(f), framework="pt") as handle:
                 meta = handle.metadata() or {}
-            if meta.get("key") != key or meta.get("frames") != frames_signature(paths):
-                return None
-            lat = load_file(str(f))["latents"]
+                if meta.get("key") != key or meta.get("frames") != frames_signature(paths):
+                    return None
+                lat = handle.get_tensor("latents")
         except (SafetensorError, OSError, KeyError, ValueError):
             return None
         if tuple(lat.shape) != (len(paths), *self.latent_shape):
@@ -76,11 +75,8 @@ class LatentStore:
         return lat
 
     def put(self, key: str, paths: Sequence[Path], latents: torch.Tensor) -> None:
-        """Store a trajectory's latents; written to a temporary name, then renamed (atomic)."""
+        """Store a trajectory's latents (atomically: a reader sees the old file or the new one)."""
         self.root.mkdir(parents=True, exist_ok=True)
-        f = self._file(key)
-        tmp = f.with_suffix(f".tmp{os.getpid()}")
-        save_file({"latents": latents.detach().to("cpu").contiguous()}, str(tmp),
-                  metadata={"key": key, "frames": frames_signature(paths),
-                            "shape": json.dumps(list(latents.shape))})
-        os.replace(tmp, f)
+        atomic_save_safetensors({"latents": latents.detach().to("cpu").contiguous()}, self._file(key),
+                                metadata={"key": key, "frames": frames_signature(paths),
+                                          "shape": json.dumps(list(latents.shape))})
