@@ -57,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
                     help="Prometheus /metrics port (default 9100; 0 = off)")
     ap.add_argument("--metrics-host", default=None, help="metrics listen address (default: --host)")
     ap.add_argument("--max-queue", type=int, default=8, help="requests waiting for the model (default 8)")
+    ap.add_argument("--batch-max-robots", type=int, default=1, metavar="N",
+                    help="queued DLP plans of up to N robots share each model pass (default 1 = off; "
+                         "pays on a GPU, not on a small CPU)")
+    ap.add_argument("--batch-window-ms", type=float, default=2.0, metavar="MS",
+                    help="how long a batch waits for more robots after the first (default 2)")
     ap.add_argument("--max-message-mb", type=float, default=16, help="largest message in MiB (default 16)")
     ap.add_argument("--latency-budget-ms", type=float, default=1000,
                     help="plans slower than this count as budget violations (default 1000)")
@@ -142,7 +147,8 @@ def _config(args):
                         tokens=tokens, limits=limits, precision=args.precision, compile=args.compile,
                         record_dir=args.record, record_max_mb=args.record_max_mb,
                         record_max_files=args.record_max_files, foxglove_port=args.foxglove_port,
-                        foxglove_host=args.foxglove_host)
+                        foxglove_host=args.foxglove_host, batch_max_robots=args.batch_max_robots,
+                        batch_window_ms=args.batch_window_ms)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -54,6 +54,13 @@ class ServerConfig:
     # (0 = any free port, None = off). It has no authentication: loopback unless told otherwise.
     foxglove_port: int | None = None
     foxglove_host: str = "127.0.0.1"
+    # Cross-robot batching (.worker, planning.batching): up to this many queued DLP plans share
+    # each model pass; 1 = off. Off by default: it pays only where one pass leaves the device
+    # idle (a GPU), not on a small CPU (benchmarks/results/fleet.md has the measurement).
+    batch_max_robots: int = 1
+    # How long the worker holds a batch open for more robots after the first, in ms: a bound on
+    # the latency batching adds (0 = only plans already queued join).
+    batch_window_ms: float = 2.0
 
     def __post_init__(self):
         if not (isinstance(self.max_queue, int) and not isinstance(self.max_queue, bool) and self.max_queue >= 1):
@@ -77,6 +84,12 @@ class ServerConfig:
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 65535):
                 raise ValueError(f"{name}={v!r} is invalid: expected a port in 0..65535")
+        v = self.batch_max_robots
+        if not (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 64):
+            raise ValueError(f"batch_max_robots={v!r} is invalid: expected an integer in 1..64 (1 = no batching)")
+        v = self.batch_window_ms
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 <= v <= 1000):
+            raise ValueError(f"batch_window_ms={v!r} is invalid: expected milliseconds in 0..1000")
         if self.limits is None:  # None = the defaults, as for every other optional field
             object.__setattr__(self, "limits", ServingLimits())
         if not isinstance(self.limits, ServingLimits):
