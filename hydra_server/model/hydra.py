@@ -15,7 +15,9 @@ Poses going in are in the robot frame at t; pose outputs are per-step body-frame
 (see :mod:`.geometry`), integrated with :func:`.geometry.integrate_deltas`.
 
 ``decode_intents`` accepts a context of batch 1 with B queries: the memory keys/values are then
-computed once and shared by all B candidates (the planners' hot path).
+computed once and shared by all B candidates (the planners' hot path). More generally a context of
+batch Bm serves B = Bm * n queries, n consecutive ones per memory (several robots' candidates in
+one pass, ``planning.batching``).
 """
 
 from __future__ import annotations
@@ -165,7 +167,7 @@ class HydraModel(nn.Module):
     def decode_intents(self, ctx: torch.Tensor | list, queries: torch.Tensor,
                        forbidden_pose: torch.Tensor | None = None,
                        forbidden_action: torch.Tensor | None = None) -> Intents:
-        """Decode queries (B, h, d) against ctx (1 or B, H*P, d) — or its precomputed
+        """Decode queries (B, h, d) against ctx (Bm, H*P, d), Bm dividing B — or its precomputed
         :meth:`memory_kv` — into intent tokens and their per-modality quantisation."""
         c = self.config
         P, d = c.tokens_per_frame, c.d_model

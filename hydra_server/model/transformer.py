@@ -54,16 +54,18 @@ class CrossAttention(nn.Module):
         B, L, d = x.shape
         k, v = kv
         Bm = k.shape[0]
-        q = self.q_proj(x).reshape(B, L, self.heads, d // self.heads).transpose(1, 2)  # (B, h, L, hd)
-        if Bm == 1 and B > 1:
-            # Fold candidates into the query axis: (1, h, B*L, hd) against the single memory.
-            q = q.transpose(0, 1).reshape(1, self.heads, B * L, d // self.heads)
-        elif Bm != B:
-            raise ValueError(f"memory batch {Bm} must be 1 or equal the query batch {B}")
+        hd = d // self.heads
+        q = self.q_proj(x).reshape(B, L, self.heads, hd).transpose(1, 2)  # (B, h, L, hd)
+        if Bm < 1 or B % Bm:
+            raise ValueError(f"memory batch {Bm} must divide the query batch {B}")
+        n = B // Bm  # queries per memory: rows m*n..(m+1)*n read memory m (one robot's candidates)
+        if n > 1:
+            # Fold each memory's n queries into its query axis: (Bm, h, n*L, hd) against its memory.
+            q = q.reshape(Bm, n, self.heads, L, hd).transpose(1, 2).reshape(Bm, self.heads, n * L, hd)
         p = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
-        if Bm == 1 and B > 1:
-            y = y.reshape(self.heads, B, L, d // self.heads).transpose(0, 1)  # (B, h, L, hd)
+        if n > 1:
+            y = y.reshape(Bm, self.heads, n, L, hd).transpose(1, 2).reshape(B, self.heads, L, hd)  # (B, h, L, hd)
         return self.out_proj(y.transpose(1, 2).reshape(B, L, d))
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from ..model.hydra import HydraModel
+from .batching import Steps, run_alone
 from .context import PlanningContext
 from .motion import CodeConstraints, CodeMotionTable
 from .types import Deadline, Goal, History, Plan
@@ -30,6 +31,9 @@ class Planner(ABC):
 
     name: str = "planner"
     horizon: int
+    # True: search_steps yields its decoder passes, so batched plans share them (.batching);
+    # False: only the context's passes are shared and the search runs in one go.
+    batchable: bool = False
 
     def __init__(self, model: HydraModel, motion: CodeMotionTable | None = None):
         self.model = model
@@ -37,13 +41,24 @@ class Planner(ABC):
 
     def plan(self, history: History, goal: Goal, *, constraints: CodeConstraints | None = None,
              deadline: Deadline | None = None, generator: torch.Generator | None = None) -> Plan:
+        return run_alone(self.model, self.plan_steps(history, goal, constraints=constraints, deadline=deadline,
+                                                     generator=generator))
+
+    def plan_steps(self, history: History, goal: Goal, *, constraints: CodeConstraints | None = None,
+                   deadline: Deadline | None = None, generator: torch.Generator | None = None) -> Steps:
+        """:meth:`plan` as a generator of model calls, for :func:`.batching.run_batched`."""
         t0 = time.perf_counter()
         forbidden_pose, forbidden_action = self.motion.forbidden(constraints)
-        with torch.inference_mode():
-            ctx = PlanningContext(self.model, history, self.horizon, forbidden_pose, forbidden_action)
-            plan = self.search(ctx, goal, deadline or Deadline(None), generator)
+        ctx = yield from PlanningContext.steps(self.model, history, self.horizon, forbidden_pose, forbidden_action)
+        plan = yield from self.search_steps(ctx, goal, deadline or Deadline(None), generator)
         plan.timing = {**ctx.timing, **plan.timing, "total": time.perf_counter() - t0}
         return plan
+
+    def search_steps(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,
+                     generator: torch.Generator | None) -> Steps:
+        """The search as a generator of model calls; by default :meth:`search` in one go."""
+        return self.search(ctx, goal, deadline, generator)
+        yield  # noqa: unreachable -- makes this a generator
 
     @abstractmethod
     def search(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,

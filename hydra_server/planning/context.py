@@ -2,7 +2,8 @@
 decode helpers every planner shares.
 
 All tensors carry a leading candidate axis B; the context itself has batch 1, and its memory
-keys/values are computed once and shared by every decoder pass of the request.
+keys/values are computed once and shared by every decoder pass of the request. Its model calls
+go through :mod:`.batching`, so several requests' contexts can share the encoder's pass.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import torch
 
 from ..model.geometry import integrate_deltas
 from ..model.hydra import HydraModel, Intents
+from .batching import DecodeCall, EncodeCall, Steps
 from .types import Goal, History, pixels
 
 __all__ = ["PlanningContext", "Rollout"]
@@ -39,6 +41,21 @@ class PlanningContext:
 
     def __init__(self, model: HydraModel, history: History, horizon: int,
                  forbidden_pose: torch.Tensor | None = None, forbidden_action: torch.Tensor | None = None):
+        from .batching import run_alone
+
+        run_alone(model, self._build(model, history, horizon, forbidden_pose, forbidden_action))
+
+    @classmethod
+    def steps(cls, model: HydraModel, history: History, horizon: int, forbidden_pose: torch.Tensor | None = None,
+              forbidden_action: torch.Tensor | None = None) -> Steps:
+        """The context built as a generator of model calls (:mod:`.batching`): its history
+        encode, then its prior's decode, each answered alone or batched with other requests'."""
+        ctx = cls.__new__(cls)
+        yield from ctx._build(model, history, horizon, forbidden_pose, forbidden_action)
+        return ctx
+
+    def _build(self, model: HydraModel, history: History, horizon: int, forbidden_pose: torch.Tensor | None,
+               forbidden_action: torch.Tensor | None) -> Steps:
         c = model.config
         if not 1 <= horizon <= c.horizon:
             raise ValueError(f"horizon={horizon} is invalid: expected 1..{c.horizon}")
@@ -47,32 +64,28 @@ class PlanningContext:
         self.forbidden_pose, self.forbidden_action = forbidden_pose, forbidden_action
         self.timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        latents = self._latents(history)  # (1, K, C, h_l, w_l)
-        t1 = time.perf_counter()
-        dev = self.device
+        # Per layer K/V, shared by every decode below.
+        self.memory, vae_s = yield self._encode_call(history)
+        self.prior_query = model.intent_queries(batch_size=1, horizon=horizon)  # (1, h, d)
+        self.prior = yield self.decode_call(self.prior_query)
+        self.prior_rollout = self.rollout(self.prior.pose.codes, self.prior.action.codes)
+        self.timing.update(vae=vae_s, encode=time.perf_counter() - t0 - vae_s)
+
+    def _encode_call(self, history: History) -> EncodeCall:
+        c, dev = self.model.config, self.device
+        frames = history.latents if history.latents is not None else history.images
+        if frames.shape[0] != c.context_length:
+            raise ValueError(f"history: expected {c.context_length} observations, got {frames.shape[0]}")
 
         def opt(m):
-            return None if m is None else m.to(dev)[None]
+            return None if m is None else m.to(dev)[None]  # (1, K)
 
-        ctx = model.encode_history(latents, history.poses.to(dev).float()[None], history.actions.to(dev).float()[None],
-                                   opt(history.image_valid), opt(history.pose_valid), opt(history.action_valid))
-        self.memory = model.memory_kv(ctx)  # per-layer K/V, shared by every decode below
-        self.prior_query = model.intent_queries(batch_size=1, horizon=horizon)  # (1, h, d)
-        self.prior = self.decode(self.prior_query)
-        self.prior_rollout = self.rollout(self.prior.pose.codes, self.prior.action.codes)
-        t2 = time.perf_counter()
-        self.timing.update(vae=t1 - t0, encode=t2 - t1)
-
-    def _latents(self, history: History) -> torch.Tensor:
-        c = self.model.config
-        if history.latents is not None:
-            lat = history.latents.to(self.device).float()
-        else:
-            imgs = pixels(history.images, self.device)
-            lat = self.model.encode_images(imgs[None])[0]
-        if lat.shape[0] != c.context_length:
-            raise ValueError(f"history: expected {c.context_length} observations, got {lat.shape[0]}")
-        return lat[None]
+        return EncodeCall(
+            poses=history.poses.to(dev).float()[None], actions=history.actions.to(dev).float()[None],  # (1, K, .)
+            latents=None if history.latents is None else history.latents.to(dev).float()[None],  # (1, K, C, h, w)
+            images=None if history.images is None else pixels(history.images, dev)[None],  # (1, K, 3, S, S)
+            image_valid=opt(history.image_valid), pose_valid=opt(history.pose_valid),
+            action_valid=opt(history.action_valid))
 
     def goal_latent(self, goal: Goal) -> torch.Tensor | None:
         """The goal view as a latent (C, h, w), VAE-encoding a goal image if needed."""
@@ -85,6 +98,10 @@ class PlanningContext:
     def decode(self, queries: torch.Tensor) -> Intents:
         """One batched decoder pass for queries (B, h, d) against the shared memory."""
         return self.model.decode_intents(self.memory, queries, self.forbidden_pose, self.forbidden_action)
+
+    def decode_call(self, queries: torch.Tensor) -> DecodeCall:
+        """:meth:`decode` as a call a batchable search yields (``it = yield ctx.decode_call(q)``)."""
+        return DecodeCall(self.memory, queries, self.forbidden_pose, self.forbidden_action)
 
     def rollout(self, pose_codes: torch.Tensor, action_codes: torch.Tensor) -> Rollout:
         """Deterministic linear heads on codes (B, h) -> integrated poses and actions."""

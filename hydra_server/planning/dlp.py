@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .base import Planner
+from .batching import Steps, run_alone
 from .context import PlanningContext
 from .costs import (GOAL_COSTS, KPCWeights, geometric_goal_cost, kpc_cost, kpc_reference, prior_nll,
                     visual_entropy, visual_goal_cost, visual_quantisation_error)
@@ -131,8 +132,15 @@ class DiscreteLatentPlanner(Planner):
         if self.horizon > H:
             raise ValueError(f"dlp.horizon={self.horizon} is invalid: the model predicts at most {H} steps")
 
+    batchable = True
+
     def search(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,
                generator: torch.Generator | None) -> Plan:
+        return run_alone(self.model, self.search_steps(ctx, goal, deadline, generator))
+
+    def search_steps(self, ctx: PlanningContext, goal: Goal, deadline: Deadline,
+                     generator: torch.Generator | None) -> Steps:
+        """The search; each iteration's decoder pass is yielded (``.batching``)."""
         cfg, m, dev = self.config, self.model, ctx.device
         B, h, dt = cfg.candidates, self.horizon, m.config.dt
         t_search = time.perf_counter()
@@ -165,7 +173,7 @@ class DiscreteLatentPlanner(Planner):
                 sigma = cfg.sigma0 * cfg.sigma_decay ** (i - 1)
                 cmds = intent + sigma * action_std * eps
                 cmds = torch.stack([cmds[..., 0].clamp_min(0), cmds[..., 1]], dim=-1)  # demonstrations never reverse
-                it = ctx.decode(m.intent_queries(poses=integrate_unicycle(cmds, dt)))  # one batched pass
+                it = yield ctx.decode_call(m.intent_queries(poses=integrate_unicycle(cmds, dt)))  # one batched pass
             # Site 2: top-K Gumbel-max with temporally smoothed Gumbel noise; candidate 0 greedy.
             rho, a_gum = gumbel_temperature(cfg.rho0, i), gumbel_smoothing(i)
             logits = it.pose.logits.expand(B, -1, -1)  # (B, h, V)

@@ -151,6 +151,12 @@ class ServerMetrics:
                                        ("planner",), registry=r)
         self.candidates = Counter("hydra_candidates_evaluated", "Candidate trajectories scored", ("planner",),
                                   registry=r)
+        # Cross-robot batching (--batch-max-robots > 1): plans per batched run and how long the
+        # batch waited for company after its first plan.
+        self.batch_robots = Histogram("hydra_batch_robots", "Plans sharing one batched run of the model worker",
+                                      buckets=(1, 2, 3, 4, 6, 8, 12, 16, 32, 64), registry=r)
+        self.batch_wait = Histogram("hydra_batch_wait_seconds", "Time a batch waited for more plans after its first",
+                                    buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1), registry=r)
         self.recording_dropped = Counter("hydra_recording_dropped",
                                          "Plan records dropped because the recorder's queue was full", registry=r)
         self.recording_errors = Counter("hydra_recording_errors", "Recorder failures (each one ends recording)",
@@ -185,6 +191,11 @@ class ServerMetrics:
 
     def observe_request(self, rpc: str, code: str, seconds: float) -> None:
         self.request_duration.labels(rpc=rpc, code=code).observe(seconds)
+
+    def observe_batch(self, plans: int, wait_s: float) -> None:
+        """One batchable run of the model worker: how many plans shared it, how long it waited."""
+        self.batch_robots.observe(plans)
+        self.batch_wait.observe(wait_s)
 
     def observe_plan(self, rpc: str, plan, stages_s: dict[str, float], total_s: float, robot_id: str = "") -> None:
         """One plan: its stage times (seconds), total, iterations, candidates and elite cost terms;

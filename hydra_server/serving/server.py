@@ -89,7 +89,9 @@ class HydraServer:
         self.model = model.eval()
         self.metrics = ServerMetrics(latency_budget_s=config.latency_budget_ms / 1000.0, robot_ids=config.robot_ids,
                                      queue_capacity=config.max_queue)
-        self.worker = ModelWorker(config.max_queue, on_depth=self.metrics.queue_depth.set)
+        self.worker = ModelWorker(config.max_queue, on_depth=self.metrics.queue_depth.set,
+                                  batch_max=config.batch_max_robots, batch_window=config.batch_window_ms / 1e3,
+                                  on_batch=self.metrics.observe_batch)
         self.recorder = None
         if config.record_dir is not None or config.foxglove_port is not None:
             from .recorder import Recorder  # foxglove-sdk only when recording or live view

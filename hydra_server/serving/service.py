@@ -36,6 +36,7 @@ import torch
 from hydra_client._proto import hydra_pb2, hydra_pb2_grpc
 
 from ..model.precision import autocast_context, resolve_precision
+from ..planning.batching import batchable_model, run_batched
 from ..planning.types import Deadline
 from . import wire
 from .auth import authenticated_robot
@@ -48,7 +49,7 @@ from .recorder import plan_record
 from .status import (ROBOT_ID_MAX, Draining, NonFinitePlan, PermissionDenied, decoded, grpc_status, robot_label,
                      validation)
 from .wire import WireError
-from .worker import ModelWorker
+from .worker import Batchable, ModelWorker
 
 __all__ = ["HydraPlannerService", "MAX_IMAGINE_STEPS", "MAX_IMAGINE_NFE", "PROTO_VERSION"]
 
@@ -99,6 +100,32 @@ def _planner_deadline(received: float, call_deadline: float | None, budget_s: fl
     return Deadline(None) if not ends else Deadline(at=min(ends))
 
 
+class _PlanWork:
+    """One plan's inputs on their way to the worker, run alone or in a batch."""
+
+    def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline):
+        self.entries, self.goal, self.choice, self.deadline = entries, goal, choice, deadline
+        self.plan_end = 0.0  # time.monotonic() when the search and its decode ended
+
+    def _history(self, config):
+        return wire.build_history(self.entries, config.image_size, config.context_length)
+
+    def plan(self, config, autocast):
+        """Alone, on the worker thread."""
+        history, ch = self._history(config), self.choice
+        with autocast():  # thread-local: entered on the worker thread
+            out = ch.planner.plan(history, self.goal, constraints=ch.constraints, deadline=self.deadline,
+                                  generator=ch.generator)
+        self.plan_end = time.monotonic()
+        return out
+
+    def steps(self, config):
+        """The same plan as a generator of model calls, for a batch."""
+        ch = self.choice
+        return ch.planner.plan_steps(self._history(config), self.goal, constraints=ch.constraints,
+                                     deadline=self.deadline, generator=ch.generator)
+
+
 class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
     """Args:
         model: a HydraModel in eval mode on its device (owned by ``worker`` from now on).
@@ -131,6 +158,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         self.device = sc.device or str(next(model.parameters()).device)
         self.precision = resolve_precision(sc.precision, self.device)
         self._autocast = autocast_context(self.precision, self.device)
+        # Cross-robot batching: the worker batches only when told to, and only torch models can.
+        self.batching = worker.batch_max > 1 and batchable_model(model)
         # Compiled for the shapes warm_up reaches, eager for any other (see .compile).
         self.compiled = None
         if sc.compile:
@@ -240,17 +269,12 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         c = self.config
         kind = type(choice.planner).__name__
         deadline = _planner_deadline(received_mono, call_deadline, choice.budget_s, self._tail_s.get(kind, 0.0))
-        plan_end = [0.0]
-
-        def work(job):
-            history = wire.build_history(entries, c.image_size, c.context_length)
-            with self._autocast():  # thread-local: entered on the worker thread
-                out = choice.planner.plan(history, goal, constraints=choice.constraints, deadline=deadline,
-                                          generator=choice.generator)
-            plan_end[0] = time.monotonic()
-            return out
-
-        done = await self.worker.submit(work, deadline=call_deadline)
+        request = _PlanWork(entries, goal, choice, deadline)
+        batch = None
+        if self.batching and choice.planner.batchable:
+            batch = Batchable(key="plan", run=self._plan_batch, payload=request)
+        done = await self.worker.submit(lambda job: request.plan(c, self._autocast), deadline=call_deadline,
+                                        batch=batch)
         plan = done.value
         _check_finite_plan(plan)
         timing = self._timing_ms(plan, queue_s=done.queue_seconds, run_s=done.run_seconds, decode_s=decode_s,
@@ -258,7 +282,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=rid, timing_ms=timing,
                                   omit_candidates=omit_candidates)
         # The tail this reply needed after the search ended: the winner's decode, then packing.
-        tail = plan.timing.get("decode", 0.0) + (time.monotonic() - plan_end[0])
+        tail = plan.timing.get("decode", 0.0) + (time.monotonic() - request.plan_end)
         prev = self._tail_s.get(kind)
         # Rise at once, decay slowly: one slow tail (a loaded device) must protect the next call.
         self._tail_s[kind] = tail if prev is None or tail > prev else prev + _TAIL_EMA * (tail - prev)
@@ -268,6 +292,28 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             if self.recorder is not None:
                 self.recorder.submit(plan_record(rpc, rid, robot_id, entries, goal, plan, timing))
         return resp
+
+    def _plan_batch(self, jobs) -> list:
+        """Worker thread: several robots' batchable plans, their model passes shared
+        (``planning.batching``); a value or an exception per job, in order."""
+        c, works = self.config, [j.batch.payload for j in jobs]
+        results: list = [None] * len(jobs)
+        steps, index, alive = [], [], []
+        for i, (job, w) in enumerate(zip(jobs, works)):
+            try:
+                steps.append(w.steps(c))
+            except Exception as e:  # noqa: BLE001 -- this request's bad history, reported to it alone
+                results[i] = e
+                continue
+            index.append(i)
+            alive.append(lambda job=job: not job.cancelled())
+        with self._autocast():
+            out = run_batched(self.model, steps, alive)
+        end = time.monotonic()
+        for i, r in zip(index, out):
+            results[i] = r
+            works[i].plan_end = end
+        return results
 
     def _decode_plan_request(self, request: hydra_pb2.PlanRequest):
         t0 = time.perf_counter()

@@ -12,6 +12,11 @@ asyncio event loop stays free to accept, decode and answer while the worker comp
 - ``fn(job)`` runs on the worker thread with a :class:`Job`: ``job.remaining()`` is the time left
   (seconds, ``inf`` without a deadline), ``job.cancelled()`` lets long work (Imagine) stop early.
 - The result is a :class:`Done` with the value and the measured queue and run times.
+- Cross-robot batching (``batch_max > 1``): a job submitted with a :class:`Batchable` is run
+  together with the queued jobs of the same key, up to ``batch_max`` of them, waiting at most
+  ``batch_window`` seconds for more to arrive; other jobs keep their FIFO places. Each job in a
+  batch keeps its own deadline and cancellation (checked when the batch starts, and between the
+  batch's passes through ``job.cancelled()``) and gets its own value or exception.
 
 Torch compute belongs on this thread alone. torch's CPU kernels run on OpenMP (libgomp), which
 keeps one thread team per thread that has started a parallel region, for that thread's life. Once
@@ -27,15 +32,16 @@ kernel, and the planner scales them here.
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import math
-import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Hashable
 
-__all__ = ["ModelWorker", "Job", "Done", "QueueFull", "WorkerStopped", "DeadlineExpired", "run_in_fresh_thread"]
+__all__ = ["ModelWorker", "Job", "Done", "Batchable", "QueueFull", "WorkerStopped", "DeadlineExpired",
+           "run_in_fresh_thread"]
 
 log = logging.getLogger(__name__)
 
@@ -82,12 +88,24 @@ class Done:
     run_seconds: float  # start -> end of fn
 
 
+@dataclass(frozen=True)
+class Batchable:
+    """How a job may share its run with others: jobs of equal ``key`` run as one call of
+    ``run(jobs) -> [value or exception per job]`` (the first job's ``run``); ``payload`` is this
+    job's own input for it. A batch of one runs the job's plain ``fn`` instead."""
+
+    key: Hashable
+    run: Callable[[list["Job"]], list[Any]]
+    payload: Any = None
+
+
 @dataclass
 class Job:
     fn: Callable[["Job"], Any]
     deadline: float | None  # time.monotonic() seconds; None = none
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future
+    batch: Batchable | None = None
     submitted: float = field(default_factory=time.perf_counter)
     _cancel: threading.Event = field(default_factory=threading.Event)
 
@@ -117,16 +135,28 @@ class ModelWorker:
         max_queue: jobs allowed to wait (>= 1).
         on_depth: optional callback ``(waiting_jobs: int)``, called from either thread whenever
             the depth changes (a Prometheus gauge is thread-safe).
+        batch_max: most jobs one batch runs (1 = never batch).
+        batch_window: seconds a batch waits for more jobs after its first (0 = only queued ones).
+        on_batch: optional callback ``(jobs_in_batch: int, wait_seconds: float)`` per batchable run.
     """
 
     def __init__(self, max_queue: int = 8, *, on_depth: Callable[[int], None] | None = None,
-                 name: str = "hydra-model-worker"):
+                 name: str = "hydra-model-worker", batch_max: int = 1, batch_window: float = 0.0,
+                 on_batch: Callable[[int, float], None] | None = None):
         if not (isinstance(max_queue, int) and max_queue >= 1):
             raise ValueError(f"max_queue={max_queue!r} is invalid: expected an integer >= 1")
+        if not (isinstance(batch_max, int) and batch_max >= 1):
+            raise ValueError(f"batch_max={batch_max!r} is invalid: expected an integer >= 1")
+        if not (isinstance(batch_window, (int, float)) and 0 <= batch_window < math.inf):
+            raise ValueError(f"batch_window={batch_window!r} is invalid: expected seconds >= 0")
         self.max_queue = max_queue
-        self._on_depth = on_depth
-        self._q: queue.Queue[Job | None] = queue.Queue()
+        self.batch_max, self.batch_window = batch_max, float(batch_window)
+        self._on_depth, self._on_batch = on_depth, on_batch
+        # A deque under a condition rather than a queue.Queue: a batch takes compatible jobs from
+        # anywhere in the line, and waits for new ones, without reordering the rest.
+        self._q: collections.deque[Job | None] = collections.deque()
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
         self._waiting = 0
         self._accepting = True
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -144,9 +174,11 @@ class ModelWorker:
         if self._on_depth is not None:
             self._on_depth(n)
 
-    def submit(self, fn: Callable[[Job], Any], *, deadline: float | None = None) -> asyncio.Future:
+    def submit(self, fn: Callable[[Job], Any], *, deadline: float | None = None,
+               batch: Batchable | None = None) -> asyncio.Future:
         """Queue ``fn``; must be called from a running event loop. ``deadline``: absolute
         ``time.monotonic()`` seconds after which the job is skipped if it has not started.
+        ``batch``: how it may run together with others (used when ``batch_max > 1``).
         Returns an awaitable resolving to :class:`Done` (or raising fn's exception,
         :class:`DeadlineExpired`, :class:`WorkerStopped`). Raises :class:`QueueFull` and
         :class:`WorkerStopped` immediately."""
@@ -161,30 +193,96 @@ class ModelWorker:
         if self._on_depth is not None:
             self._on_depth(n)
         fut = loop.create_future()
-        job = Job(fn, deadline, loop, fut)
+        job = Job(fn, deadline, loop, fut, batch if self.batch_max > 1 else None)
         fut.add_done_callback(lambda f: job._cancel.set() if f.cancelled() else None)
-        self._q.put(job)
+        self._put(job)
         return fut
+
+    def _put(self, job: Job | None) -> None:
+        with self._arrived:
+            self._q.append(job)
+            self._arrived.notify()
+
+    def _take(self) -> Job | None:
+        with self._arrived:
+            while not self._q:
+                self._arrived.wait()
+            return self._q.popleft()
+
+    def _take_batch(self, first: Job) -> list[Job]:
+        """``first`` and up to batch_max - 1 queued jobs of its key, waiting up to batch_window
+        for more; the jobs left behind keep their order. Never reaches past the stop sentinel."""
+        jobs, key = [first], first.batch.key
+        until = time.monotonic() + self.batch_window
+        with self._arrived:
+            while True:
+                kept: collections.deque[Job | None] = collections.deque()
+                stopping = False
+                while self._q:
+                    j = self._q.popleft()
+                    if j is None:
+                        stopping = True
+                    if (not stopping and len(jobs) < self.batch_max and j.batch is not None
+                            and j.batch.key == key):
+                        jobs.append(j)
+                    else:
+                        kept.append(j)
+                self._q = kept
+                left = until - time.monotonic()
+                if stopping or len(jobs) >= self.batch_max or left <= 0:
+                    break
+                self._arrived.wait(left)
+        return jobs
 
     def _run(self) -> None:
         while True:
-            job = self._q.get()
+            job = self._take()
             if job is None:
                 return
-            self._depth_changed(-1)
+            taken = time.perf_counter()
+            jobs = self._take_batch(job) if job.batch is not None else [job]
+            for _ in jobs:
+                self._depth_changed(-1)
             start = time.perf_counter()
-            waited = start - job.submitted
-            if job.cancelled():
-                continue
-            if job.remaining() <= 0:
-                self._post(job, exc=DeadlineExpired(f"deadline passed after {waited * 1e3:.0f} ms in the queue"))
-                continue
-            try:
-                value = job.fn(job)
-            except BaseException as e:  # delivered to the awaiting handler, which maps it to a status
-                self._post(job, exc=e)
+            live = []
+            for j in jobs:
+                waited = start - j.submitted
+                if j.cancelled():
+                    continue
+                if j.remaining() <= 0:
+                    self._post(j, exc=DeadlineExpired(f"deadline passed after {waited * 1e3:.0f} ms in the queue"))
+                    continue
+                live.append(j)
+            if job.batch is not None and self._on_batch is not None and live:
+                self._on_batch(len(live), start - taken)
+            if len(live) == 1:
+                self._run_one(live[0], start)
+            elif live:
+                self._run_many(live, start)
+
+    def _run_one(self, job: Job, start: float) -> None:
+        try:
+            value = job.fn(job)
+        except BaseException as e:  # delivered to the awaiting handler, which maps it to a status
+            self._post(job, exc=e)
+        else:
+            self._post(job, value=Done(value, start - job.submitted, time.perf_counter() - start))
+
+    def _run_many(self, jobs: list[Job], start: float) -> None:
+        try:
+            values = jobs[0].batch.run(jobs)
+            if len(values) != len(jobs):
+                raise RuntimeError(f"a batch of {len(jobs)} jobs returned {len(values)} results")
+        except BaseException as e:  # the batch itself failed: every job hears of it
+            for j in jobs:
+                self._post(j, exc=e)
+            return
+        run = time.perf_counter() - start
+        for j, v in zip(jobs, values):
+            if isinstance(v, BaseException):
+                self._post(j, exc=v)
             else:
-                self._post(job, value=Done(value, waited, time.perf_counter() - start))
+                self._post(j, value=Done(v, start - j.submitted, run))
 
     @staticmethod
     def _post(job: Job, value=None, exc: BaseException | None = None) -> None:
@@ -199,15 +297,12 @@ class ModelWorker:
         with self._lock:
             self._accepting = False
         if not drain:
-            while True:
-                try:
-                    job = self._q.get_nowait()
-                except queue.Empty:
-                    break
-                if job is not None:
-                    self._depth_changed(-1)
-                    self._post(job, exc=WorkerStopped("the server is shutting down"))
-        self._q.put(None)
+            with self._arrived:
+                dropped, self._q = [j for j in self._q if j is not None], collections.deque()
+            for job in dropped:
+                self._depth_changed(-1)
+                self._post(job, exc=WorkerStopped("the server is shutting down"))
+        self._put(None)
         await asyncio.to_thread(self._thread.join, timeout)
         if self._thread.is_alive():
             log.warning("model worker still busy after %.1f s; leaving it (daemon thread)", timeout or 0)
@@ -216,4 +311,4 @@ class ModelWorker:
         """Synchronous variant for tear-down paths without a loop: no new work, thread ends after the queue."""
         with self._lock:
             self._accepting = False
-        self._q.put(None)
+        self._put(None)
