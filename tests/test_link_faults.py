@@ -139,6 +139,8 @@ def _assert_accepted_increasing(d):
 def test_stalled_link_stops_within_deadman_bound_then_resumes(proxy, drives, record_property):
     d = drives(proxy.address, stall_timeout=30.0)  # the deadman's job here, not the watchdog's
     d.wait_moving()
+    # Counted from here: on a loaded machine the session may have needed attempts to connect first.
+    reconnects = d.stats().reconnects
     proxy.stall()
     t_fault = time.monotonic()
     assert wait_until(lambda: d.dm.stopping and d.robot.first_zero_after(t_fault) is not None, WAIT), d.stats()
@@ -150,7 +152,7 @@ def test_stalled_link_stops_within_deadman_bound_then_resumes(proxy, drives, rec
     t_zero = d.robot.first_zero_after(t_fault)  # the first tick at 0: at most one tick past t_bound
     record_property("stall_to_zero_s", round(t_zero - t_fault, 3))
     record_property("stall_bound_s", round(t_bound - t_fault, 3))
-    assert d.stats().deadman_stops >= 1 and d.stats().reconnects == 0
+    assert d.stats().deadman_stops >= 1 and d.stats().reconnects == reconnects  # the stream was kept
 
     proxy.unstall()
     t_heal = time.monotonic()
