@@ -54,6 +54,8 @@ SERVER_METRICS = {
     "hydra_plan_iterations_completed_total": ("counter", {"planner"}),
     "hydra_plan_anytime_cutoffs_total": ("counter", {"planner"}),
     "hydra_candidates_evaluated_total": ("counter", {"planner"}),
+    "hydra_batch_robots": ("histogram", set()),
+    "hydra_batch_wait_seconds": ("histogram", set()),
     "hydra_recording_dropped_total": ("counter", set()),
     "hydra_recording_errors_total": ("counter", set()),
     "hydra_plan_elite_cost": ("gauge", {"planner", "term"}),
