@@ -58,8 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--metrics-host", default=None, help="metrics listen address (default: --host)")
     ap.add_argument("--max-queue", type=int, default=8, help="requests waiting for the model (default 8)")
     ap.add_argument("--batch-max-robots", type=int, default=1, metavar="N",
-                    help="queued DLP plans of up to N robots share each model pass (default 1 = off; "
-                         "pays on a GPU, not on a small CPU)")
+                    help="queued DLP plans of up to N robots share each model pass (default 1 = off: "
+                         "measure it on your device first, benchmarks/results/fleet.md)")
     ap.add_argument("--batch-window-ms", type=float, default=2.0, metavar="MS",
                     help="how long a batch waits for more robots after the first (default 2)")
     ap.add_argument("--max-message-mb", type=float, default=16, help="largest message in MiB (default 16)")

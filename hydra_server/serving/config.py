@@ -55,8 +55,8 @@ class ServerConfig:
     foxglove_port: int | None = None
     foxglove_host: str = "127.0.0.1"
     # Cross-robot batching (.worker, planning.batching): up to this many queued DLP plans share
-    # each model pass; 1 = off. Off by default: it pays only where one pass leaves the device
-    # idle (a GPU), not on a small CPU (benchmarks/results/fleet.md has the measurement).
+    # each model pass; 1 = off. Off by default: it can pay only where one pass leaves the device
+    # idle (expected on a GPU, unmeasured), and did not on a 2-core CPU (benchmarks/results/fleet.md).
     batch_max_robots: int = 1
     # How long the worker holds a batch open for more robots after the first, in ms: a bound on
     # the latency batching adds (0 = only plans already queued join).
