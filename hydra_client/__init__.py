@@ -11,6 +11,8 @@ checks ``sys.modules``).
 - :func:`ensemble` / :class:`ChunkBlender`: ACT temporal ensembling of action chunks.
 - :class:`PathTracker`: follows the ensembled pose paths of the newest plans with odometry feedback.
 - :class:`Deadman`: bounded-deceleration stop on plan expiry or link loss.
+- ``client.drive(..., record="run.mcap")``: the session as Foxglove-ready MCAP
+  (:mod:`hydra_client.recording`, the optional ``[record]`` extra; never stalls the control loop).
 - :func:`tls_credentials`: TLS / mutual-TLS credentials; ``HydraClient(token=...)`` for bearer tokens.
 - :func:`observation`, :func:`encode_image`: message helpers; :class:`Plan`,
   :class:`ImaginedFrame`, :class:`ModelInfo`: replies as numpy.

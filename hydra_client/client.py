@@ -293,7 +293,8 @@ class HydraClient:
         """Start a :class:`hydra_client.DriveSession` (background bidirectional Drive stream).
 
         Keyword arguments are those of :class:`DriveSession` (goal/path, planner options,
-        blending, deadman, reconnect backoff, clock).
+        blending, deadman, reconnect backoff, clock, ``record="run.mcap"``: an MCAP recording of
+        the session, :mod:`hydra_client.recording`).
         """
         from hydra_client.session import DriveSession  # session imports this module
 

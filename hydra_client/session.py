@@ -119,6 +119,12 @@ class DriveSession:
         start: start the background thread now.
         metrics: optional :class:`hydra_client.ClientMetrics` (round trip, plan age, deadman
             stops, reconnects, observation bytes, commands).
+        record: path of a new ``.mcap`` file: the session's frames, odometry, goal, plans,
+            commands and link events, Foxglove-ready (:mod:`hydra_client.recording`; needs the
+            ``[record]`` extra). Rotates past ``record_max_mb`` to ``NAME-1.mcap``, ``NAME-2.mcap``,
+            ...; at most ``record_max_files`` kept (oldest deleted). Never blocks the control loop
+            (``record_queue`` records wait for the writer; more are dropped and counted); a writer
+            failure ends the recording with one logged error, not the drive. See ``recorder``.
     """
 
     def __init__(
@@ -153,6 +159,10 @@ class DriveSession:
         stall_timeout: Optional[float] = 5.0,
         start: bool = True,
         metrics: Any = None,
+        record: Optional[Any] = None,
+        record_max_mb: float = 256.0,
+        record_max_files: int = 8,
+        record_queue: int = 256,
     ):
         if not (backoff_initial > 0 and backoff_max >= backoff_initial):
             raise ValueError(f"backoff_initial/backoff_max: need 0 < backoff_initial <= backoff_max, "
@@ -209,6 +219,14 @@ class DriveSession:
             self._target = pb.DriveRequest(goal=rq.goal_proto(goal_xy, goal_image, goal_visible, goal_frame))
         elif path is not None:
             self._target = pb.DriveRequest(path=rq.path_update(path, path_frame, mode, omega))
+        self.recorder = None  # a hydra_client.recording.SessionRecorder while recording
+        if record is not None:  # last: every other argument is checked, no thread left behind
+            from hydra_client.recording import SessionRecorder  # needs the [record] extra
+
+            self.recorder = SessionRecorder(record, max_mb=record_max_mb, max_files=record_max_files,
+                                            queue_size=record_queue)
+            if self._target is not None:
+                self.recorder.on_goal(self._target)
 
         self._thread = threading.Thread(target=self._run, name="hydra-drive", daemon=True)
         self._watchdog_thread = threading.Thread(target=self._watchdog, name="hydra-drive-watchdog", daemon=True)
@@ -245,6 +263,8 @@ class DriveSession:
                 self._n["observations_superseded"] += 1
             self._pending_obs = msg
             self._cond.notify_all()
+        if self.recorder is not None:
+            self.recorder.on_observation(msg)
 
     def set_goal(self, goal_xy: Optional[Sequence[float]] = None, frame: str = "odom",
                  image: Optional[Any] = None, visible: bool = False, flush: bool = False) -> None:
@@ -272,6 +292,8 @@ class DriveSession:
                 self._blender.clear()
                 self._tracker.clear()
             self._cond.notify_all()
+            if self.recorder is not None:
+                self.recorder.on_goal(self._resend_target())  # in odometry where the pose is known
 
     def command(self, now: Optional[float] = None, pose: Optional[Sequence[float]] = None) -> tuple:
         """The (v m/s, w rad/s) to send at robot-clock time ``now`` (default ``clock()``).
@@ -288,14 +310,27 @@ class DriveSession:
             link_ok = not self._closed.is_set() and self.deadman.link_alive(now, self._last_message_at)
             newest = self._blender.newest
             blended = None
+            source = "plan"
             # Only while the NEWEST plan is valid: an older chunk with a longer horizon must not
             # keep the robot going after the latest plan expired.
             if newest is not None and newest.valid_until > now:
                 if pose is not None and len(self._tracker):
                     blended = self._tracker.command(now, pose)
+                    source = "path"
                 if blended is None:
                     blended = self._blender.command(now)
-            return self.deadman.step(now, blended, link_ok)
+                    source = "plan"
+            rec = self.recorder
+            if rec is None:
+                return self.deadman.step(now, blended, link_ok)
+            was_stopping, stops = self.deadman.stopping, self.deadman.stops
+            out = self.deadman.step(now, blended, link_ok)
+            if self.deadman.stops != stops:
+                rec.on_event("deadman_stop", "link" if not link_ok else "stale")
+            elif was_stopping and not self.deadman.stopping:
+                rec.on_event("deadman_recovered")
+            rec.on_command(now, out, "deadman" if self.deadman.stopping else source, link_ok)
+            return out
 
     @property
     def latest_plan(self) -> Optional[Plan]:
@@ -365,6 +400,8 @@ class DriveSession:
         for t in (self._thread, self._watchdog_thread):
             if t.is_alive() and threading.current_thread() is not t:
                 t.join(timeout)
+        if self.recorder is not None:
+            self.recorder.close(timeout)
 
     def __enter__(self) -> "DriveSession":
         return self
@@ -391,6 +428,8 @@ class DriveSession:
                     self._n["reconnects"] += 1
                     if self.metrics is not None:
                         self.metrics.reconnects.inc()
+                    if self.recorder is not None:
+                        self.recorder.on_event("reconnect", self._last_error or "")
                 opened += 1
                 self._conn = conn
                 self._server_received = self._server_dropped = 0
@@ -417,6 +456,8 @@ class DriveSession:
                 break
             with self._lock:
                 self._last_error = conn.stall_reason or error
+            if self.recorder is not None:
+                self.recorder.on_event("stream_ended", self._last_error)
             self._closed.wait(self._backoff(attempt))
             attempt += 1
 
@@ -512,6 +553,8 @@ class DriveSession:
         with self._cond:
             self._last_message_at = now
             conn.last_reply_mono = time.monotonic()
+            if self.recorder is not None and not conn.replied:
+                self.recorder.on_event("connected")
             conn.replied = True
             self._server_received = int(resp.observations_received)
             self._server_dropped = int(resp.observations_dropped)
@@ -530,17 +573,22 @@ class DriveSession:
                 self._n["plans_invalid"] += 1
                 self._last_error = (f"plan observation_stamp {plan.observation_stamp} is newer than any "
                                     f"observation sent ({self._last_given_stamp})")
+                outcome = "invalid"
             elif self._newest_stamp is not None and plan.observation_stamp < self._newest_stamp:
                 self._n["plans_ignored_stale"] += 1
+                outcome = "stale"
             elif plan.valid_until <= now:
                 self._n["plans_ignored_late"] += 1
+                outcome = "late"
             elif plan.observation_stamp == self._newest_stamp:
                 # An equal stamp is a replay, not a newer plan: the server plans each observation once
                 # per stream, but after a reconnect the re-sent context observations are planned
                 # again, and accepting that replan would swap the executing chunk for another plan
                 # from the same old observation (tests/test_link_faults.py, drop + reconnect).
                 self._n["plans_ignored_stale"] += 1
+                outcome = "stale"
             else:
+                outcome = "accepted"
                 self._newest_stamp = plan.observation_stamp
                 self._blender.add(plan)
                 origin = self._given_poses.get(plan.observation_stamp)
@@ -548,5 +596,7 @@ class DriveSession:
                     self._tracker.add(plan, origin)
                 self._latest_plan = plan
                 self._n["plans_accepted"] += 1
+            if self.recorder is not None:
+                self.recorder.on_plan(plan, self._given_poses.get(plan.observation_stamp), outcome)
             self._cond.notify_all()
             return True

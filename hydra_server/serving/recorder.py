@@ -31,14 +31,14 @@ import json
 import logging
 import math
 import os
-import queue
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from hydra_client.recording import BoundedWriter
 
 __all__ = ["PlanRecord", "Recorder", "plan_record", "CHANNELS", "FRAME"]
 
@@ -268,9 +268,9 @@ class _McapFiles:
                 self.close()  # the next record opens the next file
 
 
-class Recorder:
-    """The background writer. ``submit`` never blocks; ``close`` flushes and closes the file and
-    stops live view.
+class Recorder(BoundedWriter):
+    """The background writer (a :class:`hydra_client.recording.BoundedWriter`). ``submit`` never
+    blocks; ``close`` flushes and closes the file and stops live view.
 
     Args:
         directory: where the ``.mcap`` files go (created); None = no files (live view only).
@@ -288,13 +288,9 @@ class Recorder:
         if directory is None and live_port is None:
             raise ValueError("a Recorder needs a directory or a live_port")
         self.directory = Path(directory) if directory is not None else None
+        super().__init__(self.directory or "live view", queue_size, on_drop=on_drop, on_error=on_error, logger=log)
         self.max_bytes = max(1, int(max_mb * 1024 * 1024))
         self.max_files = max_files
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._on_drop, self._on_error = on_drop, on_error
-        self.dropped = 0
-        self.written = 0
-        self.failed: str | None = None  # the error that disabled recording
         self._files: _McapFiles | None = None
         self._live = None  # foxglove.WebSocketServer
         self.live_port: int | None = None
@@ -309,75 +305,25 @@ class Recorder:
             except RuntimeError as e:  # FoxgloveError: a port in use, an address not ours
                 raise OSError(f"live view on {live_host}:{live_port}: {e}") from e
             self.live_port = self._live.port
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="hydra-recorder", daemon=True)
-        self._thread.start()
-
-    @property
-    def enabled(self) -> bool:
-        return self.failed is None and not self._stop.is_set()
+        self._start()
 
     @property
     def files(self) -> list[Path]:
         return list(self._files.kept) if self._files is not None else []
-
-    def submit(self, record: PlanRecord) -> bool:
-        """Queue one record for writing; False when dropped (queue full) or recording is off."""
-        if not self.enabled:
-            return False
-        try:
-            self._queue.put_nowait(record)
-            return True
-        except queue.Full:
-            self.dropped += 1
-            if self._on_drop is not None:
-                self._on_drop()
-            return False
 
     def _write(self, record: PlanRecord) -> None:
         if self._files is None:
             self._files = _McapFiles(self.directory, self.max_bytes, self.max_files)
         self._files.write(record)
 
-    def _fail(self, e: BaseException) -> None:
-        self.failed = f"{type(e).__name__}: {e}"
-        log.error("recording to %s disabled: %s", self.directory or "live view", self.failed)
-        if self._on_error is not None:
-            self._on_error()
-        # Free what is queued: nothing more will be written.
-        while True:
-            try:
-                self._queue.get_nowait()
-            except queue.Empty:
-                break
-
-    def _run(self) -> None:
-        while True:
-            try:
-                record = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                if self._stop.is_set():
-                    break
-                continue
-            if self.failed is not None:
-                continue
-            try:
-                self._write(record)
-                self.written += 1
-            except Exception as e:  # noqa: BLE001 -- any writer failure ends recording, never serving
-                self._fail(e)
+    def _finish(self) -> None:
         if self._files is not None:
-            try:
-                self._files.close()
-            except Exception as e:  # noqa: BLE001
-                if self.failed is None:
-                    self._fail(e)
+            self._files.close()
 
     def close(self, timeout: float = 10.0) -> None:
         """Write what is queued (for up to ``timeout`` seconds), close the file, stop live view.
         Idempotent."""
-        self._stop.set()
-        self._thread.join(timeout)
+        super().close(timeout)
         if self._live is not None:
             live, self._live = self._live, None
             live.stop()
