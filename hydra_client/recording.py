@@ -4,29 +4,29 @@ What the robot saw, asked for and did, on one timeline (log time = the robot's w
 ``time.time_ns()``, when the session saw it; the same clock the server's ``--record`` files use,
 so both open together in Foxglove):
 
-=================  ========================  =================================================
-channel            schema                    what
-=================  ========================  =================================================
-/client/camera     foxglove.CompressedImage  every observation frame handed to send_observation
-                                             (superseded ones included), JPEG/PNG as sent; raw
-                                             frames JPEG-encoded by the writer
-/client/odom       foxglove.PoseInFrame      the observation's pose, frame ``odom``
-/client/observation hydra.ClientObservation  robot-clock stamp, pose, last action: plottable
-/client/goal       foxglove.PosesInFrame     the goal position or the reference path (``odom``;
-                                             ``base_link`` for a robot-frame goal set before any
-                                             pose was known); re-logged at the top of each file
-/client/plan       foxglove.PosesInFrame     every plan received, its poses lifted into ``odom``
-                                             with the pose of the observation planned from
-                                             (``base_link`` of that observation when unknown)
-/client/plan_info  hydra.ClientPlan          observation stamp, valid_until, dt, actions (v, w),
-                                             what the session did with it (accepted, stale,
-                                             late, invalid), planner, request id
-/client/command    hydra.ClientCommand       every ``command()`` result: v, w, source ("plan",
-                                             "path" = the pose tracker, "deadman" = the stop
-                                             ramp or zero), link_ok, the robot-clock ``now``
-/client/events     hydra.ClientEvent         link events: connected, stream_ended, reconnect,
-                                             deadman_stop (with its reason), deadman_recovered
-=================  ========================  =================================================
+===================  ========================  =================================================
+channel              schema                    what
+===================  ========================  =================================================
+/client/camera       foxglove.CompressedImage  every observation frame handed to send_observation
+                                               (superseded ones included), JPEG/PNG as sent; raw
+                                               frames JPEG-encoded by the writer
+/client/odom         foxglove.PoseInFrame      the observation's pose, frame ``odom``
+/client/observation  hydra.ClientObservation   robot-clock stamp, pose, last action: plottable
+/client/goal         foxglove.PosesInFrame     the goal position or the reference path (``odom``;
+                                               ``base_link`` for a robot-frame goal set before any
+                                               pose was known); re-logged at the top of each file
+/client/plan         foxglove.PosesInFrame     every plan received, its poses lifted into ``odom``
+                                               with the pose of the observation planned from
+                                               (``base_link`` of that observation when unknown)
+/client/plan_info    hydra.ClientPlan          observation stamp, valid_until, dt, actions (v, w),
+                                               what the session did with it (accepted, stale,
+                                               late, invalid), planner, request id
+/client/command      hydra.ClientCommand       every ``command()`` result: v, w, source ("plan",
+                                               "path" = the pose tracker, "deadman" = the stop
+                                               ramp or zero), link_ok, the robot-clock ``now``
+/client/events       hydra.ClientEvent         link events: connected, stream_ended, reconnect,
+                                               deadman_stop (with its reason), deadman_recovered
+===================  ========================  =================================================
 
 Why the ``mcap`` package with JSON schemas, not foxglove-sdk (which the server's recorder uses): the
 robot install stays thin. ``mcap`` is pure Python (~300 kB; written here uncompressed, so neither
@@ -70,8 +70,8 @@ ODOM, BASE = "odom", "base_link"
 _JPEG_QUALITY = 85
 _CHUNK_BYTES = 256 * 1024  # a crash loses at most one chunk
 
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
-                                          "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_TIME = {"type": "object", "title": "time", "properties": {
+    "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
 _VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
 _POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
@@ -100,6 +100,7 @@ _SCHEMAS = {
     "/client/command": ("hydra.ClientCommand", _obj(now=_NUM, v=_NUM, w=_NUM, source=_STR, link_ok=_BOOL)),
     "/client/events": ("hydra.ClientEvent", _obj(event=_STR, detail=_STR)),
 }
+_SCHEMAS = {topic: (name, {"title": name, **schema}) for topic, (name, schema) in _SCHEMAS.items()}
 CHANNELS = tuple(_SCHEMAS)
 
 
@@ -193,11 +194,15 @@ class _Files:
             writer.start(profile="", library="hydra_client")
             self._flushed, self._pending, self._chunks = self.file.tell(), 0, 0
             self._defs = 0  # bytes of the schema and channel records
+            schema_ids: dict[bytes, int] = {}
             for topic, (name, schema) in _SCHEMAS.items():
                 data = json.dumps(schema).encode()
-                sid = writer.register_schema(name=name, encoding="jsonschema", data=data)
-                self.channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-                self._defs += len(data) + len(name) + len(topic) + 40
+                if data not in schema_ids:
+                    schema_ids[data] = writer.register_schema(name=name, encoding="jsonschema", data=data)
+                    self._defs += len(data) + len(name) + 20
+                self.channels[topic] = writer.register_channel(topic=topic, message_encoding="json",
+                                                               schema_id=schema_ids[data])
+                self._defs += len(topic) + 20
             self._grew(self._defs)
         except BaseException:
             self.file.close()

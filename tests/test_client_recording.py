@@ -20,7 +20,7 @@ from mcap.reader import make_reader  # noqa: E402
 
 import torch  # noqa: E402
 
-from hydra_client import HydraClient, observation  # noqa: E402
+from hydra_client import Deadman, HydraClient, observation  # noqa: E402
 from hydra_client import recording as recording_mod  # noqa: E402
 from hydra_client.recording import CHANNELS  # noqa: E402
 from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
@@ -32,9 +32,14 @@ RATE = 50.0  # control loop, Hz
 
 
 @pytest.fixture(scope="module")
-def served():
+def model():
     torch.manual_seed(0)
-    srv = ServerThread(HydraModel(get_preset("tiny")).eval())
+    return HydraModel(get_preset("tiny")).eval()
+
+
+@pytest.fixture(scope="module")
+def served(model):
+    srv = ServerThread(model)
     client = HydraClient(srv.address, timeout=TIMEOUT, robot_id="rec")
     yield client
     client.close()
@@ -265,3 +270,24 @@ def test_client_import_loads_no_recorder():
             "assert 'mcap' not in sys.modules, 'mcap imported'; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_server_loss_logs_link_events(model, tmp_path):
+    srv = ServerThread(model)
+    client = HydraClient(srv.address, timeout=TIMEOUT)
+    session = client.drive(goal_xy=(3.0, 0.0), goal_frame="odom", iterations=1, candidates=4,
+                           record=tmp_path / "loss.mcap", backoff_initial=0.05, backoff_max=0.1,
+                           deadman=Deadman(max_decel_v=10.0, max_decel_w=40.0, link_timeout=0.3))
+    try:
+        drive(session, 0.3)
+        srv.stop()  # the server dies mid-drive: the deadman ramps the robot down
+        _, commands, _ = drive(session, 1.0, min_plans=0)
+    finally:
+        session.close()
+        client.close()
+        srv.stop()
+    assert commands[-1] == (0.0, 0.0)
+    msgs = read(tmp_path / "loss.mcap")
+    events = [e["event"] for e in by_topic(msgs, "/client/events")]
+    assert events[0] == "connected" and {"deadman_stop", "stream_ended", "reconnect"} <= set(events)
+    assert by_topic(msgs, "/client/command")[-1]["source"] == "deadman"
