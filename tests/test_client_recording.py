@@ -105,6 +105,12 @@ def test_drive_recorded_per_channel(served, tmp_path):
     assert schemas["/client/odom"] == ("foxglove.PoseInFrame", "jsonschema", "json")
     assert schemas["/client/plan"] == schemas["/client/goal"] == ("foxglove.PosesInFrame", "jsonschema", "json")
     assert schemas["/client/command"] == ("hydra.ClientCommand", "jsonschema", "json")
+    # Every message is what its channel's schema says, every field of it documented there.
+    jsonschema = pytest.importorskip("jsonschema")
+    for sch, _, msg in msgs:
+        schema, data = json.loads(sch.data), json.loads(msg.data)
+        jsonschema.validate(data, schema)
+        assert set(data) == set(schema["properties"]) and schema["title"] == sch.name
     # The frames decode (JPEG as sent, raw ones encoded by the writer) to the robot's 16 x 16 images.
     for img in by_topic(msgs, "/client/camera"):
         assert img["format"] == "jpeg" and img["frame_id"] == "camera"
