@@ -28,6 +28,8 @@ Camera. ``render()`` returns the ego view as uint8 (S, S, 3) RGB: pinhole, 90 de
 along its heading pitched down by ``camera_pitch_deg``; TinyRenderer, no shadows. With
 ``supersample`` = k > 1 the image is rendered at k*S and area-averaged down (anti-aliasing: the
 TinyRenderer samples textures nearest-neighbour, which flickers badly at 64 px).
+``render_labels_at`` also returns what each pixel shows (floor/ceiling, wall, obstacle, or an edge),
+from pybullet's segmentation mask.
 
 Textures: each :class:`~hydra_sim.scene.Texture` is written once as a PNG into a private temporary
 folder (pybullet's ``loadTexture`` needs a file) and mapped with metric UVs (``scale`` metres per
@@ -49,6 +51,8 @@ from hydra_sim.scene import ROBOT_RADIUS, Box, Cylinder, Scenario, Texture, text
 
 ROBOT_HEIGHT = 0.3
 ROBOT_GROUND_CLEARANCE = 0.03
+LABEL_MIXED, LABEL_OTHER, LABEL_WALL, LABEL_OBSTACLE = -1, 0, 1, 2
+"""Pixel labels of :meth:`SimWorld.render_labels_at`."""
 
 
 @dataclass(frozen=True)
@@ -379,22 +383,46 @@ class SimWorld:
 
     # ---- camera -----------------------------------------------------------------------------------
 
-    def render_at(self, x: float, y: float, yaw: float) -> np.ndarray:
-        """The ego image from world pose (x, y, yaw) (e.g. a goal image)."""
+    def _camera(self, x: float, y: float, yaw: float, segmentation: bool = False):
+        """(RGB uint8 (kS, kS, 3), pybullet body ids (kS, kS) or None) seen from world pose (x, y, yaw)."""
         S, k = self.image_size, self.supersample
         cp = math.cos(self.camera_pitch)
         eye = (x, y, self.camera_height)
         target = (x + cp * math.cos(yaw), y + cp * math.sin(yaw), self.camera_height - math.sin(self.camera_pitch))
         view = p.computeViewMatrix(eye, target, (0, 0, 1), physicsClientId=self._client)
         lt = self.scenario.lighting
-        _, _, rgba, _, _ = p.getCameraImage(
-            S * k, S * k, view, self._proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+        _, _, rgba, _, seg = p.getCameraImage(
+            S * k, S * k, view, self._proj, renderer=p.ER_TINY_RENDERER,
+            flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK,
             shadow=0, lightDirection=lt.direction, lightAmbientCoeff=lt.ambient, lightDiffuseCoeff=lt.diffuse,
             lightSpecularCoeff=lt.specular, physicsClientId=self._client)
         img = np.asarray(rgba, np.uint8).reshape(S * k, S * k, 4)[:, :, :3]
-        if k > 1:
+        return img, (np.asarray(seg, np.int64).reshape(S * k, S * k) if segmentation else None)
+
+    def _downsample(self, img: np.ndarray) -> np.ndarray:
+        S = self.image_size
+        if self.supersample > 1:
             img = cv2.resize(img, (S, S), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(img)
+
+    def render_at(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """The ego image from world pose (x, y, yaw) (e.g. a goal image)."""
+        return self._downsample(self._camera(x, y, yaw)[0])
+
+    def render_labels_at(self, x: float, y: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """The ego image from world pose (x, y, yaw) (what ``render_at`` gives) and what each of its
+        pixels shows, int8 (S, S): :data:`LABEL_OTHER` (floor, ceiling, sky), :data:`LABEL_WALL`,
+        :data:`LABEL_OBSTACLE`, or :data:`LABEL_MIXED` where the ``supersample`` x ``supersample``
+        rendered pixels behind it show more than one of these (object edges)."""
+        img, seg = self._camera(x, y, yaw, segmentation=True)
+        lab = np.full(seg.shape, LABEL_OTHER, np.int8)
+        for body in self._obstacle_ids:
+            lab[seg == body] = LABEL_WALL if body in self._wall_ids else LABEL_OBSTACLE
+        S, k = self.image_size, self.supersample
+        blocks = lab.reshape(S, k, S, k).transpose(0, 2, 1, 3).reshape(S, S, k * k)
+        out = blocks[:, :, 0].copy()
+        out[(blocks != blocks[:, :, :1]).any(-1)] = LABEL_MIXED
+        return self._downsample(img), out
 
     def render(self) -> np.ndarray:
         """The ego camera image at the current pose, uint8 (S, S, 3) RGB."""

@@ -174,6 +174,18 @@ def test_render_speed():
     assert ms < 50.0, f"64x64 render took {ms:.1f} ms"
 
 
+def test_render_labels_match_the_image():
+    from hydra_sim.world import LABEL_MIXED, LABEL_OBSTACLE, LABEL_OTHER, LABEL_WALL
+
+    sc = generate_scenario("obstructed", 9000)  # the start faces the goal; an obstacle blocks the way
+    with SimWorld(sc, supersample=2) as w:
+        x, y, yaw = w.world_pose()
+        img, lab = w.render_labels_at(x, y, yaw)
+        assert np.array_equal(img, w.render_at(x, y, yaw)) and lab.shape == (64, 64)
+        assert set(np.unique(lab)) == {LABEL_MIXED, LABEL_OTHER, LABEL_WALL, LABEL_OBSTACLE}
+        assert (lab[-1] == LABEL_OTHER).all()  # the bottom row is floor
+
+
 @pytest.mark.parametrize("family", ALL_FAMILIES)
 def test_expert_demonstrations_are_safe_and_reach_the_goal(family):
     for seed in range(3):
