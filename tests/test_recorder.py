@@ -4,6 +4,7 @@ A real server (tiny model) answers real HydraClient calls; the files are read ba
 ``mcap`` reader, independent of the writer.
 """
 
+import base64
 import io
 import json
 import os
@@ -78,14 +79,26 @@ def test_plans_recorded_per_channel(model, tmp_path):
     assert schemas["/hydra/robot"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
     assert schemas["/hydra/candidates"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
     assert schemas["/hydra/plan_stats"] == ("hydra.PlanStats", "jsonschema", "json")
-    # One timeline: each plan's four messages share its log time.
+    assert schemas["/hydra/plan_input"] == ("hydra.PlanInput", "jsonschema", "json")
+    # One timeline: each plan's five messages share its log time.
     times = Counter(msg.log_time for _, _, msg in msgs)
-    assert len(times) == 4 and set(times.values()) == {4}
+    assert len(times) == 4 and set(times.values()) == {len(CHANNELS)}
     stats = [json.loads(msg.data) for _, ch, msg in msgs if ch.topic == "/hydra/plan_stats"]
     assert [s["rpc"] for s in stats] == ["Plan"] * 3 + ["FollowPath"]
     for s in stats:
-        assert len(s["v"]) == len(s["w"]) == 4 and "total" in s["cost"] and s["timing_ms"]["total"] > 0
+        assert len(s["v"]) == len(s["w"]) == len(s["x"]) == len(s["y"]) == len(s["yaw"]) == 4
+        assert "total" in s["cost"] and s["timing_ms"]["total"] > 0
         assert s["candidates"] >= 1 and s["robot_id"] == "rec"
+    inputs = [json.loads(msg.data) for _, ch, msg in msgs if ch.topic == "/hydra/plan_input"]
+    assert [(i["rpc"], i["planner"], i["seed"]) for i in inputs] == [("Plan", "dlp", 1), ("Plan", "dlp", 2),
+                                                                     ("Plan", "dlp", 3), ("FollowPath", "cfg", 0)]
+    assert inputs[0]["options"]["iterations"] == 2 and inputs[0]["options"]["candidates"] == 4
+    assert all(i["generator_state"] for i in inputs)  # the unseeded FollowPath too: replayable draws
+    first = inputs[0]["history"]
+    assert len(first) == 3 and first[-1]["pose"] == pytest.approx([0.2, 0.1, 0.2])
+    png = cv2.imdecode(np.frombuffer(base64.b64decode(first[0]["image"]), np.uint8), cv2.IMREAD_COLOR)
+    assert png.shape == (16, 16, 3)
+    assert inputs[0]["goal"]["position"] == pytest.approx([2.0, 0.5]) and inputs[3]["goal"]["path"]
     for _, ch, msg in msgs:
         if ch.topic == "/hydra/camera":  # the JPEG inside the protobuf message decodes to the S x S frame
             start, end = msg.data.index(b"\xff\xd8"), msg.data.rindex(b"\xff\xd9") + 2
@@ -175,7 +188,8 @@ class FullDisk(io.BytesIO):
 
 
 def test_disk_full_midway(model, tmp_path, monkeypatch):
-    monkeypatch.setattr(recorder_mod, "_create", lambda path: FullDisk(6000))
+    # Room for about two plans (the plan inputs carry ~8 kB each: the generator state and the frames).
+    monkeypatch.setattr(recorder_mod, "_create", lambda path: FullDisk(24000))
     server = serve_and_plan(model, 4, record_dir=str(tmp_path))  # every reply still checked
     rec = server.recorder
     assert rec.failed is not None and 1 <= rec.written < 5, (rec.written, rec.failed)

@@ -10,7 +10,7 @@ Constraints and the seed apply to every planner.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -39,12 +39,16 @@ MAX_OMEGA = 100.0
 
 @dataclass
 class PlannerChoice:
-    """What one request runs: the planner, its constraints, and its seeded generator (or None)."""
+    """What one request runs: the planner, its constraints, and its seeded generator (or None);
+    ``name``, ``overrides`` and ``seed`` say how it was built, for the recording (``--record``)."""
 
     planner: Planner
     constraints: CodeConstraints | None
     generator: torch.Generator | None
     budget_s: float | None  # options.budget_ms in seconds; None = no planner budget requested
+    name: str = ""  # the registry name
+    overrides: dict = field(default_factory=dict)  # the registry overrides it was built with
+    seed: int = 0  # the request's seed, 0 = none
 
 
 def _generator(seed: int) -> torch.Generator | None:
@@ -79,7 +83,8 @@ class PlannerFactory:
             budget = o.budget_ms / 1000.0
         return {"iterations": o.iterations or None, "candidates": o.candidates or None,
                 "horizon": o.horizon or None, "budget_s": budget,
-                "constraints": self._constraints(o, f"{field}.constraints"), "generator": _generator(o.seed)}
+                "constraints": self._constraints(o, f"{field}.constraints"), "generator": _generator(o.seed),
+                "seed": int(o.seed)}
 
     def _constraints(self, o: hydra_pb2.PlanOptions, field: str) -> CodeConstraints | None:
         if not o.HasField("constraints"):
@@ -128,12 +133,17 @@ class PlannerFactory:
         c = self._common(options, field)
         args = dict(iterations=c["iterations"], candidates=c["candidates"], horizon=c["horizon"])
         if kind == hydra_pb2.PLANNER_CEM:
-            planner = self._build("cem", field, **args)
+            name = "cem"
         elif kind == hydra_pb2.PLANNER_MPPI:
-            planner = self._build("mppi", field, **args)
+            name = "mppi"
         else:
-            planner = self._build("dlp", field, weights=self._weights(options, f"{field}.weights"), **args)
-        return PlannerChoice(planner, c["constraints"], c["generator"], c["budget_s"])
+            name = "dlp"
+            args["weights"] = self._weights(options, f"{field}.weights")
+        return self._choice(name, field, c, args)
+
+    def _choice(self, name: str, field: str, c: dict, args: dict) -> PlannerChoice:
+        return PlannerChoice(self._build(name, field, **args), c["constraints"], c["generator"], c["budget_s"],
+                             name=name, overrides=args, seed=c["seed"])
 
     def for_follow(self, mode: int, omega: float, options: hydra_pb2.PlanOptions, *, mode_field: str = "mode",
                    omega_field: str = "omega", field: str = "options") -> PlannerChoice:
@@ -144,6 +154,5 @@ class PlannerFactory:
             raise WireError(omega_field, f"expected a guidance scale in (0, {MAX_OMEGA:g}] (0 = default 1.0), "
                                          f"got {omega}")
         c = self._common(options, field)
-        planner = self._build("cfg" if kind == hydra_pb2.FOLLOW_MODE_CFG else "sampling", field,
-                              candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
-        return PlannerChoice(planner, c["constraints"], c["generator"], c["budget_s"])
+        args = dict(candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
+        return self._choice("cfg" if kind == hydra_pb2.FOLLOW_MODE_CFG else "sampling", field, c, args)

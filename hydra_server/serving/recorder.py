@@ -10,11 +10,20 @@ channel             schema                    what
 /hydra/robot        foxglove.SceneUpdate      pose history and goal, frame ``base_link``
 /hydra/candidates   foxglove.SceneUpdate      candidates coloured by cost rank (green
                                               low, red high); the winner thick and blue
-/hydra/plan_stats   hydra.PlanStats (JSON)    actions, cost terms, timing: plottable
+/hydra/plan_stats   hydra.PlanStats (JSON)    actions, the winner's poses, cost terms,
+                                              timing: plottable
+/hydra/plan_input   hydra.PlanInput (JSON)    what the plan was computed from: the K
+                                              frames as the planner saw them (PNG,
+                                              lossless), poses, last actions, stamps,
+                                              goal, planner, options, seed and generator
+                                              state (:mod:`.plan_input`; ``hydra-replay``)
 ==================  ========================  ==========================================
 
-The planning side only copies a few small arrays into a bounded queue (:meth:`Recorder.submit`);
-JPEG encoding and writing happen on the recorder's own thread. A full queue drops the record
+The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
+frames and a few small ones; JPEG and PNG encoding and writing happen on the recorder's own
+thread. So that a plan can be replayed draw for draw, an unseeded request is planned, while
+recording, with a fresh randomly seeded CPU generator instead of torch's global one (what a
+seeded request gets anyway); its state at the start of the plan is recorded. A full queue drops the record
 (counted), so a slow disk never stalls a plan. Files rotate at ``max_mb`` and at most
 ``max_files`` ``hydra-*.mcap`` files are kept in the directory, earlier runs' included (oldest
 deleted), so the disk used stays bounded across restarts. A writer error disables recording with one logged error;
@@ -40,12 +49,14 @@ import numpy as np
 
 from hydra_client.recording import BoundedWriter
 
-__all__ = ["PlanRecord", "Recorder", "plan_record", "CHANNELS", "FRAME"]
+from . import plan_input as _input
+
+__all__ = ["PlanRecord", "Recorder", "plan_record", "write_mcap", "CHANNELS", "FRAME"]
 
 log = logging.getLogger(__name__)
 
-FRAME = "base_link"  # the robot frame at the newest observation: what every planned pose is in
-CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats")
+FRAME = _input.FRAME  # the robot frame at the newest observation: what every planned pose is in
+CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats", "/hydra/plan_input")
 _STATS_SCHEMA = {
     "type": "object",
     "properties": {
@@ -54,6 +65,9 @@ _STATS_SCHEMA = {
         "iterations_done": {"type": "integer"}, "iterations_requested": {"type": "integer"},
         "v": {"type": "array", "items": {"type": "number"}},
         "w": {"type": "array", "items": {"type": "number"}},
+        "x": {"type": "array", "items": {"type": "number"}},
+        "y": {"type": "array", "items": {"type": "number"}},
+        "yaw": {"type": "array", "items": {"type": "number"}},
         "v0": {"type": "number"}, "w0": {"type": "number"},
         "cost": {"type": "object", "additionalProperties": {"type": "number"}},
         "timing_ms": {"type": "object", "additionalProperties": {"type": "number"}},
@@ -87,12 +101,15 @@ class PlanRecord:
     timing_ms: dict[str, float] = field(default_factory=dict)
     iterations_done: int = 0
     iterations_requested: int = 0
+    inputs: _input.PlanInput | None = None  # what it was planned from (None = not recorded)
 
 
-def plan_record(rpc: str, request_id: str, robot_id: str, entries, goal, plan, timing_ms: dict) -> PlanRecord:
+def plan_record(rpc: str, request_id: str, robot_id: str, entries, goal, plan, timing_ms: dict,
+                inputs: _input.PlanInput | None = None) -> PlanRecord:
     """The record of one answered plan: ``entries`` the decoded observations it planned on
-    (``wire.ObservationEntry``, newest last), ``goal`` its planning Goal. Copies only: the newest
-    frame (3 x S x S bytes) and a few small arrays; nothing here encodes or writes."""
+    (``wire.ObservationEntry``, newest last), ``goal`` its planning Goal, ``inputs`` its
+    :func:`.plan_input.capture`. Copies only: the newest frame (3 x S x S bytes) and a few small
+    arrays; nothing here encodes or writes."""
     newest = entries[-1]
     image = newest.image.numpy().copy() if newest.image is not None else None
     known = [e.pose for e in entries if e.pose is not None]
@@ -108,7 +125,7 @@ def plan_record(rpc: str, request_id: str, robot_id: str, entries, goal, plan, t
         goal_points=goal_points, poses=np.array(plan.poses), actions=np.array(plan.actions),
         candidate_poses=np.array(plan.candidate_poses), candidate_costs=np.array(plan.candidate_costs),
         cost_terms=dict(plan.cost_terms), timing_ms=dict(timing_ms), iterations_done=int(plan.iterations_done),
-        iterations_requested=int(plan.iterations_requested))
+        iterations_requested=int(plan.iterations_requested), inputs=inputs)
 
 
 def _robot_frame(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -147,27 +164,34 @@ def _create(path: Path):
 
 class _McapFiles:
     """The channels of one recording and its rotating files: ``hydra-<start>-<k>.mcap`` in
-    ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept."""
+    ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept; or, with ``path``,
+    that one file (no rotation). ``prefix`` goes before every channel name."""
 
-    def __init__(self, directory: Path | None, max_bytes: int, max_files: int):
+    def __init__(self, directory: Path | None, max_bytes: int, max_files: int, *, path: Path | None = None,
+                 prefix: str = ""):
         import foxglove
         from foxglove import channels
 
         self.directory, self.max_bytes, self.max_files = directory, max_bytes, max_files
+        self.single = path
+        if path is not None:
+            self.directory, self.max_bytes = path.parent, 1 << 62
         self.start = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         self.index = 0
         # Earlier runs' files count against max_files too, oldest first.
         self.kept: list[Path] = sorted(directory.glob("hydra-*.mcap"), key=lambda p: p.stat().st_mtime) \
-            if directory is not None and directory.is_dir() else []
+            if directory is not None and path is None and directory.is_dir() else []
         # Its own context: the channels go to this recording's files (and live view) only, never to a
         # global sink.
         self.context = foxglove.Context()
-        self.camera = channels.CompressedImageChannel(CHANNELS[0], context=self.context)
-        self.robot = channels.SceneUpdateChannel(CHANNELS[1], context=self.context)
-        self.candidates = channels.SceneUpdateChannel(CHANNELS[2], context=self.context)
-        self.stats = foxglove.Channel(CHANNELS[3], context=self.context, schema=foxglove.Schema(
-            name="hydra.PlanStats", encoding="jsonschema", data=json.dumps(_STATS_SCHEMA).encode()),
-            message_encoding="json")
+        names = [prefix + c for c in CHANNELS]
+        self.camera = channels.CompressedImageChannel(names[0], context=self.context)
+        self.robot = channels.SceneUpdateChannel(names[1], context=self.context)
+        self.candidates = channels.SceneUpdateChannel(names[2], context=self.context)
+        self.stats, self.inputs = (foxglove.Channel(name, context=self.context, schema=foxglove.Schema(
+            name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()), message_encoding="json")
+            for name, schema_name, schema in ((names[3], "hydra.PlanStats", _STATS_SCHEMA),
+                                              (names[4], "hydra.PlanInput", _input.SCHEMA)))
         self.writer = None
         self.file = None
         self.path: Path | None = None
@@ -177,7 +201,7 @@ class _McapFiles:
         from foxglove.mcap import MCAPWriteOptions
 
         self.directory.mkdir(parents=True, exist_ok=True)
-        self.path = self.directory / f"hydra-{self.start}-{self.index}.mcap"
+        self.path = self.single or self.directory / f"hydra-{self.start}-{self.index}.mcap"
         self.index += 1
         # No compression threads of its own: the planner's cores stay the planner's.
         options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
@@ -257,15 +281,34 @@ class _McapFiles:
         self.stats.log({"rpc": r.rpc, "planner": r.planner, "robot_id": r.robot_id, "request_id": r.request_id,
                         "iterations_done": r.iterations_done, "iterations_requested": r.iterations_requested,
                         "v": v, "w": w, "v0": v[0] if v else 0.0, "w0": w[0] if w else 0.0,
+                        "x": [float(p[0]) for p in r.poses], "y": [float(p[1]) for p in r.poses],
+                        "yaw": [float(p[2]) for p in r.poses],
                         "cost": {k: float(x) for k, x in r.cost_terms.items()},
                         "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
                         "candidates": int(len(costs))}, log_time=t)
+        if r.inputs is not None:
+            self.inputs.log(_input.encode(r.inputs), log_time=t)
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
         # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
         if self.writer is not None:
             self.writer.flush()
             if self.file.tell() >= self.max_bytes:
                 self.close()  # the next record opens the next file
+
+
+def write_mcap(path: str | os.PathLike, records, *, prefix: str = "") -> int:
+    """``records`` (PlanRecords) written to one new MCAP file at ``path`` (an existing file is
+    an error: ``FileExistsError``), on the channels a recording has, each name after ``prefix``.
+    Returns how many were written."""
+    files = _McapFiles(None, 0, 1, path=Path(path), prefix=prefix)
+    n = 0
+    try:
+        for r in records:
+            files.write(r)
+            n += 1
+    finally:
+        files.close()
+    return n
 
 
 class Recorder(BoundedWriter):

@@ -25,6 +25,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import secrets
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
@@ -45,6 +46,7 @@ from .drive import DriveSession, run_session
 from .limits import StreamSlots
 from .metrics import ServerMetrics
 from .planners import FOLLOW_MODES, PLANNERS, PlannerChoice, PlannerFactory
+from .plan_input import capture as capture_input
 from .recorder import plan_record
 from .status import (ROBOT_ID_MAX, Draining, NonFinitePlan, PermissionDenied, decoded, grpc_status, robot_label,
                      validation)
@@ -101,13 +103,23 @@ def _planner_deadline(received: float, call_deadline: float | None, budget_s: fl
 
 
 class _PlanWork:
-    """One plan's inputs on their way to the worker, run alone or in a batch."""
+    """One plan's inputs on their way to the worker, run alone or in a batch. ``record``: the plan
+    is recorded, so its draws must be replayable (``start_state``)."""
 
-    def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline):
+    def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline, *, record: bool = False):
         self.entries, self.goal, self.choice, self.deadline = entries, goal, choice, deadline
         self.plan_end = 0.0  # time.monotonic() when the search and its decode ended
+        self.record = record
+        self.generator = choice.generator
+        if record and self.generator is None:
+            # A fresh seeded CPU generator (what a seeded request has) instead of torch's global
+            # RNG, whose state other work moves.
+            self.generator = torch.Generator().manual_seed(secrets.randbits(63))
+        self.start_state = None  # the generator's state when the plan started (recorded plans)
 
     def _history(self, config):
+        if self.record:  # here, on the worker: a Drive session's generator moves on plan by plan
+            self.start_state = self.generator.get_state()
         return wire.build_history(self.entries, config.image_size, config.context_length)
 
     def plan(self, config, autocast):
@@ -115,7 +127,7 @@ class _PlanWork:
         history, ch = self._history(config), self.choice
         with autocast():  # thread-local: entered on the worker thread
             out = ch.planner.plan(history, self.goal, constraints=ch.constraints, deadline=self.deadline,
-                                  generator=ch.generator)
+                                  generator=self.generator)
         self.plan_end = time.monotonic()
         return out
 
@@ -123,7 +135,7 @@ class _PlanWork:
         """The same plan as a generator of model calls, for a batch."""
         ch = self.choice
         return ch.planner.plan_steps(self._history(config), self.goal, constraints=ch.constraints,
-                                     deadline=self.deadline, generator=ch.generator)
+                                     deadline=self.deadline, generator=self.generator)
 
 
 class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
@@ -269,7 +281,8 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         c = self.config
         kind = type(choice.planner).__name__
         deadline = _planner_deadline(received_mono, call_deadline, choice.budget_s, self._tail_s.get(kind, 0.0))
-        request = _PlanWork(entries, goal, choice, deadline)
+        recording = rpc is not None and self.recorder is not None and self.recorder.enabled
+        request = _PlanWork(entries, goal, choice, deadline, record=recording)
         batch = None
         if self.batching and choice.planner.batchable:
             batch = Batchable(key="plan", run=self._plan_batch, payload=request)
@@ -289,8 +302,10 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
         if rpc is not None:
             self.metrics.observe_plan(rpc, plan, {k: v / 1e3 for k, v in timing.items()}, timing["total"] / 1e3,
                                       robot_id=robot_id)
-            if self.recorder is not None:
-                self.recorder.submit(plan_record(rpc, rid, robot_id, entries, goal, plan, timing))
+            if recording:
+                inputs = capture_input(rpc, rid, entries, goal, choice, generator_state=request.start_state,
+                                       precision=self.precision, model_config=c)
+                self.recorder.submit(plan_record(rpc, rid, robot_id, entries, goal, plan, timing, inputs))
         return resp
 
     def _plan_batch(self, jobs) -> list:
