@@ -10,6 +10,8 @@
 - :mod:`.workloads`: the paper's search budget, a synthetic history and the planners (through
   :mod:`hydra_server.planning.registry`, as the server builds them).
 - :mod:`.timing`: the device barrier and percentile every benchmark times with.
+- :mod:`.recording` and :mod:`.replay`: ``hydra-replay``, a ``--record`` file's plans read back
+  and planned again with another checkpoint or planner setting, and where they diverge.
 - :mod:`.faultproxy`: link faults (stall, drop, delay, refuse, reorder) between a client and a
   real server on loopback, for the link-fault tests and ``benchmarks/link_faults.py``.
 """

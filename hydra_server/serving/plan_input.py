@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["PlanInput", "capture", "encode", "decode", "SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES"]
+__all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES"]
 
 FRAME = "base_link"
 # A history longer than this is no model's context (the paper's K is 8).
@@ -191,10 +191,14 @@ def encode(p: PlanInput) -> dict:
 
 
 # --- decoding (hydra-replay: untrusted input) ------------------------------------------------------
-def _bad(field: str, message: str):
+def field_error(field: str, message: str):
+    """A ``wire.WireError`` (imported on use: the wire brings torch)."""
     from .wire import WireError
 
     return WireError(field, message)
+
+
+_bad = field_error
 
 
 def _get(d: dict, key: str, field: str, types, *, nullable: bool = False):
