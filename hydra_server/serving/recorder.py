@@ -21,13 +21,15 @@ channel             schema                    what
 
 The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
 frames and a few small ones; JPEG and PNG encoding and writing happen on the recorder's own
-thread. So that a plan can be replayed draw for draw, an unseeded request is planned, while
-recording, with a fresh randomly seeded CPU generator instead of torch's global one (what a
-seeded request gets anyway); its state at the start of the plan is recorded. A full queue drops the record
-(counted), so a slow disk never stalls a plan. Files rotate at ``max_mb`` and at most
-``max_files`` ``hydra-*.mcap`` files are kept in the directory, earlier runs' included (oldest
-deleted), so the disk used stays bounded across restarts. A writer error disables recording with one logged error;
-replies never notice.
+thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x 147 kB = 75 MB at
+224 px). A full queue drops the record (counted), so a slow disk never stalls a plan. Files
+rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in the directory,
+earlier runs' included (oldest deleted), so the disk used stays bounded across restarts. A writer
+error disables recording with one logged error; replies never notice.
+
+So that a plan can be replayed draw for draw, an unseeded request is planned, while recording,
+with a fresh randomly seeded CPU generator instead of torch's global one (what a seeded request
+gets anyway); the generator's state at the start of each plan is recorded.
 
 ``--foxglove-port N``: the same channels, in the same context, also go to a Foxglove WebSocket
 server (live view) started with the recorder; with no directory nothing is written to disk. The
