@@ -141,6 +141,17 @@ def test_another_checkpoint_diverges_and_writes_a_comparison_mcap(recording, oth
     assert json.loads(again.read_text())["summary"]["end_distance_m"]["max"] < 1e-5
 
 
+def test_a_recording_cut_short_replays_up_to_the_cut(recording, tmp_path):
+    f, n = recording
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(f.read_bytes()[:int(f.stat().st_size * 0.6)])  # the server died mid-file: no footer
+    out = tmp_path / "cut.json"
+    assert run(cut, "--checkpoint", "preset:tiny", "--json", out) == 0
+    doc = json.loads(out.read_text())
+    assert doc["cut_short"] == ["cut.mcap"] and 1 <= len(doc["plans"]) < n
+    assert doc["summary"]["end_distance_m"]["max"] < 1e-5
+
+
 def test_planner_overrides(recording, tmp_path):
     f, n = recording
     out = tmp_path / "o.json"

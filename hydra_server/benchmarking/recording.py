@@ -2,8 +2,9 @@
 with what the server answered (``/hydra/plan_stats``), for ``hydra-replay``.
 
 Read with the ``mcap`` package's reader (not the writer's library). The two messages of one plan
-share its log time, so they pair on it; a plan missing either half (a recording cut short by a
-crash) is skipped and counted. Plans are read as they are replayed, one in memory at a time.
+share its log time, so they pair on it; a plan missing either half is skipped and counted. A
+file the server never finished (no footer: it stopped mid-file) is read front to back up to
+where it ends; every plan before that was flushed whole. Plans are read as they are replayed, one in memory at a time.
 Everything read is checked (:func:`.plan_input.decode` for the
 inputs, here for the answers) and bounded: message sizes, the number of plans; JSON only.
 """
@@ -88,9 +89,25 @@ def _stats(data: bytes, field: str) -> dict:
             "iterations_done": its[0], "iterations_requested": its[1], "robot_id": str(d.get("robot_id", ""))[:128]}
 
 
-def _topics(reader, path: Path) -> tuple[str, str]:
+def _reader(f):
+    """(a reader of the open MCAP file ``f``, whether it is whole). A file without its summary and
+    footer (the server stopped mid-file: each plan is flushed as written, so the plans before are
+    intact) is read front to back, up to where it ends."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader, SeekingReader
+
+    try:
+        reader = SeekingReader(f)
+        reader.get_summary()  # reads the footer: a file cut short fails here
+        return reader, True
+    except (McapError, ValueError, OSError):
+        f.seek(0)
+        return NonSeekingReader(f), False
+
+
+def _topics(reader, whole: bool, path: Path) -> tuple[str, str]:
     """The plan-input topic of the file (``/hydra/plan_input``, or one with a prefix) and its stats topic."""
-    summary = reader.get_summary()
+    summary = reader.get_summary() if whole else None
     if summary is None or not summary.channels:
         return INPUT_TOPIC, STATS_TOPIC  # no summary (cut short): look for the plain names
     topics = {c.topic for c in summary.channels.values()}
@@ -112,12 +129,13 @@ class Recording:
     they are iterated (one plan in memory at a time; at most ``limit``). Constructing it checks
     every file (exists, is MCAP, has plan inputs): :class:`RecordingError`. Iterating raises
     ``WireError`` for a bad field, named with the file and plan; ``skipped`` counts the plans
-    missing a half."""
+    missing a half, ``cut_short`` names the files that end mid-record."""
 
     def __init__(self, paths, *, limit: int = MAX_PLANS):
         if not (isinstance(limit, int) and 1 <= limit <= MAX_PLANS):
             raise ValueError(f"limit={limit!r} is invalid: expected 1..{MAX_PLANS}")
         self.paths, self.limit, self.skipped = [Path(p) for p in paths], limit, 0
+        self.cut_short: list[str] = []
         if not self.paths:
             raise RecordingError("no recording given: expected one or more .mcap files")
         self.topics = [self._check(p) for p in self.paths]
@@ -125,7 +143,6 @@ class Recording:
     @staticmethod
     def _check(p: Path) -> tuple[str, str]:
         from mcap.exceptions import McapError
-        from mcap.reader import make_reader
 
         if not p.is_file():
             raise RecordingError(f"{p}: no such file: expected an .mcap recording (hydra-server --record DIR)")
@@ -135,13 +152,12 @@ class Recording:
                                      f"hydra-server --record")
             f.seek(0)
             try:
-                return _topics(make_reader(f), p)
+                return _topics(*_reader(f), p)
             except McapError as e:
                 raise RecordingError(f"{p.name}: unreadable MCAP ({type(e).__name__}: {e})") from None
 
     def __iter__(self) -> Iterator[RecordedPlan]:
-        from mcap.exceptions import McapError
-        from mcap.reader import make_reader
+        from mcap.exceptions import EndOfFile, McapError
 
         n = 0
         for p, (input_topic, stats_topic) in zip(self.paths, self.topics):
@@ -149,8 +165,11 @@ class Recording:
             # waiting halves at most (the rest of a plan cut short).
             pending: dict[int, dict] = {}
             with open(p, "rb") as f:
+                reader, whole = _reader(f)
                 try:
-                    for _, channel, msg in make_reader(f).iter_messages(topics=[input_topic, stats_topic]):
+                    # File order: the order the plans were written in, one after the other.
+                    for _, channel, msg in reader.iter_messages(topics=[input_topic, stats_topic],
+                                                                log_time_order=False):
                         t = msg.log_time
                         half = pending.setdefault(t, {})
                         half["inputs" if channel.topic == input_topic else "stats"] = msg.data
@@ -163,8 +182,10 @@ class Recording:
                         while len(pending) > _MAX_PENDING:
                             del pending[next(iter(pending))]
                             self.skipped += 1
-                except McapError as e:
-                    raise RecordingError(f"{p.name}: unreadable MCAP ({type(e).__name__}: {e})") from None
+                except (EndOfFile, McapError) as e:
+                    if whole:
+                        raise RecordingError(f"{p.name}: unreadable MCAP ({type(e).__name__}: {e})") from None
+                    self.cut_short.append(p.name)  # the plans before the cut are replayed
             self.skipped += len(pending)
 
     @staticmethod

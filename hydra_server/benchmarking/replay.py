@@ -381,11 +381,13 @@ def main(argv: list[str] | None = None) -> int:
                                        if args.checkpoint.startswith("preset:") else "")
     title = (f"hydra-replay: {len(rows)} plans of {', '.join(names)} replayed with checkpoint {shown} on {device}"
              + (f" ({', '.join(f'{k}={v}' for k, v in settings.items())})" if settings else " (recorded settings)")
-             + (f"; {recording.skipped} incomplete plans skipped" if recording.skipped else ""))
+             + (f"; {recording.skipped} incomplete plans skipped" if recording.skipped else "")
+             + (f"; cut short (read up to the cut): {', '.join(recording.cut_short)}" if recording.cut_short else ""))
     print(format_table(summary, rows if args.per_plan else None, title=title))
     if args.json:
         doc = {"recording": names, "checkpoint": shown, "trained": loaded.trained,
-               "device": str(device), "overrides": settings, "skipped": recording.skipped, "summary": summary,
+               "device": str(device), "overrides": settings, "skipped": recording.skipped,
+               "cut_short": recording.cut_short, "summary": summary,
                "plans": rows}
         try:
             Path(args.json).write_text(json.dumps(_no_nan(doc), indent=2, allow_nan=False) + "\n")
