@@ -4,9 +4,9 @@ with what the server answered (``/hydra/plan_stats``), for ``hydra-replay``.
 Read with the ``mcap`` package's reader (not the writer's library). The two messages of one plan
 share its log time, so they pair on it; a plan missing either half is skipped and counted. A
 file the server never finished (no footer: it stopped mid-file) is read front to back up to
-where it ends; every plan before that was flushed whole. Plans are read as they are replayed, one in memory at a time.
-Everything read is checked (:func:`.plan_input.decode` for the
-inputs, here for the answers) and bounded: message sizes, the number of plans; JSON only.
+where it ends; every plan before that was flushed whole. Plans are read as they are replayed,
+one in memory at a time. Everything read is checked (:func:`.plan_input.decode` for the inputs,
+here for the answers) and bounded: message sizes, the number of plans; JSON only.
 """
 
 from __future__ import annotations
