@@ -141,6 +141,30 @@ def test_another_checkpoint_diverges_and_writes_a_comparison_mcap(recording, oth
     assert json.loads(again.read_text())["summary"]["end_distance_m"]["max"] < 1e-5
 
 
+def test_plans_batched_across_robots_replay_alone(tmp_path):
+    """Batched plans (one model pass for several robots) are recorded with their own draws: alone,
+    replay gives the same plans (batched and alone agree to float rounding, tests/test_batching.py)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    srv = ServerThread(load_model("preset:tiny", "cpu").model, record_dir=str(tmp_path / "rec"),
+                       batch_max_robots=4, batch_window_ms=300)
+    clients = [HydraClient(srv.address, timeout=TIMEOUT, robot_id=f"b{r}") for r in range(3)]
+    try:
+        with ThreadPoolExecutor(3) as pool:  # the middle one unseeded: the server seeds it while recording
+            list(pool.map(lambda r: clients[r].plan(history(seed=10 + r), goal_xy=(1.5, r - 1.0), iterations=2,
+                                                    candidates=4, seed=None if r == 1 else r + 1), range(3)))
+        reg = srv.server.metrics.registry
+        assert reg.get_sample_value("hydra_batch_robots_sum") > reg.get_sample_value("hydra_batch_robots_count")
+    finally:
+        for c in clients:
+            c.close()
+        srv.stop(grace=1.0)
+    out = tmp_path / "b.json"
+    assert run(*sorted((tmp_path / "rec").glob("*.mcap")), "--checkpoint", "preset:tiny", "--json", out) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["plans"]) == 3 and doc["summary"]["end_distance_m"]["max"] < 1e-4
+
+
 def test_a_recording_cut_short_replays_up_to_the_cut(recording, tmp_path):
     f, n = recording
     cut = tmp_path / "cut.mcap"

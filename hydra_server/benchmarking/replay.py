@@ -16,7 +16,8 @@ with what the server answered:
   same span here, on this machine.
 
 With the recording's checkpoint and settings the replay reproduces the recorded plans (to
-floating-point rounding, on the same kind of device and precision). A plan a deadline cut short
+floating-point rounding, on the same kind of device and precision; a plan the server batched
+with other robots' is replayed alone, which agrees to rounding too). A plan a deadline cut short
 is replayed to the iterations it finished, unless ``--iterations`` says otherwise; replay itself
 has no deadline. The checkpoint must take the recording's image size (frames are not resized
 again); a different context length K keeps the newest K observations, as the server does.
