@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .recording import MAX_PLANS, Recording, RecordingError, RecordedPlan
+from .recording import MAX_PLANS, RecordedPlan, Recording
 from .timing import percentile, sync
 
 __all__ = ["Overrides", "replay_iter", "replay_plans", "summarise", "format_table", "main", "ReplayError"]
