@@ -94,6 +94,44 @@ def test_quick_run_sweep_concurrency_client(quick_report):
     for r in conc:
         assert r["plans_per_s"] > 0 and r["latency_ms_p50"] > 0 and r["latency_ms_p95"] >= r["latency_ms_p50"]
     assert rep["client"] and all(r["observation_build_us"] > 0 and r["request_bytes"] > 0 for r in rep["client"])
+    # No batching asked for: one setting, and no batch sizes unless the server reports them.
+    assert all(r["batch_max_robots"] == 1 for r in conc)
+
+
+def test_concurrency_rows_once_per_batch_setting(tmp_path, one_thread, capsys):
+    from hydra_server.benchmarking.cli import main
+
+    out = tmp_path / "fleet.json"
+    assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--sections", "concurrency",
+                 "--planners", "dlp", "--robots", "1,2", "--batch-max-robots", "1,2", "--batch-window-ms", "1",
+                 "--json", str(out)]) == 0
+    conc = json.loads(out.read_text())["concurrency"]
+    assert [(r["robots"], r["batch_max_robots"]) for r in conc] == [(1, 1), (2, 1), (1, 2), (2, 2)]
+    assert all(r["batch_window_ms"] == 1 and r["plans_per_s"] > 0 for r in conc)
+    for r in conc:  # the server's hydra_batch_robots where it has one, else None
+        mb = r["mean_batch_robots"]
+        assert mb is None or 1 <= mb <= r["batch_max_robots"]
+    assert "mean batch" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--batch-max-robots", "0"])
+    with pytest.raises(SystemExit):
+        main(["--batch-max-robots", "2", "--batch-window-ms", "-1"])
+
+
+def test_batch_robots_reads_the_servers_histogram_when_it_has_one():
+    from types import SimpleNamespace
+
+    from prometheus_client import CollectorRegistry, Histogram
+
+    from hydra_server.benchmarking.serving import BATCH_METRIC, batch_robots
+
+    reg = CollectorRegistry()
+    srv = SimpleNamespace(server=SimpleNamespace(metrics=SimpleNamespace(registry=reg)))
+    assert batch_robots(srv) is None  # no batching worker: no batch size to report
+    h = Histogram(BATCH_METRIC, "robots per model pass", ("rpc",), registry=reg)
+    for rpc, n in (("Plan", 4), ("Plan", 2), ("Drive", 3)):
+        h.labels(rpc).observe(n)
+    assert batch_robots(srv) == (9.0, 3.0)  # summed over label sets
 
 
 @pytest.mark.parametrize("preset,batch,h", [("tiny", 5, 3), ("small", 3, 2)])

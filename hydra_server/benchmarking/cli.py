@@ -11,11 +11,15 @@ one device, with the planners the server builds (:mod:`.workloads`). Sections:
 4. **roofline**: one plan's matmul FLOPs, analytic and counted, over the measured matmul rate
    (:mod:`.flops`).
 5. **grpc**: the same request in-process and over loopback gRPC, interleaved (:mod:`.serving`).
-6. **concurrency**: R robots calling Plan back to back on one server.
+6. **concurrency**: R robots calling Plan back to back on one server; with ``--batch-max-robots
+   1,8`` the rows are measured once per setting (a server each: cross-robot batching off, then up
+   to 8 plans per model pass), with the mean batch size where the server reports it.
 7. **client**: the robot-side cost of an observation and of a PlanRequest.
 
     hydra-bench --preset small --repeats 5 --json bench.json
     hydra-bench --quick                      # smoke run: 1 repeat, small sweep, R in 1, 2
+    hydra-bench --preset small --sections concurrency --planners dlp --robots 1,2,4,8 --batch-max-robots 1,8
+    hydra-bench --capacity --device-preset h100 --preset paper   # predicted fleet size (.capacity)
 
 ``--sections`` runs a subset; all but planners and client need DLP among ``--planners``.
 """
@@ -189,7 +193,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
               warmup: int = 1, iterations: int = PAPER_ITERATIONS, candidates: int = PAPER_CANDIDATES,
               horizon: int = PAPER_HORIZON, *, sections=SECTIONS, quick: bool = False, grpc_repeats: int | None = None,
               robots=None, concurrency_plans: int | None = None, matmul_n: int | None = None,
-              progress: bool = False, compile: bool = False, precision: str = "fp32") -> dict:
+              progress: bool = False, compile: bool = False, precision: str = "fp32",
+              batch_max_robots=(1,), batch_window_ms: float = 2.0) -> dict:
     """Run the requested ``sections`` (see the module docstring); the report as a dict.
 
     ``precision``: "fp32" (the reference), "bf16" or "auto" as hydra-server --precision: every
@@ -199,6 +204,10 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
     ``compile``: torch.compile the intent decoder (:mod:`.serving.compile`), warmed on the DLP
     plan at N x B x h before anything is timed; every section then runs with it (shapes that were
     not warmed, such as the sweep's other points, run eager), and so does the loopback server.
+
+    ``batch_max_robots``: the concurrency rows once per value, each on its own loopback server
+    with ServerConfig's cross-robot batching at that setting and ``batch_window_ms`` (1 = off);
+    the gRPC section runs on the first one.
 
     ``quick`` shrinks what ``repeats``/``warmup`` do not cover: a 2 x 2 x 2 sweep, R in (1, 2)
     with 4 plans per level, 3 gRPC pairs, a 512^3 matmul on CPU.
@@ -348,20 +357,26 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
         from .serving import LoopbackServer, concurrency, grpc_overhead
 
         robots = tuple(robots or ((1, 2) if quick else (1, 2, 4, 8)))
-        _log(progress, "starting the loopback server")
-        with LoopbackServer(model, max_queue=max(16, 2 * max(robots)), precision=prec) as server:
-            if "grpc" in todo:
-                _log(progress, "grpc overhead")
-                n = grpc_repeats or (3 if quick else max(20, repeats))
-                rep["grpc"] = grpc_overhead(model, server, iterations=iterations, candidates=candidates, horizon=h,
-                                            repeats=n, warmup=1 if quick else 2, seed=seed + 1, precision=prec)
-                rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_per_call_ms_p50"]
-            if "concurrency" in todo:
-                _log(progress, f"concurrency R in {robots}")
-                rep["concurrency"] = concurrency(server, robots=robots,
-                                                 plans=concurrency_plans or (4 if quick else 32),
-                                                 iterations=iterations, candidates=candidates, horizon=h,
-                                                 config=config, seed=seed + 1)
+        batches = tuple(batch_max_robots or (1,))
+        if "concurrency" not in todo:
+            batches = batches[:1]
+        for i, batch in enumerate(batches):
+            _log(progress, f"starting the loopback server (batch_max_robots={batch})")
+            with LoopbackServer(model, max_queue=max(16, 2 * max(robots)), precision=prec, batch_max_robots=batch,
+                                batch_window_ms=batch_window_ms) as server:
+                if "grpc" in todo and i == 0:
+                    _log(progress, "grpc overhead")
+                    n = grpc_repeats or (3 if quick else max(20, repeats))
+                    rep["grpc"] = grpc_overhead(model, server, iterations=iterations, candidates=candidates,
+                                                horizon=h, repeats=n, warmup=1 if quick else 2, seed=seed + 1,
+                                                precision=prec)
+                    rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_per_call_ms_p50"]
+                if "concurrency" in todo:
+                    _log(progress, f"concurrency R in {robots}, batch_max_robots={batch}")
+                    rep.setdefault("concurrency", []).extend(
+                        concurrency(server, robots=robots, plans=concurrency_plans or (4 if quick else 32),
+                                    iterations=iterations, candidates=candidates, horizon=h, config=config,
+                                    seed=seed + 1))
 
     # 7. client
     if "client" in todo:
@@ -479,11 +494,15 @@ def format_report(rep: dict) -> str:
                   f"{gr['empty_rpc_after_idle_ms_p50']:.2f} ms after idling one plan's time (GetModelInfo)"]
     cc = rep.get("concurrency")
     if cc:
-        lines += ["", "== concurrent robots (one server, one model worker)",
-                  f"{'R':>3}{'plans':>7}{'plans/s':>10}{'x R=1':>7}{'p50 ms':>10}{'p95 ms':>10}{'queue p50':>11}"]
+        lines += ["", "== concurrent robots (one server, one model worker; batch = --batch-max-robots, "
+                      "mean batch from hydra_batch_robots, - without it)",
+                  f"{'R':>3}{'batch':>6}{'plans':>7}{'plans/s':>10}{'x R=1':>7}{'p50 ms':>10}{'p95 ms':>10}"
+                  f"{'queue p50':>11}{'mean batch':>12}"]
         for r in cc:
-            lines.append(f"{r['robots']:>3}{r['plans']:>7}{r['plans_per_s']:>10.1f}{r['speedup_vs_first']:>7.2f}"
-                         f"{r['latency_ms_p50']:>10.1f}{r['latency_ms_p95']:>10.1f}{r['server_queue_ms_p50']:>11.1f}")
+            mb = r.get("mean_batch_robots")
+            lines.append(f"{r['robots']:>3}{r.get('batch_max_robots', 1):>6}{r['plans']:>7}{r['plans_per_s']:>10.1f}"
+                         f"{r['speedup_vs_first']:>7.2f}{r['latency_ms_p50']:>10.1f}{r['latency_ms_p95']:>10.1f}"
+                         f"{r['server_queue_ms_p50']:>11.1f}{(f'{mb:.2f}' if mb is not None else '-'):>12}")
     cl = rep.get("client")
     if cl:
         lines += ["", "== client cost per plan (robot side, microseconds)",
@@ -509,8 +528,31 @@ def _finite_json(x):
     return x
 
 
+def write_json(path, rep: dict) -> None:
+    """``rep`` as strict JSON (NaN/inf as null) to ``path``."""
+    with open(path, "w") as f:
+        json.dump(_finite_json(rep), f, indent=2)
+
+
+def _int_list(text: str) -> list[int] | None:
+    """"1,2,4" -> [1, 2, 4]; None if any entry is not an integer >= 1 or there are none."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        return None
+    return values if values and min(values) >= 1 else None
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--capacity" in argv:  # the capacity model has its own flags (.capacity)
+        from .capacity import main as capacity_main
+
+        return capacity_main([a for a in argv if a != "--capacity"])
     ap = argparse.ArgumentParser(prog="hydra-bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--capacity", action="store_true",
+                    help="predict plans/s and p95 latency against the number of robots for a device instead "
+                         "(its own flags: hydra-bench --capacity --help)")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"],
                     help="model preset (random weights); paper needs a GPU to finish in reasonable time")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -528,6 +570,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", default=None, help="comma-separated R values for the concurrency rows "
                                                    "(default 1,2,4,8)")
     ap.add_argument("--concurrency-plans", type=int, default=None, help="plans per R level (default 32)")
+    ap.add_argument("--batch-max-robots", default="1",
+                    help="comma-separated hydra-server --batch-max-robots settings: the concurrency rows once per "
+                         "setting, each on its own server (default 1 = no cross-robot batching)")
+    ap.add_argument("--batch-window-ms", type=float, default=2.0,
+                    help="hydra-server --batch-window-ms for the batched settings (default 2)")
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
                     help="model arithmetic for every section, as hydra-server --precision (default fp32, "
                          "the reference; hydra-server defaults to auto)")
@@ -561,12 +608,19 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{flag}: expected an integer >= 1")
     robots = None
     if args.robots is not None:
-        try:
-            robots = [int(r) for r in args.robots.split(",") if r.strip()]
-        except ValueError:
-            robots = []
-        if not robots or min(robots) < 1:
+        robots = _int_list(args.robots)
+        if robots is None:
             ap.error("--robots: expected comma-separated integers >= 1")
+    batches = _int_list(args.batch_max_robots)
+    if batches is None:
+        ap.error("--batch-max-robots: expected comma-separated integers >= 1")
+    try:  # ServerConfig's own bounds, before anything runs
+        from ..serving.config import ServerConfig
+
+        for b in batches:
+            ServerConfig(batch_max_robots=b, batch_window_ms=args.batch_window_ms)
+    except ValueError as e:
+        ap.error(str(e))
     try:
         resolve_device(args.device)
     except ModelLoadError as e:
@@ -583,14 +637,13 @@ def main(argv: list[str] | None = None) -> int:
         rep = run_bench(args.preset, args.device, repeats, names, args.seed, warmup, sections=sections,
                         quick=args.quick, grpc_repeats=args.grpc_repeats, robots=robots,
                         concurrency_plans=args.concurrency_plans, progress=args.progress, compile=args.compile,
-                        precision=args.precision)
+                        precision=args.precision, batch_max_robots=batches, batch_window_ms=args.batch_window_ms)
     finally:  # main() is also called in-process (tests): leave torch as it was
         torch.set_num_threads(threads_before)
     rep["malloc_tuning"] = malloc
     print(format_report(rep))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(_finite_json(rep), f, indent=2)
+        write_json(args.json, rep)
     return 0
 
 

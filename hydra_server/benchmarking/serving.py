@@ -22,7 +22,10 @@ on what a dedicated server does.
 - :func:`concurrency`: R client threads (one channel each), released together, each calling Plan
   back to back; throughput (plans/s over the wall time) and per-plan latency. The server has one
   model worker, so plans are serialised on it: throughput should stay flat in R while latency
-  grows with the queue (``queue_ms``, reported by the server).
+  grows with the queue (``queue_ms``, reported by the server). With cross-robot batching on the
+  server (``LoopbackServer(batch_max_robots=M)``, ServerConfig's field) up to M queued plans share
+  each model pass; each row then says how large the batches were (:func:`batch_robots`, read from
+  the server's ``hydra_batch_robots`` histogram; None when the server has no such metric).
 - :func:`client_cost`: building one observation (``hydra_client.observation``: JPEG encode of an
   S x S frame) and building + serialising a PlanRequest of K observations.
 """
@@ -40,18 +43,25 @@ import torch
 from .timing import percentile
 
 __all__ = ["LoopbackServer", "synthetic_observations", "plan_request", "grpc_overhead", "concurrency",
-           "client_cost"]
+           "client_cost", "batch_robots", "BATCH_METRIC"]
 
 GOAL_XY = (6.0, 1.0)
+# Robots per model pass, a histogram the batching worker observes once per batch (if it has one).
+BATCH_METRIC = "hydra_batch_robots"
 
 
 class LoopbackServer:
     """``with LoopbackServer(model) as srv: HydraClient(srv.target)``: a HydraServer on
-    127.0.0.1 (any free port) in a background event-loop thread, stopped on exit."""
+    127.0.0.1 (any free port) in a background event-loop thread, stopped on exit.
 
-    def __init__(self, model, max_queue: int = 16, start_timeout: float = 120.0, precision: str = "fp32"):
+    ``batch_max_robots`` / ``batch_window_ms``: ServerConfig's cross-robot batching (1 = off); a
+    server without batching takes them and runs every plan on its own."""
+
+    def __init__(self, model, max_queue: int = 16, start_timeout: float = 120.0, precision: str = "fp32", *,
+                 batch_max_robots: int = 1, batch_window_ms: float = 2.0):
         self.model, self.max_queue, self.start_timeout = model, max_queue, start_timeout
         self.precision = precision
+        self.batch_max_robots, self.batch_window_ms = batch_max_robots, batch_window_ms
         self.server = self.port = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -69,7 +79,8 @@ class LoopbackServer:
         try:
             fut = asyncio.run_coroutine_threadsafe(
                 create_server(self.model, port=0, max_queue=self.max_queue, reflection=False,
-                              precision=self.precision), self.loop)
+                              precision=self.precision, batch_max_robots=self.batch_max_robots,
+                              batch_window_ms=self.batch_window_ms), self.loop)
             self.server, self.port = fut.result(self.start_timeout)
         except BaseException:
             self._stop_loop()
@@ -215,6 +226,23 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
     }
 
 
+def batch_robots(server: LoopbackServer) -> tuple[float, float] | None:
+    """(sum, count) of the server's ``hydra_batch_robots`` histogram over all its label sets, or
+    None when the server registers no such metric (no batching worker): the mean batch over an
+    interval is the difference of two readings' sums over that of their counts."""
+    total = count = 0.0
+    found = False
+    for family in server.server.metrics.registry.collect():
+        if family.name != BATCH_METRIC:
+            continue
+        for sample in family.samples:
+            if sample.name == BATCH_METRIC + "_sum":
+                total, found = total + sample.value, True
+            elif sample.name == BATCH_METRIC + "_count":
+                count += sample.value
+    return (total, count) if found else None
+
+
 def _robots_level(server: LoopbackServer, R: int, per_robot: int, call) -> dict:
     """R threads released together, each doing ``per_robot`` ``call(client)`` after one untimed."""
     from hydra_client import HydraClient
@@ -252,8 +280,10 @@ def _robots_level(server: LoopbackServer, R: int, per_robot: int, call) -> dict:
             t.start()
         gate.wait()
         t_start = time.perf_counter()
+        batches0 = batch_robots(server)
         for t in threads:
             t.join()
+        batches1 = batch_robots(server)
     finally:
         for cl in clients:
             cl.close()
@@ -261,8 +291,12 @@ def _robots_level(server: LoopbackServer, R: int, per_robot: int, call) -> dict:
         raise RuntimeError(f"concurrency R={R}: {len(errors)} robot(s) failed: {errors[0]!r}") from errors[0]
     wall = max(ends) - t_start
     pooled = [x for xs in lat for x in xs]
+    n_batches = batches1[1] - batches0[1] if batches0 and batches1 else 0
     return {
-        "robots": R, "plans": len(pooled), "plans_per_robot": per_robot, "wall_s": wall,
+        "robots": R, "batch_max_robots": server.batch_max_robots, "batch_window_ms": server.batch_window_ms,
+        # Robots per model pass over the timed plans; None without the server's batch metric.
+        "mean_batch_robots": (batches1[0] - batches0[0]) / n_batches if n_batches > 0 else None,
+        "plans": len(pooled), "plans_per_robot": per_robot, "wall_s": wall,
         "plans_per_s": len(pooled) / wall if wall > 0 else float("nan"),
         "latency_ms_p50": percentile(pooled, 50), "latency_ms_p95": percentile(pooled, 95),
         "robot_latency_ms_p50": [percentile(xs, 50) for xs in lat],
