@@ -103,17 +103,19 @@ def test_concurrency_rows_once_per_batch_setting(tmp_path, one_thread, capsys):
 
     out = tmp_path / "fleet.json"
     assert main(["--preset", "tiny", "--quick", "--threads", "1", "--no-tune-malloc", "--sections", "concurrency",
-                 "--planners", "dlp", "--robots", "1,2", "--batch-max-robots", "1,2", "--batch-window-ms", "1",
+                 "--planners", "dlp", "--robots", "1,2", "--batch-max-robots", "2,R", "--batch-window-ms", "1",
                  "--json", str(out)]) == 0
     conc = json.loads(out.read_text())["concurrency"]
-    assert [(r["robots"], r["batch_max_robots"]) for r in conc] == [(1, 1), (2, 1), (1, 2), (2, 2)]
+    # 2: one server with up to 2 plans per pass; R: a server per R with batch_max_robots = R.
+    assert [(r["robots"], r["batch_max_robots"]) for r in conc] == [(1, 2), (2, 2), (1, 1), (2, 2)]
     assert all(r["batch_window_ms"] == 1 and r["plans_per_s"] > 0 for r in conc)
     for r in conc:  # the server's hydra_batch_robots where it has one, else None
         mb = r["mean_batch_robots"]
         assert mb is None or 1 <= mb <= r["batch_max_robots"]
     assert "mean batch" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        main(["--batch-max-robots", "0"])
+    for bad in ("0", "2,x", ""):
+        with pytest.raises(SystemExit):
+            main(["--batch-max-robots", bad])
     with pytest.raises(SystemExit):
         main(["--batch-max-robots", "2", "--batch-window-ms", "-1"])
 

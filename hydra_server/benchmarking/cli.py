@@ -207,7 +207,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
 
     ``batch_max_robots``: the concurrency rows once per value, each on its own loopback server
     with ServerConfig's cross-robot batching at that setting and ``batch_window_ms`` (1 = off);
-    the gRPC section runs on the first one.
+    the value "R" gives each R its own server with batch_max_robots = R. The gRPC section runs on
+    the first server.
 
     ``quick`` shrinks what ``repeats``/``warmup`` do not cover: a 2 x 2 x 2 sweep, R in (1, 2)
     with 4 plans per level, 3 gRPC pairs, a 512^3 matmul on CPU.
@@ -357,10 +358,13 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
         from .serving import LoopbackServer, concurrency, grpc_overhead
 
         robots = tuple(robots or ((1, 2) if quick else (1, 2, 4, 8)))
-        batches = tuple(batch_max_robots or (1,))
+        # One server per batching setting; "R": a server per R with batch_max_robots = R.
+        runs = []
+        for b in batch_max_robots or (1,):
+            runs += [(R, (R,)) for R in robots] if b == "R" else [(b, robots)]
         if "concurrency" not in todo:
-            batches = batches[:1]
-        for i, batch in enumerate(batches):
+            runs = runs[:1]
+        for i, (batch, levels) in enumerate(runs):
             _log(progress, f"starting the loopback server (batch_max_robots={batch})")
             with LoopbackServer(model, max_queue=max(16, 2 * max(robots)), precision=prec, batch_max_robots=batch,
                                 batch_window_ms=batch_window_ms) as server:
@@ -372,11 +376,15 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
                                                 precision=prec)
                     rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_per_call_ms_p50"]
                 if "concurrency" in todo:
-                    _log(progress, f"concurrency R in {robots}, batch_max_robots={batch}")
+                    _log(progress, f"concurrency R in {levels}, batch_max_robots={batch}")
                     rep.setdefault("concurrency", []).extend(
-                        concurrency(server, robots=robots, plans=concurrency_plans or (4 if quick else 32),
+                        concurrency(server, robots=levels, plans=concurrency_plans or (4 if quick else 32),
                                     iterations=iterations, candidates=candidates, horizon=h, config=config,
                                     seed=seed + 1))
+        if "R" in (batch_max_robots or ()):  # speed-ups of the per-R servers against the first unbatched row
+            base = next((r["plans_per_s"] for r in rep.get("concurrency", []) if r["batch_max_robots"] == 1), None)
+            for r in rep.get("concurrency", []):
+                r["speedup_vs_first"] = r["plans_per_s"] / base if base else None
 
     # 7. client
     if "client" in todo:
@@ -572,7 +580,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--concurrency-plans", type=int, default=None, help="plans per R level (default 32)")
     ap.add_argument("--batch-max-robots", default="1",
                     help="comma-separated hydra-server --batch-max-robots settings: the concurrency rows once per "
-                         "setting, each on its own server (default 1 = no cross-robot batching)")
+                         "setting, each on its own server; R = a server per R with that many (default 1 = no "
+                         "cross-robot batching)")
     ap.add_argument("--batch-window-ms", type=float, default=2.0,
                     help="hydra-server --batch-window-ms for the batched settings (default 2)")
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
@@ -611,14 +620,16 @@ def main(argv: list[str] | None = None) -> int:
         robots = _int_list(args.robots)
         if robots is None:
             ap.error("--robots: expected comma-separated integers >= 1")
-    batches = _int_list(args.batch_max_robots)
-    if batches is None:
-        ap.error("--batch-max-robots: expected comma-separated integers >= 1")
+    batches = [t if t == "R" else _int_list(t) for t in (t.strip() for t in args.batch_max_robots.split(",")) if t]
+    if not batches or None in batches:
+        ap.error("--batch-max-robots: expected comma-separated integers >= 1 (or R: batch_max_robots = R)")
+    batches = [b if b == "R" else b[0] for b in batches]
     try:  # ServerConfig's own bounds, before anything runs
         from ..serving.config import ServerConfig
 
         for b in batches:
-            ServerConfig(batch_max_robots=b, batch_window_ms=args.batch_window_ms)
+            for v in ((robots or [1, 2, 4, 8]) if b == "R" else [b]):
+                ServerConfig(batch_max_robots=v, batch_window_ms=args.batch_window_ms)
     except ValueError as e:
         ap.error(str(e))
     try:
