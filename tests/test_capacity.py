@@ -113,15 +113,18 @@ def test_plan_passes_use_the_roofline_flop_count_and_calibrate_to_measured_stage
     # Every FLOP of hydra-bench's analytic plan count, in exactly one pass (flow decode apart).
     assert sum(p.count * p.flops for p in passes if p.name != "flow_decode") == pytest.approx(an["total"])
     assert by["search"].count == 2 and all(p.weight_bytes > 0 and p.act_bytes > 0 for p in passes)
+    # Executed as scored (the default): no flow decode pass; execute="flow" adds it once.
+    assert by["flow_decode"].count == 0 and by["flow_decode"].flops > 0
+    assert C.plan_passes(c, candidates=6, precision="fp32", flow_decode=True)[-1].count == 1
     # Calibration: each pass's time at b = 1 is the measured stage, the rest of the plan is f.
-    ms = {"vae_encode": 4.0, "history_encode": 2.0, "prior_decode": 1.0, "flow_decode": 3.0}
+    ms = {"vae_encode": 4.0, "history_encode": 2.0, "prior_decode": 1.0, "flow_decode": 0.0}
     stages = {k: {"ms": v} for k, v in ms.items()}
     stages["search"] = {"ms": 25.0, "decoder_ms": 20.0}
     stages["total"] = {"ms": 40.0}
     cal, fixed = C.calibrate(passes, DEV, stages)
     times = {p.name: p.count * C.pass_time(p, DEV) * 1e3 for p in cal}
     assert times == pytest.approx({**ms, "search": 20.0})
-    assert fixed == pytest.approx((40.0 - 30.0) / 1e3)
+    assert fixed == pytest.approx((40.0 - 27.0) / 1e3)
     assert C.batch_time(cal, DEV, 1, fixed) == pytest.approx(0.040)
 
 

@@ -45,9 +45,10 @@ Equations
      without bound and latency is reported as infinite.
 (E5) p95 latency under (E4): the batches form a GI/D/1 queue with arrival rate lambda R / b and
      deterministic service T(b), utilisation rho = lambda R T(b) / b. Kingman's approximation with
-     the arrivals' squared coefficient of variation c_a^2 = 1 - 1/R (one periodic robot: 0, so it
-     never waits; many robots with independent phases tend to Poisson, 1 — the M/D/1 limit, whose
-     mean wait rho T / (2 (1 - rho)) this reproduces exactly):
+     the plans' squared coefficient of variation of interarrival times 1 - 1/R (one periodic
+     robot: 0, so it never waits; many robots with independent phases tend to Poisson, 1 — the
+     M/D/1 limit, whose mean wait rho T / (2 (1 - rho)) this reproduces exactly), and that of the
+     batches, each b consecutive plans, c_a^2 = (1 - 1/R) / b:
 
          E[Wq]   = rho / (1 - rho) * c_a^2 / 2 * T(b)
          P(Wq > t) = rho exp(-rho t / E[Wq])                     (wait 0 w.p. 1 - rho, else exponential)
@@ -197,7 +198,7 @@ def open_loop(passes, dev: Device, R: int, batch_max: int = 1, fixed_s: float = 
     T = batch_time(passes, dev, b, fixed_s)
     rho = offered * T / b
     saturated = offered >= capacity or rho >= 1
-    wait = math.inf if saturated else kingman_p95_wait(rho, 1 - 1 / R, T)
+    wait = math.inf if saturated else kingman_p95_wait(rho, (1 - 1 / R) / b, T)
     return {"robots": R, "batch_max_robots": batch_max, "offered_per_s": offered, "capacity_per_s": capacity,
             "batch": b, "batch_s": T, "utilisation": rho, "saturated": saturated,
             "plans_per_s": min(offered, capacity),
@@ -251,11 +252,13 @@ def _vae_trace(config) -> tuple[int, int, int, int]:
 
 
 def plan_passes(config, *, iterations: int = 3, candidates: int = 18, horizon: int | None = None,
-                precision: str = "bf16", image_goal: bool = True, vae: tuple | None = None) -> list[Pass]:
+                precision: str = "bf16", image_goal: bool = True, flow_decode: bool = False,
+                vae: tuple | None = None) -> list[Pass]:
     """The passes of one DLP plan (N iterations x B candidates x h steps) of ``config``, in the
     order the planner runs them, with FLOPs from :mod:`.flops` (the same counts as hydra-bench's
     roofline) and byte estimates (module docstring). ``vae``: :func:`_vae_trace`'s tuple, to skip
-    tracing again."""
+    tracing again. ``flow_decode``: the winner is flow-decoded (DLPConfig ``execute="flow"``; the
+    default executes it as scored, and the pass is there with count 0)."""
     from ..model.info import describe
     from .flops import dlp_plan_flops, pointwise_flow_flops
 
@@ -288,8 +291,8 @@ def plan_passes(config, *, iterations: int = 3, candidates: int = 18, horizon: i
              dec_kernels + 20),
         # The winner's pose and action flow decode (h rows, NFE Euler steps each): tiny, launch-bound.
         Pass("flow_decode", pointwise_flow_flops(config, h, 3, config.pose_flow_depth, config.nfe_pose)
-             + pointwise_flow_flops(config, h, 2, config.action_flow_depth, config.nfe_action), by * flow_w, by * 2 * h * 4 * config.flow_hidden, 1,
-             flow_kernels),
+             + pointwise_flow_flops(config, h, 2, config.action_flow_depth, config.nfe_action), by * flow_w,
+             by * 2 * h * 4 * config.flow_hidden, 1 if flow_decode else 0, flow_kernels),
     ]
 
 
@@ -306,9 +309,11 @@ def calibrate(passes, dev: Device, stages: dict) -> tuple[list[Pass], float]:
     for p in passes:
         st = stages[STAGE_OF[p.name]]
         ms = st["decoder_ms"] if p.name == "search" else st["ms"]
-        measured = ms / 1e3 / max(p.count, 1)
+        if p.count == 0 or ms <= 0:  # not run by this plan (flow decode of a winner executed as scored)
+            out.append(replace(p, count=0, kernels=0))
+            continue
         ideal = pass_time(replace(p, kappa=1.0, kernels=0), dev, 1)
-        out.append(replace(p, kappa=ideal / measured if measured > 0 else 1.0, kernels=0))
+        out.append(replace(p, kappa=ideal / (ms / 1e3 / p.count), kernels=0))
         passes_s += ms / 1e3
     fixed = max(0.0, stages["total"]["ms"] / 1e3 - passes_s - stages.get("probe_overhead_ms", 0.0) / 1e3)
     return out, fixed
@@ -401,6 +406,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--candidates", type=int, default=18)
     ap.add_argument("--horizon", type=int, default=None, help="plan horizon h (default the preset's H)")
+    ap.add_argument("--execute", default="scored", choices=["scored", "flow"],
+                    help="DLPConfig.execute: flow adds the winner's flow decode pass (default scored)")
     ap.add_argument("--device-preset", choices=sorted(DEVICES), default=None,
                     help="a GPU's datasheet rate and bandwidth (bf16 dense tensor or fp32, by --precision)")
     ap.add_argument("--device-tflops", type=float, default=None, help="peak matmul TFLOP/s (over the preset's)")
@@ -441,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     rep: dict = {"preset": args.preset, "precision": args.precision, "iterations": args.iterations,
                  "candidates": args.candidates, "horizon": min(args.horizon or config.horizon, config.horizon)}
     passes = plan_passes(config, iterations=args.iterations, candidates=args.candidates, horizon=args.horizon,
-                         precision=args.precision)
+                         precision=args.precision, flow_decode=args.execute == "flow")
     if args.measure or args.measured:
         if args.measured:
             with open(args.measured) as f:
