@@ -11,8 +11,8 @@ Steps, in this order (each a subprocess with its own timeout, so a hang costs on
    paper presets in fp32 and bf16, eager first, then the same four with ``--compile`` (compiling
    costs warm-up time, so those go last and are the first to fall to the budget).
 3. **fleet**: ``hydra-bench --sections concurrency`` on the paper preset in bf16 with R = 1, 2, 4,
-   8, 16 robots, once unbatched (one server, ``batch_max_robots`` 1) and once with a server per R
-   at ``batch_max_robots = R`` (``--batch-max-robots 1,R``); mean batch size where the server
+   8, 16 robots, once unbatched (one server, ``--batch-max-robots 1``) and once with a server per
+   R at ``batch_max_robots = R`` (``--batch-max-robots R``), two runs; mean batch size where the server
    reports ``hydra_batch_robots``. Runs after the eager benches and before the compiled ones.
 4. **report**: ``gpu_check.json`` (every step's output, its command, its wall time, what was
    skipped and why) and ``gpu_check.md`` (the tables) under ``--out``.
@@ -152,31 +152,39 @@ def run_check(args) -> dict:
 
     bench(eager)
 
-    # 3. the fleet, unbatched and with batch_max_robots = R
-    if "fleet" in args.steps and fits("fleet", 30):
+    # 3. the fleet, unbatched and with batch_max_robots = R: two runs, so a timeout in the second
+    # keeps the first's rows
+    if "fleet" in args.steps:
         preset = args.fleet_preset or ("tiny" if quick else "paper")
         robots = args.robots or ("1,2" if quick else "1,2,4,8,16")
-        path = out / "fleet.json"
-        cmd = [sys.executable, "-m", "hydra_server.benchmarking.cli", "--preset", preset, "--device", args.device,
-               "--precision", args.fleet_precision, "--sections", "concurrency", "--planners", "dlp",
-               "--robots", robots, "--batch-max-robots", "1,R", "--batch-window-ms", str(args.batch_window_ms),
-               "--concurrency-plans", str(4 if quick else args.fleet_plans), "--json", str(path)]
-        if args.threads:
-            cmd += ["--threads", str(args.threads)]
-        r = _run(cmd, min(args.step_timeout_s, budget.left()), log)
-        fleet = {"preset": preset, "precision": args.fleet_precision, **{k: r[k] for k in
-                                                                         ("cmd", "rc", "timed_out", "wall_s")}}
-        if r["rc"] == 0 and path.exists():
-            fleet["rows"] = [{k: row.get(k) for k in ("robots", "batch_max_robots", "plans", "plans_per_s",
-                                                      "latency_ms_p50", "latency_ms_p95", "server_queue_ms_p50",
-                                                      "mean_batch_robots", "speedup_vs_first")}
-                             for row in json.loads(path.read_text())["concurrency"]]
-            if all(row["mean_batch_robots"] is None for row in fleet["rows"]):
-                rep["notes"].append("fleet: the server reports no hydra_batch_robots (no batching worker yet?): "
-                                    "batch_max_robots > 1 rows may have run unbatched")
-        else:
-            fleet["output_tail"] = r["output_tail"]
-        rep["fleet"] = fleet
+        fleet = {"preset": preset, "precision": args.fleet_precision, "runs": [], "rows": []}
+        for setting in ("1", "R"):
+            if not fits(f"fleet batch_max_robots={setting}", 30):
+                continue
+            path = out / f"fleet_{setting}.json"
+            cmd = [sys.executable, "-m", "hydra_server.benchmarking.cli", "--preset", preset, "--device",
+                   args.device, "--precision", args.fleet_precision, "--sections", "concurrency", "--planners", "dlp",
+                   "--robots", robots, "--batch-max-robots", setting, "--batch-window-ms", str(args.batch_window_ms),
+                   "--concurrency-plans", str(4 if quick else args.fleet_plans), "--json", str(path)]
+            if args.threads:
+                cmd += ["--threads", str(args.threads)]
+            r = _run(cmd, min(args.step_timeout_s, budget.left()), log)
+            run = {k: r[k] for k in ("cmd", "rc", "timed_out", "wall_s")}
+            if r["rc"] == 0 and path.exists():
+                fleet["rows"] += [{k: row.get(k) for k in ("robots", "batch_max_robots", "plans", "plans_per_s",
+                                                           "latency_ms_p50", "latency_ms_p95", "server_queue_ms_p50",
+                                                           "mean_batch_robots")}
+                                  for row in json.loads(path.read_text())["concurrency"]]
+            else:
+                run["output_tail"] = r["output_tail"]
+            fleet["runs"].append(run)
+        base = next((row["plans_per_s"] for row in fleet["rows"] if row["batch_max_robots"] == 1), None)
+        for row in fleet["rows"]:  # against the unbatched R = 1 row
+            row["speedup_vs_first"] = row["plans_per_s"] / base if base and row["plans_per_s"] else None
+        if fleet["rows"] and all(row["mean_batch_robots"] is None for row in fleet["rows"]):
+            rep["notes"].append("fleet: the server reports no hydra_batch_robots (no batching worker yet?): "
+                                "batch_max_robots > 1 rows may have run unbatched")
+        rep["fleet"] = fleet if fleet["runs"] else None
 
     bench(compiled)
     rep["meta"]["wall_s"] = budget.elapsed()
@@ -222,7 +230,8 @@ def format_markdown(rep: dict) -> str:
                          f"{_f(r['latency_ms_p95'])} | {_f(r['server_queue_ms_p50'])} | "
                          f"{_f(r['mean_batch_robots'], '{:.2f}')} |")
     else:
-        lines.append("not run" if not fl else f"failed (rc {fl['rc']}{', timed out' if fl['timed_out'] else ''})")
+        lines.append("not run" if not fl else "failed: " + "; ".join(
+            f"rc {r['rc']}{', timed out' if r['timed_out'] else ''}" for r in fl["runs"]))
     if rep["skipped"] or rep["notes"]:
         lines += ["", "## Skipped and notes", ""]
         lines += [f"- skipped {s['step']}: {s['why']}" for s in rep["skipped"]]
@@ -240,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tests", nargs="*", default=None, help="pytest paths (default tests/; tests/test_gpu.py "
                                                              "with --quick)")
     ap.add_argument("--tests-timeout-s", type=float, default=150.0)
-    ap.add_argument("--step-timeout-s", type=float, default=180.0, help="the most one bench or fleet run may take")
+    ap.add_argument("--step-timeout-s", type=float, default=180.0,
+                    help="the most one bench run or one of the two fleet runs may take")
     ap.add_argument("--presets", default=None, help="comma-separated bench presets (default small,paper; "
                                                     "tiny with --quick)")
     ap.add_argument("--precisions", default="fp32,bf16")
@@ -250,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fleet-preset", default=None, help="default paper (tiny with --quick)")
     ap.add_argument("--fleet-precision", default="bf16", choices=["fp32", "bf16"])
     ap.add_argument("--robots", default=None, help="fleet R values (default 1,2,4,8,16; 1,2 with --quick)")
-    ap.add_argument("--fleet-plans", type=int, default=64, help="plans per R level (default 64)")
+    ap.add_argument("--fleet-plans", type=int, default=48, help="plans per R level (default 48)")
     ap.add_argument("--batch-window-ms", type=float, default=2.0)
     args = ap.parse_args(argv)
     args.steps = {s.strip() for s in args.steps.split(",") if s.strip()}

@@ -146,3 +146,29 @@ def test_cli_device_presets(tmp_path, capsys):
     assert fleets["l4"] < fleets["h100"]
     with pytest.raises(SystemExit):
         C.main(["--preset", "tiny"])  # no device
+
+
+def test_cli_measures_this_machine_and_prints_the_measurement_beside(tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    fleet = tmp_path / "fleet.json"
+    fleet.write_text(json.dumps({"concurrency": [
+        {"robots": 1, "batch_max_robots": 1, "plans_per_s": 5.0, "latency_ms_p50": 200.0, "latency_ms_p95": 210.0,
+         "mean_batch_robots": None},
+        {"robots": 2, "batch_max_robots": 2, "plans_per_s": 6.0, "latency_ms_p50": 330.0, "latency_ms_p95": 350.0,
+         "mean_batch_robots": 1.5}]}))
+    out = tmp_path / "cap.json"
+    try:
+        assert C.main(["--preset", "tiny", "--precision", "fp32", "--measure", "--robots", "1,2",
+                       "--batch-max-robots", "1,2", "--compare", str(fleet), "--json", str(out)]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    rep = json.loads(out.read_text())
+    m = rep["measured"]
+    assert m["matmul_gflops"] > 0 and m["bandwidth_gbps"] > 0 and m["stages_ms"]["total"] > 0
+    # Calibrated: the predicted unbatched plan is the probed plan (passes + fixed work).
+    assert rep["plan_ms"] == pytest.approx(m["stages_ms"]["total"], rel=0.02)
+    assert all(p["kappa"] > 0 for p in rep["passes"]) and rep["compare"][1]["mean_batch_robots"] == 1.5
+    text = capsys.readouterr().out
+    assert "meas plans/s" in text and "1.50" in text

@@ -48,7 +48,8 @@ def test_reduced_dry_run_reports_every_section(tmp_path):
     assert (b["preset"], b["precision"], b["compile"], b["rc"]) == ("tiny", "fp32", False, 0)
     assert b["dlp_ms_p50"] > 0 and b["matmul_tflops"] > 0 and b["stages_ms"]["total"] > 0
     fl = rep["fleet"]
-    assert fl["rc"] == 0 and [(r["robots"], r["batch_max_robots"]) for r in fl["rows"]] == [(1, 1), (1, 1)]
+    assert [r["rc"] for r in fl["runs"]] == [0, 0]
+    assert [(r["robots"], r["batch_max_robots"]) for r in fl["rows"]] == [(1, 1), (1, 1)]
     assert all(r["plans_per_s"] > 0 for r in fl["rows"])
     assert "| tiny | fp32 | no |" in (tmp_path / "gpu_check.md").read_text()
 
@@ -58,10 +59,11 @@ def test_budget_skips_steps_with_a_note(tmp_path):
     assert gc.main(["--device", "cpu", "--quick", "--out", str(tmp_path), "--budget-s", "5"]) == 0
     rep = _report(tmp_path)
     assert rep["tests"] is None and rep["bench"] == [] and rep["fleet"] is None
-    assert {s["step"] for s in rep["skipped"]} == {"tests", "bench tiny fp32", "bench tiny bf16", "fleet",
+    assert {s["step"] for s in rep["skipped"]} == {"tests", "bench tiny fp32", "bench tiny bf16",
+                                                   "fleet batch_max_robots=1", "fleet batch_max_robots=R",
                                                    "bench tiny fp32 compile"}
     assert all("budget" in s["why"] for s in rep["skipped"])
-    assert "skipped fleet" in (tmp_path / "gpu_check.md").read_text()
+    assert "skipped fleet batch_max_robots=R" in (tmp_path / "gpu_check.md").read_text()
 
 
 @pytest.mark.slow
@@ -70,4 +72,5 @@ def test_full_cpu_dry_run(tmp_path):
     assert gc.main(["--device", "cpu", "--quick", "--out", str(tmp_path), "--threads", "1"]) == 0
     rep = _report(tmp_path)
     assert rep["tests"]["rc"] == 0 and rep["tests"]["counts"].get("skipped", 0) >= 1  # no CUDA: skipped
-    assert len(rep["bench"]) == 3 and rep["fleet"]["rc"] == 0
+    assert len(rep["bench"]) == 3 and [r["rc"] for r in rep["fleet"]["runs"]] == [0, 0]
+    assert [(r["robots"], r["batch_max_robots"]) for r in rep["fleet"]["rows"]] == [(1, 1), (2, 1), (1, 1), (2, 2)]
