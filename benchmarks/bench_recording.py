@@ -1,7 +1,11 @@
-"""What ``hydra-server --record`` adds to a plan: one server, plans alternating between the recorder
-attached and detached, in one run (drift and load hit both alike).
+"""What ``hydra-server --record`` adds to a plan: one server, blocks of plans alternating between the
+recorder attached and detached, in one run (drift and load hit both alike).
 
-    python benchmarks/bench_recording.py --checkpoint demo --plans 60 [--json OUT]
+    python benchmarks/bench_recording.py --checkpoint demo --plans 60 [--block 6] [--json OUT]
+
+The recorder encodes and writes a plan after its reply, while the next plan runs, so what it
+costs lands on the plans that follow. Blocks, with each block's first plan left out (it overlaps
+the previous block's last record), compare the steady states: every plan beside a record, or none.
 
 Per state: the server's plan time (receipt to reply, ``timing.total_ms``) and the client's round
 trip, median and p99, and the differences. The recorder's JPEG/PNG encoding and writing run on
@@ -33,7 +37,8 @@ def _stats(xs: list[float]) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="demo")
-    ap.add_argument("--plans", type=int, default=60, help="plans per state (recorder on, off)")
+    ap.add_argument("--plans", type=int, default=60, help="plans measured per state (recorder on, off)")
+    ap.add_argument("--block", type=int, default=6, help="plans per block of one state (the first not measured)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     loaded = run_in_fresh_thread(load_model, args.checkpoint, "cpu")
@@ -44,16 +49,21 @@ def main(argv=None) -> int:
         client = HydraClient(srv.address, timeout=120.0, robot_id="bench")
         times: dict[str, dict[str, list[float]]] = {s: {"server": [], "rtt": []} for s in ("on", "off")}
         try:
-            for i in range(2 * args.plans + 2):
-                state = "on" if i % 2 == 0 else "off"
+            per_block = max(1, args.block - 1)
+            blocks = 2 * -(-args.plans // per_block)
+            i = 0
+            for b in range(blocks + 2):  # the first two blocks warm up
+                state = "on" if b % 2 == 0 else "off"
                 srv.server.service.recorder = recorder if state == "on" else None
-                obs = synthetic_observations(cfg, seed=i)
-                t = time.perf_counter()
-                plan = client.plan(obs, goal_xy=(2.0, 0.5), seed=i + 1)
-                rtt = (time.perf_counter() - t) * 1e3
-                if i >= 2:  # the first pair warms up
-                    times[state]["server"].append(plan.timing["total_ms"])
-                    times[state]["rtt"].append(rtt)
+                for j in range(per_block + 1):
+                    obs = synthetic_observations(cfg, seed=i)
+                    t = time.perf_counter()
+                    plan = client.plan(obs, goal_xy=(2.0, 0.5), seed=i + 1)
+                    rtt = (time.perf_counter() - t) * 1e3
+                    i += 1
+                    if b >= 2 and j > 0 and len(times[state]["rtt"]) < args.plans:
+                        times[state]["server"].append(plan.timing["total_ms"])
+                        times[state]["rtt"].append(rtt)
         finally:
             srv.server.service.recorder = recorder
             client.close()

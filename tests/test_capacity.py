@@ -44,13 +44,14 @@ def test_batch_reads_weights_once_and_multiplies_flops():
 def test_batching_raises_closed_loop_throughput_only_where_a_pass_is_not_compute_bound():
     off = C.closed_loop([MEMORY], DEV, 4, batch_max=1)
     on = C.closed_loop([MEMORY], DEV, 4, batch_max=4)
-    assert off["plans_per_s"] == pytest.approx(1000.0) and on["plans_per_s"] == pytest.approx(4000.0)
-    assert off["latency_s_p95"] == pytest.approx(4e-3) and on["latency_s_p95"] == pytest.approx(1e-3)
+    # Four robots back to back form two cohorts of two: batches of 2, each robot waits two batches.
+    assert off["plans_per_s"] == pytest.approx(1000.0) and on["plans_per_s"] == pytest.approx(2000.0)
+    assert off["latency_s_p95"] == pytest.approx(4e-3) and on["latency_s_p95"] == pytest.approx(2e-3)
     # Compute-bound: a batch of 4 takes 4x as long; no gain (and every robot waits for the batch).
     assert C.closed_loop([COMPUTE], DEV, 4, 4)["plans_per_s"] == pytest.approx(
         C.closed_loop([COMPUTE], DEV, 4, 1)["plans_per_s"]) == pytest.approx(10.0)
-    # Batches are at most R and at most B_max.
-    assert C.closed_loop([MEMORY], DEV, 2, 8)["batch"] == 2 and C.closed_loop([MEMORY], DEV, 16, 8)["batch"] == 8
+    # Batches are half the robots (two cohorts), at most B_max.
+    assert [C.closed_loop([MEMORY], DEV, R, 8)["batch"] for R in (1, 2, 3, 4, 8, 16, 32)] == [1, 1, 2, 2, 4, 8, 8]
     # One robot pays the time off the worker too: X = 1 / (T + o); two keep the worker busy.
     one = C.closed_loop([COMPUTE], DEV, 1, 1, overhead_s=0.05)
     assert one["plans_per_s"] == pytest.approx(1 / 0.15) and one["latency_s_p95"] == pytest.approx(0.15)

@@ -28,7 +28,10 @@ Equations
      t_p(1) equals the measured stage time (kappa_p = the stage's fraction of roofline).
 (E2) one batch of b plans:   T(b) = sum_p n_p t_p(b) + b f.   Unbatched: every plan is a batch of 1.
 (E3) closed loop, R robots calling Plan back to back (what ``hydra-bench``'s concurrency rows
-     measure), batch b = min(R, B_max):
+     measure), batch b = min(B_max, ceil(R / 2)) (b = 1 when B_max = 1): the robots fall into two
+     cohorts, each queueing in full while the other's batch runs, since a robot can only ask
+     again once its reply is back (measured mean batch 2.00 at R = 4 and 4.00 at R = 8,
+     benchmarks/results/fleet.md):
 
          X = min( b / T(b),  R / (T(b) + o) )      latency = R / X   (Little's law)
 
@@ -153,7 +156,7 @@ def batch_time(passes, dev: Device, b: float = 1, fixed_s: float = 0.0) -> float
 def closed_loop(passes, dev: Device, R: int, batch_max: int = 1, fixed_s: float = 0.0,
                 overhead_s: float = 0.0) -> dict:
     """(E3) R robots back to back: plans/s and the (deterministic, round-robin) latency."""
-    b = min(R, batch_max)
+    b = min(batch_max, max(1, math.ceil(R / 2))) if batch_max > 1 else 1
     T = batch_time(passes, dev, b, fixed_s)
     X = min(b / T, R / (T + overhead_s))
     return {"robots": R, "batch_max_robots": batch_max, "batch": b, "batch_s": T, "plans_per_s": X,
