@@ -81,6 +81,10 @@ def test_quick_run_roofline_and_flop_crosscheck(quick_report):
     for name, c in rf["components"].items():
         assert c["analytic"] == pytest.approx(c["counted"], rel=0.25), name
     assert rf["roofline_ratio"] == pytest.approx(rf["plan_time_ms_p50"] / rf["roofline_ms"])
+    # The search's decoder passes: iterations 1.. only (iteration 0 reuses the prior's decode).
+    se = quick_report["stages"]["search"]
+    per_pass = rf["analytic"]["search_decoder_per_iteration"]
+    assert se["decoder_flops"] == per_pass * (len(se["iterations"]) - 1)
 
 
 def test_quick_run_sweep_concurrency_client(quick_report):

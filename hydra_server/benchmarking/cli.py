@@ -332,7 +332,8 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
                     st["gflops"] = comp["analytic"] / (st["ms"] * 1e6) if st["ms"] > 0 else None
                     st["pct_of_matmul"] = 100 * st["gflops"] / roof["matmul_gflops"] if st["gflops"] else None
                 se = rep["stages"]["search"]
-                dec = roof["analytic"]["search_decoder_per_iteration"] * len(se["iterations"])
+                # Iteration 0 reuses the prior's decode: decoder passes only from iteration 1 on.
+                dec = roof["analytic"]["search_decoder_per_iteration"] * max(len(se["iterations"]) - 1, 0)
                 se["decoder_flops"] = dec
                 se["decoder_gflops"] = dec / (se["decoder_ms"] * 1e6) if se["decoder_ms"] > 0 else None
                 se["decoder_pct_of_matmul"] = (100 * se["decoder_gflops"] / roof["matmul_gflops"]
