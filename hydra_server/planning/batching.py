@@ -17,6 +17,7 @@ serves its own candidates, folded into its query axis as a batch-1 memory is, ``
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from typing import Any, Callable, Generator
 
@@ -69,8 +70,7 @@ def batchable_model(model: HydraModel) -> bool:
 
 
 def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, float]]:
-    import time
-
+    """One VAE pass over every call's frames that need it, one encoder pass of batch R."""
     t0 = time.perf_counter()
     need = [i for i, c in enumerate(calls) if c.latents is None]
     latents = [c.latents for c in calls]
