@@ -25,6 +25,7 @@ from hydra_client import HydraClient, observation  # noqa: E402
 from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
+from hydra_server.serving import plan_input  # noqa: E402
 from hydra_server.serving import recorder as recorder_mod  # noqa: E402
 from hydra_server.serving.config import ServerConfig  # noqa: E402
 from hydra_server.serving.recorder import CHANNELS, PlanRecord, Recorder  # noqa: E402
@@ -60,10 +61,10 @@ def serve_and_plan(model, n_plans, **fields):
     return srv.server
 
 
-def read(path):
+def read(path, log_time_order=True):
     with open(path, "rb") as f:
         reader = make_reader(f)
-        msgs = [(sch, ch, msg) for sch, ch, msg in reader.iter_messages(log_time_order=True)]
+        msgs = [(sch, ch, msg) for sch, ch, msg in reader.iter_messages(log_time_order=log_time_order)]
     return msgs
 
 
@@ -73,16 +74,19 @@ def test_plans_recorded_per_channel(model, tmp_path):
     assert len(files) == 1 and server.recorder.written == 4 and server.recorder.dropped == 0
     msgs = read(files[0])
     counts = Counter(ch.topic for _, ch, _ in msgs)
-    assert counts == {c: 4 for c in CHANNELS}  # 3 Plan + 1 FollowPath, the warm-up not recorded
+    # 3 Plan + 1 FollowPath, the warm-up not recorded; each distinct frame once: the FollowPath
+    # plans on the first Plan's three frames.
+    assert counts == {**{c: 4 for c in CHANNELS}, "/hydra/frame": 9}
     schemas = {ch.topic: (sch.name, sch.encoding, ch.message_encoding) for sch, ch, _ in msgs}
     assert schemas["/hydra/camera"] == ("foxglove.CompressedImage", "protobuf", "protobuf")
     assert schemas["/hydra/robot"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
     assert schemas["/hydra/candidates"] == ("foxglove.SceneUpdate", "protobuf", "protobuf")
     assert schemas["/hydra/plan_stats"] == ("hydra.PlanStats", "jsonschema", "json")
     assert schemas["/hydra/plan_input"] == ("hydra.PlanInput", "jsonschema", "json")
-    # One timeline: each plan's five messages share its log time.
+    assert schemas["/hydra/frame"] == ("hydra.Frame", "jsonschema", "json")
+    # One timeline: each plan's messages share its log time (its new frames too: 3, 3, 3, 0).
     times = Counter(msg.log_time for _, _, msg in msgs)
-    assert len(times) == 4 and set(times.values()) == {len(CHANNELS)}
+    assert len(times) == 4 and list(times.values()) == [len(CHANNELS) + 2] * 3 + [len(CHANNELS) - 1]
     stats = [json.loads(msg.data) for _, ch, msg in msgs if ch.topic == "/hydra/plan_stats"]
     assert [s["rpc"] for s in stats] == ["Plan"] * 3 + ["FollowPath"]
     for s in stats:
@@ -96,8 +100,23 @@ def test_plans_recorded_per_channel(model, tmp_path):
     assert all(i["generator_state"] for i in inputs)  # the unseeded FollowPath too: replayable draws
     first = inputs[0]["history"]
     assert len(first) == 3 and first[-1]["pose"] == pytest.approx([0.2, 0.1, 0.2])
-    png = cv2.imdecode(np.frombuffer(base64.b64decode(first[0]["image"]), np.uint8), cv2.IMREAD_COLOR)
-    assert png.shape == (16, 16, 3)
+    assert [h["frame"] for h in inputs[3]["history"]] == [h["frame"] for h in first]
+    frames = {f["digest"]: f for f in (json.loads(msg.data) for _, ch, msg in msgs if ch.topic == "/hydra/frame")}
+    assert len(frames) == 9 and set(frames) == {h["frame"] for i in inputs for h in i["history"]}
+    f0 = frames[first[0]["frame"]]
+    png = cv2.imdecode(np.frombuffer(base64.b64decode(f0["image"]), np.uint8), cv2.IMREAD_COLOR)
+    assert png.shape == (16, 16, 3) and f0["shape"] == [3, 16, 16]
+    rgb = np.ascontiguousarray(cv2.cvtColor(png, cv2.COLOR_BGR2RGB).transpose(2, 0, 1))
+    assert plan_input.frame_digest(rgb) == first[0]["frame"] and len(first[0]["frame"]) == 32
+    # Each frame before the first plan input that references it (file order).
+    order = [(ch.topic, json.loads(msg.data)) for _, ch, msg in read(files[0], log_time_order=False)
+             if ch.topic in ("/hydra/frame", "/hydra/plan_input")]
+    written = set()
+    for topic, d in order:
+        if topic == "/hydra/frame":
+            written.add(d["digest"])
+        else:
+            assert {h["frame"] for h in d["history"]} <= written
     assert inputs[0]["goal"]["position"] == pytest.approx([2.0, 0.5]) and inputs[3]["goal"]["path"]
     for _, ch, msg in msgs:
         if ch.topic == "/hydra/camera":  # the JPEG inside the protobuf message decodes to the S x S frame
@@ -125,9 +144,14 @@ def test_drive_plans_recorded(model, tmp_path):
         session.close()
         client.close()
         srv.stop(grace=1.0)
-    stats = [json.loads(msg.data) for f in tmp_path.glob("*.mcap") for _, ch, msg in read(f)
-             if ch.topic == "/hydra/plan_stats"]
+    msgs = [(ch.topic, json.loads(msg.data)) for f in tmp_path.glob("*.mcap") for _, ch, msg in read(f)
+            if ch.topic in ("/hydra/plan_stats", "/hydra/plan_input", "/hydra/frame")]
+    stats = [d for topic, d in msgs if topic == "/hydra/plan_stats"]
     assert len(stats) == srv.server.recorder.written >= 2 and {s["rpc"] for s in stats} == {"Drive"}
+    # The sliding window: each distinct frame stored once, not once per plan that saw it.
+    refs = [h["frame"] for topic, d in msgs if topic == "/hydra/plan_input" for h in d["history"]]
+    frames = [d["digest"] for topic, d in msgs if topic == "/hydra/frame"]
+    assert len(frames) == len(set(frames)) == len(set(refs)) < len(refs)
 
 
 def test_rotation_and_retention(model, tmp_path):
@@ -142,8 +166,72 @@ def test_rotation_and_retention(model, tmp_path):
     assert int(files[-1].stem.rsplit("-", 1)[1]) >= 2
     kept = sum(Counter(ch.topic for _, ch, _ in read(f))["/hydra/plan_stats"] for f in files)
     assert 1 <= kept < 7
-    for f in files:  # each file stands alone: its own schemas and channels
+    for f in files:  # each file stands alone: its own schemas and channels, the frames its plans use
         assert {ch.topic for _, ch, _ in read(f)} == set(CHANNELS)
+        assert_frames_before_use(f)
+
+
+def assert_frames_before_use(path):
+    """Every frame a plan input of ``path`` references is in the file before it, and only once."""
+    written = []
+    for _, ch, msg in read(path, log_time_order=False):
+        d = json.loads(msg.data) if ch.topic in ("/hydra/frame", "/hydra/plan_input") else None
+        if ch.topic == "/hydra/frame":
+            written.append(d["digest"])
+        elif d is not None:
+            assert {h["frame"] for h in d["history"]} <= set(written)
+    assert len(written) == len(set(written))
+    return written
+
+
+def test_docstring_table_lists_every_channel():
+    for c in CHANNELS:
+        assert f"\n{c} " in recorder_mod.__doc__
+
+
+def sliding_records(n_plans, k=3, size=16, seed=0):
+    """PlanRecords of a Drive-like stream: plan i saw frames i..i+k-1 (newest last)."""
+    from hydra_server.serving.plan_input import PlanInput
+
+    rng = np.random.default_rng(seed)
+    frames = [rng.integers(0, 255, (3, size, size), dtype=np.uint8) for _ in range(n_plans + k - 1)]
+    out = []
+    for i in range(n_plans):
+        r = _record(i)
+        r.log_time_ns = 1_000_000_000 + i
+        window = range(i, i + k)
+        r.inputs = PlanInput(
+            rpc="Drive", request_id=str(i), planner="dlp", options={}, constraints=None, seed=0, generator_state=None,
+            budget_ms=None, precision="fp32", image_size=size, context_length=k, horizon=4,
+            stamps=[0.25 * j for j in window], images=[frames[j].copy() for j in window],
+            poses=[np.array([0.1 * j, 0.0, 0.0]) for j in window], actions=[np.array([0.3, 0.0]) for _ in window],
+            goal_position=np.array([3.0, 0.0]))
+        out.append(r)
+    return frames, out
+
+
+@pytest.mark.parametrize("cap", [None, 8])
+def test_sliding_window_frames_stored_once(tmp_path, monkeypatch, cap):
+    """20 plans over a sliding window of 3 frames: 22 frame messages, not 60; past the cap on
+    digests (here 8) the writer starts over and writes frames again, and the reader still
+    resolves every plan's frames exactly."""
+    from hydra_server.benchmarking.recording import Recording
+
+    if cap is not None:
+        monkeypatch.setattr(plan_input, "MAX_FRAMES", cap)
+    frames, records = sliding_records(20)
+    path = tmp_path / "s.mcap"
+    assert recorder_mod.write_mcap(path, records) == 20
+    written = assert_frames_before_use(path) if cap is None else [
+        json.loads(m.data)["digest"] for _, ch, m in read(path, log_time_order=False) if ch.topic == "/hydra/frame"]
+    if cap is None:
+        assert len(written) == 22
+    else:
+        assert 22 < len(written) < 60 and len(set(written)) == 22
+    plans = list(Recording([path]))
+    assert len(plans) == 20
+    for i, p in enumerate(plans):
+        assert all(np.array_equal(a, frames[i + j]) for j, a in enumerate(p.inputs.images))
 
 
 def test_unwritable_dir_disables_recording_not_serving(model, tmp_path, caplog):
@@ -171,7 +259,8 @@ def test_writer_error_midway(model, tmp_path, monkeypatch):
     rec = server.recorder
     assert rec.written == 1 and "No space left" in rec.failed
     assert server.metrics.recording_errors._value.get() == 1
-    assert Counter(ch.topic for _, ch, _ in read(next(tmp_path.glob("*.mcap")))) == {c: 1 for c in CHANNELS}
+    assert Counter(ch.topic for _, ch, _ in read(next(tmp_path.glob("*.mcap")))) == {**{c: 1 for c in CHANNELS},
+                                                                                   "/hydra/frame": 3}
 
 
 class FullDisk(io.BytesIO):

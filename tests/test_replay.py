@@ -131,7 +131,10 @@ def test_another_checkpoint_diverges_and_writes_a_comparison_mcap(recording, oth
     # The comparison file: every channel under /replay, one message per plan, at the recorded log times.
     with open(mcap, "rb") as fh:
         msgs = list(make_reader(fh).iter_messages())
-    assert Counter(ch.topic for _, ch, _ in msgs) == {"/replay" + c: n for c in CHANNELS}
+    with open(f, "rb") as fh:
+        recorded_frames = sum(1 for _ in make_reader(fh).iter_messages(topics=["/hydra/frame"]))
+    assert Counter(ch.topic for _, ch, _ in msgs) == {**{"/replay" + c: n for c in CHANNELS},
+                                                      "/replay/hydra/frame": recorded_frames}
     with open(f, "rb") as fh:
         recorded_times = {m.log_time for _, ch, m in make_reader(fh).iter_messages(topics=["/hydra/plan_input"])}
     assert {m.log_time for _, _, m in msgs} == recorded_times
@@ -199,15 +202,17 @@ def stats_only_mcap(path):
     return path
 
 
-def corrupt_input(recording, path, edit):
-    """A copy of the recording whose first plan input is ``edit``-ed."""
+def corrupt_input(recording, path, edit, topics=("/hydra/plan_input", "/hydra/plan_stats", "/hydra/frame"),
+                  frame_edit=None):
+    """A copy of the recording (``topics`` only) whose first plan input is ``edit``-ed (and first
+    frame ``frame_edit``-ed)."""
     f, _ = recording
     with open(f, "rb") as src, open(path, "wb") as dst:
         reader = make_reader(src)
         w = Writer(dst)
         w.start()
         ids, first = {}, True
-        for sch, ch, msg in reader.iter_messages(topics=["/hydra/plan_input", "/hydra/plan_stats"]):
+        for sch, ch, msg in reader.iter_messages(topics=list(topics), log_time_order=False):
             if ch.topic not in ids:
                 ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding,
                                                    w.register_schema(sch.name, sch.encoding, sch.data))
@@ -216,13 +221,30 @@ def corrupt_input(recording, path, edit):
                 d = json.loads(data)
                 edit(d)
                 data, first = json.dumps(d).encode(), False
+            elif ch.topic == "/hydra/frame" and frame_edit is not None:
+                d = json.loads(data)
+                frame_edit(d)
+                data, frame_edit = json.dumps(d).encode(), None
             w.add_message(ids[ch.topic], log_time=msg.log_time, data=data, publish_time=msg.publish_time)
         w.finish()
     return path
 
 
-def _jpeg_frame(d):
+def _jpeg_frame(d):  # inline, as recordings from before frames were stored once per file
+    d["history"][0].pop("frame")
     d["history"][0]["image"] = base64.b64encode(b"\xff\xd8\xff" + b"0" * 20).decode()
+
+
+def recorded_frames(path, topic="/hydra/frame"):
+    """digest -> the frame message (JSON) of each frame in ``path``, in file order."""
+    with open(path, "rb") as fh:
+        return {d["digest"]: d for d in (json.loads(m.data) for _, _, m in
+                                         make_reader(fh).iter_messages(topics=[topic], log_time_order=False))}
+
+
+def _other_pixels(recording):
+    frames = list(recorded_frames(recording[0]).values())
+    return lambda d: d.update(image=frames[-1]["image"])
 
 
 @pytest.mark.parametrize("case, expected", [
@@ -232,6 +254,12 @@ def _jpeg_frame(d):
     ("image_size", "frames are 16x16 px but the checkpoint takes 64x64 (image_size)"),
     ("bad_pose", "history[1].pose[0]: expected a finite number"),
     ("jpeg_frame", "history[0].image: expected a PNG image (lossless)"),
+    ("no_frames", "plan at log time"),
+    ("bad_digest", "history[0].frame: expected a frame digest (32 lowercase hex digits)"),
+    ("other_frame", "history[0].frame: frame 0123456789abcdef0123456789abcdef is missing: expected a "
+                    "/hydra/frame message with this digest earlier in the same file"),
+    ("tampered_frame", "history[0].frame: frame "),
+    ("bad_frame_message", "frame at log time"),
     ("out_exists", "the file exists: expected a new file"),
     ("bad_iterations", "iterations=0 is invalid: expected an integer >= 1"),
 ])
@@ -251,6 +279,19 @@ def test_bad_input_is_a_clear_exit_2(case, expected, recording, tmp_path, capsys
         args[0] = corrupt_input(recording, tmp_path / "c.mcap", lambda d: d["history"][1].update(pose=[float("nan"), 0, 0]))
     elif case == "jpeg_frame":
         args[0] = corrupt_input(recording, tmp_path / "c.mcap", _jpeg_frame)
+    elif case == "no_frames":  # a frame the plan references is not in the file
+        args[0] = corrupt_input(recording, tmp_path / "c.mcap", lambda d: None,
+                                topics=("/hydra/plan_input", "/hydra/plan_stats"))
+    elif case == "bad_digest":
+        args[0] = corrupt_input(recording, tmp_path / "c.mcap", lambda d: d["history"][0].update(frame="abc"))
+    elif case == "other_frame":
+        args[0] = corrupt_input(recording, tmp_path / "c.mcap",
+                                lambda d: d["history"][0].update(frame="0123456789abcdef" * 2))
+    elif case == "tampered_frame":  # the first frame's pixels are another frame's
+        args[0] = corrupt_input(recording, tmp_path / "c.mcap", lambda d: None, frame_edit=_other_pixels(recording))
+    elif case == "bad_frame_message":
+        args[0] = corrupt_input(recording, tmp_path / "c.mcap", lambda d: None,
+                                frame_edit=lambda d: d.update(shape=[3, 16]))
     elif case == "out_exists":
         (tmp_path / "o.mcap").write_bytes(b"keep")
         args += ["--out-mcap", tmp_path / "o.mcap"]
@@ -259,6 +300,12 @@ def test_bad_input_is_a_clear_exit_2(case, expected, recording, tmp_path, capsys
     assert run(*args) == 2
     err = capsys.readouterr().err
     assert err.startswith("hydra-replay: error: ") and expected in err and "Traceback" not in err, err
+    if case == "no_frames":  # names the plan and the digest
+        assert "/hydra/plan_input: history[0].frame: frame " in err and " is missing" in err, err
+    if case == "tampered_frame":
+        assert "do not hash to the digest" in err, err
+    if case == "bad_frame_message":
+        assert "/hydra/frame: shape: expected [3, S, S]" in err, err
     if case == "out_exists":
         assert (tmp_path / "o.mcap").read_bytes() == b"keep"
 
@@ -284,10 +331,106 @@ def test_plan_input_decode_names_the_bad_field(recording, edit, field):
     f, _ = recording
     with open(f, "rb") as fh:
         _, _, msg = next(make_reader(fh).iter_messages(topics=["/hydra/plan_input"]))
+    frames = {d: base64.b64decode(m["image"]) for d, m in recorded_frames(f).items()}
     good = json.loads(msg.data)
-    plan_input.decode(good)  # the recorded one decodes
+    plan_input.decode(good, frames)  # the recorded one decodes
     bad = json.loads(msg.data)
     edit(bad)
     with pytest.raises(WireError) as e:
-        plan_input.decode(bad)
+        plan_input.decode(bad, frames)
     assert e.value.field == field
+
+
+def inline_frames(recording, path):
+    """The recording as written before frames were stored once per file: each plan input carries
+    its frames inline (PNG base64 ``image``), no /hydra/frame channel."""
+    frames = {d: m["image"] for d, m in recorded_frames(recording[0]).items()}
+
+    def inline(d):
+        for h in d["history"]:
+            h["image"] = frames[h.pop("frame")] if h.get("frame") else None
+        g = d["goal"].pop("image_frame", None)
+        d["goal"]["image"] = frames[g] if g else None
+
+    f, _ = recording
+    with open(f, "rb") as src, open(path, "wb") as dst:
+        w = Writer(dst)
+        w.start()
+        ids = {}
+        for sch, ch, msg in make_reader(src).iter_messages(topics=["/hydra/plan_input", "/hydra/plan_stats"],
+                                                           log_time_order=False):
+            if ch.topic not in ids:
+                ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding,
+                                                   w.register_schema(sch.name, sch.encoding, sch.data))
+            data = msg.data
+            if ch.topic == "/hydra/plan_input":
+                d = json.loads(data)
+                inline(d)
+                data = json.dumps(d).encode()
+            w.add_message(ids[ch.topic], log_time=msg.log_time, data=data, publish_time=msg.publish_time)
+        w.finish()
+    return path
+
+
+def test_recordings_with_inline_frames_still_replay(recording, tmp_path):
+    f, n = recording
+    old, out = inline_frames(recording, tmp_path / "inline.mcap"), tmp_path / "inline.json"
+    assert run(old, "--checkpoint", "preset:tiny", "--json", out) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["plans"]) == n and doc["summary"]["end_distance_m"]["max"] < 1e-5
+
+
+def sliding_plans(client, n_plans, k=3, seed=0):
+    """Plan calls over a sliding window of one stream (what a Drive session's plans see): plan i
+    on frames i..i+k-1. Returns how many distinct frames they saw."""
+    rng = np.random.default_rng(seed)
+    t0 = time.monotonic() - 0.25 * (n_plans + k)
+    stream = [observation(t0 + 0.25 * j, rng.integers(0, 255, (16, 16, 3), dtype=np.uint8), (0.1 * j, 0.0, 0.0),
+                          (0.3, 0.0)) for j in range(n_plans + k - 1)]
+    for i in range(n_plans):
+        client.plan(stream[i:i + k], goal_xy=(2.0, 0.0), iterations=2, candidates=4, seed=i + 1)
+    return len(stream)
+
+
+def test_sliding_window_frames_stored_once_and_replayed(tmp_path):
+    d = tmp_path / "rec"
+    srv = ServerThread(load_model("preset:tiny", "cpu").model, record_dir=str(d))
+    client = HydraClient(srv.address, timeout=TIMEOUT, robot_id="sw")
+    try:
+        distinct = sliding_plans(client, 12)
+    finally:
+        client.close()
+        srv.stop(grace=1.0)
+    (f,) = d.glob("hydra-*.mcap")
+    with open(f, "rb") as fh:
+        counts = Counter(ch.topic for _, ch, _ in make_reader(fh).iter_messages())
+    assert counts["/hydra/plan_input"] == 12 and counts["/hydra/frame"] == distinct == 14  # not 12 x 3
+    out = tmp_path / "sw.json"
+    assert run(f, "--checkpoint", "preset:tiny", "--json", out) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["plans"]) == 12 and doc["summary"]["end_distance_m"]["max"] < 1e-5
+
+
+def test_a_rotated_file_replays_on_its_own(tmp_path):
+    """Past the size cap the next file writes again the frames its plans need: the last file alone
+    replays every plan it holds."""
+    d = tmp_path / "rec"
+    srv = ServerThread(load_model("preset:tiny", "cpu").model, record_dir=str(d), record_max_mb=0.012,
+                       record_max_files=20)
+    client = HydraClient(srv.address, timeout=TIMEOUT, robot_id="rot")
+    try:
+        sliding_plans(client, 10)
+    finally:
+        client.close()
+        srv.stop(grace=1.0)
+    files = sorted(d.glob("hydra-*.mcap"), key=lambda p: int(p.stem.rsplit("-", 1)[1]))
+    assert len(files) >= 2
+    with open(files[-1], "rb") as fh:
+        held = sum(1 for _ in make_reader(fh).iter_messages(topics=["/hydra/plan_input"]))
+    out = tmp_path / "last.json"
+    assert held >= 1 and run(files[-1], "--checkpoint", "preset:tiny", "--json", out) == 0
+    doc = json.loads(out.read_text())
+    assert len(doc["plans"]) == held and doc["summary"]["end_distance_m"]["max"] < 1e-5
+    # ... and all of them together, each file on its own table of frames.
+    assert run(*files, "--checkpoint", "preset:tiny", "--json", out) == 0
+    assert len(json.loads(out.read_text())["plans"]) == 10

@@ -7,21 +7,30 @@ file the server never finished (no footer: it stopped mid-file) is read front to
 where it ends; every plan before that was flushed whole. Plans are read as they are replayed,
 one in memory at a time. Everything read is checked (:func:`.plan_input.decode` for the inputs,
 here for the answers) and bounded: message sizes, the number of plans; JSON only.
+
+Frames are stored once per file (``/hydra/frame``, each before the first plan input that
+references it by digest). Reading a file front to back keeps a table digest -> PNG of the last
+:data:`.plan_input.MAX_FRAMES` (1024) frames written or used, least recently used out first (at
+most ~150 MB at 224 px): the recorder never counts on more (it writes a frame again past it). The
+table starts empty with each file, as each file was written to stand alone. A plan input whose
+frame is not in the table (a file cut or edited) is an error naming the plan and the digest.
+Recordings from before (each plan's frames inline) read as they did.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 from ..serving import plan_input as _input
 
-__all__ = ["RecordedPlan", "RecordingError", "Recording", "INPUT_TOPIC", "STATS_TOPIC", "MAX_PLANS"]
+__all__ = ["RecordedPlan", "RecordingError", "Recording", "INPUT_TOPIC", "STATS_TOPIC", "FRAME_TOPIC", "MAX_PLANS"]
 
-INPUT_TOPIC, STATS_TOPIC = "/hydra/plan_input", "/hydra/plan_stats"
+INPUT_TOPIC, STATS_TOPIC, FRAME_TOPIC = "/hydra/plan_input", "/hydra/plan_stats", "/hydra/frame"
 # Plans one replay reads at most: a day of one robot's Drive at 4 Hz is ~350 k; a replay of that
 # many is a batch job, not this tool. Past it the rest of the file is left unread.
 MAX_PLANS = 100_000
@@ -105,11 +114,12 @@ def _reader(f):
         return NonSeekingReader(f), False
 
 
-def _topics(reader, whole: bool, path: Path) -> tuple[str, str]:
-    """The plan-input topic of the file (``/hydra/plan_input``, or one with a prefix) and its stats topic."""
+def _topics(reader, whole: bool, path: Path) -> tuple[str, str, str]:
+    """The plan-input topic of the file (``/hydra/plan_input``, or one with a prefix), its stats
+    topic and its frame topic."""
     summary = reader.get_summary() if whole else None
     if summary is None or not summary.channels:
-        return INPUT_TOPIC, STATS_TOPIC  # no summary (cut short): look for the plain names
+        return INPUT_TOPIC, STATS_TOPIC, FRAME_TOPIC  # no summary (cut short): look for the plain names
     topics = {c.topic for c in summary.channels.values()}
     inputs = sorted(t for t in topics if t.endswith(_SUFFIX))
     if INPUT_TOPIC in topics:
@@ -121,7 +131,7 @@ def _topics(reader, whole: bool, path: Path) -> tuple[str, str]:
     if len(inputs) > 1:
         raise RecordingError(f"{path.name}: several plan-input channels ({', '.join(inputs)}): expected one")
     prefix = inputs[0][:-len(_SUFFIX)]
-    return inputs[0], prefix + STATS_TOPIC
+    return inputs[0], prefix + STATS_TOPIC, prefix + FRAME_TOPIC
 
 
 class Recording:
@@ -141,7 +151,7 @@ class Recording:
         self.topics = [self._check(p) for p in self.paths]
 
     @staticmethod
-    def _check(p: Path) -> tuple[str, str]:
+    def _check(p: Path) -> tuple[str, str, str]:
         from mcap.exceptions import McapError
 
         if not p.is_file():
@@ -160,19 +170,27 @@ class Recording:
         from mcap.exceptions import EndOfFile, McapError
 
         n = 0
-        for p, (input_topic, stats_topic) in zip(self.paths, self.topics):
+        for p, (input_topic, stats_topic, frame_topic) in zip(self.paths, self.topics):
             # A plan's two messages share a log time and are read one after the other; a few
             # waiting halves at most (the rest of a plan cut short).
             pending: dict[int, dict] = {}
+            frames = _Frames()  # each file stands alone
             with open(p, "rb") as f:
                 reader, whole = _reader(f)
                 try:
-                    # File order: the order the plans were written in, one after the other.
-                    for _, channel, msg in reader.iter_messages(topics=[input_topic, stats_topic],
+                    # File order: the order the plans were written in, one after the other; a
+                    # plan's new frames before its input.
+                    for _, channel, msg in reader.iter_messages(topics=[input_topic, stats_topic, frame_topic],
                                                                 log_time_order=False):
                         t = msg.log_time
+                        if channel.topic == frame_topic:
+                            frames.add(msg.data, f"{p.name}: frame at log time {t}: {frame_topic}")
+                            continue
                         half = pending.setdefault(t, {})
-                        half["inputs" if channel.topic == input_topic else "stats"] = msg.data
+                        if channel.topic == input_topic:
+                            half["inputs"] = self._inputs(p.name, t, msg.data, frames)
+                        else:
+                            half["stats"] = msg.data
                         if len(half) == 2:
                             del pending[t]
                             yield self._plan(p.name, t, half)
@@ -189,23 +207,60 @@ class Recording:
             self.skipped += len(pending)
 
     @staticmethod
-    def _plan(name: str, t: int, half: dict) -> RecordedPlan:
-        where = f"{name}: plan at log time {t}"
-        data = half["inputs"]
+    def _inputs(name: str, t: int, data: bytes, frames: "_Frames") -> tuple[dict, dict[str, bytes]]:
+        """A plan input's JSON and the frames it references that the file held before it."""
+        where = f"{name}: plan at log time {t}: {INPUT_TOPIC}"
         if len(data) > _input.MAX_INPUT_BYTES:
-            raise _input.field_error(f"{where}: {INPUT_TOPIC}", f"{len(data)} bytes exceeds the limit of "
-                                                                f"{_input.MAX_INPUT_BYTES}")
+            raise _input.field_error(where, f"{len(data)} bytes exceeds the limit of {_input.MAX_INPUT_BYTES}")
         try:
             msg = json.loads(data)
         except (ValueError, UnicodeDecodeError) as e:
-            raise _input.field_error(f"{where}: {INPUT_TOPIC}", f"not JSON: {e}") from None
+            raise _input.field_error(where, f"not JSON: {e}") from None
+        return msg, frames.used(_input.frame_refs(msg))
+
+    @staticmethod
+    def _plan(name: str, t: int, half: dict) -> RecordedPlan:
+        where = f"{name}: plan at log time {t}"
+        msg, frames = half["inputs"]
         from ..serving.wire import WireError as E
 
         try:
-            inputs = _input.decode(msg)
+            inputs = _input.decode(msg, frames)
         except E as e:
             raise E(f"{where}: {INPUT_TOPIC}: {e.field}", e.message) from None
         s = _stats(half["stats"], f"{where}: {STATS_TOPIC}")
         return RecordedPlan(file=name, log_time_ns=int(t), inputs=inputs, robot_id=s["robot_id"], poses=s["poses"],
                             actions=s["actions"], cost=s["cost"], timing_ms=s["timing_ms"],
                             iterations_done=s["iterations_done"], iterations_requested=s["iterations_requested"])
+
+
+class _Frames:
+    """The frames of one file read so far: digest -> PNG bytes, the last ``MAX_FRAMES`` added or used."""
+
+    def __init__(self):
+        self.table: OrderedDict[str, bytes] = OrderedDict()
+
+    def add(self, data: bytes, where: str) -> None:
+        from ..serving.wire import WireError as E
+
+        if len(data) > _input.MAX_INPUT_BYTES:
+            raise _input.field_error(where, f"{len(data)} bytes exceeds the limit of {_input.MAX_INPUT_BYTES}")
+        try:
+            digest, png = _input.decode_frame(json.loads(data))
+        except (ValueError, UnicodeDecodeError) as e:
+            if isinstance(e, E):
+                raise E(f"{where}: {e.field}", e.message) from None
+            raise _input.field_error(where, f"not JSON: {e}") from None
+        self.table[digest] = png
+        self.table.move_to_end(digest)
+        while len(self.table) > _input.MAX_FRAMES:
+            self.table.popitem(last=False)
+
+    def used(self, digests: list[str]) -> dict[str, bytes]:
+        """The PNGs of ``digests`` the table holds (each now the most recently used)."""
+        out = {}
+        for d in digests:
+            if d in self.table:
+                self.table.move_to_end(d)
+                out[d] = self.table[d]
+        return out

@@ -3,10 +3,17 @@
 Per plan, as JSON (schema ``hydra.PlanInput``):
 
 - ``history``: the decoded observations exactly as the planner got them (1..K, oldest first):
-  ``stamp``, ``image`` (the S x S uint8 RGB frame the planner used, PNG then base64: lossless),
+  ``stamp``, ``frame`` (the digest of the S x S uint8 RGB frame the planner used; null = none),
   ``pose`` (odometry frame) and ``action`` (a_{t-1}); a missing reading is null.
 - ``goal``: the planning Goal in the robot frame at the newest observation (``frame`` =
-  ``base_link``): ``position`` or ``path``, the goal ``image`` (PNG) and ``visible``.
+  ``base_link``): ``position`` or ``path``, the goal image's digest (``image_frame``) and ``visible``.
+
+Frames are stored once per file: each distinct frame is a ``/hydra/frame`` message (schema
+``hydra.Frame``: ``digest``, ``image`` = PNG then base64, lossless, and ``shape`` [3, S, S]),
+written before the first plan that references it (consecutive Drive plans share K-1 of their K
+frames). The digest (:func:`frame_digest`) is blake2b, 16 bytes, hex, over the frame's shape and
+raw uint8 bytes. Recordings from before this (the PNG inline as ``image``, ``goal.image``) are
+still read.
 - ``planner`` (the registry name) and ``options`` (the registry overrides the request set; null =
   the planner's default), ``constraints``, the request's ``seed`` (0 = none), ``budget_ms``, and
   ``generator_state``: the random generator's state when the plan started (base64), so the same
@@ -14,10 +21,11 @@ Per plan, as JSON (schema ``hydra.PlanInput``):
 - ``precision``, and the model's ``image_size``, ``context_length`` and ``horizon``.
 
 Planning side: :func:`capture` copies arrays only (K frames of S*S*3 bytes and a few small ones).
-:func:`encode` (PNG, base64) runs on the recorder thread. :func:`decode` reads a record back
-from a file that may come from anywhere: JSON only, every field checked and bounded (counts,
-sizes, finite numbers within the wire's limits), images through the wire's own PNG checks; an
-error names the field.
+:func:`encode`, :func:`frame_digest` and :func:`encode_frame` (PNG, base64) run on the recorder
+thread. :func:`decode` and :func:`decode_frame` read records back from a file that may come from
+anywhere: JSON only, every field checked and bounded (counts, sizes, finite numbers within the
+wire's limits, digests 32 hex digits), images through the wire's own PNG checks, and a frame's
+pixels must hash to the digest the plan references; an error names the field.
 """
 
 from __future__ import annotations
@@ -25,13 +33,16 @@ from __future__ import annotations
 import base64
 import binascii
 import dataclasses
+import hashlib
 import math
+import re
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-__all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES"]
+__all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "frame_digest", "encode_frame", "decode_frame",
+           "frame_refs", "SCHEMA", "FRAME_SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES", "MAX_FRAMES"]
 
 FRAME = "base_link"
 # A history longer than this is no model's context (the paper's K is 8).
@@ -39,6 +50,12 @@ MAX_HISTORY = 64
 # One record at most: K = 64 PNG frames of 4096^2 would be far more, but no model sees such frames
 # (S is 224 at most in every preset); a larger message is refused before it is parsed.
 MAX_INPUT_BYTES = 64 << 20
+# Frames a reader keeps (digest -> PNG, least recently used out first), and so the most a writer
+# may count as already in the file: well above K x robots (8 x 16 = 128). At 224 px a PNG frame is
+# at most ~150 kB (noise; a camera's compresses better), so the reader's table stays under ~150 MB.
+MAX_FRAMES = 1024
+_DIGEST_BYTES = 16
+_DIGEST = re.compile(r"[0-9a-f]{%d}" % (2 * _DIGEST_BYTES))
 # torch's CPU generator (mt19937) state: exactly this many bytes.
 _GENERATOR_STATE_BYTES = 5056
 _OPTIONS = ("iterations", "candidates", "horizon", "omega", "weights")
@@ -53,13 +70,18 @@ SCHEMA = {
         "budget_ms": _NULLABLE_NUMBER, "precision": {"type": "string"},
         "image_size": {"type": "integer"}, "context_length": {"type": "integer"}, "horizon": {"type": "integer"},
         "history": {"type": "array", "items": {"type": "object", "properties": {
-            "stamp": {"type": "number"}, "image": {"type": ["string", "null"]},
+            "stamp": {"type": "number"}, "frame": {"type": ["string", "null"]},
             "pose": {"type": ["array", "null"]}, "action": {"type": ["array", "null"]}}}},
         "goal": {"type": "object", "properties": {
             "frame": {"type": "string"}, "position": {"type": ["array", "null"]},
-            "path": {"type": ["array", "null"], "items": _POINT}, "image": {"type": ["string", "null"]},
+            "path": {"type": ["array", "null"], "items": _POINT}, "image_frame": {"type": ["string", "null"]},
             "visible": {"type": "boolean"}}},
     },
+}
+FRAME_SCHEMA = {
+    "type": "object",
+    "properties": {"digest": {"type": "string"}, "image": {"type": "string"},
+                   "shape": {"type": "array", "items": {"type": "integer"}}},
 }
 
 
@@ -175,19 +197,43 @@ def _list(a: np.ndarray | None):
     return None if a is None else np.asarray(a, dtype=np.float64).tolist()
 
 
-def encode(p: PlanInput) -> dict:
-    """The JSON message (:data:`SCHEMA`). Floats go out as Python floats: JSON keeps them exactly."""
+def frame_digest(image: np.ndarray) -> str:
+    """blake2b (16 bytes, hex) over a uint8 frame's shape and raw bytes: what a plan references it by."""
+    a = np.ascontiguousarray(image, dtype=np.uint8)
+    h = hashlib.blake2b(",".join(map(str, a.shape)).encode() + b":", digest_size=_DIGEST_BYTES)
+    h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+def encode_frame(digest: str, image: np.ndarray) -> dict:
+    """The ``/hydra/frame`` message (:data:`FRAME_SCHEMA`) of one frame."""
+    return {"digest": digest, "image": _png(image), "shape": [int(n) for n in image.shape]}
+
+
+def encode(p: PlanInput) -> tuple[dict, list[tuple[str, np.ndarray]]]:
+    """(the JSON message (:data:`SCHEMA`), the distinct frames it references as (digest, image),
+    oldest first, the goal image last): the frames go out as ``/hydra/frame`` messages before it,
+    unless the file has them already. Floats go out as Python floats: JSON keeps them exactly."""
+    frames: dict[str, np.ndarray] = {}
+
+    def ref(image):
+        if image is None:
+            return None
+        d = frame_digest(image)
+        frames.setdefault(d, image)
+        return d
+
     return {
         "rpc": p.rpc, "request_id": p.request_id, "planner": p.planner, "options": p.options,
         "constraints": p.constraints, "seed": p.seed,
         "generator_state": None if p.generator_state is None else base64.b64encode(p.generator_state).decode("ascii"),
         "budget_ms": p.budget_ms, "precision": p.precision, "image_size": p.image_size,
         "context_length": p.context_length, "horizon": p.horizon,
-        "history": [{"stamp": s, "image": _png(im), "pose": _list(pose), "action": _list(a)}
+        "history": [{"stamp": s, "frame": ref(im), "pose": _list(pose), "action": _list(a)}
                     for s, im, pose, a in zip(p.stamps, p.images, p.poses, p.actions)],
         "goal": {"frame": FRAME, "position": _list(p.goal_position), "path": _list(p.goal_path),
-                 "image": _png(p.goal_image), "visible": p.goal_visible},
-    }
+                 "image_frame": ref(p.goal_image), "visible": p.goal_visible},
+    }, list(frames.items())
 
 
 # --- decoding (hydra-replay: untrusted input) ------------------------------------------------------
@@ -242,13 +288,8 @@ def _number(x, field: str) -> float:
     return float(x)
 
 
-def _image(b64, size: int, field: str) -> np.ndarray | None:
-    from hydra_client._proto import hydra_pb2
-
-    from .wire import decode_image
-
-    if b64 is None:
-        return None
+def _png_bytes(b64, field: str) -> bytes:
+    """Base64 text of a PNG -> its bytes (checked: base64, the PNG signature)."""
     if not isinstance(b64, str):
         raise _bad(field, f"expected base64 PNG text, got {type(b64).__name__}")
     try:
@@ -257,7 +298,70 @@ def _image(b64, size: int, field: str) -> np.ndarray | None:
         raise _bad(field, "not valid base64") from None
     if not data.startswith(b"\x89PNG\r\n\x1a\n"):
         raise _bad(field, "expected a PNG image (lossless), got another format")
+    return data
+
+
+def _png_image(data: bytes, size: int, field: str) -> np.ndarray:
+    from hydra_client._proto import hydra_pb2
+
+    from .wire import decode_image
+
     return decode_image(hydra_pb2.Image(encoded=data), size, field).numpy().copy()
+
+
+def _image(b64, size: int, field: str) -> np.ndarray | None:
+    return None if b64 is None else _png_image(_png_bytes(b64, field), size, field)
+
+
+def _digest(v, field: str) -> str:
+    if not isinstance(v, str) or not _DIGEST.fullmatch(v):
+        raise _bad(field, f"expected a frame digest ({2 * _DIGEST_BYTES} lowercase hex digits), got "
+                          f"{str(v)[:40]!r}")
+    return v
+
+
+def _picture(d: dict, inline: str, ref: str, size: int, field: str, frames) -> np.ndarray | None:
+    """One frame of a record: by digest (``ref``, looked up in ``frames``) or, in a recording from
+    before frames were stored once per file, inline (``inline``: base64 PNG)."""
+    if d.get(ref) is None:
+        return _image(d.get(inline), size, f"{field}.{inline}")
+    f = f"{field}.{ref}"
+    if d.get(inline) is not None:
+        raise _bad(field, f"both {inline} (inline PNG) and {ref} (a digest): expected one")
+    digest = _digest(d[ref], f)
+    png = None if frames is None else frames.get(digest)
+    if png is None:
+        raise _bad(f, f"frame {digest} is missing: expected a /hydra/frame message with this digest earlier in "
+                      f"the same file (the file was cut or edited, or more than {MAX_FRAMES} frames were in use)")
+    image = _png_image(png, size, f)
+    if frame_digest(image) != digest:
+        raise _bad(f, f"frame {digest}: its pixels do not hash to the digest")
+    return image
+
+
+def frame_refs(msg) -> list[str]:
+    """The frame digests a parsed ``/hydra/plan_input`` message references (strings only; what is
+    malformed is left to :func:`decode`, which names it)."""
+    if not isinstance(msg, dict):
+        return []
+    items = msg.get("history") if isinstance(msg.get("history"), list) else []
+    refs = [h.get("frame") for h in items[:MAX_HISTORY] if isinstance(h, dict)]
+    if isinstance(msg.get("goal"), dict):
+        refs.append(msg["goal"].get("image_frame"))
+    return [r for r in refs if isinstance(r, str)]
+
+
+def decode_frame(msg) -> tuple[str, bytes]:
+    """A ``/hydra/frame`` message (parsed JSON) -> (its digest, the PNG's bytes); a ``WireError``
+    names the bad field. The pixels are decoded, and checked against the digest, when a plan uses them."""
+    if not isinstance(msg, dict):
+        raise _bad("frame", f"expected a JSON object, got {type(msg).__name__}")
+    digest = _digest(msg.get("digest"), "digest")
+    shape = _get(msg, "shape", "", list)
+    if len(shape) != 3 or shape[0] != 3 or not all(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 4096
+                                                   for n in shape) or shape[1] != shape[2]:
+        raise _bad("shape", f"expected [3, S, S] with S in 1..4096, got {str(shape)[:40]}")
+    return digest, _png_bytes(_get(msg, "image", "", str), "image")
 
 
 def _options(d, field: str) -> dict:
@@ -306,9 +410,10 @@ def _constraints(d, field: str) -> dict | None:
     return dict(d)
 
 
-def decode(msg: dict) -> PlanInput:
+def decode(msg: dict, frames=None) -> PlanInput:
     """A ``/hydra/plan_input`` message (parsed JSON) -> :class:`PlanInput`; a ``WireError`` names
-    the first bad field."""
+    the first bad field. ``frames`` maps a digest to its PNG's bytes (:func:`decode_frame`): the
+    frames the file holds before the message."""
     from ..model.precision import PRECISIONS
     from ..planning.registry import FOLLOWERS, PLANNERS
     from .wire import MAX_COORDINATE_M, MAX_ODOMETRY, MAX_PATH_POINTS, MAX_SPEED, finite
@@ -341,7 +446,7 @@ def decode(msg: dict) -> PlanInput:
         stamps.append(finite(f"{f}.stamp", _number(_get(h, "stamp", f, (int, float)), f"{f}.stamp")))
         if i and not stamps[-1] > stamps[-2]:
             raise _bad(f"{f}.stamp", "stamps must strictly increase (oldest first)")
-        images.append(_image(h.get("image"), size, f"{f}.image"))
+        images.append(_picture(h, "image", "frame", size, f, frames))
         p, a = h.get("pose"), h.get("action")
         poses.append(None if p is None else _vector(p, 3, f"{f}.pose", MAX_ODOMETRY))
         actions.append(None if a is None else _vector(a, 2, f"{f}.action", MAX_SPEED))
@@ -365,4 +470,4 @@ def decode(msg: dict) -> PlanInput:
         budget_ms=None if budget is None else float(budget), precision=precision, image_size=size,
         context_length=_int(msg, "context_length", "", 1, MAX_HISTORY), horizon=_int(msg, "horizon", "", 1, 1000),
         stamps=stamps, images=images, poses=poses, actions=actions, goal_position=position, goal_path=path,
-        goal_image=_image(goal.get("image"), size, "goal.image"), goal_visible=visible)
+        goal_image=_picture(goal, "image", "image_frame", size, "goal", frames), goal_visible=visible)

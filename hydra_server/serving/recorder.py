@@ -12,12 +12,21 @@ channel             schema                    what
                                               low, red high); the winner thick and blue
 /hydra/plan_stats   hydra.PlanStats (JSON)    actions, the winner's poses, cost terms,
                                               timing: plottable
+/hydra/frame        hydra.Frame (JSON)        a frame a plan input references, once per
+                                              file: its digest, PNG (lossless) and shape
 /hydra/plan_input   hydra.PlanInput (JSON)    what the plan was computed from: the K
-                                              frames as the planner saw them (PNG,
-                                              lossless), poses, last actions, stamps,
+                                              frames as the planner saw them (by
+                                              digest), poses, last actions, stamps,
                                               goal, planner, options, seed and generator
                                               state (:mod:`.plan_input`; ``hydra-replay``)
 ==================  ========================  ==========================================
+
+Frames are stored once per file: consecutive Drive plans share K-1 of their K frames, so a plan
+writes as ``/hydra/frame`` (before its ``/hydra/plan_input``, at the same log time) only the
+frames not yet in the current file. The recorder thread keeps the digests written to the current
+file; a new file starts with none (every file stands alone: a rotated file writes again the
+frames its plans need), and past :data:`.plan_input.MAX_FRAMES` digests the set starts over
+(frames written again; never more than a reader keeps). A frame that fits is never left out.
 
 The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
 frames and a few small ones; JPEG and PNG encoding and writing happen on the recorder's own
@@ -58,7 +67,8 @@ __all__ = ["PlanRecord", "Recorder", "plan_record", "write_mcap", "CHANNELS", "F
 log = logging.getLogger(__name__)
 
 FRAME = _input.FRAME  # the robot frame at the newest observation: what every planned pose is in
-CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats", "/hydra/plan_input")
+CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats", "/hydra/plan_input",
+            "/hydra/frame")
 _STATS_SCHEMA = {
     "type": "object",
     "properties": {
@@ -190,10 +200,13 @@ class _McapFiles:
         self.camera = channels.CompressedImageChannel(names[0], context=self.context)
         self.robot = channels.SceneUpdateChannel(names[1], context=self.context)
         self.candidates = channels.SceneUpdateChannel(names[2], context=self.context)
-        self.stats, self.inputs = (foxglove.Channel(name, context=self.context, schema=foxglove.Schema(
+        self.stats, self.inputs, self.frames = (foxglove.Channel(name, context=self.context, schema=foxglove.Schema(
             name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()), message_encoding="json")
             for name, schema_name, schema in ((names[3], "hydra.PlanStats", _STATS_SCHEMA),
-                                              (names[4], "hydra.PlanInput", _input.SCHEMA)))
+                                              (names[4], "hydra.PlanInput", _input.SCHEMA),
+                                              (names[5], "hydra.Frame", _input.FRAME_SCHEMA)))
+        # The digests of the frames in the current file (this thread's only): a frame is written once.
+        self.written_frames: set[str] = set()
         self.writer = None
         self.file = None
         self.path: Path | None = None
@@ -205,6 +218,7 @@ class _McapFiles:
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.single or self.directory / f"hydra-{self.start}-{self.index}.mcap"
         self.index += 1
+        self.written_frames.clear()  # a file of its own: it holds every frame its plans reference
         # No compression threads of its own: the planner's cores stay the planner's.
         options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
                                    compression_threads=0)
@@ -289,13 +303,25 @@ class _McapFiles:
                         "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
                         "candidates": int(len(costs))}, log_time=t)
         if r.inputs is not None:
-            self.inputs.log(_input.encode(r.inputs), log_time=t)
+            self._log_inputs(r.inputs, t)
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
         # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
         if self.writer is not None:
             self.writer.flush()
             if self.file.tell() >= self.max_bytes:
                 self.close()  # the next record opens the next file
+
+    def _log_inputs(self, inputs: _input.PlanInput, t: int) -> None:
+        """The plan input, after the frames it references that the file does not hold yet."""
+        msg, frames = _input.encode(inputs)
+        seen = self.written_frames
+        if len(seen) + len(frames) > _input.MAX_FRAMES:
+            seen.clear()  # start over (before this plan: a reader keeps at least this many)
+        for digest, image in frames:
+            if digest not in seen:
+                self.frames.log(_input.encode_frame(digest, image), log_time=t)
+                seen.add(digest)
+        self.inputs.log(msg, log_time=t)
 
 
 def write_mcap(path: str | os.PathLike, records, *, prefix: str = "") -> int:
