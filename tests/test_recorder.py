@@ -210,15 +210,15 @@ def sliding_records(n_plans, k=3, size=16, seed=0):
     return frames, out
 
 
-@pytest.mark.parametrize("cap", [None, 8])
+@pytest.mark.parametrize("cap", [None, ("MAX_FRAMES", 8), ("MAX_FRAME_BYTES", 6000)])
 def test_sliding_window_frames_stored_once(tmp_path, monkeypatch, cap):
     """20 plans over a sliding window of 3 frames: 22 frame messages, not 60; past the cap on
-    digests (here 8) the writer starts over and writes frames again, and the reader still
-    resolves every plan's frames exactly."""
+    digests (here 8) or on their bytes (here about 5 frames) the writer starts over and writes
+    frames again, and the reader, on the same caps, still resolves every plan's frames exactly."""
     from hydra_server.benchmarking.recording import Recording
 
     if cap is not None:
-        monkeypatch.setattr(plan_input, "MAX_FRAMES", cap)
+        monkeypatch.setattr(plan_input, *cap)
     frames, records = sliding_records(20)
     path = tmp_path / "s.mcap"
     assert recorder_mod.write_mcap(path, records) == 20
@@ -325,3 +325,21 @@ def test_cli_flags():
                                         "--record-max-files", "3"]))
     assert (cfg.record_dir, cfg.record_max_mb, cfg.record_max_files) == ("/tmp/r", 8, 3)
     assert ServerConfig().record_dir is None
+
+
+def test_frames_beyond_the_readers_table_are_a_clear_error(tmp_path, monkeypatch):
+    """A file that counts on more frames than a reader keeps (a writer with a larger table): the
+    plan that needs an evicted frame is an error naming the plan and the digest."""
+    from hydra_server.benchmarking.recording import Recording
+    from hydra_server.serving.wire import WireError
+
+    _, records = sliding_records(6)
+    path = tmp_path / "s.mcap"
+    recorder_mod.write_mcap(path, records)
+    monkeypatch.setattr(plan_input, "MAX_FRAMES", 2)  # fewer than one plan's 3 frames
+    with pytest.raises(WireError) as e:
+        list(Recording([path]))
+    digest = json.loads(next(m.data for _, ch, m in read(path, log_time_order=False)
+                             if ch.topic == "/hydra/frame"))["digest"]
+    assert e.value.field == f"s.mcap: plan at log time {records[0].log_time_ns}: /hydra/plan_input: history[0].frame"
+    assert f"frame {digest} is missing" in e.value.message and "2 frames" in e.value.message

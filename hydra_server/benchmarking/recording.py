@@ -10,8 +10,9 @@ here for the answers) and bounded: message sizes, the number of plans; JSON only
 
 Frames are stored once per file (``/hydra/frame``, each before the first plan input that
 references it by digest). Reading a file front to back keeps a table digest -> PNG of the last
-:data:`.plan_input.MAX_FRAMES` (1024) frames written or used, least recently used out first (at
-most ~150 MB at 224 px): the recorder never counts on more (it writes a frame again past it). The
+:data:`.plan_input.MAX_FRAMES` (1024) frames written or used, least recently used out first
+(~150 MB of PNG at 224 px on noise; at most :data:`.plan_input.MAX_FRAME_BYTES`, 256 MiB, and a
+frame at most 16 MiB): the recorder never counts on more (it writes a frame again past it). The
 table starts empty with each file, as each file was written to stand alone. A plan input whose
 frame is not in the table (a file cut or edited) is an error naming the plan and the digest.
 Recordings from before (each plan's frames inline) read as they did.
@@ -235,26 +236,30 @@ class Recording:
 
 
 class _Frames:
-    """The frames of one file read so far: digest -> PNG bytes, the last ``MAX_FRAMES`` added or used."""
+    """The frames of one file read so far: digest -> PNG bytes, the last ``MAX_FRAMES`` added or
+    used (``MAX_FRAME_BYTES`` at most)."""
 
     def __init__(self):
         self.table: OrderedDict[str, bytes] = OrderedDict()
+        self.bytes = 0
 
     def add(self, data: bytes, where: str) -> None:
         from ..serving.wire import WireError as E
 
-        if len(data) > _input.MAX_INPUT_BYTES:
-            raise _input.field_error(where, f"{len(data)} bytes exceeds the limit of {_input.MAX_INPUT_BYTES}")
+        limit = 2 * _input.MAX_FRAME_PNG_BYTES  # the PNG as base64 and a few fields
+        if len(data) > limit:
+            raise _input.field_error(where, f"{len(data)} bytes exceeds the limit of {limit}")
         try:
             digest, png = _input.decode_frame(json.loads(data))
         except (ValueError, UnicodeDecodeError) as e:
             if isinstance(e, E):
                 raise E(f"{where}: {e.field}", e.message) from None
             raise _input.field_error(where, f"not JSON: {e}") from None
+        self.bytes += len(png) - len(self.table.get(digest, b""))
         self.table[digest] = png
         self.table.move_to_end(digest)
-        while len(self.table) > _input.MAX_FRAMES:
-            self.table.popitem(last=False)
+        while len(self.table) > _input.MAX_FRAMES or self.bytes > _input.MAX_FRAME_BYTES:
+            self.bytes -= len(self.table.popitem(last=False)[1])
 
     def used(self, digests: list[str]) -> dict[str, bytes]:
         """The PNGs of ``digests`` the table holds (each now the most recently used)."""

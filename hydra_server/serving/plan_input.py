@@ -42,7 +42,8 @@ import cv2
 import numpy as np
 
 __all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "frame_digest", "encode_frame", "decode_frame",
-           "frame_refs", "SCHEMA", "FRAME_SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES", "MAX_FRAMES"]
+           "frame_refs", "SCHEMA", "FRAME_SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES", "MAX_FRAMES",
+           "MAX_FRAME_BYTES", "MAX_FRAME_PNG_BYTES"]
 
 FRAME = "base_link"
 # A history longer than this is no model's context (the paper's K is 8).
@@ -52,8 +53,13 @@ MAX_HISTORY = 64
 MAX_INPUT_BYTES = 64 << 20
 # Frames a reader keeps (digest -> PNG, least recently used out first), and so the most a writer
 # may count as already in the file: well above K x robots (8 x 16 = 128). At 224 px a PNG frame is
-# at most ~150 kB (noise; a camera's compresses better), so the reader's table stays under ~150 MB.
+# at most ~150 kB (noise; a camera's compresses better), so 1024 of them are under ~150 MB; the
+# table's bytes are capped as well (a file may come from anywhere), and the writer counts against
+# the same cap (its base64 text, more than the PNG).
 MAX_FRAMES = 1024
+MAX_FRAME_BYTES = 256 << 20
+# One frame's PNG at most (a 2048 x 2048 noise frame is 12.6 MB; presets are 224 px at most).
+MAX_FRAME_PNG_BYTES = 16 << 20
 _DIGEST_BYTES = 16
 _DIGEST = re.compile(r"[0-9a-f]{%d}" % (2 * _DIGEST_BYTES))
 # torch's CPU generator (mt19937) state: exactly this many bytes.
@@ -332,7 +338,8 @@ def _picture(d: dict, inline: str, ref: str, size: int, field: str, frames) -> n
     png = None if frames is None else frames.get(digest)
     if png is None:
         raise _bad(f, f"frame {digest} is missing: expected a /hydra/frame message with this digest earlier in "
-                      f"the same file (the file was cut or edited, or more than {MAX_FRAMES} frames were in use)")
+                      f"the same file (the file was cut or edited, or its frames in use outgrew a reader's table: "
+                      f"{MAX_FRAMES} frames, {MAX_FRAME_BYTES >> 20} MiB)")
     image = _png_image(png, size, f)
     if frame_digest(image) != digest:
         raise _bad(f, f"frame {digest}: its pixels do not hash to the digest")
@@ -361,7 +368,10 @@ def decode_frame(msg) -> tuple[str, bytes]:
     if len(shape) != 3 or shape[0] != 3 or not all(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= 4096
                                                    for n in shape) or shape[1] != shape[2]:
         raise _bad("shape", f"expected [3, S, S] with S in 1..4096, got {str(shape)[:40]}")
-    return digest, _png_bytes(_get(msg, "image", "", str), "image")
+    png = _png_bytes(_get(msg, "image", "", str), "image")
+    if len(png) > MAX_FRAME_PNG_BYTES:
+        raise _bad("image", f"{len(png)} bytes exceeds the limit of {MAX_FRAME_PNG_BYTES}")
+    return digest, png
 
 
 def _options(d, field: str) -> dict:

@@ -25,8 +25,10 @@ Frames are stored once per file: consecutive Drive plans share K-1 of their K fr
 writes as ``/hydra/frame`` (before its ``/hydra/plan_input``, at the same log time) only the
 frames not yet in the current file. The recorder thread keeps the digests written to the current
 file; a new file starts with none (every file stands alone: a rotated file writes again the
-frames its plans need), and past :data:`.plan_input.MAX_FRAMES` digests the set starts over
-(frames written again; never more than a reader keeps). A frame that fits is never left out.
+frames its plans need), and past :data:`.plan_input.MAX_FRAMES` digests (or
+:data:`.plan_input.MAX_FRAME_BYTES`) the set starts over: frames are written again, so a file
+never counts on more than a reader keeps. Live view gets the same messages (a viewer that joins
+late has only the frames written since).
 
 The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
 frames and a few small ones; frame digests, JPEG and PNG encoding and writing happen on the
@@ -205,8 +207,9 @@ class _McapFiles:
             for name, schema_name, schema in ((names[3], "hydra.PlanStats", _STATS_SCHEMA),
                                               (names[4], "hydra.PlanInput", _input.SCHEMA),
                                               (names[5], "hydra.Frame", _input.FRAME_SCHEMA)))
-        # The digests of the frames in the current file (this thread's only): a frame is written once.
-        self.written_frames: set[str] = set()
+        # The frames in the current file (this thread's only), digest -> the bytes a reader keeps of
+        # it at most (its base64 text): a frame is written once.
+        self.written_frames: dict[str, int] = {}
         self.writer = None
         self.file = None
         self.path: Path | None = None
@@ -315,12 +318,15 @@ class _McapFiles:
         """The plan input, after the frames it references that the file does not hold yet."""
         msg, frames = _input.encode(inputs)
         seen = self.written_frames
-        if len(seen) + len(frames) > _input.MAX_FRAMES:
-            seen.clear()  # start over (before this plan: a reader keeps at least this many)
-        for digest, image in frames:
-            if digest not in seen:
-                self.frames.log(_input.encode_frame(digest, image), log_time=t)
-                seen.add(digest)
+        new = {d: _input.encode_frame(d, im) for d, im in frames if d not in seen}
+        if (len(seen) + len(new) > _input.MAX_FRAMES
+                or sum(seen.values()) + sum(len(m["image"]) for m in new.values()) > _input.MAX_FRAME_BYTES):
+            # Start over, before this plan: what a file counts on stays within what a reader keeps.
+            seen.clear()
+            new = {d: new.get(d) or _input.encode_frame(d, im) for d, im in frames}
+        for digest, m in new.items():
+            self.frames.log(m, log_time=t)
+            seen[digest] = len(m["image"])
         self.inputs.log(msg, log_time=t)
 
 
