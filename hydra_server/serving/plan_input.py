@@ -7,6 +7,11 @@ Per plan, as JSON (schema ``hydra.PlanInput``):
   ``pose`` (odometry frame) and ``action`` (a_{t-1}); a missing reading is null.
 - ``goal``: the planning Goal in the robot frame at the newest observation (``frame`` =
   ``base_link``): ``position`` or ``path``, the goal image's digest (``image_frame``) and ``visible``.
+- ``planner`` (the registry name) and ``options`` (the registry overrides the request set; null =
+  the planner's default), ``constraints``, the request's ``seed`` (0 = none), ``budget_ms``, and
+  ``generator_state``: the random generator's state when the plan started (base64), so the same
+  checkpoint draws the same noise again and replays the recorded plan.
+- ``precision``, and the model's ``image_size``, ``context_length`` and ``horizon``.
 
 Frames are stored once per file: each distinct frame is a ``/hydra/frame`` message (schema
 ``hydra.Frame``: ``digest``, ``image`` = PNG then base64, lossless, and ``shape`` [3, S, S]),
@@ -14,11 +19,6 @@ written before the first plan that references it (consecutive Drive plans share 
 frames). The digest (:func:`frame_digest`) is blake2b, 16 bytes, hex, over the frame's shape and
 raw uint8 bytes. Recordings from before this (the PNG inline as ``image``, ``goal.image``) are
 still read.
-- ``planner`` (the registry name) and ``options`` (the registry overrides the request set; null =
-  the planner's default), ``constraints``, the request's ``seed`` (0 = none), ``budget_ms``, and
-  ``generator_state``: the random generator's state when the plan started (base64), so the same
-  checkpoint draws the same noise again and replays the recorded plan.
-- ``precision``, and the model's ``image_size``, ``context_length`` and ``horizon``.
 
 Planning side: :func:`capture` copies arrays only (K frames of S*S*3 bytes and a few small ones).
 :func:`encode`, :func:`frame_digest` and :func:`encode_frame` (PNG, base64) run on the recorder

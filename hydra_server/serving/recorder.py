@@ -32,11 +32,11 @@ late has only the frames written since).
 
 The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
 frames and a few small ones; frame digests, JPEG and PNG encoding and writing happen on the
-recorder's own thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x 147 kB = 75 MB at
-224 px). A full queue drops the record (counted), so a slow disk never stalls a plan. Files
-rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in the directory,
-earlier runs' included (oldest deleted), so the disk used stays bounded across restarts. A writer
-error disables recording with one logged error; replies never notice.
+recorder's own thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x
+147 kB = 75 MB at 224 px). A full queue drops the record (counted), so a slow disk never stalls
+a plan. Files rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in
+the directory, earlier runs' included (oldest deleted), so the disk used stays bounded across
+restarts. A writer error disables recording with one logged error; replies never notice.
 
 So that a plan can be replayed draw for draw, an unseeded request is planned, while recording,
 with a fresh randomly seeded CPU generator instead of torch's global one (what a seeded request
