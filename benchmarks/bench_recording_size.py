@@ -85,9 +85,12 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
+        write_s = None
         if args.synthetic:
             size, k = args.synthetic, args.context
+            t0 = time.perf_counter()
             _synthetic(d, size, k, args.plans)
+            write_s = time.perf_counter() - t0  # the recorder thread's work: encoding and writing
         else:
             size, k = _served(d, args.checkpoint, args.plans)
         files = sorted(Path(d).glob("hydra-*.mcap"))
@@ -102,9 +105,11 @@ def main(argv=None) -> int:
     out = {"source": f"synthetic {size} px" if args.synthetic else args.checkpoint, "image_size": size,
            "context_length": k, "plans": plans, "files": len(files), "bytes_on_disk": on_disk,
            "bytes_per_plan": on_disk / plans, "messages": dict(count),
-           "message_bytes_per_plan": {t: b / plans for t, b in sorted(per_topic.items())}}
+           "message_bytes_per_plan": {t: b / plans for t, b in sorted(per_topic.items())},
+           "write_ms_per_plan": None if write_s is None else write_s / plans * 1e3}
     print(f"{out['source']}: {plans} plans, S = {size}, K = {k}: {on_disk / plans / 1e3:.1f} kB per plan on disk "
-          f"({on_disk} bytes in {len(files)} file(s))")
+          f"({on_disk} bytes in {len(files)} file(s))"
+          + ("" if write_s is None else f"; written in {write_s / plans * 1e3:.1f} ms per plan"))
     for t, b in out["message_bytes_per_plan"].items():
         print(f"  {t}: {count[t]} messages, {b / 1e3:.1f} kB per plan")
     if args.json:
