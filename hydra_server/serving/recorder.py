@@ -12,20 +12,31 @@ channel             schema                    what
                                               low, red high); the winner thick and blue
 /hydra/plan_stats   hydra.PlanStats (JSON)    actions, the winner's poses, cost terms,
                                               timing: plottable
+/hydra/frame        hydra.Frame (JSON)        a frame a plan input references, once per
+                                              file: its digest, PNG (lossless) and shape
 /hydra/plan_input   hydra.PlanInput (JSON)    what the plan was computed from: the K
-                                              frames as the planner saw them (PNG,
-                                              lossless), poses, last actions, stamps,
+                                              frames as the planner saw them (by
+                                              digest), poses, last actions, stamps,
                                               goal, planner, options, seed and generator
                                               state (:mod:`.plan_input`; ``hydra-replay``)
 ==================  ========================  ==========================================
 
+Frames are stored once per file: consecutive Drive plans share K-1 of their K frames, so a plan
+writes as ``/hydra/frame`` (before its ``/hydra/plan_input``, at the same log time) only the
+frames not yet in the current file. The recorder thread keeps the digests written to the current
+file; a new file starts with none (every file stands alone: a rotated file writes again the
+frames its plans need), and past :data:`.plan_input.MAX_FRAMES` digests (or
+:data:`.plan_input.MAX_FRAME_BYTES`) the set starts over: frames are written again, so a file
+never counts on more than a reader keeps. Live view gets the same messages (a viewer that joins
+late has only the frames written since).
+
 The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
-frames and a few small ones; JPEG and PNG encoding and writing happen on the recorder's own
-thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x 147 kB = 75 MB at
-224 px). A full queue drops the record (counted), so a slow disk never stalls a plan. Files
-rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in the directory,
-earlier runs' included (oldest deleted), so the disk used stays bounded across restarts. A writer
-error disables recording with one logged error; replies never notice.
+frames and a few small ones; frame digests, JPEG and PNG encoding and writing happen on the
+recorder's own thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x
+147 kB = 75 MB at 224 px). A full queue drops the record (counted), so a slow disk never stalls
+a plan. Files rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in
+the directory, earlier runs' included (oldest deleted), so the disk used stays bounded across
+restarts. A writer error disables recording with one logged error; replies never notice.
 
 So that a plan can be replayed draw for draw, an unseeded request is planned, while recording,
 with a fresh randomly seeded CPU generator instead of torch's global one (what a seeded request
@@ -58,7 +69,8 @@ __all__ = ["PlanRecord", "Recorder", "plan_record", "write_mcap", "CHANNELS", "F
 log = logging.getLogger(__name__)
 
 FRAME = _input.FRAME  # the robot frame at the newest observation: what every planned pose is in
-CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats", "/hydra/plan_input")
+CHANNELS = ("/hydra/camera", "/hydra/robot", "/hydra/candidates", "/hydra/plan_stats", "/hydra/plan_input",
+            "/hydra/frame")
 _STATS_SCHEMA = {
     "type": "object",
     "properties": {
@@ -190,10 +202,14 @@ class _McapFiles:
         self.camera = channels.CompressedImageChannel(names[0], context=self.context)
         self.robot = channels.SceneUpdateChannel(names[1], context=self.context)
         self.candidates = channels.SceneUpdateChannel(names[2], context=self.context)
-        self.stats, self.inputs = (foxglove.Channel(name, context=self.context, schema=foxglove.Schema(
+        self.stats, self.inputs, self.frames = (foxglove.Channel(name, context=self.context, schema=foxglove.Schema(
             name=schema_name, encoding="jsonschema", data=json.dumps(schema).encode()), message_encoding="json")
             for name, schema_name, schema in ((names[3], "hydra.PlanStats", _STATS_SCHEMA),
-                                              (names[4], "hydra.PlanInput", _input.SCHEMA)))
+                                              (names[4], "hydra.PlanInput", _input.SCHEMA),
+                                              (names[5], "hydra.Frame", _input.FRAME_SCHEMA)))
+        # The frames in the current file (this thread's only), digest -> the bytes a reader keeps of
+        # it at most (its base64 text): a frame is written once.
+        self.written_frames: dict[str, int] = {}
         self.writer = None
         self.file = None
         self.path: Path | None = None
@@ -205,6 +221,7 @@ class _McapFiles:
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.single or self.directory / f"hydra-{self.start}-{self.index}.mcap"
         self.index += 1
+        self.written_frames.clear()  # a file of its own: it holds every frame its plans reference
         # No compression threads of its own: the planner's cores stay the planner's.
         options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
                                    compression_threads=0)
@@ -289,13 +306,28 @@ class _McapFiles:
                         "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
                         "candidates": int(len(costs))}, log_time=t)
         if r.inputs is not None:
-            self.inputs.log(_input.encode(r.inputs), log_time=t)
+            self._log_inputs(r.inputs, t)
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
         # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
         if self.writer is not None:
             self.writer.flush()
             if self.file.tell() >= self.max_bytes:
                 self.close()  # the next record opens the next file
+
+    def _log_inputs(self, inputs: _input.PlanInput, t: int) -> None:
+        """The plan input, after the frames it references that the file does not hold yet."""
+        msg, frames = _input.encode(inputs)
+        seen = self.written_frames
+        new = {d: _input.encode_frame(d, im) for d, im in frames if d not in seen}
+        if (len(seen) + len(new) > _input.MAX_FRAMES
+                or sum(seen.values()) + sum(len(m["image"]) for m in new.values()) > _input.MAX_FRAME_BYTES):
+            # Start over, before this plan: what a file counts on stays within what a reader keeps.
+            seen.clear()
+            new = {d: new.get(d) or _input.encode_frame(d, im) for d, im in frames}
+        for digest, m in new.items():
+            self.frames.log(m, log_time=t)
+            seen[digest] = len(m["image"])
+        self.inputs.log(msg, log_time=t)
 
 
 def write_mcap(path: str | os.PathLike, records, *, prefix: str = "") -> int:
