@@ -29,6 +29,7 @@ from hydra_server.model.hydra import HydraModel  # noqa: E402
 
 WAIT = 15.0      # upper bound of any wait for something that must happen (slow CI), seconds
 LINK_TIMEOUT = 0.5
+KEEPALIVE_DEAD_S = 1.8  # below the earliest a stalled link's keepalive ping can time out
 TICK = 1 / 40    # the robot's control period
 
 
@@ -152,11 +153,19 @@ def test_stalled_link_stops_within_deadman_bound_then_resumes(proxy, drives, rec
     t_zero = d.robot.first_zero_after(t_fault)  # the first tick at 0: at most one tick past t_bound
     record_property("stall_to_zero_s", round(t_zero - t_fault, 3))
     record_property("stall_bound_s", round(t_bound - t_fault, 3))
-    assert d.stats().deadman_stops >= 1 and d.stats().reconnects == reconnects  # the stream was kept
+    checked = time.monotonic() - t_fault
+    st = d.stats()
+    assert st.deadman_stops >= 1
+    # A short stall keeps the stream. A longer one is, rightly, declared dead by HTTP/2 keepalive
+    # (DEFAULT_CHANNEL_OPTIONS: a ping each second, 2 s to answer; as early as 2 s after the
+    # stall if a ping was in flight), and the session reconnects: a loaded CI machine can reach
+    # this line that late.
+    if checked < KEEPALIVE_DEAD_S:
+        assert st.reconnects == reconnects, (checked, st)
 
     proxy.unstall()
     t_heal = time.monotonic()
-    d.wait_moving(arrived=t_heal, n=1)  # the same stream survived the stall: plans flow again
+    d.wait_moving(arrived=t_heal, n=1)  # plans flow again once the link heals
     assert d.robot.first_moving_after(t_heal) is not None
     d.assert_never_executed()
 
