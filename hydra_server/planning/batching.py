@@ -69,13 +69,18 @@ def batchable_model(model: HydraModel) -> bool:
     return getattr(model, "runtime", "torch") == "torch"
 
 
+def _stack(ts: list[torch.Tensor]) -> torch.Tensor:
+    """torch.cat along the batch axis; a single tensor as it is (a plan alone copies nothing)."""
+    return ts[0] if len(ts) == 1 else torch.cat(ts)
+
+
 def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, float]]:
     """One VAE pass over every call's frames that need it, one encoder pass of batch R."""
     t0 = time.perf_counter()
     need = [i for i, c in enumerate(calls) if c.latents is None]
     latents = [c.latents for c in calls]
     if need:
-        imgs = torch.cat([calls[i].images for i in need])  # (n, K, 3, S, S)
+        imgs = _stack([calls[i].images for i in need])  # (n, K, 3, S, S)
         enc = model.encode_images(imgs)  # (n, K, C, h, w)
         for j, i in enumerate(need):
             latents[i] = enc[j:j + 1]
@@ -86,11 +91,11 @@ def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, fl
         ms = [getattr(c, name) for c in calls]
         if all(m is None for m in ms):
             return None
-        return torch.cat([torch.ones(1, K, dtype=torch.bool, device=c.poses.device) if m is None else m
-                          for c, m in zip(calls, ms)])  # (R, K)
+        return _stack([torch.ones(1, K, dtype=torch.bool, device=c.poses.device) if m is None else m
+                       for c, m in zip(calls, ms)])  # (R, K)
 
-    ctx = model.encode_history(torch.cat(latents), torch.cat([c.poses for c in calls]),
-                               torch.cat([c.actions for c in calls]), mask("image_valid"), mask("pose_valid"),
+    ctx = model.encode_history(_stack(latents), _stack([c.poses for c in calls]),
+                               _stack([c.actions for c in calls]), mask("image_valid"), mask("pose_valid"),
                                mask("action_valid"))  # (R, H*P, d)
     kv = model.memory_kv(ctx)  # per layer (R, heads, L, hd)
     vae_s = (t1 - t0) if need else 0.0
@@ -125,12 +130,17 @@ def _decode(model: HydraModel, calls: list[DecodeCall]) -> list[Intents]:
     return [_slice(out, r * B, (r + 1) * B) for r in range(len(calls))]
 
 
+def _answer(model: HydraModel, calls: list[Any]) -> list[Any]:
+    """One pass for calls of one kind (a group from :func:`_groups`, or a single call)."""
+    if isinstance(calls[0], EncodeCall):
+        return _encode(model, calls)
+    if isinstance(calls[0], DecodeCall):
+        return _decode(model, calls)
+    raise TypeError(f"a planner yielded {type(calls[0]).__name__}: expected EncodeCall or DecodeCall")
+
+
 def _answer_alone(model: HydraModel, call: Any) -> Any:
-    if isinstance(call, EncodeCall):
-        return _encode(model, [call])[0]
-    if isinstance(call, DecodeCall):
-        return model.decode_intents(call.memory, call.queries, call.forbidden_pose, call.forbidden_action)
-    raise TypeError(f"a planner yielded {type(call).__name__}: expected EncodeCall or DecodeCall")
+    return _answer(model, [call])[0]
 
 
 def run_alone(model: HydraModel, steps: Steps) -> Any:
@@ -194,12 +204,7 @@ def run_batched(model: HydraModel, steps: list[Steps],
             for group in _groups(calls):
                 batch = [calls[i] for i in group]
                 try:
-                    if isinstance(batch[0], EncodeCall):
-                        answers = _encode(model, batch)
-                    elif isinstance(batch[0], DecodeCall):
-                        answers = _decode(model, batch)
-                    else:
-                        raise TypeError(f"a planner yielded {type(batch[0]).__name__}: expected EncodeCall or DecodeCall")
+                    answers = _answer(model, batch)
                 except Exception:  # noqa: BLE001 -- find out whose call it was
                     answers = None
                 for j, i in enumerate(group):
