@@ -81,10 +81,11 @@ def test_quick_run_roofline_and_flop_crosscheck(quick_report):
     for name, c in rf["components"].items():
         assert c["analytic"] == pytest.approx(c["counted"], rel=0.25), name
     assert rf["roofline_ratio"] == pytest.approx(rf["plan_time_ms_p50"] / rf["roofline_ms"])
-    # The search's decoder passes: iterations 1.. only (iteration 0 reuses the prior's decode).
+    # The search's decoder passes: two per iteration from 1 (Site 1's query, the rollouts' pass for the
+    # image terms), one at iteration 0 (it reuses the prior's decode, then decodes its rollouts).
     se = quick_report["stages"]["search"]
-    per_pass = rf["analytic"]["search_decoder_per_iteration"]
-    assert se["decoder_flops"] == per_pass * (len(se["iterations"]) - 1)
+    per_iter = rf["analytic"]["search_decoder_per_iteration"]
+    assert se["decoder_flops"] == per_iter * (len(se["iterations"]) - 1) + per_iter // 2
 
 
 def test_quick_run_sweep_concurrency_client(quick_report):
@@ -176,8 +177,9 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
         planner.plan(history, Goal(position=[3.0, 0.0]))
     assert not any(name in vars(m) for name in probe.methods)
     names = [c.name for c in probe.calls]
-    # The prior's query and one per perturbed iteration: iteration 0 reuses the prior's decode.
-    assert names.count("intent_queries") == 2 and names.count("decode_intents") == 2
+    # The prior's query, one per perturbed iteration (iteration 0 reuses the prior's decode), and one
+    # per iteration for the image terms of the candidates' own rollouts.
+    assert names.count("intent_queries") == 4 and names.count("decode_intents") == 4
     assert names.count("encode_images") == 1
     with pytest.raises(RuntimeError, match="call pattern"):
         dlp_stages(probe.calls, probe.calls[0].t0, probe.calls[-1].t1, iterations=5)

@@ -127,7 +127,8 @@ def _roofline(model, planner, history, goal, dev, seed: int, *, iterations: int,
     counted = _count_plan(model, planner, history, goal, seed)
     cs = counted["stages"]
     an = dlp_plan_flops(model.config, iterations=counted["iterations_done"], candidates=candidates,
-                        horizon=horizon, image_goal=image_goal, vae_flops=cs["vae_encode"])
+                        horizon=horizon, image_goal=image_goal, vae_flops=cs["vae_encode"],
+                        executed_pass=planner.config.safety_from == "executed")
     components = {k: {"analytic": an[k], "counted": cs[k]}
                   for k in ("vae_encode", "history_encode", "prior_decode", "search", "flow_decode")}
     mm = matmul_gflops(dev, matmul_n, matmul_repeats, matmul_dtype)
@@ -332,8 +333,11 @@ def run_bench(preset: str, device: str = "cpu", repeats: int = 5, planners=PLANN
                     st["gflops"] = comp["analytic"] / (st["ms"] * 1e6) if st["ms"] > 0 else None
                     st["pct_of_matmul"] = 100 * st["gflops"] / roof["matmul_gflops"] if st["gflops"] else None
                 se = rep["stages"]["search"]
-                # Iteration 0 reuses the prior's decode: decoder passes only from iteration 1 on.
-                dec = roof["analytic"]["search_decoder_per_iteration"] * max(len(se["iterations"]) - 1, 0)
+                # Iteration 0 reuses the prior's decode: its only pass is the rollouts' pass for the
+                # image terms (DLPConfig.safety_from="executed"); later iterations add Site 1's pass.
+                per_iter = roof["analytic"]["search_decoder_per_iteration"]
+                first = per_iter // 2 if dlp.config.safety_from == "executed" else 0
+                dec = first + per_iter * max(len(se["iterations"]) - 1, 0)
                 se["decoder_flops"] = dec
                 se["decoder_gflops"] = dec / (se["decoder_ms"] * 1e6) if se["decoder_ms"] > 0 else None
                 se["decoder_pct_of_matmul"] = (100 * se["decoder_gflops"] / roof["matmul_gflops"]

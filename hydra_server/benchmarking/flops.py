@@ -145,11 +145,13 @@ def pointwise_flow_flops(c, rows: int, data_dim: int, depth: int, nfe: int) -> i
 
 
 def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_goal: bool = False,
-                   vae_flops: int = 0, flow_decode: bool = False) -> dict[str, int]:
+                   vae_flops: int = 0, flow_decode: bool = False, executed_pass: bool = True) -> dict[str, int]:
     """Matmul FLOPs of one DLP plan, per component, in the order the planner runs them.
 
     Iteration 0 reuses the prior's decoder output (Alg. 1's unperturbed first pass) and only
     rolls its candidates out; each later iteration adds a query and a decoder pass.
+    ``executed_pass`` (DLPConfig.safety_from="executed"): every iteration, 0 included, decodes its
+    candidates' rollouts once more (a query and a decoder pass) for the image terms.
     ``image_goal``: the goal view is visible and weighted, so every iteration also decodes the
     candidates' image codes with the deterministic image head. ``vae_flops``: the VAE encode of
     the history frames (see :func:`vae_encode_flops`), added as its own component.
@@ -158,12 +160,15 @@ def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_g
     N, B, h = iterations, candidates, horizon
     enc = encoder_flops(c)["total"]
     prior = decoder_pass_flops(c, 1, h)["total"] + deterministic_flops(c, 1, h)
+    passes = 2 if executed_pass else 1  # decoder passes of an iteration after the first
     rollout = deterministic_flops(c, B, h) + (deterministic_flops(c, B, h, image=True) if image_goal else 0)
-    per_iter = query_flops(c, B, h) + decoder_pass_flops(c, B, h)["total"] + rollout
+    one_pass = query_flops(c, B, h) + decoder_pass_flops(c, B, h)["total"]
+    first = rollout + (one_pass if executed_pass else 0)
+    per_iter = passes * one_pass + rollout
     flow = (pointwise_flow_flops(c, h, 3, c.pose_flow_depth, c.nfe_pose) if flow_decode else 0)
     parts = {"vae_encode": int(vae_flops), "history_encode": enc + memory_kv_flops(c), "prior_decode": prior,
-             "search": rollout + max(N - 1, 0) * per_iter, "search_per_iteration": per_iter,
-             "search_decoder_per_iteration": decoder_pass_flops(c, B, h)["total"], "flow_decode": flow}
+             "search": first + max(N - 1, 0) * per_iter, "search_per_iteration": per_iter,
+             "search_decoder_per_iteration": passes * decoder_pass_flops(c, B, h)["total"], "flow_decode": flow}
     parts["model_total"] = parts["history_encode"] + prior + parts["search"] + flow
     parts["total"] = parts["model_total"] + parts["vae_encode"]
     return parts

@@ -146,10 +146,15 @@ def dlp_stages(calls: list[Call], t_start: float, t_end: float, iterations: int)
     queries = [c for c in calls if c.name == "intent_queries"]
     flows = [c for c in calls if c.name in ("flow_decode_pose", "flow_decode_action")]
     rollouts = [c for c in calls if c.name == "decode_deterministic" and queries and c.t0 > queries[0].t0]
-    if len(queries) != iterations or not rollouts:
-        raise RuntimeError(f"DLP call pattern changed: expected {iterations} intent_queries calls "
-                           f"(prior + one per iteration after the first) and the prior's rollout, got "
-                           f"{len(queries)} and {len(rollouts)}; update hydra_server.benchmarking.probe.dlp_stages")
+    # The prior's query, one per iteration after the first (Site 1), and with DLPConfig's
+    # safety_from="executed" one more per iteration (its candidates' rollouts decoded again).
+    per_iter = 2 if len(queries) == 2 * iterations else 1
+    if len(queries) != per_iter * iterations or not rollouts:
+        raise RuntimeError(f"DLP call pattern changed: expected {iterations} or {2 * iterations} intent_queries "
+                           f"calls (prior + one per iteration after the first [+ one per iteration]) and the "
+                           f"prior's rollout, got {len(queries)} and {len(rollouts)}; update "
+                           f"hydra_server.benchmarking.probe.dlp_stages")
+    queries = [queries[0]] + queries[per_iter::per_iter]  # the prior's, then each iteration's first
     prior_end = rollouts[0].t1
     if flows:
         f0, f1 = flows[0].t0, max(c.t1 for c in flows)

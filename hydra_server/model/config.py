@@ -6,13 +6,14 @@ this project fixes where the paper is silent (see ``docs/DESIGN.md`` §3).
 
 Presets (trainable parameters, VAE excluded; ``hydra-model-info --preset NAME`` prints them):
 
-=========  ===================  ==============================================================
-name       trainable params     use
-=========  ===================  ==============================================================
-``paper``  143.30 M             the paper's model (143.29 M in Table global_planning)
-``small``  ~8.8 M               trainable and servable on 2 CPU cores (64² images)
-``tiny``   ~0.3 M               unit tests: builds and runs a forward pass in milliseconds
-=========  ===================  ==============================================================
+============  ===================  ===========================================================
+name          trainable params     use
+============  ===================  ===========================================================
+``paper``     143.30 M             the paper's model (143.29 M in Table global_planning)
+``small``     ~8.45 M              trainable and servable on 2 CPU cores (64² images)
+``small-p4``  ~8.46 M              ``small`` with 4x4 latent patches: the CPU training preset
+``tiny``      ~0.3 M               unit tests: builds and runs a forward pass in milliseconds
+============  ===================  ===========================================================
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterable, get_type_hints
 
-__all__ = ["VAEConfig", "HydraConfig", "PRESETS", "get_preset", "preset_names"]
+__all__ = ["VAEConfig", "HydraConfig", "PRESETS", "get_preset", "preset_names", "parse_overrides"]
 
 
 def _check(cond: bool, name: str, value: Any, expected: str) -> None:
@@ -145,6 +146,24 @@ class HydraConfig:
     # codebook of a trained small model collapsed onto the intents' common direction. Checkpoints
     # whose config predates the field load with False (they were trained without it).
     image_vq_centering: bool = True
+    # What the image codebook's EMA is fitted on: "targets" = embeddings of the ground-truth future
+    # patches (.anchor), so every code is a future the data showed and C_vq can flag an unseen one;
+    # "intents" = the model's own intents (van den Oord et al.; the only form before this field, and
+    # what older checkpoints load with). Centring (above) applies to the "intents" form only: the
+    # ground-truth embedding is centred already.
+    image_codebook_fit: str = "targets"
+    # REPA-style anchor (App. "Learning Perspective"): 1 - cos(image intent, ground-truth embedding),
+    # summed over a step's P slots like the flow's squared norm, times this weight. REPA's lambda.
+    anchor_weight: float = 0.5
+    # Cross-entropy of the image logits (cos / a learned temperature) against the ground-truth
+    # future's code, summed over slots: makes C_ent the entropy of a fitted categorical (the paper:
+    # "each predicted future intent is a draw from a categorical"). 0 = fixed temperature, no CE.
+    image_code_ce_weight: float = 1.0
+    # Flow losses: "sum" = the paper's squared norm ||v - u||^2 over each prediction's values (a
+    # step's whole latent for the visual head, 3 pose / 2 action values), mean over predictions;
+    # "mean" = mean over elements (weighs 3 pose values like a frame's 256 latent values; older
+    # checkpoints).
+    flow_loss_reduction: str = "sum"
 
     # --- heads ----------------------------------------------------------------------------
     # Flow-matching heads' hidden width (paper: 512).
@@ -209,6 +228,17 @@ class HydraConfig:
         _check(self.image_codebook_size >= 2, "image_codebook_size", self.image_codebook_size, "at least 2")
         _check(isinstance(self.image_vq_centering, bool), "image_vq_centering", self.image_vq_centering,
                "true or false")
+        _check(self.image_codebook_fit in ("targets", "intents"), "image_codebook_fit", self.image_codebook_fit,
+               "'targets' or 'intents'")
+        _check(self.flow_loss_reduction in ("sum", "mean"), "flow_loss_reduction", self.flow_loss_reduction,
+               "'sum' or 'mean'")
+        for f in ("anchor_weight", "image_code_ce_weight"):
+            v = getattr(self, f)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, f, v, "a finite number >= 0")
+            _check(v == 0 or self.image_codebook_fit == "targets", f, v,
+                   "0 unless image_codebook_fit='targets' (it needs the ground-truth embedding)")
+        _check(self.image_codebook_fit == "intents" or self.code_dim >= self.patch_dim, "code_dim", self.code_dim,
+               f"at least the latent patch's {self.patch_dim} values with image_codebook_fit='targets'")
         for f in ("dropout", "attention_dropout", "history_pose_dropout", "history_action_dropout",
                   "p_unconditional"):
             v = getattr(self, f)
@@ -271,7 +301,9 @@ class HydraConfig:
         if unknown:
             raise ValueError(f"unknown model config field(s): {', '.join(unknown)}")
         d = dict(d)
-        d.setdefault("image_vq_centering", False)  # configs written before the field existed
+        # Configs written before these fields existed: what those checkpoints were trained with.
+        for key, value in LEGACY_DEFAULTS.items():
+            d.setdefault(key, value)
         if "vae" in d:
             v = d["vae"]
             if not isinstance(v, dict):
@@ -294,6 +326,11 @@ class HydraConfig:
     def replace(self, **changes: Any) -> "HydraConfig":
         return dataclasses.replace(self, **changes)
 
+
+# Fields added after checkpoints were first written, with the value those checkpoints mean.
+LEGACY_DEFAULTS: dict[str, Any] = {"image_vq_centering": False, "image_codebook_fit": "intents",
+                                   "anchor_weight": 0.0, "image_code_ce_weight": 0.0,
+                                   "flow_loss_reduction": "mean"}
 
 # Named presets. The paper preset is the dataclass default.
 PRESETS: dict[str, HydraConfig] = {
@@ -362,6 +399,11 @@ PRESETS: dict[str, HydraConfig] = {
     ),
 }
 
+# ``small`` with 4x4 latent patches (DiT's "/4"): P = 4 tokens a frame instead of 16, an 80-token
+# encoder sequence instead of 320, the same widths and depths: the preset the demo is trained with
+# on two CPU cores, where attention and the per-token layers dominate a step.
+PRESETS["small-p4"] = PRESETS["small"].replace(name="small-p4", patch_size=4)
+
 
 def preset_names() -> list[str]:
     return list(PRESETS)
@@ -372,3 +414,33 @@ def get_preset(name: str) -> HydraConfig:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}") from None
+
+
+# What each overridable field type's text must look like; a bool is spelled true or false.
+_OVERRIDE_KINDS: dict[type, str] = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> ``{field: value}`` of HydraConfig fields, each value parsed with its
+    field's type (an int, a float, ``true``/``false`` for a bool, a str as written); a later item
+    wins over an earlier one with the same key. ``name`` and ``vae`` come with the preset and are
+    not overridable. A ValueError names the bad item and what was expected (an unknown field, a
+    missing ``=``, a value not of the field's type). Ranges are checked where the values are used:
+    ``get_preset(name).replace(**parse_overrides(items))`` raises HydraConfig's own error naming
+    the field (``patch_size=3 is invalid: ...``)."""
+    types = get_type_hints(HydraConfig)
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{item!r}: expected KEY=VALUE")
+        kind = types.get(key)
+        if kind is None:
+            raise ValueError(f"{item}: unknown HydraConfig field {key!r}")
+        if key in ("name", "vae") or kind not in _OVERRIDE_KINDS:
+            raise ValueError(f"{item}: {key} is not overridable (it comes with the preset)")
+        try:
+            out[key] = {"true": True, "false": False}[text.lower()] if kind is bool else kind(text)
+        except (KeyError, ValueError):
+            raise ValueError(f"{item}: {key} expects {_OVERRIDE_KINDS[kind]}, got {text!r}") from None
+    return out

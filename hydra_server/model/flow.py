@@ -33,9 +33,16 @@ def flow_target(x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
     return x1 - x0
 
 
-def flow_matching_loss(v_pred: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
-    """L_flow = E || v_theta(psi_s, s, e_c) - (psi_1 - psi_0) ||^2, mean over elements."""
-    return F.mse_loss(v_pred, flow_target(x0, x1))
+def flow_matching_loss(v_pred: torch.Tensor, x0: torch.Tensor, x1: torch.Tensor,
+                       reduction: str = "mean") -> torch.Tensor:
+    """L_flow = E || v_theta(psi_s, s, e_c) - (psi_1 - psi_0) ||^2 over predictions (N, ...):
+    ``"sum"`` is the equation's squared norm over each prediction's values, averaged over the N
+    predictions; ``"mean"`` averages over elements too (the norm divided by the values a prediction has)."""
+    if reduction == "mean":
+        return F.mse_loss(v_pred, flow_target(x0, x1))
+    if reduction == "sum":
+        return (v_pred - flow_target(x0, x1)).pow(2).flatten(1).sum(1).mean()
+    raise ValueError(f"reduction={reduction!r} is invalid: expected 'sum' or 'mean'")
 
 
 def euler_integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x0: torch.Tensor,

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from .anchor import GroundTruthEmbedding
 from .config import HydraConfig
 from .flow import PointwiseFlowHead, VisualFlowHead
 from .normalizer import TargetNormalizer
@@ -82,7 +83,13 @@ class HydraModel(nn.Module):
         self.action_projection = nn.Linear(d, D)
         vq = dict(decay=c.ema_decay, commitment=c.commitment, temperature=c.vq_temperature,
                   dead_threshold=c.dead_code_threshold)
-        self.image_codebook = VectorQuantizer(c.image_codebook_size, D, centre=c.image_vq_centering, **vq)
+        fit_targets = c.image_codebook_fit == "targets"
+        self.image_codebook = VectorQuantizer(c.image_codebook_size, D, centre=c.image_vq_centering and not fit_targets,
+                                              fit_on=c.image_codebook_fit,
+                                              learn_temperature=c.image_code_ce_weight > 0, **vq)
+        # The frozen embedding of the ground-truth future the image codes are fitted on (.anchor).
+        self.image_target_embedding = (GroundTruthEmbedding(c.patch_dim, D, decay=c.ema_decay) if fit_targets
+                                       else None)
         self.pose_codebook = VectorQuantizer(c.pose_codebook_size, D, **vq)
         self.action_codebook = VectorQuantizer(c.action_codebook_size, D, **vq)
         # Deterministic heads: quantised code -> signal, trained with MSE (weight 0.1). The pose

@@ -16,6 +16,13 @@ pairwise cosine of 0.997, a quantisation error of 0.000 for every candidate and 
 to the data variance. Subtracting the running mean puts the spread, not the offset, on the sphere
 (centred intents of the same model: mean pairwise cosine 0.04). The mean is a buffer, frozen at
 inference, so planning sees the same matching as training.
+
+Fitted on ground-truth futures (``fit_on="targets"``): the EMA update and dead-code restarts use
+embeddings of the ground-truth future (:mod:`.anchor`) given to :meth:`VectorQuantizer.fit_targets`
+instead of the model's own intents, so every code is a future that was seen, and an intent with no
+near code (C_vq) is a future unlike any seen. With ``learn_temperature`` the logits' temperature is
+a trained parameter (the objective's cross-entropy against the ground-truth code calibrates it),
+so the entropy C_ent reads is that of a fitted categorical, not of a fixed cos / 0.1.
 """
 
 from __future__ import annotations
@@ -26,7 +33,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error", "spherical_kmeans"]
+__all__ = ["FIT_ON", "VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error", "spherical_kmeans"]
+
+
+# What the EMA codebook is fitted on: the model's own intents (van den Oord et al.), or embeddings of
+# the ground-truth futures (``fit_targets``).
+FIT_ON = ("intents", "targets")
 
 
 def cosine_logits(z_unit: torch.Tensor, codes_unit: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -89,12 +101,21 @@ class VQOutput:
 
 class VectorQuantizer(nn.Module):
     def __init__(self, num_codes: int, dim: int, *, decay: float, commitment: float, temperature: float,
-                 dead_threshold: float, centre: bool = False, eps: float = 1e-5):
+                 dead_threshold: float, centre: bool = False, fit_on: str = "intents",
+                 learn_temperature: bool = False, eps: float = 1e-5):
         super().__init__()
-        self.centre = centre
+        if fit_on not in FIT_ON:
+            raise ValueError(f"fit_on={fit_on!r} is invalid: expected one of {', '.join(FIT_ON)}")
+        self.centre, self.fit_on = centre, fit_on
         self.num_codes, self.dim = num_codes, dim
-        self.decay, self.beta, self.temperature = decay, commitment, temperature
+        self.decay, self.beta = decay, commitment
         self.dead_threshold, self.eps = dead_threshold, eps
+        if learn_temperature:
+            # log-parametrised so it stays positive; starts at the configured value.
+            self.log_temperature = nn.Parameter(torch.tensor(float(temperature)).log())
+        else:
+            self.log_temperature = None
+            self._temperature = float(temperature)
         # EMA state: buffers, not parameters (updated by running means, never by the optimiser).
         # Invariant: embedding = embedding_sum / usage wherever usage > 0. Usage starts at zero, so
         # the first training step restarts every unpicked code on the data.
@@ -106,6 +127,11 @@ class VectorQuantizer(nn.Module):
             # training batch sets it outright instead of averaging it in from zero.
             self.register_buffer("intent_mean", torch.zeros(dim))
             self.register_buffer("centre_ready", torch.zeros(()))
+
+    @property
+    def temperature(self) -> torch.Tensor | float:
+        """The logits' temperature: trained (a 0-dim tensor) or the configured constant."""
+        return self._temperature if self.log_temperature is None else self.log_temperature.exp()
 
     def codebook(self) -> torch.Tensor:
         """Unit-normalised codes (V, D)."""
@@ -138,10 +164,21 @@ class VectorQuantizer(nn.Module):
         e = book[codes]  # (..., D)
         commit = self.beta * (z_unit - e.detach()).pow(2).sum(-1).mean()
         quantized = z_unit + (e - z_unit).detach()  # straight-through estimator
-        if self.training and torch.is_grad_enabled():
+        if self.fit_on == "intents" and self.training and torch.is_grad_enabled():
             self._ema_update(z_unit.detach().reshape(-1, self.dim), codes.reshape(-1))
         return VQOutput(z=z_unit, logits=sim / self.temperature, codes=codes, quantized=quantized,
                         error=1.0 - best, commitment=commit)
+
+    @torch.no_grad()
+    def fit_targets(self, targets_unit: torch.Tensor) -> torch.Tensor:
+        """Ground-truth codes of unit target embeddings (..., D) -> (...) long: the nearest code
+        of each, after (in training, ``fit_on="targets"``) the EMA update on them."""
+        flat = targets_unit.detach().reshape(-1, self.dim).float()  # (N, D)
+        codes = (flat @ self.codebook().t()).argmax(dim=-1)  # (N,)
+        if self.fit_on == "targets" and self.training:
+            self._ema_update(flat, codes)
+            codes = (flat @ self.codebook().t()).argmax(dim=-1)  # against the updated (and restarted) codes
+        return codes.reshape(targets_unit.shape[:-1])
 
     @torch.no_grad()
     def _update_mean(self, flat: torch.Tensor) -> None:
@@ -156,6 +193,7 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def _ema_update(self, flat: torch.Tensor, codes: torch.Tensor) -> None:
+        flat = flat.to(self.embedding.dtype)  # the EMA state stays fp32 under bf16 autocast
         onehot = F.one_hot(codes, self.num_codes).to(flat.dtype)  # (N, V)
         counts = onehot.sum(0)  # (V,)
         sums = onehot.t() @ flat  # (V, D)

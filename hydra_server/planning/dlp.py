@@ -19,6 +19,10 @@ masked) and keep its logits for C_prior; then N iterations over B candidates:
   scores); its commands are the arcs through them (:func:`.kinematics.unicycle_actions`) and its
   action codes the codes nearest those commands, so C_prior scores the pose and action codes of
   the very motion the robot would execute, not an independent action draw.
+- The image terms (C_img, C_ent, C_vq) read a second decoder pass whose queries are each
+  candidate's own rollout and commands (``safety_from="executed"``): the future being judged is
+  the one of the path C_geo scores and the robot drives, not the Site-1 query's, which Site 2
+  moves away from.
 - Candidates are ranked by Eq. kpc, each term normalised (``KPCWeights.normalize``) on one
   scale for the whole search: iteration 0's own until a perturbed iteration exists, then that of
   iterations 0 and 1 together, on which iteration 0 is scored again; the global best wins; the intent moves with momentum toward the best
@@ -46,9 +50,14 @@ from .kinematics import integrate_unicycle, unicycle_actions
 from .noise import ema_gain, ema_smooth, gumbel_noise, gumbel_smoothing, gumbel_temperature, topk_gumbel_max
 from .types import Deadline, Goal, Plan
 
-__all__ = ["DLPConfig", "DiscreteLatentPlanner", "EXECUTE"]
+__all__ = ["DLPConfig", "DiscreteLatentPlanner", "EXECUTE", "SAFETY_FROM"]
 
 EXECUTE = ("scored", "flow")
+# Which decoder pass the image terms (C_img, C_ent, C_vq) read: "executed" decodes the candidates'
+# own rollouts (poses and the commands through them) once more, so the safety terms judge the
+# path C_geo scores and the robot drives; "query" reads the pass that proposed them (the Site-1
+# query's intended poses, or the prior's at iteration 0), one decoder pass fewer per iteration.
+SAFETY_FROM = ("executed", "query")
 
 
 @dataclass(frozen=True)
@@ -86,8 +95,13 @@ class DLPConfig:
     # plus a turning-radius heading term) charges the drift while there is still room to turn
     # (benchmarks/results/closed_loop.md has the tuning and held-out numbers).
     goal_cost: str = "reach"
+    # What the image terms judge (see SAFETY_FROM): the executed path, whatever it costs.
+    safety_from: str = "executed"
 
     def __post_init__(self) -> None:
+        if self.safety_from not in SAFETY_FROM:
+            raise ValueError(f"dlp.safety_from={self.safety_from!r} is invalid: expected one of "
+                             f"{', '.join(SAFETY_FROM)}")
         if self.execute not in EXECUTE:
             raise ValueError(f"dlp.execute={self.execute!r} is invalid: expected one of {', '.join(EXECUTE)}")
         if self.goal_cost not in GOAL_COSTS:
@@ -185,16 +199,19 @@ class DiscreteLatentPlanner(Planner):
             poses = ctx.rollout(pose_codes, prior.action.codes.expand(B, -1)).poses  # (B, h, 3) scored path
             actions = unicycle_actions(poses, dt)  # (B, h, 2): what the robot would execute
             action_codes = ctx.action_codes_for(actions)  # coupled: the codes of those commands
+            seen = it.image
+            if cfg.safety_from == "executed":  # the future of the path that is scored and driven
+                seen = (yield ctx.decode_call(m.intent_queries(poses=poses, actions=actions))).image
             pred_lat = None
             if goal_lat is not None:
                 pred_lat = m.decode_deterministic(m.pose_codebook.lookup(pose_codes), m.action_codebook.lookup(action_codes),
-                                                  it.image.quantized.expand(B, -1, -1, -1)).latents  # (B, h, C, h_l, w_l)
+                                                  seen.quantized.expand(B, -1, -1, -1)).latents  # (B, h, C, h_l, w_l)
             inputs = dict(
                 c_geo=geometric_goal_cost(poses, goal_xy, cfg.goal_cost),
                 c_img=visual_goal_cost(pred_lat, goal_lat, True) if pred_lat is not None else poses.new_zeros(B, h),
                 c_prior=prior_nll(prior.pose.logits, pose_codes) + prior_nll(prior.action.logits, action_codes),
-                c_ent=visual_entropy(it.image.logits).expand(B, -1),
-                c_vq=visual_quantisation_error(it.image.error).expand(B, -1),
+                c_ent=visual_entropy(seen.logits).expand(B, -1),
+                c_vq=visual_quantisation_error(seen.error).expand(B, -1),
             )
             cands = {"pose_codes": pose_codes, "action_codes": action_codes, "poses": poses, "actions": actions}
             if i == 0:

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 import torch
 import torch.nn.functional as F
 
+from ..model.anchor import anchor_loss
 from ..model.flow import flow_matching_loss, flow_path
 from ..model.geometry import poses_to_deltas
 from ..model.tokenizer import patchify
@@ -82,6 +83,11 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
 
     loss = L_flow(image) + L_flow(pose) + L_flow(action) + sum of VQ commitments
            + det_loss_weight * (MSE_pose + MSE_action + MSE_image)
+           + anchor_weight * L_anchor + image_code_ce_weight * CE(image logits, ground-truth codes)
+
+    The flow losses are the squared norm per prediction (``flow_loss_reduction="sum"``, the
+    paper's) or per element; the anchor and cross-entropy terms are reduced over a step's P slots
+    the same way, so a frame's terms keep their ratio to its flow loss.
     """
     c = model.config
     K, H = c.context_length, c.horizon
@@ -125,34 +131,51 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
     det_action = F.mse_loss(model.action_det_head(intents.action.quantized), fut_actions_n)
     det_image = F.mse_loss(model.image_det_head(intents.image.quantized), patches)
 
+    # Image anchoring to the ground-truth future (codebook "targets" form, see model.anchor): the
+    # REPA term, the cross-entropy against the ground-truth code, and the share of slots whose
+    # predicted code is the ground truth's (a diagnostic: do the codes describe real futures?).
+    slots = (lambda x: x.sum(-1).mean()) if c.flow_loss_reduction == "sum" else (lambda x: x.mean())
+    anchor = code_ce = code_match = torch.zeros((), device=device)
+    if model.image_target_embedding is not None:
+        targets = model.image_target_embedding(patches)  # (B, h, P, D) unit
+        gt_codes = model.image_codebook.fit_targets(targets)  # (B, h, P)
+        anchor = slots(anchor_loss(intents.image.z, targets))
+        V = intents.image.logits.shape[-1]
+        code_ce = slots(F.cross_entropy(intents.image.logits.reshape(-1, V).float(), gt_codes.reshape(-1),
+                                        reduction="none").reshape(B, h, P))
+        code_match = (intents.image.codes == gt_codes).float().mean()
+
     # Rectified-flow losses, conditioned on each step's (slot's) quantised code.
+    red = c.flow_loss_reduction
     n = B * h
     s = _rand((n,), generator, device)
     x1 = deltas.reshape(n, 3)
     x0 = _randn((n, 3), generator, device)
     flow_pose = flow_matching_loss(
-        model.pose_flow_head(flow_path(x0, x1, s[:, None]), s, intents.pose.quantized.reshape(n, D)), x0, x1)
+        model.pose_flow_head(flow_path(x0, x1, s[:, None]), s, intents.pose.quantized.reshape(n, D)), x0, x1, red)
     s = _rand((n,), generator, device)
     x1 = fut_actions_n.reshape(n, 2)
     x0 = _randn((n, 2), generator, device)
     flow_action = flow_matching_loss(
-        model.action_flow_head(flow_path(x0, x1, s[:, None]), s, intents.action.quantized.reshape(n, D)), x0, x1)
+        model.action_flow_head(flow_path(x0, x1, s[:, None]), s, intents.action.quantized.reshape(n, D)), x0, x1, red)
     s = _rand((n,), generator, device)
     x1 = patches.reshape(n, P, c.patch_dim)
     x0 = _randn((n, P, c.patch_dim), generator, device)
     flow_image = flow_matching_loss(
         model.visual_flow_head(flow_path(x0, x1, s[:, None, None]), s, intents.image.quantized.reshape(n, P, D)),
-        x0, x1)
+        x0, x1, red)
 
     commit = intents.image.commitment + intents.pose.commitment + intents.action.commitment
     det_total = det_pose + det_action + det_image
-    loss = flow_image + flow_pose + flow_action + commit + c.det_loss_weight * det_total
+    loss = (flow_image + flow_pose + flow_action + commit + c.det_loss_weight * det_total
+            + c.anchor_weight * anchor + c.image_code_ce_weight * code_ce)
     return {
         "loss": loss,
         "flow_image": flow_image, "flow_pose": flow_pose, "flow_action": flow_action,
         "commitment": commit,
         "det_pose": det_pose, "det_action": det_action, "det_image": det_image,
         "vq_error_image": intents.image.error.mean().detach(),
+        "anchor_image": anchor, "code_ce_image": code_ce, "code_match_image": code_match,
         "target_horizon": torch.tensor(float(h)),
     }
 
