@@ -1,10 +1,11 @@
 import dataclasses
 import json
+import re
 
 import pytest
 
 from hydra_server.model import info
-from hydra_server.model.config import HydraConfig, VAEConfig, get_preset, preset_names
+from hydra_server.model.config import HydraConfig, VAEConfig, get_preset, parse_overrides, preset_names
 
 
 def test_paper_preset_has_the_table_values():
@@ -83,3 +84,36 @@ def test_config_without_centering_field_loads_as_trained_without_it():
 def test_unknown_preset():
     with pytest.raises(ValueError, match="unknown preset 'huge'"):
         get_preset("huge")
+
+
+def test_overrides_parse_with_the_field_type():
+    got = parse_overrides(["patch_size=4", "dropout=0.1", "anchor_weight=0", "image_vq_centering=false",
+                           "flow_loss_reduction=mean", "history_pose_dropout=1e-2", "image_vq_centering=True"])
+    assert got == {"patch_size": 4, "dropout": 0.1, "anchor_weight": 0.0, "image_vq_centering": True,
+                   "flow_loss_reduction": "mean", "history_pose_dropout": 0.01}  # a later item wins
+    assert type(got["patch_size"]) is int and type(got["anchor_weight"]) is float
+    assert parse_overrides([]) == {}
+    c = get_preset("tiny").replace(**parse_overrides(["anchor_weight=0", "flow_loss_reduction=mean"]))
+    assert (c.anchor_weight, c.flow_loss_reduction, c.name) == (0.0, "mean", "tiny")
+
+
+@pytest.mark.parametrize("item, needle", [
+    ("patch_size", "'patch_size': expected KEY=VALUE"),  # no '='
+    ("=4", "expected KEY=VALUE"),
+    ("warp_drive=1", "unknown HydraConfig field 'warp_drive'"),
+    ("patch_size=two", "patch_size expects an integer, got 'two'"),
+    ("patch_size=4.0", "patch_size expects an integer"),
+    ("dropout=lots", "dropout expects a number, got 'lots'"),
+    ("image_vq_centering=1", "image_vq_centering expects true or false, got '1'"),
+    ("name=mine", "name is not overridable"),
+    ("vae=x", "vae is not overridable"),
+])
+def test_bad_overrides_name_the_item_and_what_was_expected(item, needle):
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        parse_overrides(["patch_size=4", item])
+
+
+def test_overridden_values_are_checked_by_the_config():
+    overrides = parse_overrides(["patch_size=3", "flow_loss_reduction=median"])  # parse: ranges are not its job
+    with pytest.raises(ValueError, match="patch_size=3 is invalid"):
+        get_preset("tiny").replace(**overrides)

@@ -102,7 +102,7 @@ def test_curriculum_is_laid_out_over_the_run_and_precision_recorded(first_run):
     meta = read_checkpoint_metadata(first_run.checkpoint)
     # Default: the run's own end, so the curriculum's warm-up (10 of 60 epochs) completes in it.
     assert float(meta["schedule_epochs"]) == pytest.approx(float(meta["epochs"]), rel=1e-4)
-    assert meta["precision"] == "fp32"  # this CPU has neither AMX nor AVX512-BF16, or bf16 is the default
+    assert meta["precision"] == "fp32"  # auto trains in fp32 on a CPU, AMX or not
     assert f"--schedule-epochs {meta['schedule_epochs']}" in meta["reproduce"] and "--precision fp32" in meta["reproduce"]
 
 
@@ -142,11 +142,12 @@ def test_init_warm_starts_a_new_run(first_run, data_dir, tmp_path):
         train("tiny", [data_dir], tmp_path / "x.safetensors", steps=1, schedule_epochs=0, **QUIET)
 
 
-def test_recentre_refits_a_collapsed_image_codebook(data_dir, tmp_path):
+def test_recentre_refits_a_collapsed_image_codebook(first_run, data_dir, tmp_path):
     from hydra_server.model.config import get_preset
 
-    plain = train(get_preset("tiny").replace(image_vq_centering=False), [data_dir], tmp_path / "plain.safetensors",
-                  steps=20, vae_steps=5, warmup_steps=2, **QUIET)
+    legacy = get_preset("tiny").replace(image_vq_centering=False, image_codebook_fit="intents", anchor_weight=0.0,
+                                        image_code_ce_weight=0.0)  # as the demo was trained
+    plain = train(legacy, [data_dir], tmp_path / "plain.safetensors", steps=20, vae_steps=5, warmup_steps=2, **QUIET)
     before = load_checkpoint(plain.checkpoint)
     assert not before.config.image_vq_centering
     out = train(None, [data_dir], tmp_path / "recentred.safetensors", steps=0, init=plain.checkpoint,
@@ -162,6 +163,9 @@ def test_recentre_refits_a_collapsed_image_codebook(data_dir, tmp_path):
     meta = read_checkpoint_metadata(out.checkpoint)
     assert "--recentre-image-codes" in meta["reproduce"]
     assert json.loads(meta["recentred_image_codes"])["perplexity_after"] > 1
+    with pytest.raises(TrainError, match="fitted on 'targets'"):  # ground-truth codes: nothing to recentre
+        train(None, [data_dir], tmp_path / "y.safetensors", steps=0, init=first_run.checkpoint,
+              recentre_image_codes=True, **QUIET)
     with pytest.raises(TrainError, match="--recentre-image-codes needs --init"):
         train("tiny", [data_dir], tmp_path / "x.safetensors", steps=1, recentre_image_codes=True, **QUIET)
 
@@ -241,6 +245,48 @@ def test_cli_trains_takes_a_vae_and_reports_errors(first_run, data_dir, tmp_path
     assert code == 2 and "--vae cannot be combined with --resume" in err
 
 
+def test_cli_set_overrides_the_preset_and_reproduce_rebuilds_it(first_run, data_dir, tmp_path, capsys):
+    import shlex
+
+    from hydra_server.model.config import get_preset, parse_overrides
+    from hydra_server.training.cli import main
+
+    out = tmp_path / "set.safetensors"
+    rc = main(["--data", str(data_dir), "--preset", "tiny", "--out", str(out), "--steps", "2", "--vae",
+               str(first_run.checkpoint), "--warmup-steps", "0", "--no-progress",
+               "--set", "anchor_weight=0", "flow_loss_reduction=mean", "image_vq_centering=false", "nfe_pose=3"])
+    assert rc == 0, capsys.readouterr().err
+    config, meta = load_checkpoint(out).config, read_checkpoint_metadata(out)
+    assert (config.name, config.anchor_weight, config.flow_loss_reduction) == ("tiny", 0.0, "mean")
+    assert (config.image_vq_centering, config.nfe_pose) == (False, 3)
+    # reproduce: --preset tiny --set <every field that differs from the preset>, which rebuilds this config
+    reproduce = shlex.split(meta["reproduce"].split("  #")[0])
+    assert "# NOTE" not in meta["reproduce"] and "--preset" in reproduce and "--set" in reproduce
+    items = reproduce[reproduce.index("--set") + 1:]
+    assert sorted(items) == ["anchor_weight=0.0", "flow_loss_reduction=mean", "image_vq_centering=false",
+                             "nfe_pose=3"]
+    rebuilt = get_preset(reproduce[reproduce.index("--preset") + 1]).replace(**parse_overrides(items))
+    assert rebuilt.replace(vae=config.vae) == config
+    capsys.readouterr()
+
+    def error(argv):
+        with pytest.raises(SystemExit) as e:
+            raise SystemExit(main(["--data", str(data_dir), "--out", str(tmp_path / "x.safetensors"), "--steps", "1",
+                                   *argv]))
+        return e.value.code, capsys.readouterr().err.strip()
+
+    for argv, needle in [
+        (["--resume", str(out), "--set", "nfe_pose=3"], "--set cannot be combined with --resume"),
+        (["--init", str(out), "--set", "nfe_pose=3"], "--set cannot be combined with --resume or --init"),
+        (["--preset", "tiny", "--set", "nfe_pose=many"], "--set: nfe_pose=many: nfe_pose expects an integer"),
+        (["--preset", "tiny", "--set", "patch_size=3"], "--set: patch_size=3 is invalid"),
+        (["--preset", "tiny", "--set", "warp=1"], "unknown HydraConfig field 'warp'"),
+    ]:
+        code, err = error(argv)
+        assert code == 2 and len(err.splitlines()) == 1 and err.startswith("hydra-train: error:"), err
+        assert needle in err, err
+
+
 def test_checkpoints_survive_the_0x80_header_length(tiny_model, tmp_path):
     # A safetensors file starts with its little-endian header length; when its low byte is 0x80
     # the file must still not be mistaken for a raw pickle (about 1 in 32 checkpoints).
@@ -287,3 +333,30 @@ def test_pose_codes_span_the_demonstrated_motions(data_dir, tmp_path):
     spread = deltas.std(0) / model.pose_target.std
     assert spread[2] > 0.15, spread  # yaw: the codes cover part of the data's turning range
     assert r.val_history[-1]["losses"]["det_pose"] < 0.8 * r.val_history[0]["losses"]["det_pose"]
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_130(first_run, data_dir, tmp_path):
+    # A background run is ended by SIGTERM (and starts with SIGINT ignored): it must save where it is.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "bg.safetensors"
+    cmd = [sys.executable, "-c", "from hydra_server.training.cli import main; raise SystemExit(main())",
+           "--data", str(data_dir), "--preset", "tiny", "--out", str(out), "--minutes", "10", "--vae",
+           str(first_run.checkpoint), "--val-every", "5", "--no-progress"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    log = []
+    for line in proc.stderr:  # wait until it trains (a validation line after step 5)
+        log.append(line)
+        if "step 5:" in line:
+            break
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130, "".join(log) + rest
+    meta = read_checkpoint_metadata(out)
+    assert meta["interrupted"] == "true" and int(meta["steps"]) >= 5
+    assert "samples/s" in "".join(log)  # the per-validation log line a background run is read by

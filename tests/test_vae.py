@@ -123,3 +123,21 @@ def test_from_folder_refuses_incomplete_weights(vae, tmp_path):
     save_file(state, str(weights))
     with pytest.raises(ValueError, match="1 missing keys: decoder.conv_norm_out.weight"):
         VAEAdapter.from_folder(folder)
+
+
+def test_fit_in_bf16_keeps_fp32_weights_and_differs_from_fp32(config):
+    # bf16 autocast (2.5x a VAE step on an AMX CPU): the forward runs in bf16, the weights stay fp32.
+    import numpy as np
+
+    from hydra_server.training.vae_fit import fit_vae
+
+    S = config.image_size
+    frames = np.random.default_rng(0).integers(0, 256, (16, S, S, 3), dtype=np.uint8)
+    reports = {}
+    for precision in ("fp32", "bf16"):
+        vae, reports[precision] = fit_vae(frames, config.vae, S, steps=3, batch_size=4, seed=0, precision=precision)
+        assert all(p.dtype == torch.float32 for p in vae.parameters())
+        assert np.isfinite(reports[precision].train_psnr_db)
+    assert reports["fp32"].final_loss != reports["bf16"].final_loss
+    with pytest.raises(ValueError, match="precision='fp16'"):
+        fit_vae(frames, config.vae, S, steps=1, precision="fp16")

@@ -1,13 +1,13 @@
 """``hydra-train``: train a Hydra checkpoint on GNM-format datasets.
 
     hydra-train --data DIR [DIR ...] --preset small --out FILE.safetensors (--minutes M | --steps S)
-                [--resume FILE] [--vae FILE|DIR] [--vae-steps N] [--batch-size B] [--seed S]
+                [--set KEY=VALUE ...] [--resume FILE] [--vae FILE|DIR] [--vae-steps N] [--batch-size B] [--seed S]
                 [--device auto|cpu|cuda] [--frame-step 1]
 
 ``--steps`` counts this run's optimizer steps (a resumed run continues the step count); with both
 ``--steps`` and ``--minutes`` the first limit reached ends the run. ``--vae`` takes the VAE from an
 existing hydra-nav checkpoint (or a local diffusers AutoencoderKL folder) instead of fitting one.
-Ctrl-C saves a checkpoint and exits with status 130. Any error is one line on stderr and exit
+Ctrl-C, SIGINT and SIGTERM save a checkpoint and exit with status 130. Any error is one line on stderr and exit
 status 2. See :mod:`hydra_server.training.trainer` for what is trained and recorded.
 """
 
@@ -16,10 +16,11 @@ from __future__ import annotations
 import argparse
 import logging
 import shlex
+import signal
 import sys
 from typing import Sequence
 
-from ..model.config import preset_names
+from ..model.config import get_preset, parse_overrides, preset_names
 
 __all__ = ["main", "build_parser"]
 
@@ -75,6 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="GNM dataset directories")
     p.add_argument("--preset", choices=preset_names(), default=None,
                    help="model preset (default: small; with --resume, the checkpoint's)")
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", dest="overrides",
+                   help="change model config fields of the preset, e.g. --set anchor_weight=0 "
+                        "flow_loss_reduction=mean: for ablations (not with --resume or --init, which keep their "
+                        "checkpoint's config)")
     p.add_argument("--out", required=True, metavar="FILE.safetensors", help="checkpoint to write")
     p.add_argument("--minutes", type=_positive_float, help="wall-time budget of this run (VAE fit included)")
     p.add_argument("--steps", type=_non_negative_int, help="optimizer steps of this run")
@@ -86,8 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --init: centre the image quantiser and refit its codebook by k-means on the model's "
                         "centred image intents (for checkpoints trained without centring, such as the demo)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                   help="auto (default): bf16 autocast where the device runs bf16 natively (CUDA with bf16, CPUs "
-                        "with AMX/AVX512-BF16), else fp32")
+                   help="auto (default): bf16 autocast on CUDA with bf16, else fp32 (on a CPU, even with AMX, "
+                        "bf16 autocast trained slower)")
     p.add_argument("--schedule-epochs", type=_positive_float, metavar="E",
                    help="epochs the infilling curriculum is laid out over (its warm-up takes the config's 10/60 "
                         "share); default: this run's end with --steps, else the config's epochs")
@@ -122,6 +127,19 @@ def _one_line(error: BaseException) -> str:
     return " ".join(str(error).split()) or type(error).__name__
 
 
+def _stop_on_signals() -> dict:
+    """SIGTERM (a session or a scheduler ending the run) and SIGINT stop training the way Ctrl-C
+    does: a checkpoint at the current step, then status 130. SIGINT is re-armed because a
+    background job starts with it ignored, and Python then never raises KeyboardInterrupt."""
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    return previous
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -132,16 +150,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--vae cannot be combined with --resume (a resumed run keeps its checkpoint's VAE)")
     if args.init is not None and (args.resume is not None or args.vae is not None):
         parser.error("--init cannot be combined with --resume or --vae (it starts from the checkpoint's weights and VAE)")
+    if args.overrides is not None and (args.resume is not None or args.init is not None):
+        parser.error("--set cannot be combined with --resume or --init (a resumed or warm-started run keeps its "
+                     "checkpoint's config)")
     if args.recentre_image_codes and args.init is None:
         parser.error("--recentre-image-codes needs --init")
     if args.lr_schedule == "cosine" and args.steps is None:
         parser.error("--lr-schedule cosine needs --steps")
+    # A preset name, or with --set the preset's HydraConfig with the overrides (train takes either).
+    preset = args.preset if args.preset is not None else (None if args.resume or args.init else "small")
+    if args.overrides is not None:
+        try:  # parse_overrides' errors name the item, HydraConfig's the field
+            preset = get_preset(preset).replace(**parse_overrides(args.overrides))
+        except ValueError as e:
+            parser.error(f"--set: {e}")
     logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s")
     command = shlex.join([prog, *(sys.argv[1:] if argv is None else list(argv))])
+    previous = _stop_on_signals()
     try:
         from .trainer import train
 
-        preset = args.preset if args.preset is not None else (None if args.resume or args.init else "small")
         if args.init == "demo":
             from ..model.loading import DEMO_CHECKPOINT
 
@@ -161,6 +189,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    finally:  # main() may run inside another program (the tests): give its handlers back
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     val = result.val_losses["loss"] if result.val_losses else None
     print(f"{prog}: wrote {result.checkpoint} (step {result.steps}, "
           f"val loss {val:.4f})" if val is not None else f"{prog}: wrote {result.checkpoint} (step {result.steps})")

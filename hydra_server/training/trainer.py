@@ -14,8 +14,8 @@ What :func:`train` does, in order:
    training loop never runs the VAE.
 4. Trains with :func:`~hydra_server.training.objective.build_optimizer` (AdamW, lr/weight decay from
    the config) and :func:`~hydra_server.training.objective.optimizer_step` (gradient accumulation by
-   the config's ``grad_accum_steps`` when > 1), under bf16 autocast where the device runs
-   it natively (``precision``). The curriculum epoch is 1 + (samples seen / training windows) x
+   the config's ``grad_accum_steps`` when > 1), under bf16 autocast on a CUDA device
+   that has it (``precision``; a CPU trains in fp32). The curriculum epoch is 1 + (samples seen / training windows) x
    epochs / ``schedule_epochs``: the curriculum is laid out over the planned run, so its warm-up
    (the config's 10 of 60 epochs) completes however short the run. ``init`` warm-starts a new
    run from a checkpoint's weights. Learning-rate schedule: linear warmup over
@@ -343,6 +343,10 @@ def recentre_image_codebook(model: HydraModel, dataset: GNMDataset, batch_size: 
     ends of the infilling curriculum (goal-masked, and poses and actions given). Returns what was
     done, for the checkpoint's metadata."""
     c = model.config
+    if c.image_codebook_fit != "intents":
+        raise TrainError(f"--recentre-image-codes: the image codebook is fitted on {c.image_codebook_fit!r} "
+                         "(ground-truth futures, centred already); recentring refits a codebook of the model's "
+                         "own intents")
     old = model.image_codebook
     perplexity_before = float(old.perplexity())
     was_training = model.training
@@ -422,8 +426,7 @@ def train(
     least one. ``config`` is a HydraConfig or preset name (may be None with ``resume``: the
     checkpoint's config is used).
 
-    ``precision``: ``auto`` = bf16 autocast where the device runs bf16 natively (CUDA with bf16,
-    CPUs with AMX or AVX512-BF16), else fp32. ``schedule_epochs``: the length (epochs) the infilling
+    ``precision``: ``auto`` = bf16 autocast on CUDA with bf16, else fp32 (CPUs train in fp32). ``schedule_epochs``: the length (epochs) the infilling
     curriculum is laid out over -- its warm-up takes the config's share of it
     (curriculum_warmup_epochs / epochs, the paper's 10 of 60) -- default the end of this run when
     ``steps`` is given (resumed: the parent's), else the config's ``epochs``. ``init``: a
@@ -539,11 +542,15 @@ def train(
              f"{f', at most {vae_minutes:.1f} min' if vae_minutes else ''})")
         train_frames = _vae_frames(train_trajs, config.image_size, VAE_MAX_FRAMES)
         val_frames = _vae_frames(val_trajs, config.image_size, VAE_VAL_FRAMES) if val_trajs else None
+        try:  # auto: bf16 where the device runs it natively (a VAE step is convolutions, where it pays)
+            vae_precision = resolve_precision(precision, dev)
+        except ValueError as e:
+            raise TrainError(f"--precision: {e}") from None
         adapter, vae_report = fit_vae(train_frames, config.vae, config.image_size, val_frames=val_frames,
                                       steps=vae_steps, minutes=vae_minutes, batch_size=vae_batch_size, seed=seed,
-                                      device=dev, progress=progress, log=emit)
+                                      device=dev, progress=progress, log=emit, precision=vae_precision)
         del train_frames, val_frames
-        vae_info = {"source": "fitted", **vae_report.to_dict()}
+        vae_info = {"source": "fitted", "precision": vae_precision, **vae_report.to_dict()}
     config = config.replace(vae=adapter.vae_config)
 
     # --- model, cache, optimizer ---------------------------------------------------------------
@@ -600,7 +607,9 @@ def train(
     total_steps = start_step + steps if steps is not None else None
     accum = max(1, config.grad_accum_steps)
     try:
-        prec = resolve_precision(precision, dev)
+        # auto trains the model in fp32 on a CPU: bf16 autocast ran a small-p4 step at 0.87x on an
+        # AMX Xeon (the casts outweigh the faster matmuls at these widths); CUDA takes bf16 where it has it.
+        prec = resolve_precision("fp32" if precision == "auto" and dev.type == "cpu" else precision, dev)
     except ValueError as e:
         raise TrainError(f"--precision: {e}") from None
     autocast = autocast_context(prec, dev)
@@ -691,6 +700,7 @@ def train(
     last_ckpt = time.monotonic()
     interrupted = False
     t_loop = time.monotonic()
+    start_samples = samples_seen
     try:
         while (total_steps is None or step < total_steps) and time.monotonic() < deadline:
             epoch = 1.0 + samples_seen / len(train_set) * curriculum_scale  # the curriculum's epoch
@@ -716,6 +726,10 @@ def train(
             train_history.append({"step": step, "loss": losses["loss"]})
             if step % val_every == 0:
                 validate()
+                if val_losses is not None:  # a line per validation: the run's log (bars are off in the background)
+                    rate = (samples_seen - start_samples) / max(time.monotonic() - t_loop, 1e-9)
+                    emit(f"step {step}: {samples_seen} samples, {rate:.1f} samples/s; val "
+                         + ", ".join(f"{k} {v:.4g}" for k, v in val_losses.items()))
             if bar is not None:
                 post = {"loss": f"{running['loss']:.3f}", "img": f"{running['flow_image']:.3f}",
                         "pose": f"{running['flow_pose']:.3f}", "act": f"{running['flow_action']:.3f}"}
@@ -819,9 +833,18 @@ def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path
         parts += ["--vae-steps", str(vae_report.steps), "--vae-batch-size", str(vae_report.batch_size)]
     elif isinstance(vae, (str, os.PathLike)):
         parts += ["--vae", str(Path(vae).resolve())]
-    text = shlex.join(parts)
     preset = PRESETS.get(config.name)
-    if preset is None or dataclasses.replace(preset, vae=config.vae) != config:
+    started = resume is not None or init is not None  # the checkpoint's config: its parent's reproduce made it
+    if preset is not None and not started:
+        # --set (hydra-train's parse_overrides) for every field that differs from the preset; the vae
+        # is the fitted or given VAE's, which the rest of the command rebuilds.
+        base = preset.to_dict()
+        changed = [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in config.to_dict().items()
+                   if k != "vae" and v != base[k]]
+        if changed:
+            parts += ["--set", *changed]
+    text = shlex.join(parts)
+    if preset is None or (started and dataclasses.replace(preset, vae=config.vae) != config):
         text += "  # NOTE: the model config differs from the preset; see model_config"
     if isinstance(vae, VAEAdapter):
         text += "  # NOTE: the VAE was passed in from Python"

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from ..model.config import VAEConfig
+from ..model.precision import autocast_context
 from ..model.vae import VAEAdapter
 
 __all__ = ["VAEFitReport", "fit_vae", "reconstruction_psnr", "latent_std"]
@@ -129,15 +130,20 @@ def fit_vae(
     device: str | torch.device = "cpu",
     progress: bool = False,
     log: Callable[[str], None] | None = None,
+    precision: str = "fp32",
 ) -> tuple[VAEAdapter, VAEFitReport]:
     """Train an AutoencoderKL of architecture ``vae_config`` on uint8 frames (N, S, S, 3).
 
     Stops after ``steps`` updates or ``minutes`` of wall time, whichever comes first (at least one
-    must be given). ``max_shift`` defaults to S / 32 px. Returns the frozen :class:`VAEAdapter`
+    must be given). ``max_shift`` defaults to S / 32 px. ``precision`` (resolved: fp32 or bf16):
+    the forward under bf16 autocast, weights and AdamW state in fp32 (convolutions are where bf16
+    pays: 2.5x a step on an AMX CPU). Returns the frozen :class:`VAEAdapter`
     (its ``vae_config.scaling_factor`` set from the data, see the module docstring) and a report.
     """
     if steps is None and minutes is None:
         raise ValueError("fit_vae: give steps or minutes")
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"fit_vae: precision={precision!r} is invalid: expected 'fp32' or 'bf16'")
     if steps is not None and steps < 1:
         raise ValueError(f"fit_vae: steps={steps!r} is invalid: expected an integer >= 1")
     if minutes is not None and not minutes > 0:
@@ -157,6 +163,7 @@ def fit_vae(
     ae = AutoencoderKL(**vae_config.diffusers_kwargs(image_size)).to(device)
     ae.train()
     optimizer = torch.optim.AdamW(ae.parameters(), lr=lr, weight_decay=0.0)
+    autocast = autocast_context(precision, device)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -174,10 +181,11 @@ def fit_vae(
         x = _shift(_frames_to_tensor(train_frames[np.sort(idx)], device), max_shift, g) * 2.0 - 1.0
         for group in optimizer.param_groups:
             group["lr"] = lr * min(1.0, (step + 1) / max(1, warmup_steps))
-        posterior = ae.encode(x).latent_dist
-        z = posterior.sample(generator=None)
-        rec = ae.decode(z).sample
-        loss = F.l1_loss(rec, x) + F.mse_loss(rec, x) + kl_weight * posterior.kl().mean()
+        with autocast():
+            posterior = ae.encode(x).latent_dist
+            z = posterior.sample(generator=None)
+            rec = ae.decode(z).sample.float()
+        loss = F.l1_loss(rec, x) + F.mse_loss(rec, x) + kl_weight * posterior.kl().float().mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(ae.parameters(), 1.0)
