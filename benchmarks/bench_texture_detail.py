@@ -27,17 +27,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 
 import cv2
 import numpy as np
 
-from hydra_sim.expert import ExpertParams, run_episode
-from hydra_sim.record import EVAL_DEMO_YAW_RANGE, episode_seeds
-from hydra_sim.scene import Scenario, Texture, generate_scenario
+from hydra_server.benchmarking.latent_probe import expert_routes, pick_poses, psnr, render_frames, thumbnail
+from hydra_sim.scene import Scenario, Texture
 import hydra_sim.world as world_mod
-from hydra_sim.world import LABEL_MIXED, LABEL_OBSTACLE, SimWorld
+from hydra_sim.world import LABEL_MIXED, LABEL_OBSTACLE
 
 SIZES = (1, 8, 16, 32)  # thumbnail side; 1 = the mean colour
 
@@ -94,29 +92,6 @@ def retextured(sc: Scenario, f) -> Scenario:
                                obstacles=tuple(shape(s) for s in sc.obstacles))
 
 
-def expert_routes(episodes: int, seed: int, family: str, max_attempts: int = 5):
-    """[(scenario, world poses (T+1, 3))] of the episodes ``hydra-sim record`` keeps (see
-    ``record_episode``: the same seeds, expert parameters and retries), without rendering."""
-    out = []
-    for i in range(episodes):
-        for attempt in range(max_attempts):
-            sc_seed, ex_seed = episode_seeds(seed, i, attempt)
-            sc = generate_scenario(family, sc_seed)
-            rng = np.random.default_rng(ex_seed)
-            params = ExpertParams.sample(rng)
-            if family != "training":
-                sc = sc.with_start_yaw_offset(float(rng.uniform(-EVAL_DEMO_YAW_RANGE, EVAL_DEMO_YAW_RANGE)))
-            with SimWorld(sc) as world:
-                ep = run_episode(world, params, render=False)
-            if ep.success:
-                sx, sy, syaw = sc.start
-                c, s = math.cos(syaw), math.sin(syaw)
-                ox, oy, oyaw = ep.poses.T
-                out.append((sc, np.stack([sx + c * ox - s * oy, sy + s * ox + c * oy, oyaw + syaw], 1)))
-                break
-    return out
-
-
 def render_variant(picks, f, jpeg_quality: int, grain: bool = True, supersample: int = 2):
     """(frames (N, 64, 64, 3) uint8, labels (N, 64, 64) int8) of the picked poses, textures via
     ``f``; ``grain=False`` swaps the world's ``texture_image`` for flat colour A for the call."""
@@ -126,30 +101,7 @@ def render_variant(picks, f, jpeg_quality: int, grain: bool = True, supersample:
             return render_variant(picks, f, jpeg_quality, supersample=supersample)
         finally:
             world_mod.texture_image = saved
-    frames, labels = [], []
-    for sc, poses in picks:
-        with SimWorld(retextured(sc, f), image_size=64, supersample=supersample) as world:
-            for x, y, yaw in poses:
-                img, lab = world.render_labels_at(float(x), float(y), float(yaw))
-                if jpeg_quality > 0:
-                    ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-                    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1]
-                frames.append(img)
-                labels.append(lab)
-    return np.stack(frames), np.stack(labels)
-
-
-def thumbnail(img: np.ndarray, n: int) -> np.ndarray:
-    S = img.shape[0]
-    small = cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA)
-    if n == 1:
-        return np.broadcast_to(small.reshape(1, 1, 3), img.shape).copy()
-    return cv2.resize(small, (S, S), interpolation=cv2.INTER_CUBIC)
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))
-    return 10 * math.log10(255.0 ** 2 / max(mse, 1e-12))
+    return render_frames([(retextured(sc, f), poses) for sc, poses in picks], jpeg_quality, supersample)
 
 
 def obstacle_contrast(frames, labels, min_px: int):
@@ -193,11 +145,9 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     routes = expert_routes(args.episodes, args.seed, args.family)
-    flat = [(j, t) for j, (_, poses) in enumerate(routes) for t in range(len(poses))]
-    step = max(1, len(flat) // args.frames)
-    chosen = flat[::step][:args.frames]
-    picks = [(sc, poses[[t for j2, t in chosen if j2 == j]]) for j, (sc, poses) in enumerate(routes)]
-    picks = [(sc, p) for sc, p in picks if len(p)]
+    picks = pick_poses(routes, args.frames)
+    n_poses = sum(len(poses) for _, poses in routes)
+    step = max(1, n_poses // args.frames)
     t_routes = time.perf_counter() - t0
 
     rows = []
@@ -211,9 +161,9 @@ def main(argv=None) -> int:
                      "obstacle_vs_rest": c_rest, "obstacle_vs_surround": c_ring,
                      "obstacle_vs_surround_8x8": c_ring8, "seconds": time.perf_counter() - t1})
 
-    n_frames = len(chosen)
+    n_frames = sum(len(poses) for _, poses in picks)
     print(f"{n_frames} frames from {len(routes)} expert routes ({args.family}, seed {args.seed}; "
-          f"every {step}th of {len(flat)} poses), 64 x 64 (supersample {args.supersample}), "
+          f"every {step}th of {n_poses} poses), 64 x 64 (supersample {args.supersample}), "
           f"JPEG q{args.jpeg_quality or '-'}; "
           f"routes {t_routes:.1f} s, rendering {sum(r['seconds'] for r in rows):.1f} s\n")
     print("| textures | mean colour | 8 x 8 | 16 x 16 | 32 x 32 | obstacle vs rest | vs surround "
@@ -228,7 +178,7 @@ def main(argv=None) -> int:
           f"with >= {args.min_obstacle_px} obstacle pixels")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"args": vars(args), "frames": n_frames, "routes": len(routes), "poses": len(flat),
+            json.dump({"args": vars(args), "frames": n_frames, "routes": len(routes), "poses": n_poses,
                        "routes_seconds": t_routes, "rows": rows}, fh, indent=1)
     return 0
 

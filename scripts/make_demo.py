@@ -8,9 +8,10 @@ nothing: ``hydra-sim record ... && hydra-train ... && python scripts/make_demo.p
     python scripts/make_demo.py --checkpoint run.safetensors --data DATA_DIR [--eval eval_results/table.md]
 
 It refuses a checkpoint that misses a release gate (``hydra_server.benchmarking.health.RELEASE_GATES``:
-VAE PSNR, image-code usage and spread, image anchoring, the collision signal at obstacles), measured
-on the validation split of DATA_DIR (or ``--health-data``) and on simulated obstacle approaches;
-the health report is stored in the metadata.
+a VAE at least as good as an area thumbnail with as many values, in PSNR and in a linear probe of
+where walls and obstacles are; image-code usage and spread, image anchoring, the collision signal
+at obstacles), measured on the validation split of DATA_DIR (or ``--health-data``) and on
+simulated frames and obstacle approaches; the health report is stored in the metadata.
 """
 from __future__ import annotations
 

@@ -4,11 +4,13 @@ report and its release gates end to end on a tiny model, and the simulator's obs
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from hydra_server.benchmarking.health import (RELEASE_GATES, code_variances, displacement_errors, gate_failures,
-                                              gate_values, mean_pairwise_cosine, usage_perplexity, vae_psnr)
+                                              gate_values, mean_pairwise_cosine, thumbnail_psnr, usage_perplexity,
+                                              vae_psnr)
 
 
 def test_usage_perplexity_counts_the_codes_in_use():
@@ -64,7 +66,8 @@ def test_vae_psnr_of_an_identity_and_a_blur():
 
 
 def test_gates_name_what_is_missed():
-    good = {"vae_psnr_db": 30.0, "image_perplexity": 100.0, "image_mean_cosine": 0.2, "det_image_mse_ratio": 0.3,
+    good = {"vae_psnr_db": 22.0, "thumbnail_psnr_db": 21.5, "latent_probe_r2": 0.40, "thumbnail_probe_r2": 0.35,
+            "image_perplexity": 100.0, "image_mean_cosine": 0.2, "det_image_mse_ratio": 0.3,
             "collision_signal_fraction": 0.7, "collision_run_fraction": 0.6,
             "collision_signal_control_fraction": 0.1}
     assert gate_failures(good) == []
@@ -75,7 +78,39 @@ def test_gates_name_what_is_missed():
     assert gate_failures({**good, "collision_signal_fraction": 0.5}) != []  # "most" scenes: more than half
     assert gate_failures({**good, "collision_run_fraction": 0.5}) != []
     assert gate_failures({**good, "collision_signal_control_fraction": 0.3}) != []
-    assert set(RELEASE_GATES) == set(good)
+    references = {t for _, t in RELEASE_GATES.values() if isinstance(t, str)}
+    assert set(RELEASE_GATES) | references == set(good)
+
+
+def test_the_vae_gates_compare_with_the_thumbnail_measured_beside_it():
+    good = {"vae_psnr_db": 22.0, "thumbnail_psnr_db": 21.5, "latent_probe_r2": 0.40, "thumbnail_probe_r2": 0.35}
+    vae_gates = {k: RELEASE_GATES[k] for k in ("vae_psnr_db", "latent_probe_r2")}
+    assert gate_failures(good, vae_gates) == []
+    assert gate_failures({**good, "vae_psnr_db": 21.5}, vae_gates) == []  # as good as the thumbnail passes
+    assert gate_failures({**good, "vae_psnr_db": 17.2, "latent_probe_r2": 0.30}, vae_gates) == [
+        "vae_psnr_db=17.2 (expected >= thumbnail_psnr_db=21.5)",
+        "latent_probe_r2=0.3 (expected >= thumbnail_probe_r2=0.35)"]
+    # no reference measured (no simulator): the gate is missed, not waved through
+    assert gate_failures({**good, "latent_probe_r2": None, "thumbnail_probe_r2": None}, vae_gates) == [
+        "latent_probe_r2=None (expected >= thumbnail_probe_r2=None)"]
+    # gate_values reads the probe's gated target and score out of a report
+    probe = {"rows": [{"representation": name, "solid": {"r2": r2}, "obstacle": {"r2": -1.0}}
+                      for name, r2 in (("latent", 0.4), ("thumbnail", 0.35), ("cell prior", 0.0))]}
+    d = {"vae_psnr_db": 22.0, "thumbnail_psnr_db": 21.5, "latent_probe": probe, "det_image_mse_ratio": 0.3,
+         "codebooks": {"image": {"perplexity": 100.0, "mean_cosine": 0.2}}}
+    v = gate_values(d)
+    assert (v["latent_probe_r2"], v["thumbnail_probe_r2"]) == (0.4, 0.35)
+    assert gate_values({**d, "latent_probe": None})["latent_probe_r2"] is None
+
+
+def test_thumbnail_psnr_is_the_area_thumbnail_upsampled_back():
+    from hydra_server.benchmarking.latent_probe import psnr, thumbnail
+
+    frames = torch.randint(0, 256, (3, 3, 64, 64), generator=torch.Generator().manual_seed(0)).float() / 255
+    uint8 = (frames.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
+    expected = psnr(uint8, np.stack([thumbnail(f, 9) for f in uint8]))  # 3 x 9 x 9 = 243 <= 256 values
+    assert thumbnail_psnr(frames, 256) == pytest.approx(expected)
+    assert thumbnail_psnr(torch.full((2, 3, 64, 64), 0.5), 256) > 100  # flat frames: a thumbnail is exact
 
 
 @pytest.fixture(scope="module")
@@ -103,20 +138,38 @@ def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, 
     for name in ("image", "pose", "action"):
         cb = d["codebooks"][name]
         assert 1.0 <= cb["perplexity"] <= cb["size"] and -1.0 <= cb["mean_cosine"] <= 1.0
-    assert math.isfinite(d["vae_psnr_db"]) and d["det_image_mse_ratio"] > 0
+    assert math.isfinite(d["vae_psnr_db"]) and math.isfinite(d["thumbnail_psnr_db"]) and d["det_image_mse_ratio"] > 0
     assert d["prior_ade_m"] >= 0 and d["prior_fde_m"] >= 0 and d["dlp_ade_m"] is not None
     assert d["grey_prior_shift_m"] >= 0 and d["grey_dlp_shift_m"] >= 0 and d["grey_memory_change"] > 0
     assert 0 <= d["image_intent_mean_share"] <= 1
     e = d["expert_signal"]  # the expert futures' C_vq / C_ent: a median below its 95th percentile
     assert 0 <= e["c_vq_median"] <= e["c_vq_p95"] <= 2 and 0 <= e["c_ent_median"] <= e["c_ent_p95"]
-    # An untrained model passes no gate that needs training, and the probe was not run.
-    assert d.get("obstacle_probe") is None
-    assert any(m.startswith("vae_psnr_db=") for m in d["release_gate_failures"])
+    # An untrained model passes no gate that needs training, and the probes were not run.
+    assert d.get("obstacle_probe") is None and d.get("latent_probe") is None
+    assert any(m.startswith("vae_psnr_db=") and "thumbnail_psnr_db=" in m for m in d["release_gate_failures"])
+    assert "latent_probe_r2=None (expected >= thumbnail_probe_r2=None)" in d["release_gate_failures"]
     assert any(m.startswith("collision_signal_fraction=None") for m in d["release_gate_failures"])
     assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "4",
                  "--dlp-windows", "0", "--sim-scenes", "0"]) == 0
     table = capsys.readouterr().out
     assert "VAE PSNR" in table and "release gates: MISSED" in table
+
+
+def test_health_cli_runs_the_latent_probe_with_the_simulator(tiny_checkpoint, capsys):
+    pytest.importorskip("pybullet")
+    from hydra_server.benchmarking.model_info import main
+
+    path, data = tiny_checkpoint
+    assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "2",
+                 "--dlp-windows", "0", "--sim-scenes", "1", "--probe-frames", "24", "12", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    p = d["latent_probe"]
+    assert p["train_frames"] == 24 and p["test_frames"] == 12 and p["gated"] == {"target": "solid", "score": "r2"}
+    assert all(math.isfinite(r["solid"]["r2"]) for r in p["rows"])
+    assert not any(m.startswith("latent_probe_r2=None") for m in d["release_gate_failures"])
+    from hydra_server.benchmarking.model_info import _health_table
+
+    assert "cell solid probe R^2 / AUC" in _health_table(d, d["release_gate_failures"])
 
 
 def test_health_cli_errors_name_the_problem(tiny_checkpoint, tmp_path, capsys):

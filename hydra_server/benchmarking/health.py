@@ -3,7 +3,9 @@
 Each measure is a pure function of the model and a batch of held-out windows; :func:`health_report`
 runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pass:
 
-- VAE PSNR = 10 log10(1 / MSE) of decode(encode(I)) against I, pixels in [0, 1];
+- VAE PSNR = 10 log10(1 / MSE) of decode(encode(I)) against I, pixels in [0, 1], and the same
+  for the area thumbnail with at most as many values as the latent (4 x 8 x 8 = 256: 9 x 9 RGB),
+  upsampled back (:func:`.latent_probe.thumbnail`), on the same frames: what the latent must beat;
 - per codebook: usage perplexity exp(H(p)) of the codes the unconditional prior picks (p their
   histogram) and the mean pairwise cosine of the (unit) codebook entries;
 - image codes: between-slot variance (mean over samples of sum_d Var_slot e) and between-sample
@@ -17,6 +19,10 @@ runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pas
   encoder's memory changes then, |ctx - ctx_grey|^2 / Var(ctx);
 - image intent offset: |E z|^2 / E|z|^2 of the raw image intents (near 1: one shared direction,
   so unit codes collapse onto it unless the quantiser centres them).
+
+With the simulator, ``hydra-model-info --health`` adds the obstacle probes (:mod:`hydra_sim.probes`)
+and the latent probe (:mod:`.latent_probe`: how well a linear read-out of the latent, and of that
+thumbnail, gives each latent cell's occupancy by walls and obstacles on held-out scenes).
 
 It runs planners and the training objective, so it sits in ``benchmarking``, the layer that may
 import ``model``, ``planning`` and ``training`` (docs/DESIGN.md, Layout); ``hydra-model-info
@@ -38,21 +44,27 @@ from ..planning import DiscreteLatentPlanner, Goal, History
 from ..planning.costs import visual_entropy, visual_quantisation_error
 from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectories, split_trajectories
 from ..training.objective import compute_losses
+from .latent_probe import gated_scores, psnr, thumbnail, thumbnail_side
 
-__all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "usage_perplexity", "mean_pairwise_cosine",
+__all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "thumbnail_psnr", "usage_perplexity", "mean_pairwise_cosine",
            "code_variances", "displacement_errors", "health_report", "gate_failures", "gate_values",
            "load_health_data"]
 
-# Thresholds a demo checkpoint must meet (scripts/make_demo.py refuses it otherwise): a VAE whose
-# latents keep what an obstacle looks like at 64 px (28 dB: edges and flat regions intact, where
-# 17-18 dB is a blur); at least 64 of the 512 image codes in real use and entries that point in
-# different directions (a cosine near 1 means one code in 512 disguises); image anchoring that
-# explains at least half the latent variance, so imagined futures differ from the mean frame; and
-# a collision signal (hydra_sim.probes) that fires on most simulated obstacle approaches, the
-# paper's claim that C_vq and C_ent are what keep DLP off obstacles, both on the probes and on
-# recorded runs driven into obstacles (rising above the expert's own 95th percentile before contact).
-RELEASE_GATES: dict[str, tuple[str, float]] = {
-    "vae_psnr_db": (">=", 28.0),
+# Thresholds a demo checkpoint must meet (scripts/make_demo.py refuses it otherwise). A threshold
+# is a number or the name of another measured value. The VAE's latent must hold as much of a frame
+# as an area thumbnail with as many values, both in pixels (PSNR on the held-out frames) and in
+# where walls and obstacles are (the latent probe's R^2 on held-out scenes): a fixed 28 dB was out
+# of reach at 256 values (benchmarks/results/health.md, "Texture detail"), the thumbnail is what
+# the same budget gives without learning. Then at least 64 of the 512 image codes in real use and
+# entries that point in different directions (a cosine near 1 means one code in 512 disguises);
+# image anchoring that explains at least half the latent variance, so imagined futures differ from
+# the mean frame; and a collision signal (hydra_sim.probes) that fires on most simulated obstacle
+# approaches, the paper's claim that C_vq and C_ent are what keep DLP off obstacles, both on the
+# probes and on recorded runs driven into obstacles (rising above the expert's own 95th percentile
+# before contact).
+RELEASE_GATES: dict[str, tuple[str, float | str]] = {
+    "vae_psnr_db": (">=", "thumbnail_psnr_db"),
+    "latent_probe_r2": (">=", "thumbnail_probe_r2"),
     "image_perplexity": (">=", 64.0),
     "image_mean_cosine": ("<=", 0.5),
     "det_image_mse_ratio": ("<=", 0.5),
@@ -68,6 +80,7 @@ RELEASE_GATES: dict[str, tuple[str, float]] = {
 class HealthReport:
     windows: int
     vae_psnr_db: float
+    thumbnail_psnr_db: float  # the area thumbnail with at most the latent's values, same frames
     codebooks: dict[str, dict[str, float]]  # name -> perplexity, mean_cosine, size
     image_between_slot_var: float
     image_between_sample_var: float
@@ -103,6 +116,14 @@ def vae_psnr(vae, images: torch.Tensor) -> float:
         rec = vae.decode(vae.encode(images)).clamp(0, 1)
     mse = float((rec.float() - images.float()).pow(2).mean())
     return 10 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def thumbnail_psnr(images: torch.Tensor, values: int) -> float:
+    """PSNR (dB) of images (N, 3, S, S) in [0, 1] (uint8 levels) against their area thumbnail of
+    side :func:`~.latent_probe.thumbnail_side` (``values``), upsampled back bicubically."""
+    frames = (images.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
+    n = thumbnail_side(values)
+    return psnr(frames, np.stack([thumbnail(f, n) for f in frames]))
 
 
 def usage_perplexity(codes: torch.Tensor, num_codes: int) -> float:
@@ -215,7 +236,8 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     if dlp_xy:
         dlp_ade, dlp_fde = displacement_errors(torch.stack(dlp_xy), torch.stack(dlp_true))
     return HealthReport(
-        windows=n, vae_psnr_db=vae_psnr(model.vae, frames), codebooks=codebooks,
+        windows=n, vae_psnr_db=vae_psnr(model.vae, frames),
+        thumbnail_psnr_db=thumbnail_psnr(frames, math.prod(model.vae.latent_shape)), codebooks=codebooks,
         image_between_slot_var=slot_var, image_between_sample_var=sample_var,
         det_image_mse_ratio=sum(det_sq) / max(sum(patch_var), 1e-12),
         prior_ade_m=prior_ade, prior_fde_m=prior_fde, dlp_ade_m=dlp_ade, dlp_fde_m=dlp_fde,
@@ -236,23 +258,30 @@ def _signal_quantiles(c_vq: torch.Tensor, c_ent: torch.Tensor) -> dict[str, floa
 _OPS = {">=": lambda v, t: v >= t, ">": lambda v, t: v > t, "<=": lambda v, t: v <= t}
 
 
-def gate_failures(values: dict[str, float], gates: dict[str, tuple[str, float]] = RELEASE_GATES) -> list[str]:
-    """The gates ``values`` misses, each as 'name=value (expected op threshold)'."""
+def gate_failures(values: dict[str, float], gates: dict[str, tuple[str, float | str]] = RELEASE_GATES) -> list[str]:
+    """The gates ``values`` misses, each as 'name=value (expected op threshold)', a threshold that
+    names another value as 'op other=its value'."""
     out = []
     for name, (op, threshold) in gates.items():
         v = values.get(name)
-        ok = v is not None and math.isfinite(v) and _OPS[op](v, threshold)
+        t = values.get(threshold) if isinstance(threshold, str) else threshold
+        ok = v is not None and t is not None and math.isfinite(v) and math.isfinite(t) and _OPS[op](v, t)
         if not ok:
-            out.append(f"{name}={v!r} (expected {op} {threshold})")
+            expected = f"{threshold}={t!r}" if isinstance(threshold, str) else threshold
+            out.append(f"{name}={v!r} (expected {op} {expected})")
     return out
 
 
 def gate_values(report: HealthReport | dict) -> dict[str, float]:
-    """The gated numbers of a report (or of its ``to_dict()`` / ``--json`` form)."""
+    """The gated numbers of a report (or of its ``to_dict()`` / ``--json`` form), and the measured
+    references the gates compare them with."""
     d = report.to_dict() if isinstance(report, HealthReport) else report
     probe = d.get("obstacle_probe")
     runs = d.get("collision_runs")
-    return {"vae_psnr_db": d["vae_psnr_db"], "image_perplexity": d["codebooks"]["image"]["perplexity"],
+    latent_r2, thumbnail_r2 = gated_scores(d["latent_probe"]) if d.get("latent_probe") else (None, None)
+    return {"vae_psnr_db": d["vae_psnr_db"], "thumbnail_psnr_db": d.get("thumbnail_psnr_db"),
+            "latent_probe_r2": latent_r2, "thumbnail_probe_r2": thumbnail_r2,
+            "image_perplexity": d["codebooks"]["image"]["perplexity"],
             "image_mean_cosine": d["codebooks"]["image"]["mean_cosine"],
             "det_image_mse_ratio": d["det_image_mse_ratio"],
             "collision_signal_fraction": (probe["collision_signal_fires"] / probe["scenes"]

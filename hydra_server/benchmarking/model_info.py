@@ -24,7 +24,8 @@ def _health_table(d: dict, failures: list[str]) -> str:
         return "-" if v is None else format(v, fmt)
 
     lines = [f"health of {d['checkpoint']} on {d['windows']} held-out windows ({d['data_split']} split)",
-             f"{'VAE PSNR':<34}{d['vae_psnr_db']:>10.2f} dB"]
+             f"{'VAE PSNR / area thumbnail':<34}{d['vae_psnr_db']:>10.2f} / "
+             f"{d['thumbnail_psnr_db']:.2f} dB"]
     for name, cb in d["codebooks"].items():
         lines.append(f"{name + ' codes: perplexity / mean cos':<34}{cb['perplexity']:>10.1f} / {cb['mean_cosine']:.3f}"
                      f"  (of {cb['size']})")
@@ -47,6 +48,13 @@ def _health_table(d: dict, failures: list[str]) -> str:
             f"{'at obstacles: prior / expert turn':<34}{probe['prior_turn_away_m']:>10.3f} / "
             f"{probe['expert_turn_away_m']:.3f} m lateral",
         ]
+    lp = d.get("latent_probe")
+    if lp:
+        rows = {r["representation"]: r for r in lp["rows"]}
+        for target in ("solid", "obstacle"):
+            lat, thumb, prior = (rows[k][target] for k in ("latent", "thumbnail", "cell prior"))
+            lines.append(f"{'cell ' + target + ' probe R^2 / AUC':<34}{lat['r2']:>10.3f} / {lat['auc']:.3f} latent, "
+                         f"{thumb['r2']:.3f} / {thumb['auc']:.3f} thumbnail, {prior['auc']:.3f} AUC prior")
     runs = d.get("collision_runs")
     if runs:
         e = runs["thresholds"]
@@ -58,10 +66,13 @@ def _health_table(d: dict, failures: list[str]) -> str:
 
 
 def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int = 64, dlp_windows: int = 8,
-           sim_scenes: int = 10, seed: int = 0, latent_store: str | None = None) -> dict:
+           sim_scenes: int = 10, probe_frames: tuple[int, int] = (512, 192), seed: int = 0,
+           latent_store: str | None = None) -> dict:
     """:func:`~.health.health_report` of a checkpoint file (or ``demo``) on the trajectories in
-    ``data``, plus ``sim_scenes`` obstacle probes (:mod:`hydra_sim.probes`, when the simulator is
-    installed), as a JSON-serialisable dict with its release-gate failures."""
+    ``data``, plus ``sim_scenes`` obstacle probes (:mod:`hydra_sim.probes`) and the latent probe
+    on ``probe_frames`` (training, held-out) simulated frames (:mod:`.latent_probe`), when the
+    simulator is installed and ``sim_scenes`` > 0, as a JSON-serialisable dict with its
+    release-gate failures."""
     from ..model.checkpoint import load_checkpoint
     from ..model.loading import checkpoint_path
     from .health import gate_failures, gate_values, health_report, load_health_data
@@ -77,12 +88,17 @@ def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int
         try:
             from hydra_sim.probes import probe_report
         except ImportError as e:  # the simulator is an optional extra
-            d["obstacle_probe"] = d["collision_runs"] = None
+            d["obstacle_probe"] = d["collision_runs"] = d["latent_probe"] = None
             print(f"hydra-model-info: obstacle probes skipped ({e}); pip install 'hydra-nav[sim]'", file=sys.stderr)
         else:
             from hydra_sim.probes import collision_run_report
 
+            from .latent_probe import latent_probe_report
+
             d["obstacle_probe"] = probe_report(model, sim_scenes)
+            # PSNR off: the gated one is on the held-out demonstrations above
+            d["latent_probe"] = latent_probe_report(model.vae, train_frames=probe_frames[0],
+                                                    test_frames=probe_frames[1], psnr_db=False)
             d["collision_runs"] = collision_run_report(model, report.expert_signal, sim_scenes)
     d["release_gate_failures"] = gate_failures(gate_values(d))
     return d
@@ -100,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dlp-windows", type=int, default=8, help="--health: of those, how many DLP plans (~1 s each)")
     ap.add_argument("--sim-scenes", type=int, default=10,
                     help="--health: simulated obstacle approaches to probe (0: none; needs hydra-nav[sim])")
+    ap.add_argument("--probe-frames", type=int, nargs=2, default=(512, 192), metavar=("TRAIN", "HELD_OUT"),
+                    help="--health: simulated frames the latent probe is fitted / scored on (with --sim-scenes > 0)")
     ap.add_argument("--latent-cache", metavar="DIR", help="--health: reuse (and keep) the frames' latents in DIR")
     args = ap.parse_args(argv)
     if args.health:
@@ -110,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
                      f"{args.sim_scenes}: expected >= 1 / >= 0 / >= 0")
         try:
             d = health(args.health, args.data, split=args.split, windows=args.windows, dlp_windows=args.dlp_windows,
-                       sim_scenes=args.sim_scenes, latent_store=args.latent_cache)
+                       sim_scenes=args.sim_scenes, probe_frames=tuple(args.probe_frames),
+                       latent_store=args.latent_cache)
         except (ValueError, OSError) as e:
             print(f"hydra-model-info: {e}", file=sys.stderr)
             return 2
