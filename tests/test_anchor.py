@@ -101,15 +101,12 @@ def _batch(c, B=4, seed=0):
                 target_horizon=H)
 
 
-def test_losses_add_up_and_reach_the_temperature():
+def test_anchor_terms_reach_the_projection_and_the_temperature():
+    # (That the terms add up to the loss: tests/test_training.py.)
     torch.manual_seed(0)
     m = HydraModel(get_preset("tiny")).train()
     c = m.config
     losses = compute_losses(m, _batch(c), generator=torch.Generator().manual_seed(0))
-    expected = (losses["flow_image"] + losses["flow_pose"] + losses["flow_action"] + losses["commitment"]
-                + c.det_loss_weight * (losses["det_pose"] + losses["det_action"] + losses["det_image"])
-                + c.anchor_weight * losses["anchor_image"] + c.image_code_ce_weight * losses["code_ce_image"])
-    assert float(losses["loss"]) == pytest.approx(float(expected), rel=1e-6)
     # Summed over a step's slots (the flow's reduction): up to P per step, not up to 1.
     assert 0 < float(losses["anchor_image"]) <= 2 * c.tokens_per_frame
     losses["loss"].backward()

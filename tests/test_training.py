@@ -37,11 +37,12 @@ def test_losses_are_finite_and_sum_up(tiny_model, tiny_batch):
     tiny_model.train()
     out = compute_losses(tiny_model, tiny_batch, generator=torch.Generator().manual_seed(0))
     for k in ("loss", "flow_image", "flow_pose", "flow_action", "commitment", "det_pose", "det_action",
-              "det_image"):
+              "det_image", "anchor_image", "code_ce_image"):
         assert math.isfinite(float(out[k].detach())), k
     c = tiny_model.config
     expected = (out["flow_image"] + out["flow_pose"] + out["flow_action"] + out["commitment"]
-                + c.det_loss_weight * (out["det_pose"] + out["det_action"] + out["det_image"]))
+                + c.det_loss_weight * (out["det_pose"] + out["det_action"] + out["det_image"])
+                + c.anchor_weight * out["anchor_image"] + c.image_code_ce_weight * out["code_ce_image"])
     torch.testing.assert_close(out["loss"], expected)
     h = int(out["target_horizon"])
     assert c.min_target_horizon <= h <= c.horizon
