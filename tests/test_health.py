@@ -283,3 +283,31 @@ def test_batched_prior_measures_match_the_planners_prior(tiny_checkpoint):
     assert report.prior_fde_m == pytest.approx(fde, abs=1e-5)
     assert report.grey_prior_shift_m == pytest.approx(float(torch.linalg.vector_norm(xy[0][0, -1] - xy[1][0, -1])),
                                                       abs=1e-5)
+
+
+def test_code_agreement_counts_matches_against_chance():
+    from hydra_server.benchmarking.health import code_agreement
+
+    truth = torch.tensor([0, 1, 2, 3] * 4)
+    assert code_agreement(truth, truth, 8) == pytest.approx((1.0, 0.25))
+    shifted = (truth + 1) % 4  # the same histogram, never the same code
+    assert code_agreement(shifted, truth, 8) == pytest.approx((0.0, 0.25))
+
+
+def test_ground_truth_image_codes_of_both_codebook_forms(tiny_config):
+    from hydra_server.benchmarking.health import ground_truth_image_codes
+    from hydra_server.model.hydra import HydraModel
+
+    torch.manual_seed(0)
+    c = tiny_config
+    targets = HydraModel(c).eval()  # fitted on ground-truth futures: the code nearest the embedding
+    patches = torch.randn(3, 4, c.patch_dim)
+    book = targets.image_codebook.codebook()
+    expected = (targets.image_target_embedding(patches) @ book.t()).argmax(-1)
+    assert torch.equal(ground_truth_image_codes(targets, patches), expected)
+    legacy = HydraModel(c.replace(image_codebook_fit="intents", anchor_weight=0.0, image_code_ce_weight=0.0)).eval()
+    # A codebook of the model's intents: the code whose deterministic decode is the patch itself.
+    decoded = legacy.image_det_head(legacy.image_codebook.codebook())  # (V, patch_dim)
+    picks = torch.tensor([[3, 7], [0, 5]])
+    with torch.no_grad():
+        assert torch.equal(ground_truth_image_codes(legacy, decoded[picks]), picks)

@@ -46,7 +46,7 @@ from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectori
 from ..training.objective import compute_losses
 from .latent_probe import gated_scores, psnr, thumbnail, thumbnail_side
 
-__all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "thumbnail_psnr", "usage_perplexity", "mean_pairwise_cosine",
+__all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "thumbnail_psnr", "ground_truth_image_codes", "code_agreement", "usage_perplexity", "mean_pairwise_cosine",
            "code_variances", "displacement_errors", "health_report", "gate_failures", "gate_values",
            "load_health_data"]
 
@@ -96,6 +96,11 @@ class HealthReport:
     # C_vq / C_ent (horizon means) of the expert's own teacher-forced futures: median and 95th
     # percentile over the windows, the reference a collision run's signal must rise above.
     expert_signal: dict[str, float] = field(default_factory=dict)
+    # Do the image codes describe real futures? The share of the expert's teacher-forced image
+    # slots whose code is the ground-truth future's (:func:`ground_truth_image_codes`), and the
+    # share that independent draws from the two code histograms would match (chance).
+    image_code_match: float | None = None
+    image_code_match_chance: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -149,6 +154,27 @@ def code_variances(vectors: torch.Tensor) -> tuple[float, float]:
     return between_slot, between_sample
 
 
+def ground_truth_image_codes(model, patches: torch.Tensor) -> torch.Tensor:
+    """The image code of each ground-truth future latent patch (..., patch_dim) -> (...): the code
+    nearest its embedding for a codebook fitted on ground-truth futures (``model.anchor``); for a
+    codebook of the model's own intents, the code whose deterministic decode is nearest the patch."""
+    vq = model.image_codebook
+    if model.image_target_embedding is not None:
+        return vq.fit_targets(model.image_target_embedding(patches))
+    decoded = model.image_det_head(vq.codebook())  # (V, patch_dim)
+    flat = patches.reshape(-1, patches.shape[-1]).to(decoded)  # (N, patch_dim)
+    return torch.cdist(flat, decoded).argmin(-1).reshape(patches.shape[:-1])
+
+
+def code_agreement(predicted: torch.Tensor, truth: torch.Tensor, num_codes: int) -> tuple[float, float]:
+    """(match, chance): the share of positions where ``predicted`` equals ``truth`` (same shape),
+    and sum_c p_pred(c) p_true(c), the match of independent draws from the two histograms."""
+    match = float((predicted == truth).float().mean())
+    p = torch.bincount(predicted.reshape(-1), minlength=num_codes).double()
+    q = torch.bincount(truth.reshape(-1), minlength=num_codes).double()
+    return match, float((p / p.sum() * q / q.sum()).sum())
+
+
 def displacement_errors(pred_xy: torch.Tensor, true_xy: torch.Tensor) -> tuple[float, float]:
     """ADE, FDE (m): mean over samples of the mean / final Euclidean error, (N, h, 2) each."""
     d = torch.linalg.vector_norm(pred_xy.double() - true_xy.double(), dim=-1)  # (N, h)
@@ -174,7 +200,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     idx = _windows(dataset, max_windows, seed)
     image_codes, pose_codes, action_codes, image_vecs = [], [], [], []
     prior_xy, true_xy, det_sq, patch_var, prior_shift = [], [], [], [], []
-    expert_vq, expert_ent = [], []
+    expert_vq, expert_ent, expert_codes, true_codes = [], [], [], []
     z_sum, z_sq, mem_diff, mem_var = 0.0, 0.0, 0.0, 0.0
     z_count = 0
     g = torch.Generator().manual_seed(seed)
@@ -206,6 +232,8 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
             expert = model.decode_intents(ctx, model.intent_queries(actions=b["fut_actions"][:, :H]))
             expert_vq.append(visual_quantisation_error(expert.image.error).mean(-1))  # (B,)
             expert_ent.append(visual_entropy(expert.image.logits).mean(-1))
+            expert_codes.append(expert.image.codes)  # (B, H, P)
+            true_codes.append(ground_truth_image_codes(model, patchify(b["fut_latents"][:, :H], c.patch_size)))
             losses = compute_losses(model, {**b, "target_horizon": H}, epoch=1.0 + c.curriculum_warmup_epochs,
                                     generator=g)
             patches = patchify(b["fut_latents"][:, :H], c.patch_size)
@@ -244,7 +272,9 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
         grey_prior_shift_m=float(torch.cat(prior_shift).mean()), grey_dlp_shift_m=float(np.mean(dlp_shift)) if dlp_shift else None,
         grey_memory_change=mem_diff / max(mem_var, 1e-12),
         image_intent_mean_share=float((z_sum / z_count).pow(2).sum()) / max(z_sq / z_count, 1e-12),
-        expert_signal=_signal_quantiles(torch.cat(expert_vq), torch.cat(expert_ent)))
+        expert_signal=_signal_quantiles(torch.cat(expert_vq), torch.cat(expert_ent)),
+        **dict(zip(("image_code_match", "image_code_match_chance"),
+                   code_agreement(torch.cat(expert_codes), torch.cat(true_codes), model.image_codebook.num_codes))))
 
 
 def _signal_quantiles(c_vq: torch.Tensor, c_ent: torch.Tensor) -> dict[str, float]:

@@ -33,6 +33,8 @@ def _health_table(d: dict, failures: list[str]) -> str:
         f"{'image codes: var between slots':<34}{d['image_between_slot_var']:>10.4f}",
         f"{'image codes: var between samples':<34}{d['image_between_sample_var']:>10.4f}",
         f"{'det_image MSE / latent variance':<34}{d['det_image_mse_ratio']:>10.3f}",
+        f"{'image codes = ground truth (chance)':<34}{f(d.get('image_code_match'), '.3f'):>10} "
+        f"({f(d.get('image_code_match_chance'), '.3f')})",
         f"{'prior ADE / FDE':<34}{d['prior_ade_m']:>10.3f} / {d['prior_fde_m']:.3f} m",
         f"{'DLP (goal = expert end) ADE / FDE':<34}{f(d['dlp_ade_m'], '10.3f')} / {f(d['dlp_fde_m'], '.3f')} m",
         f"{'grey frames move: prior / DLP end':<34}{d['grey_prior_shift_m']:>10.3f} / {f(d['grey_dlp_shift_m'], '.3f')} m",
