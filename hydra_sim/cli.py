@@ -1,8 +1,11 @@
 """``hydra-sim``: the simulator's command line.
 
 - ``hydra-sim record --out DIR --episodes N --seed S [--families F ...] [--image-size 64]
-  [--workers 1]``: expert demonstrations in the GNM layout (see :mod:`hydra_sim.record`), with a
-  summary (kept/discarded per family, frames, time).
+  [--workers 1] [--perturb-rate R [--perturb-duration LO HI] [--perturb-yaw-rate W]
+  [--perturb-speed V] [--perturb-toward P] [--perturb-recovery replan|pursuit]]``: expert
+  demonstrations in the GNM layout (see :mod:`hydra_sim.record`), with a summary (kept/discarded
+  per family, frames, time); ``--perturb-rate`` > 0 records perturbed demonstrations (DART-style
+  bursts the expert recovers from, with a per-trajectory ``perturbed.npy``; off by default).
 - ``hydra-sim eval --server HOST:PORT --planner dlp|cem|mppi|expert|pursuit --scenario
   unobstructed|obstructed|corner --trials 10 --seed S [--ablate prior|vq|ent|img]
   [--executor actions|track] [--charge-latency measured|SECONDS] [--plot DIR] [--json FILE]
@@ -59,6 +62,24 @@ def _parser() -> argparse.ArgumentParser:
     rec.add_argument("--supersample", type=int, default=2, help="render at k x size and downsample")
     rec.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     rec.add_argument("--quiet", action="store_true")
+    pg = rec.add_argument_group(
+        "perturbed demonstrations (DART-style; off unless --perturb-rate > 0)",
+        "Bursts of a yaw-rate (and optionally speed) offset added to the expert's commands, which stay "
+        "rate-limited, bounded and governed; the expert re-plans and recovers after each burst and a "
+        "collision still discards the attempt. Writes perturbed.npy ((T+1,) bool) per trajectory; the GNM "
+        "loader drops the training windows whose future actions include a perturbed one.")
+    pg.add_argument("--perturb-rate", type=float, default=0.0, metavar="R",
+                    help="bursts per second of unperturbed driving (Poisson); 0 = off (default); suggested 0.1")
+    pg.add_argument("--perturb-duration", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="burst duration in seconds, uniform in [LO, HI] (default 1 2)")
+    pg.add_argument("--perturb-yaw-rate", type=float, metavar="W",
+                    help="peak yaw-rate offset in rad/s; each burst draws 0.5-1 x W (default 1.2)")
+    pg.add_argument("--perturb-speed", type=float, metavar="V",
+                    help="peak speed offset in m/s, each burst uniform in +-V (default 0: yaw only)")
+    pg.add_argument("--perturb-toward", type=float, metavar="P",
+                    help="probability that a burst turns toward the nearer obstacle (default 1; 0.5 = random side)")
+    pg.add_argument("--perturb-recovery", choices=("replan", "pursuit"),
+                    help="after a burst: re-plan A* from the current pose (default) or pursue the old path")
     ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server")
     ev.add_argument("--server", help="HOST:PORT of a running hydra-server (not needed for expert/pursuit)")
     ev.add_argument("--planner", default="dlp", choices=(*PLANNERS, "expert", "pursuit"),
@@ -142,6 +163,32 @@ def _eval(args) -> int:
     return 0
 
 
+_PERTURB_FLAGS = {"perturb_duration": "duration", "perturb_yaw_rate": "yaw_rate", "perturb_speed": "speed",
+                  "perturb_toward": "toward"}
+
+
+def _perturbation(args):
+    """The record subcommand's PerturbParams, or None when --perturb-rate is 0 (the default)."""
+    given = [f"--{k.replace('_', '-')}" for k in (*_PERTURB_FLAGS, "perturb_recovery") if getattr(args, k) is not None]
+    if not args.perturb_rate >= 0:
+        raise SystemExit(f"hydra-sim record: --perturb-rate must be >= 0 bursts/s, got {args.perturb_rate}")
+    if args.perturb_rate == 0:
+        if given:
+            raise SystemExit(f"hydra-sim record: {' '.join(given)} needs --perturb-rate > 0 (perturbation is off)")
+        return None
+    from hydra_sim.expert import PerturbParams
+
+    kw = {field: getattr(args, k) for k, field in _PERTURB_FLAGS.items() if getattr(args, k) is not None}
+    if kw.get("duration") is not None:
+        kw["duration"] = tuple(kw["duration"])
+    if args.perturb_recovery is not None:
+        kw["replan"] = args.perturb_recovery == "replan"
+    try:
+        return PerturbParams(rate=args.perturb_rate, **kw)
+    except ValueError as e:
+        raise SystemExit(f"hydra-sim record: {e}")
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "eval":
@@ -153,6 +200,7 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.image_size < 8 or args.workers < 1 or args.max_attempts < 1:
         raise SystemExit("hydra-sim record: --episodes, --workers, --max-attempts must be >= 1 and "
                          "--image-size >= 8")
+    perturb = _perturbation(args)
     from hydra_sim.record import record_dataset
 
     def progress(r, done, total):
@@ -163,12 +211,16 @@ def main(argv=None) -> int:
 
     try:
         s = record_dataset(args.out, args.episodes, args.seed, families, args.image_size, args.workers,
-                           args.max_attempts, args.supersample, args.overwrite, progress)
+                           args.max_attempts, args.supersample, args.overwrite, progress, perturb=perturb)
     except (FileExistsError, ValueError) as e:
         raise SystemExit(f"hydra-sim record: {e}")
     print(f"recorded into {s['out']}: kept {s['kept']}/{s['episodes_requested']} episodes, "
           f"discarded {s['discarded']} attempts, {s['frames']} frames in {s['seconds']:.1f}s "
           f"({s['frames_per_second']:.0f} frames/s, {args.workers} worker(s))")
+    if "perturbation" in s:
+        pz = s["perturbation"]
+        print(f"  perturbed: {pz['bursts']} bursts, {pz['perturbed_steps']} perturbed steps "
+              f"({100 * pz['perturbed_share']:.1f}% of the kept steps)")
     for f, v in s["per_family"].items():
         print(f"  {f}: kept {v['kept']}, discarded {v['discarded']} ({100 * v['discard_rate']:.1f}%)"
               + (f" {v['discarded_by_reason']}" if v["discarded"] else "")

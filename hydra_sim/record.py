@@ -9,8 +9,32 @@ One folder per trajectory, ``<family>_<index:06d>/``:
   after frame t, the last row repeats row T-1 (``np.save(..., allow_pickle=False)``).
 - ``meta.json``: family, layout, scenario seed (``generate_scenario(family, seed)`` rebuilds it),
   start heading offset, expert parameters, success, goal in the odometry frame, limits, and so on.
+- ``perturbed.npy`` (only when perturbation is on): (T+1,) bool, row t True when the command
+  after frame t (``actions.npy`` row t) was perturbed; the last row repeats row T-1
+  (``np.save(..., allow_pickle=False)``). The GNM loader drops every training window whose future
+  actions include a perturbed one (:mod:`hydra_server.training.gnm`).
 
 Dataset-level ``dataset.json`` holds the arguments and the kept/discarded counts.
+
+Perturbed demonstrations (DART-style noise injection, off by default). The expert's paths keep
+clear of obstacles, so plain demonstrations never show a close approach nor a recovery. With
+``perturb`` (a :class:`~hydra_sim.expert.PerturbParams`; CLI ``--perturb-rate R`` > 0) bursts start
+at the events of a Poisson process (``--perturb-rate``, bursts per second of unperturbed driving,
+default off; 0.1 is the suggested value) and last ``--perturb-duration LO HI`` seconds (default
+1 2); during a burst a half-sine yaw-rate offset of peak 0.5-1 x ``--perturb-yaw-rate`` (rad/s,
+default 1.2) and optionally a speed offset of up to +-``--perturb-speed`` (m/s, default 0) is
+added to the expert's command, which is then rate-limited, bounded and governed like the
+expert's own, so the robot drifts off its path; the burst turns toward the side of the nearer
+obstacle with probability ``--perturb-toward`` (default 1; 0.5 = a fair coin). After a burst the
+expert re-plans A* from where it finds itself (``--perturb-recovery replan``, default; ``pursuit``
+keeps tracking the old path) and recovers; the safety governor stays on, and a collision still
+ends and discards the attempt. The perturbation draws from its own stream,
+:func:`~hydra_sim.expert.perturb_seed` of the expert seed, so the scenario and the expert
+parameters of an attempt are those of the unperturbed recording. With perturbation off nothing
+changes: the recording is bit-identical to one made without this option. The parameters go into
+``dataset.json`` (``perturbation``) and each ``meta.json`` (``perturbation``: the parameters, the
+seed, the bursts as [first step, steps], the perturbed step count, the re-plans and the episode's
+minimum clearance), only when perturbation is on.
 
 Determinism: episode ``i`` of a run with base seed ``S`` tries scenario/expert seeds derived from
 ``SeedSequence([S, i, attempt])``; a failed attempt (no A* path, collision, timeout) is discarded
@@ -34,7 +58,7 @@ from multiprocessing import get_context
 import cv2
 import numpy as np
 
-from hydra_sim.expert import ExpertParams, run_episode
+from hydra_sim.expert import ExpertParams, PerturbParams, clearance, perturb_seed, run_episode
 from hydra_sim.scene import ALL_FAMILIES, generate_scenario
 
 JPEG_QUALITY = 95
@@ -47,13 +71,20 @@ def episode_seeds(base_seed: int, index: int, attempt: int) -> tuple[int, int]:
     return int(a), int(b)
 
 
-def write_gnm(folder: str, frames, poses: np.ndarray, actions: np.ndarray, meta: dict) -> None:
-    """Write one trajectory folder (see module doc); ``poses`` (T+1, 3), ``actions`` (T+1, 2)."""
+def write_gnm(folder: str, frames, poses: np.ndarray, actions: np.ndarray, meta: dict,
+              perturbed: np.ndarray | None = None) -> None:
+    """Write one trajectory folder (see module doc); ``poses`` (T+1, 3), ``actions`` (T+1, 2),
+    ``perturbed`` (T+1,) bool or None (no ``perturbed.npy``)."""
     poses = np.asarray(poses, np.float64)
     actions = np.asarray(actions, np.float32)
     n = len(poses)
     if len(frames) != n or actions.shape != (n, 2) or poses.shape != (n, 3):
         raise ValueError(f"inconsistent episode: {len(frames)} frames, poses {poses.shape}, actions {actions.shape}")
+    if perturbed is not None:
+        perturbed = np.asarray(perturbed)
+        if perturbed.dtype != np.bool_ or perturbed.shape != (n,):
+            raise ValueError(f"inconsistent episode: perturbed {perturbed.dtype} {perturbed.shape}, "
+                             f"expected bool ({n},)")
     os.makedirs(folder, exist_ok=True)
     for t, img in enumerate(frames):
         ok = cv2.imwrite(os.path.join(folder, f"{t}.jpg"), np.ascontiguousarray(img[:, :, ::-1]),
@@ -64,6 +95,8 @@ def write_gnm(folder: str, frames, poses: np.ndarray, actions: np.ndarray, meta:
     with open(os.path.join(folder, "traj_data.pkl"), "wb") as f:
         pickle.dump(traj, f, protocol=4)
     np.save(os.path.join(folder, "actions.npy"), actions, allow_pickle=False)
+    if perturbed is not None:
+        np.save(os.path.join(folder, "perturbed.npy"), perturbed, allow_pickle=False)
     with open(os.path.join(folder, "meta.json"), "w") as f:
         json.dump(meta, f, indent=1)
 
@@ -77,11 +110,17 @@ class EpisodeResult:
     frames: int
     discarded: Counter = field(default_factory=Counter)
     seconds: float = 0.0
+    perturbed_frames: int = 0
+    bursts: int = 0
 
 
 def record_episode(out: str, index: int, family: str, base_seed: int, image_size: int = 64,
-                   max_attempts: int = 5, supersample: int = 2) -> EpisodeResult:
-    """Record episode ``index`` into ``out`` (retrying failed attempts); see module doc."""
+                   max_attempts: int = 5, supersample: int = 2,
+                   perturb: PerturbParams | None = None) -> EpisodeResult:
+    """Record episode ``index`` into ``out`` (retrying failed attempts); see module doc.
+    ``perturb``: perturbed demonstrations when given and enabled (see module doc)."""
+    if perturb is not None and not perturb.enabled:
+        perturb = None
     from hydra_sim.world import SimWorld  # pybullet only where it is needed
 
     t0 = time.perf_counter()
@@ -94,7 +133,8 @@ def record_episode(out: str, index: int, family: str, base_seed: int, image_size
         if family != "training":  # demonstrations of the evaluation families: any heading in +-40 deg
             sc = sc.with_start_yaw_offset(float(rng.uniform(-EVAL_DEMO_YAW_RANGE, EVAL_DEMO_YAW_RANGE)))
         with SimWorld(sc, image_size=image_size, supersample=supersample) as world:
-            ep = run_episode(world, params, render=True)
+            p_seed = perturb_seed(ex_seed) if perturb is not None else None
+            ep = run_episode(world, params, render=True, perturb=perturb, perturb_seed=p_seed)
             goal_odom = world.goal_odom().tolist()
             limits = dict(dt=world.dt, max_speed=world.max_speed, max_yaw_rate=world.max_yaw_rate,
                           max_accel=world.max_accel, max_yaw_accel=world.max_yaw_accel)
@@ -118,15 +158,24 @@ def record_episode(out: str, index: int, family: str, base_seed: int, image_size
             "max_command_limit_gap": float(np.abs(ep.actions - ep.applied).max()),
             **limits,
         }
+        if perturb is not None:
+            meta["perturbation"] = {
+                **perturb.to_dict(), "seed": p_seed, "bursts": [[int(k), int(n)] for k, n in ep.bursts],
+                "perturbed_steps": int(ep.perturbed[:-1].sum()), "replans": int(ep.replans),
+                "min_clearance_m": float(clearance(sc, ep.poses).min()),
+                "file": "perturbed.npy: (T+1,) bool, row t True when action t was perturbed; last row repeats",
+            }
         tmp = os.path.join(out, f".tmp-{name}-{os.getpid()}")
         final = os.path.join(out, name)
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
-        write_gnm(tmp, ep.frames, ep.poses, ep.actions, meta)
+        write_gnm(tmp, ep.frames, ep.poses, ep.actions, meta, perturbed=ep.perturbed)
         if os.path.exists(final):
             shutil.rmtree(final)
         os.replace(tmp, final)
-        return EpisodeResult(index, family, True, name, len(ep.poses), discarded, time.perf_counter() - t0)
+        n_pert = int(ep.perturbed[:-1].sum()) if ep.perturbed is not None else 0
+        return EpisodeResult(index, family, True, name, len(ep.poses), discarded, time.perf_counter() - t0,
+                             n_pert, len(ep.bursts))
     return EpisodeResult(index, family, False, None, 0, discarded, time.perf_counter() - t0)
 
 
@@ -136,9 +185,12 @@ def _record_star(args):
 
 def record_dataset(out: str, episodes: int, seed: int, families=("training",), image_size: int = 64,
                    workers: int = 1, max_attempts: int = 5, supersample: int = 2, overwrite: bool = False,
-                   progress=None) -> dict:
-    """Record ``episodes`` trajectories into ``out``; returns (and writes ``dataset.json``) a summary."""
+                   progress=None, perturb: PerturbParams | None = None) -> dict:
+    """Record ``episodes`` trajectories into ``out``; returns (and writes ``dataset.json``) a summary.
+    ``perturb``: perturbed demonstrations (see module doc); None or disabled: off."""
     families = tuple(families)
+    if perturb is not None and not perturb.enabled:
+        perturb = None
     bad = [f for f in families if f not in ALL_FAMILIES]
     if bad or not families:
         raise ValueError(f"unknown families {bad}; expected some of {ALL_FAMILIES}")
@@ -146,7 +198,7 @@ def record_dataset(out: str, episodes: int, seed: int, families=("training",), i
     existing = [e for e in os.listdir(out) if not e.startswith(".")]
     if existing and not overwrite:
         raise FileExistsError(f"{out} is not empty ({len(existing)} entries); pass overwrite=True (--overwrite)")
-    jobs = [(out, i, families[i % len(families)], seed, image_size, max_attempts, supersample)
+    jobs = [(out, i, families[i % len(families)], seed, image_size, max_attempts, supersample, perturb)
             for i in range(episodes)]
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
@@ -180,13 +232,22 @@ def record_dataset(out: str, episodes: int, seed: int, families=("training",), i
         "frames": frames, "seconds": wall, "frames_per_second": frames / max(wall, 1e-9),
         "per_family": per_family, "trajectories": [r.name for r in results if r.kept],
     }
+    if perturb is not None:
+        kept_results = [r for r in results if r.kept]
+        steps = sum(r.frames - 1 for r in kept_results)
+        summary["perturbation"] = {
+            **perturb.to_dict(), "bursts": sum(r.bursts for r in kept_results),
+            "perturbed_steps": sum(r.perturbed_frames for r in kept_results),
+            "perturbed_share": sum(r.perturbed_frames for r in kept_results) / max(1, steps),
+        }
     with open(os.path.join(out, "dataset.json"), "w") as f:
         json.dump(summary, f, indent=1)
     return summary
 
 
 def load_gnm_trajectory(folder: str) -> dict:
-    """Read one recorded folder back (images, positions, yaws, actions, meta) -- for tests/tools.
+    """Read one recorded folder back (images, positions, yaws, actions, meta, and ``perturbed``
+    when recorded) -- for tests/tools.
 
     ``traj_data.pkl`` is unpickled with a restricted unpickler that only admits numpy array
     reconstruction (the GNM format forces pickle; nothing else is allowed to load).
@@ -197,8 +258,11 @@ def load_gnm_trajectory(folder: str) -> dict:
     frames = [cv2.imread(os.path.join(folder, f"{t}.jpg"))[:, :, ::-1] for t in range(n)]
     with open(os.path.join(folder, "meta.json")) as f:
         meta = json.load(f)
-    return {"frames": frames, "position": traj["position"], "yaw": traj["yaw"],
-            "actions": np.load(os.path.join(folder, "actions.npy"), allow_pickle=False), "meta": meta}
+    out = {"frames": frames, "position": traj["position"], "yaw": traj["yaw"],
+           "actions": np.load(os.path.join(folder, "actions.npy"), allow_pickle=False), "meta": meta}
+    if os.path.exists(os.path.join(folder, "perturbed.npy")):
+        out["perturbed"] = np.load(os.path.join(folder, "perturbed.npy"), allow_pickle=False)
+    return out
 
 
 class _SafeUnpickler(pickle.Unpickler):

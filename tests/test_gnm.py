@@ -253,6 +253,75 @@ def test_backward_windows_are_filtered_and_counted(tmp_path, tiny_config):
     assert all(not (t <= 14 <= t + H - 1) for t in kept) and 20 in kept
 
 
+def test_perturbed_windows_are_dropped_and_counted(tmp_path, tiny_config):
+    c = tiny_config
+    K, H = c.context_length, c.horizon
+    n = 30
+    v = np.full(n, 0.6)
+    v[22] = -0.4  # a backward step too: its windows count as backward, not twice
+    actions = np.stack([v, np.zeros(n)], axis=1)
+    write_trajectory(tmp_path / "traj", unicycle_rollout(actions), actions=actions)
+    perturbed = np.zeros(n, bool)
+    perturbed[10:12] = True  # actions a_10, a_11 were perturbed
+    perturbed[22] = True
+    np.save(tmp_path / "traj" / "perturbed.npy", perturbed, allow_pickle=False)
+    ds = GNMDataset(load_trajectories([tmp_path]), c)
+    ts = range(K, n - H)
+    backward = {t for t in ts if t <= 22 <= t + H - 1}
+    future_perturbed = {t for t in ts if perturbed[t:t + H].any()}
+    assert backward <= future_perturbed and future_perturbed - backward
+    assert ds.dropped_backward == len(backward)
+    assert ds.dropped_perturbed == len(future_perturbed - backward)
+    assert ds.summary()["dropped_perturbed_windows"] == len(future_perturbed - backward)
+    kept = {ds.window_frames(i)[1] for i in range(len(ds))}
+    assert kept == set(ts) - future_perturbed
+    # histories may hold perturbed steps: the windows right after the burst (the recovery) are kept
+    assert {t for t in kept if perturbed[t - K:t].any()}
+    for i in range(len(ds)):
+        traj, t = ds.window_frames(i)
+        assert not traj.perturbed[t:t + H].any()
+    # no perturbed.npy: nothing is dropped for it
+    (tmp_path / "traj" / "perturbed.npy").unlink()
+    plain = GNMDataset(load_trajectories([tmp_path]), c)
+    assert plain.dropped_perturbed == 0 and plain.summary()["dropped_perturbed_windows"] == 0
+    assert load_trajectory(tmp_path / "traj").perturbed is None
+    assert len(plain) == len(ts) - len(backward)
+
+
+def test_perturbed_mask_follows_frame_step(tmp_path):
+    n = 21
+    actions = np.stack([np.full(n, 0.8), np.zeros(n)], axis=1)
+    write_trajectory(tmp_path / "traj", unicycle_rollout(actions, 0.125), actions=actions)
+    perturbed = np.zeros(n, bool)
+    perturbed[[3, 10]] = True
+    np.save(tmp_path / "traj" / "perturbed.npy", perturbed, allow_pickle=False)
+    traj = load_trajectory(tmp_path / "traj", frame_step=2)
+    assert len(traj) == 11
+    # kept step j covers frames 2j, 2j+1: perturbed when either command was
+    np.testing.assert_array_equal(np.nonzero(traj.perturbed)[0], [1, 5])
+
+
+@pytest.mark.parametrize("arr,what", [
+    (np.zeros(5, np.uint8), "expected a bool array, got dtype uint8"),
+    (np.zeros(5, np.float32), "expected a bool array, got dtype float32"),
+    (np.zeros(4, bool), r"expected shape \(5,\) \(one flag per frame\), got \(4,\)"),
+    (np.zeros((5, 1), bool), r"expected shape \(5,\) \(one flag per frame\), got \(5, 1\)"),
+    (np.array([object()] * 5, dtype=object), "without pickle"),
+    (None, "not a readable .npy"),
+])
+def test_malformed_perturbed_npy_names_the_file(tmp_path, arr, what):
+    folder = tmp_path / "traj"
+    write_trajectory(folder, unicycle_rollout(np.tile([0.5, 0.0], (5, 1))))
+    path = folder / "perturbed.npy"
+    if arr is None:
+        path.write_bytes(b"not an npy file")
+    else:
+        np.save(path, arr, allow_pickle=arr.dtype == object)
+    with pytest.raises(GNMError, match=what) as e:
+        load_trajectory(folder)
+    assert str(path) in str(e.value)
+
+
 def test_split_is_deterministic_and_by_trajectory(tmp_path):
     class T:  # the split only needs .name and .key
         def __init__(self, name):

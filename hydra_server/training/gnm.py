@@ -7,6 +7,8 @@ Layout (docs/DESIGN.md §2): a dataset directory holds one folder per trajectory
         0.jpg 1.jpg ... T.jpg     RGB frames at 4 Hz
         traj_data.pkl             {"position": (T+1, 2), "yaw": (T+1,)} numpy arrays, odometry frame
         actions.npy               optional (T+1, 2): (v m/s, w rad/s), the command executed after frame t
+        perturbed.npy             optional (T+1,) bool: the command after frame t was a perturbation
+                                  (``hydra-sim record --perturb-rate``), not the expert's own
 
 A folder is a trajectory when it holds ``traj_data.pkl``; other entries are skipped. A directory
 given on the command line that itself holds ``traj_data.pkl`` is read as one trajectory.
@@ -41,8 +43,8 @@ objects — are refused, ``_codecs.encode`` accepts the latin-1 codec only). Nam
 exactly, so dotted names (``numpy.ndarray.tofile``) and other numpy functions (``numpy.load``)
 are refused too. Out-of-band buffers and persistent ids are refused (the stdlib default). The file
 must be at most :data:`MAX_PKL_BYTES`; its arrays are then validated (shapes, lengths,
-finiteness) with errors naming the file and the field. ``actions.npy`` is read with
-``numpy.load(allow_pickle=False)``.
+finiteness) with errors naming the file and the field. ``actions.npy`` and ``perturbed.npy``
+are read with ``numpy.load(allow_pickle=False)``.
 
 Windows
 -------
@@ -54,7 +56,14 @@ frame t (:func:`hydra_server.model.geometry.to_frame`): the newest history pose 
 History actions are a_{t-K}..a_{t-1}, future actions a_t..a_{t+H-1}; the batch keys are exactly
 those of :mod:`hydra_server.training.objective`. As in GNM's data processing, a window in which the
 robot drives backwards (a future step's forward displacement below -0.05 m) is dropped; the
-dataset counts them (:attr:`GNMDataset.dropped_backward`).
+dataset counts them (:attr:`GNMDataset.dropped_backward`). When the trajectory has
+``perturbed.npy`` (perturbed demonstrations), a window whose future actions a_t..a_{t+H-1}
+include a perturbed command is dropped too, so the model learns the recoveries (and the close
+approaches in histories and futures) but never the perturbation itself as expert behaviour;
+histories may hold perturbed steps. Each dropped window is counted once, backward first
+(:attr:`GNMDataset.dropped_perturbed`, ``dropped_perturbed_windows`` in the summary).
+``perturbed.npy`` is read with ``numpy.load(allow_pickle=False)`` and must be a bool array of
+shape (T+1,); with ``frame_step`` k > 1 a kept step is perturbed when any of its k commands was.
 
 Actions come from ``actions.npy`` when present. Otherwise (real GNM data) they are derived from
 consecutive poses: w_t = wrap(yaw_{t+1} - yaw_t) / dt and v_t = dx_t / dt, where dx_t is the
@@ -117,6 +126,8 @@ log = logging.getLogger(__name__)
 MAX_PKL_BYTES = 16 * 1024 * 1024
 # actions.npy: 2 float64 a frame; the same frame bound.
 MAX_ACTIONS_BYTES = 16 * 1024 * 1024
+# perturbed.npy: 1 byte a frame; the same frame bound.
+MAX_PERTURBED_BYTES = 1024 * 1024
 # GNM's filter: a window is dropped when any future step moves backwards by more than 5 cm.
 BACKWARD_THRESHOLD_M = 0.05
 # Largest |yaw change| per step used in the arc correction (beyond it the factor is capped).
@@ -308,6 +319,7 @@ class Trajectory:
     actions: np.ndarray  # (N, 2) float64: a_t, the command executed after frame t
     actions_source: str  # "actions.npy" or "derived"
     images: list[Path]  # N frame files
+    perturbed: np.ndarray | None = None  # (N,) bool: a_t was a perturbation (perturbed.npy), or None
 
     @property
     def key(self) -> str:
@@ -368,6 +380,8 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
             raise GNMError(f"{actions_file}: field 'actions': expected shape ({n}, 2) (one (v, w) per frame), "
                            f"got {given.shape}")
 
+    perturbed = _load_perturbed(folder / "perturbed.npy", n)
+
     k = frame_step
     if k > 1:
         keep = np.arange(0, n, k)
@@ -375,13 +389,32 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
             sums = np.add.reduceat(given, keep, axis=0)
             counts = np.diff(np.append(keep, n))[:, None]
             given = sums / counts
+        if perturbed is not None:
+            perturbed = np.logical_or.reduceat(perturbed, keep)
         pos, yaw, images = pos[keep], yaw[keep], [images[i] for i in keep]
     if given is not None:
         actions, source = given, "actions.npy"
     else:
         actions, source = derive_actions(pos, yaw, dt), "derived"
     return Trajectory(folder=folder, name=folder.name, positions=pos, yaw=yaw, actions=actions,
-                      actions_source=source, images=images)
+                      actions_source=source, images=images, perturbed=perturbed)
+
+
+def _load_perturbed(path: Path, n: int) -> np.ndarray | None:
+    """``perturbed.npy`` of a trajectory of ``n`` frames: (n,) bool, or None when absent."""
+    if not path.exists():
+        return None
+    raw = _read_limited(path, MAX_PERTURBED_BYTES, "perturbed.npy")
+    try:
+        arr = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise GNMError(f"{path}: not a readable .npy array without pickle ({e})") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype != np.bool_:
+        raise GNMError(f"{path}: field 'perturbed': expected a bool array, got dtype "
+                       f"{getattr(arr, 'dtype', type(arr).__name__)}")
+    if arr.shape != (n,):
+        raise GNMError(f"{path}: field 'perturbed': expected shape ({n},) (one flag per frame), got {arr.shape}")
+    return arr.copy()
 
 
 def find_trajectories(data_dir: str | os.PathLike[str]) -> list[Path]:
@@ -569,6 +602,7 @@ class GNMDataset(torch.utils.data.Dataset):
         self.K, self.H = K, H
         poses, actions, paths, window_t = [], [], [], []
         self.dropped_backward = 0
+        self.dropped_perturbed = 0
         self.short_trajectories = 0
         offset = 0
         for traj in self.trajectories:
@@ -584,7 +618,12 @@ class GNMDataset(torch.utils.data.Dataset):
                 steps = ts[:, None] + np.arange(H)[None, :]
                 backward = (fwd[steps] < -backward_threshold).any(axis=1)
                 self.dropped_backward += int(backward.sum())
-                window_t.append(offset + ts[~backward])
+                drop = backward
+                if traj.perturbed is not None:  # the future actions a_t..a_{t+H-1} must be the expert's
+                    perturbed = traj.perturbed[steps].any(axis=1) & ~backward
+                    self.dropped_perturbed += int(perturbed.sum())
+                    drop = backward | perturbed
+                window_t.append(offset + ts[~drop])
             poses.append(p)
             actions.append(torch.from_numpy(traj.actions))
             paths.extend(traj.images)
@@ -696,4 +735,5 @@ class GNMDataset(torch.utils.data.Dataset):
             sources[t.actions_source] = sources.get(t.actions_source, 0) + 1
         return {"trajectories": len(self.trajectories), "frames": self.num_frames, "windows": len(self),
                 "dropped_backward_windows": self.dropped_backward,
+                "dropped_perturbed_windows": self.dropped_perturbed,
                 "trajectories_too_short": self.short_trajectories, "actions": sources}

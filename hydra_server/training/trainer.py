@@ -505,12 +505,14 @@ def train(
         "trajectories": len(trajectories), "frames": train_set.num_frames + val_set.num_frames,
         "windows": len(train_set) + len(val_set),
         "dropped_backward_windows": train_set.dropped_backward + val_set.dropped_backward,
+        "dropped_perturbed_windows": train_set.dropped_perturbed + val_set.dropped_perturbed,
         "train": train_set.summary(), "val": val_set.summary(),
         "val_trajectories": [t.name for t in val_trajs][:50],
     }
     emit(f"data: {len(trajectories)} trajectories ({len(train_trajs)} train / {len(val_trajs)} val), "
          f"{data_summary['frames']} frames, {len(train_set)} train / {len(val_set)} val windows, "
-         f"{data_summary['dropped_backward_windows']} backward windows dropped")
+         f"{data_summary['dropped_backward_windows']} backward and {data_summary['dropped_perturbed_windows']} "
+         f"perturbed windows dropped")
 
     # --- VAE -----------------------------------------------------------------------------------
     vae_info: dict[str, Any]
