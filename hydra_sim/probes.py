@@ -119,14 +119,17 @@ def _lateral_at(route, pose, arc: float) -> float:
 
 
 @torch.no_grad()
-def collision_signal(model, history) -> dict[str, dict[str, float]]:
-    """Mean C_vq and C_ent over the horizon of the teacher-forced futures straight / left / right."""
+def collision_signal(model, history, *, mask_images: bool = False) -> dict[str, dict[str, float]]:
+    """Mean C_vq and C_ent over the horizon of the teacher-forced futures straight / left / right;
+    ``mask_images``: with every history frame replaced by the image mask embedding (what the signal
+    is without the camera)."""
     from hydra_server.planning.costs import visual_entropy, visual_quantisation_error
     from hydra_server.planning.types import pixels
 
-    H = model.config.horizon
+    H, K = model.config.horizon, model.config.context_length
     lat = model.encode_images(pixels(history.images, "cpu")[None])  # (1, K, C, h, w)
-    ctx = model.encode_history(lat, history.poses[None].float(), history.actions[None].float())
+    image_valid = torch.zeros(1, K, dtype=torch.bool) if mask_images else None
+    ctx = model.encode_history(lat, history.poses[None].float(), history.actions[None].float(), image_valid)
     out = {}
     for name, w in (("straight", 0.0), ("left", TURN_RATE), ("right", -TURN_RATE)):
         acts = torch.tensor([[SPEED, w]] * H, dtype=torch.float32)[None]  # (1, H, 2)
@@ -150,11 +153,19 @@ def probe_report(model, n: int = 10, *, seed: int = 9000, control_seed: int = 95
         turns_ent = max(sig["left"]["c_ent"], sig["right"]["c_ent"])
         return sig["straight"]["c_vq"] > vq_ratio * turns_vq or sig["straight"]["c_ent"] > turns_ent + ent_margin
 
+    def image_part(sig, history) -> dict[str, float]:
+        # The image-dependent part of straight on's signal: with the camera less without it.
+        blind = collision_signal(model, history, mask_images=True)["straight"]
+        return {k: sig["straight"][k] - blind[k] for k in ("c_vq", "c_ent")}
+
     # The control: the same comparison with nothing ahead. A signal that fires there as often
     # prefers turning to straight on, whatever the camera shows: it is no obstacle detector.
-    control = [fires_on(collision_signal(model, a.history))
-               for a in obstacle_approaches(n, seed=control_seed, context_length=c.context_length,
-                                            image_size=c.image_size, family="unobstructed")]
+    control, control_image = [], []
+    for a in obstacle_approaches(n, seed=control_seed, context_length=c.context_length, image_size=c.image_size,
+                                 family="unobstructed"):
+        sig = collision_signal(model, a.history)
+        control.append(fires_on(sig))
+        control_image.append(image_part(sig, a.history))
     scenes = []
     for a in obstacle_approaches(n, seed=seed, context_length=c.context_length, image_size=c.image_size):
         sig = collision_signal(model, a.history)
@@ -163,6 +174,7 @@ def probe_report(model, n: int = 10, *, seed: int = 9000, control_seed: int = 95
                        images=torch.full_like(a.history.images, 128))
         ends = [PlanningContext(model, h, c.horizon).prior_rollout.poses[0, -1] for h in (a.history, grey)]
         scenes.append({"seed": a.seed, "ahead_m": a.ahead_m, "signal": sig, "fires": bool(fires),
+                       "image_part": image_part(sig, a.history),
                        "grey_prior_shift_m": float(torch.linalg.vector_norm(ends[0][:2] - ends[1][:2])),
                        "prior_lateral_m": float(ends[0][1]), "expert_lateral_m": a.expert_lateral_m})
     k = len(scenes)
@@ -172,6 +184,11 @@ def probe_report(model, n: int = 10, *, seed: int = 9000, control_seed: int = 95
         "grey_prior_shift_m": float(np.mean([s["grey_prior_shift_m"] for s in scenes])) if k else None,
         "prior_turn_away_m": float(np.mean([abs(s["prior_lateral_m"]) for s in scenes])) if k else None,
         "expert_turn_away_m": float(np.nanmean([abs(s["expert_lateral_m"]) for s in scenes])) if k else None,
+        # Mean image-dependent part of straight on's C_vq / C_ent at the obstacles and in the control.
+        "image_part": {t: float(np.mean([s["image_part"][t] for s in scenes])) if scenes else None
+                       for t in ("c_vq", "c_ent")},
+        "control_image_part": {t: float(np.mean([p[t] for p in control_image])) if control_image else None
+                               for t in ("c_vq", "c_ent")},
         "criteria": {"vq_ratio": vq_ratio, "ent_margin_nats": ent_margin, "speed": SPEED, "turn_rate": TURN_RATE},
         "per_scene": scenes,
     }

@@ -200,8 +200,15 @@ def test_obstacle_probe_on_the_simulator(tiny_model):
     sig = collision_signal(tiny_model, a.history)
     assert set(sig) == {"straight", "left", "right"}
     assert sig["straight"] != sig["left"]  # the commanded future changes the decode
+    # Without the camera (every frame the mask embedding) the same futures decode differently ...
+    blind = collision_signal(tiny_model, a.history, mask_images=True)
+    assert blind["straight"] != sig["straight"]
     r = probe_report(tiny_model, 1)
     assert r["scenes"] == 1 and r["collision_signal_fires"] in (0, 1) and r["per_scene"][0]["seed"] == a.seed
+    # ... and the report's image-dependent part is exactly that difference.
+    for t in ("c_vq", "c_ent"):
+        assert r["image_part"][t] == pytest.approx(sig["straight"][t] - blind["straight"][t], rel=1e-5, abs=1e-7)
+        assert r["control_image_part"][t] is not None
     assert r["control_scenes"] == 1 and r["control_fires"] in (0, 1)
     # the free-space control drives K frames straight with nothing within 3 s ahead
     (free,) = obstacle_approaches(1, seed=9500, context_length=K, image_size=tiny_model.config.image_size,

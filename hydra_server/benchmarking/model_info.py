@@ -46,6 +46,10 @@ def _health_table(d: dict, failures: list[str]) -> str:
         lines += [
             f"{'at obstacles: collision signal fires':<34}{probe['collision_signal_fires']:>10} of {probe['scenes']} scenes",
             f"{'free space (control): it fires':<34}{probe['control_fires']:>10} of {probe['control_scenes']} scenes",
+            f"{'image part of C_vq / C_ent: obstacle':<34}{f(probe.get('image_part', {}).get('c_vq'), '10.4f')} / "
+            f"{f(probe.get('image_part', {}).get('c_ent'), '.3f')} nats",
+            f"{'image part of C_vq / C_ent: control':<34}{f(probe.get('control_image_part', {}).get('c_vq'), '10.4f')} / "
+            f"{f(probe.get('control_image_part', {}).get('c_ent'), '.3f')} nats",
             f"{'at obstacles: grey frames move prior':<34}{probe['grey_prior_shift_m']:>10.3f} m",
             f"{'at obstacles: prior / expert turn':<34}{probe['prior_turn_away_m']:>10.3f} / "
             f"{probe['expert_turn_away_m']:.3f} m lateral",
