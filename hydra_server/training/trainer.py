@@ -14,9 +14,9 @@ What :func:`train` does, in order:
    training loop never runs the VAE.
 4. Trains with :func:`~hydra_server.training.objective.build_optimizer` (AdamW, lr/weight decay from
    the config) and :func:`~hydra_server.training.objective.optimizer_step` (gradient accumulation by
-   the config's ``grad_accum_steps`` when > 1), under bf16 autocast on a CUDA device
-   that has it (``precision``; a CPU trains in fp32). The curriculum epoch is 1 + (samples seen / training windows) x
-   epochs / ``schedule_epochs``: the curriculum is laid out over the planned run, so its warm-up
+   the config's ``grad_accum_steps`` when > 1), under bf16 autocast on a CUDA device that has it
+   (``precision``; a CPU trains the model in fp32, and fits the VAE in bf16 where it runs it
+   natively). The curriculum epoch is 1 + (samples seen / training windows) x epochs / ``schedule_epochs``: the curriculum is laid out over the planned run, so its warm-up
    (the config's 10 of 60 epochs) completes however short the run. ``init`` warm-starts a new
    run from a checkpoint's weights. Learning-rate schedule: linear warmup over
    ``warmup_steps`` (default 100), then constant (``schedule="constant"``, the default: a run
@@ -426,8 +426,9 @@ def train(
     least one. ``config`` is a HydraConfig or preset name (may be None with ``resume``: the
     checkpoint's config is used).
 
-    ``precision``: ``auto`` = bf16 autocast on CUDA with bf16, else fp32 (CPUs train in fp32). ``schedule_epochs``: the length (epochs) the infilling
-    curriculum is laid out over -- its warm-up takes the config's share of it
+    ``precision``: ``auto`` = bf16 autocast on CUDA with bf16, else fp32 (a CPU trains the model in
+    fp32; the VAE fit takes bf16 wherever the device runs it natively). ``schedule_epochs``: the
+    length (epochs) the infilling curriculum is laid out over -- its warm-up takes the config's share of it
     (curriculum_warmup_epochs / epochs, the paper's 10 of 60) -- default the end of this run when
     ``steps`` is given (resumed: the parent's), else the config's ``epochs``. ``init``: a
     checkpoint whose weights (model and VAE) start this run; its optimizer, step count and
