@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from hydra_server.model.anchor import GroundTruthEmbedding, anchor_loss
+from hydra_server.model.anchor import GroundTruthEmbedding
 from hydra_server.model.config import HydraConfig, get_preset
 from hydra_server.model.flow import flow_matching_loss
 from hydra_server.model.hydra import HydraModel
@@ -41,7 +41,7 @@ def test_targets_codebook_is_fitted_on_targets_not_on_intents():
     for _ in range(60):
         pick = torch.randint(0, 4, (256,))
         targets = F.normalize(centres[pick] + 0.05 * torch.randn(256, 32), dim=-1)
-        gt = vq.fit_targets(targets)
+        vq.fit_targets(targets)
         before = vq.embedding.clone()
         vq(torch.randn(256, 32))  # the model's intents, far from the data: must not move the codes
         assert torch.equal(vq.embedding, before)
