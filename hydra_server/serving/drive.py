@@ -25,12 +25,14 @@ import numpy as np
 from hydra_client._proto import hydra_pb2
 
 from . import wire
-from .limits import LimitExceeded, RateLimiter
+from .limits import LimitExceeded, RateLimiter, ServingLimits
+from .pipeline import PlanCall, PlanPipeline
 from .planners import PlannerChoice
+from .robots import RobotAuthorizer
 from .status import Draining, decoded, robot_label, validation
 from .wire import WireError
 
-__all__ = ["DriveSession", "run_session"]
+__all__ = ["DriveSession", "DriveSessions"]
 
 log = logging.getLogger(__name__)
 
@@ -73,64 +75,6 @@ class DriveSession:
         self.follow = follow
 
 
-def _choice(service, s: DriveSession) -> PlannerChoice:
-    """The planner for the session's options and target kind (validates the options)."""
-    with validation():
-        if s.follow is not None:
-            mode, omega = s.follow
-            return service.factory.for_follow(mode, omega, s.options, mode_field="path.mode",
-                                              omega_field="path.omega", field="config.options")
-        return service.factory.for_plan(s.options, field="config.options")
-
-
-async def _read_updates(service, request_iterator, s: DriveSession, context) -> None:
-    c = service.config
-    try:
-        async for req in request_iterator:
-            kind = decoded(req).WhichOneof("update")
-            if kind == "observation":
-                if not s.rate.allow():  # before decoding: refusing must stay cheap
-                    lim = service.limits
-                    raise LimitExceeded(f"observation: more than {lim.max_observation_hz:g} observations/s "
-                                        f"(burst {lim.observation_burst}) in this Drive session; send at "
-                                        f"most that rate (the model plans at {1.0 / c.dt:g} Hz)")
-                entry = await service.decode(wire.decode_observation, req.observation, c.image_size, "observation")
-                if s.window and not entry.stamp > s.window[-1].stamp:
-                    raise WireError("observation.stamp", f"stamps must strictly increase within a session: "
-                                                         f"{entry.stamp} follows {s.window[-1].stamp}")
-                s.window.append(entry)
-                s.received += 1
-                service.metrics.observations_received.inc()
-                if s.has_new:  # the previous one was never planned on: superseded
-                    s.dropped += 1
-                    service.metrics.observations_dropped.inc()
-                s.has_new, s.received_at, s.received_mono = True, time.perf_counter(), time.monotonic()
-            elif kind == "config":
-                s.options = req.config.options
-                s.robot_id = service.authorize(req.config.robot_id, context, field="config.robot_id")
-                s.choice = _choice(service, s)  # validates now, not at the next plan
-            elif kind == "goal":
-                spec = await service.decode(wire.goal_spec, req.goal, c.image_size)
-                s.set_target(spec, None)
-                s.choice = _choice(service, s)
-            elif kind == "path":
-                p = req.path
-                with validation():
-                    spec = wire.path_spec(p.path, None, p.frame, field="path.path", frame_field="path.frame")
-                s.set_target(spec, (p.mode, p.omega))
-                s.choice = _choice(service, s)
-            else:
-                raise WireError("update", "expected an observation, goal, path or config")
-            s.wake.set()
-    except asyncio.CancelledError:
-        raise
-    except Exception as e:  # noqa: BLE001 -- handed to the planning loop, which ends the call with it
-        s.error = e
-    finally:
-        s.closed = True
-        s.wake.set()
-
-
 async def _settle(s: DriveSession) -> None:
     """Before a session's first plan, let a burst of observations land: a reconnecting client
     re-sends its last K observations back to back, and planning on the first (oldest) of them
@@ -144,52 +88,126 @@ async def _settle(s: DriveSession) -> None:
         await asyncio.sleep(min(_SETTLE_QUIET_S - quiet, max(0.0, t_end - time.monotonic())) + 1e-3)
 
 
-async def run_session(service, request_iterator, context, rid: str, call_deadline: float | None):
-    """The DriveResponses of one session. ``service`` is the servicer: its planner factory,
-    limits, metrics, ``authorize``, ``decode``, ``run_plan``, ``draining`` and ``sessions``."""
-    c = service.config
-    lim = service.limits
-    s = DriveSession(c.context_length, RateLimiter(lim.max_observation_hz, lim.observation_burst))
-    s.robot_id = service.authorize("", context)
-    reader = asyncio.create_task(_read_updates(service, request_iterator, s, context))
-    plans = 0
-    service.sessions.add(s)
-    log.info("Drive %s: session opened", rid)
-    try:
-        while True:
-            await s.wake.wait()
-            s.wake.clear()
-            if s.error is not None:
-                raise s.error
-            if service.draining:
-                raise Draining()
-            if s.has_new and s.spec is not None:
-                if plans == 0:
-                    await _settle(s)
-                entries = list(s.window)  # snapshot: later arrivals do not change this plan
-                newest = entries[-1]
-                s.has_new = False  # this observation is now planned on, never again
-                if not s.anchored and newest.pose is not None:
-                    s.spec, s.anchored = s.spec.anchored(newest.pose), True
-                with validation():
-                    goal = s.spec.resolve(newest.pose)
-                plan = await service.run_plan(
-                    "Drive", s.choice, entries, goal, received=s.received_at, received_mono=s.received_mono,
-                    call_deadline=call_deadline, decode_s=newest.decode_seconds, rid=f"{rid}-{plans}",
-                    omit_candidates=s.options.omit_candidates, robot_id=s.robot_id)
-                plans += 1
-                yield hydra_pb2.DriveResponse(plan=plan, observations_received=s.received,
-                                              observations_dropped=s.dropped)
-                s.wake.set()  # re-check at once: observations may have arrived meanwhile
-                continue
-            if s.closed:
+def _choice(pipeline: PlanPipeline, s: DriveSession) -> PlannerChoice:
+    """The planner for the session's options and target kind (validates the options)."""
+    if s.follow is not None:
+        mode, omega = s.follow
+        return pipeline.choose_follow(mode, omega, s.options, mode_field="path.mode", omega_field="path.omega",
+                                      field="config.options")
+    return pipeline.choose_plan(s.options, field="config.options")
+
+
+class DriveSessions:
+    """The server's open Drive sessions: each one's reader and planning loop, over the plan
+    pipeline. ``begin_drain`` ends them after their current plan."""
+
+    def __init__(self, pipeline: PlanPipeline, robots: RobotAuthorizer, limits: ServingLimits):
+        self.pipeline, self.robots, self.limits = pipeline, robots, limits
+        self.open: set[DriveSession] = set()
+        self.draining = False
+
+    def begin_drain(self) -> None:
+        self.draining = True
+        for session in self.open:
+            session.wake.set()
+
+    async def _read_updates(self, request_iterator, s: DriveSession, context) -> None:
+        pipeline = self.pipeline
+        c, metrics = pipeline.config, pipeline.metrics
+        try:
+            async for req in request_iterator:
+                kind = decoded(req).WhichOneof("update")
+                if kind == "observation":
+                    if not s.rate.allow():  # before decoding: refusing must stay cheap
+                        lim = self.limits
+                        raise LimitExceeded(f"observation: more than {lim.max_observation_hz:g} observations/s "
+                                            f"(burst {lim.observation_burst}) in this Drive session; send at "
+                                            f"most that rate (the model plans at {1.0 / c.dt:g} Hz)")
+                    entry = await pipeline.decode(wire.decode_observation, req.observation, c.image_size,
+                                                  "observation")
+                    if s.window and not entry.stamp > s.window[-1].stamp:
+                        raise WireError("observation.stamp", f"stamps must strictly increase within a session: "
+                                                             f"{entry.stamp} follows {s.window[-1].stamp}")
+                    s.window.append(entry)
+                    s.received += 1
+                    metrics.observations_received.inc()
+                    if s.has_new:  # the previous one was never planned on: superseded
+                        s.dropped += 1
+                        metrics.observations_dropped.inc()
+                    s.has_new, s.received_at, s.received_mono = True, time.perf_counter(), time.monotonic()
+                elif kind == "config":
+                    s.options = req.config.options
+                    s.robot_id = self.robots.authorize(req.config.robot_id, context, field="config.robot_id")
+                    s.choice = _choice(pipeline, s)  # validates now, not at the next plan
+                elif kind == "goal":
+                    spec = await pipeline.decode(wire.goal_spec, req.goal, c.image_size)
+                    s.set_target(spec, None)
+                    s.choice = _choice(pipeline, s)
+                elif kind == "path":
+                    p = req.path
+                    with validation():
+                        spec = wire.path_spec(p.path, None, p.frame, field="path.path", frame_field="path.frame")
+                    s.set_target(spec, (p.mode, p.omega))
+                    s.choice = _choice(pipeline, s)
+                else:
+                    raise WireError("update", "expected an observation, goal, path or config")
+                s.wake.set()
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001 -- handed to the planning loop, which ends the call with it
+            s.error = e
+        finally:
+            s.closed = True
+            s.wake.set()
+
+    async def _plan_newest(self, s: DriveSession, rid: str, deadline: float | None) -> hydra_pb2.PlanResponse:
+        """A plan on the newest observation held, which is never planned on again."""
+        entries = list(s.window)  # snapshot: later arrivals do not change this plan
+        newest = entries[-1]
+        s.has_new = False
+        if not s.anchored and newest.pose is not None:
+            s.spec, s.anchored = s.spec.anchored(newest.pose), True
+        with validation():
+            goal = s.spec.resolve(newest.pose)
+        call = PlanCall("Drive", rid, s.received_at, s.received_mono, deadline,
+                        omit_candidates=s.options.omit_candidates, robot_id=s.robot_id)
+        return await self.pipeline.run(call, s.choice, entries, goal, newest.decode_seconds)
+
+    async def run(self, request_iterator, context, rid: str, call_deadline: float | None):
+        """The DriveResponses of one session."""
+        lim = self.limits
+        s = DriveSession(self.pipeline.config.context_length, RateLimiter(lim.max_observation_hz,
+                                                                          lim.observation_burst))
+        s.robot_id = self.robots.authorize("", context)
+        reader = asyncio.create_task(self._read_updates(request_iterator, s, context))
+        plans = 0
+        self.open.add(s)
+        log.info("Drive %s: session opened", rid)
+        try:
+            while True:
+                await s.wake.wait()
+                s.wake.clear()
                 if s.error is not None:
                     raise s.error
-                break
-    finally:
-        service.sessions.discard(s)
-        reader.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await reader
-        log.info("Drive %s robot=%s: session closed after %d plans, %d observations (%d dropped)", rid,
-                 robot_label(s.robot_id), plans, s.received, s.dropped)
+                if self.draining:
+                    raise Draining()
+                if s.has_new and s.spec is not None:
+                    if plans == 0:
+                        await _settle(s)
+                    plan = await self._plan_newest(s, f"{rid}-{plans}", call_deadline)
+                    plans += 1
+                    yield hydra_pb2.DriveResponse(plan=plan, observations_received=s.received,
+                                                  observations_dropped=s.dropped)
+                    s.wake.set()  # re-check at once: observations may have arrived meanwhile
+                    continue
+                if s.closed:
+                    if s.error is not None:
+                        raise s.error
+                    break
+        finally:
+            self.open.discard(s)
+            reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await reader
+            log.info("Drive %s robot=%s: session closed after %d plans, %d observations (%d dropped)", rid,
+                     robot_label(s.robot_id), plans, s.received, s.dropped)

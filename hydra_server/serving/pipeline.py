@@ -1,0 +1,265 @@
+"""The plan pipeline every plan takes (Plan, FollowPath, Drive and the warm-up): decode the request,
+choose the planner, set its deadline, run it on the model worker, pack the reply, record it.
+
+Decoding runs on a small CPU thread pool, so the event loop never waits on a JPEG decoder; only
+the :class:`~.worker.ModelWorker` touches the model. A plan with a non-finite action, pose or cost
+never leaves: it fails with INTERNAL.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import secrets
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hydra_client._proto import hydra_pb2
+
+from ..model.precision import autocast_context, resolve_precision
+from ..planning.batching import batchable_model, run_batched
+from ..planning.types import Deadline
+from . import wire
+from .config import ServerConfig
+from .deadline import ReplyTail, planner_deadline
+from .metrics import ServerMetrics
+from .plan_input import capture as capture_input
+from .planners import PlannerChoice, PlannerFactory
+from .recorder import plan_record
+from .status import NonFinitePlan, validation
+from .wire import WireError
+from .worker import Batchable, ModelWorker
+
+__all__ = ["PlanCall", "PlanPipeline", "check_finite_plan"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlanCall:
+    """Who asked for one plan, and when: what its deadline, metrics and recording need."""
+
+    rpc: str | None  # "Plan", "FollowPath", "Drive"; None = the warm-up, kept out of metrics
+    rid: str  # request id (the trailing metadata's hydra-request-id)
+    received: float  # time.perf_counter() at receipt: the reply's total_ms counts from here
+    received_mono: float  # the same instant on the monotonic clock, which deadlines use
+    deadline: float | None  # the call's deadline (monotonic), None without one
+    omit_candidates: bool = False
+    robot_id: str = ""
+
+
+def check_finite_plan(plan) -> None:
+    """Last line of defence: a plan with NaN/inf actions, poses or cost terms never leaves the
+    server (the request fails with INTERNAL and the traceback is logged)."""
+    bad = [name for name, a in (("actions", plan.actions), ("poses", plan.poses)) if not np.isfinite(a).all()]
+    if not all(math.isfinite(float(v)) for v in plan.cost_terms.values()):
+        bad.append("cost terms")
+    if bad:
+        raise NonFinitePlan(f"planner {plan.planner!r} produced non-finite {', '.join(bad)}")
+
+
+class _PlanWork:
+    """One plan's inputs on their way to the worker, run alone or in a batch. ``record``: the plan
+    is recorded, so its draws must be replayable (``start_state``)."""
+
+    def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline, *, record: bool = False):
+        self.entries, self.goal, self.choice, self.deadline = entries, goal, choice, deadline
+        self.plan_end = 0.0  # time.monotonic() when the search and its decode ended
+        self.record = record
+        self.generator = choice.generator
+        if record and self.generator is None:
+            # A fresh seeded CPU generator (what a seeded request has) instead of torch's global
+            # RNG, whose state other work moves.
+            self.generator = torch.Generator().manual_seed(secrets.randbits(63))
+        self.start_state = None  # the generator's state when the plan started (recorded plans)
+
+    def _history(self, config):
+        if self.record:  # here, on the worker: a Drive session's generator moves on plan by plan
+            self.start_state = self.generator.get_state()
+        return wire.build_history(self.entries, config.image_size, config.context_length)
+
+    def plan(self, config, autocast):
+        """Alone, on the worker thread."""
+        history, ch = self._history(config), self.choice
+        with autocast():  # thread-local: entered on the worker thread
+            out = ch.planner.plan(history, self.goal, constraints=ch.constraints, deadline=self.deadline,
+                                  generator=self.generator)
+        self.plan_end = time.monotonic()
+        return out
+
+    def steps(self, config):
+        """The same plan as a generator of model calls, for a batch."""
+        ch = self.choice
+        return ch.planner.plan_steps(self._history(config), self.goal, constraints=ch.constraints,
+                                     deadline=self.deadline, generator=self.generator)
+
+
+class PlanPipeline:
+    """Args:
+        model: a HydraModel in eval mode on its device (owned by ``worker`` from now on).
+        worker: the model worker every model call goes through.
+        metrics: this server's metrics.
+        server_config: the precision every model call runs under, compile, and the device.
+        decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
+        recorder: a :class:`~.recorder.Recorder` every answered plan is handed to (None = off).
+    """
+
+    def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics,
+                 server_config: ServerConfig | None = None, *, decode_threads: int = 2, recorder=None):
+        sc = server_config if server_config is not None else ServerConfig()
+        self.model, self.config = model, model.config
+        self.worker, self.metrics, self.recorder = worker, metrics, recorder
+        self.factory = PlannerFactory(model)
+        self.tail = ReplyTail()
+        self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="hydra-decode")
+        self.device = sc.device or str(next(model.parameters()).device)
+        self.precision = resolve_precision(sc.precision, self.device)
+        self.autocast = autocast_context(self.precision, self.device)
+        # Cross-robot batching: the worker batches only when told to, and only torch models can.
+        self.batching = worker.batch_max > 1 and batchable_model(model)
+        # Compiled for the shapes warm_up reaches, eager for any other (see .compile).
+        self.compiled = None
+        if sc.compile:
+            from .compile import compile_decoder
+
+            self.compiled = compile_decoder(model)
+
+    def close(self) -> None:
+        self._decode_pool.shutdown(wait=False, cancel_futures=True)
+
+    async def decode(self, fn, *args):
+        """Run a decoding/validation function on the CPU pool (off the event loop)."""
+        with validation():
+            return await asyncio.get_running_loop().run_in_executor(self._decode_pool, fn, *args)
+
+    # --- planner choice ---------------------------------------------------------------------------
+    def choose_plan(self, options: hydra_pb2.PlanOptions, field: str = "options") -> PlannerChoice:
+        with validation():
+            return self.factory.for_plan(options, field=field)
+
+    def choose_follow(self, mode: int, omega: float, options: hydra_pb2.PlanOptions, **fields) -> PlannerChoice:
+        with validation():
+            return self.factory.for_follow(mode, omega, options, **fields)
+
+    # --- request decoding (on the CPU pool) -------------------------------------------------------
+    def _decode_plan_request(self, request: hydra_pb2.PlanRequest):
+        t0 = time.perf_counter()
+        c = self.config
+        entries = wire.decode_history(request.history, c.image_size, c.context_length)
+        if not request.HasField("goal"):
+            raise WireError("goal", "expected a goal pose, a goal image, or both")
+        goal = wire.goal_spec(request.goal, c.image_size).resolve(entries[-1].pose)
+        return entries, goal, time.perf_counter() - t0
+
+    def _decode_follow_request(self, request: hydra_pb2.FollowPathRequest):
+        t0 = time.perf_counter()
+        c = self.config
+        entries = wire.decode_history(request.history, c.image_size, c.context_length)
+        spec = wire.path_spec(request.path, request.subgoal if request.HasField("subgoal") else None, request.frame)
+        return entries, spec.resolve(entries[-1].pose), time.perf_counter() - t0
+
+    # --- the unary requests -----------------------------------------------------------------------
+    async def plan(self, request: hydra_pb2.PlanRequest, call: PlanCall) -> hydra_pb2.PlanResponse:
+        """A PlanRequest: options checked first (before a queue slot or a decode), then the history."""
+        choice = self.choose_plan(request.options)
+        entries, goal, decode_s = await self.decode(self._decode_plan_request, request)
+        return await self.run(call, choice, entries, goal, decode_s)
+
+    async def follow(self, request: hydra_pb2.FollowPathRequest, call: PlanCall) -> hydra_pb2.PlanResponse:
+        choice = self.choose_follow(request.mode, request.omega, request.options)
+        entries, goal, decode_s = await self.decode(self._decode_follow_request, request)
+        return await self.run(call, choice, entries, goal, decode_s)
+
+    # --- the plan itself --------------------------------------------------------------------------
+    def _timing_ms(self, plan, *, queue_s: float, run_s: float, decode_s: float,
+                   received: float) -> dict[str, float]:
+        t = plan.timing
+        return {"queue": queue_s * 1e3, "image_decode": decode_s * 1e3, "model": run_s * 1e3,
+                "vae": t.get("vae", 0.0) * 1e3,
+                "encode": t.get("encode", 0.0) * 1e3, "search": t.get("search", 0.0) * 1e3,
+                "decode": t.get("decode", 0.0) * 1e3, "total": (time.perf_counter() - received) * 1e3}
+
+    async def run(self, call: PlanCall, choice: PlannerChoice, entries: list[wire.ObservationEntry], goal,
+                  decode_s: float) -> hydra_pb2.PlanResponse:
+        """Plan on the worker under the deadline policy (:mod:`.deadline`), pack the reply, observe
+        its metrics and hand it to the recorder."""
+        c = self.config
+        kind = type(choice.planner).__name__
+        deadline = planner_deadline(call.received_mono, call.deadline, choice.budget_s, self.tail.get(kind))
+        recording = call.rpc is not None and self.recorder is not None and self.recorder.enabled
+        request = _PlanWork(entries, goal, choice, deadline, record=recording)
+        batch = None
+        if self.batching and choice.planner.batchable:
+            batch = Batchable(key="plan", run=self._plan_batch, payload=request)
+        done = await self.worker.submit(lambda job: request.plan(c, self.autocast), deadline=call.deadline,
+                                        batch=batch)
+        plan = done.value
+        check_finite_plan(plan)
+        timing = self._timing_ms(plan, queue_s=done.queue_seconds, run_s=done.run_seconds, decode_s=decode_s,
+                                 received=call.received)
+        resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=call.rid, timing_ms=timing,
+                                  omit_candidates=call.omit_candidates)
+        # The tail this reply needed after the search ended: the winner's decode, then packing.
+        self.tail.observe(kind, plan.timing.get("decode", 0.0) + (time.monotonic() - request.plan_end))
+        if call.rpc is not None:
+            self.metrics.observe_plan(call.rpc, plan, {k: v / 1e3 for k, v in timing.items()},
+                                      timing["total"] / 1e3, robot_id=call.robot_id)
+            if recording:
+                inputs = capture_input(call.rpc, call.rid, entries, goal, choice, generator_state=request.start_state,
+                                       precision=self.precision, model_config=c)
+                self.recorder.submit(plan_record(call.rpc, call.rid, call.robot_id, entries, goal, plan, timing,
+                                                 inputs))
+        return resp
+
+    def _plan_batch(self, jobs) -> list:
+        """Worker thread: several robots' batchable plans, their model passes shared
+        (``planning.batching``); a value or an exception per job, in order."""
+        c, works = self.config, [j.batch.payload for j in jobs]
+        results: list = [None] * len(jobs)
+        steps, index, alive = [], [], []
+        for i, (job, w) in enumerate(zip(jobs, works)):
+            try:
+                steps.append(w.steps(c))
+            except Exception as e:  # noqa: BLE001 -- this request's bad history, reported to it alone
+                results[i] = e
+                continue
+            index.append(i)
+            alive.append(lambda job=job: not job.cancelled())
+        with self.autocast():
+            out = run_batched(self.model, steps, alive)
+        end = time.monotonic()
+        for i, r in zip(index, out):
+            results[i] = r
+            works[i].plan_end = end
+        return results
+
+    # --- warm-up ----------------------------------------------------------------------------------
+    async def warm_up(self) -> float:
+        """One tiny plan through the whole path (worker, planner, packing): the first call pays for
+        lazy initialisation (kernels, allocator) here instead of on a robot's first request.
+        Returns its duration in seconds."""
+        t0 = time.perf_counter()
+        entries = [wire.ObservationEntry(0.0, None, np.zeros(3), None)]
+        goal = wire.TargetSpec(np.array([[1.0, 0.0]]), False, hydra_pb2.FRAME_ROBOT).resolve(np.zeros(3))
+
+        async def plan(options: hydra_pb2.PlanOptions) -> None:
+            call = PlanCall(None, "warmup", time.perf_counter(), time.monotonic(), None, omit_candidates=True)
+            await self.run(call, self.factory.for_plan(options), entries, goal, 0.0)
+
+        await plan(hydra_pb2.PlanOptions(iterations=1, candidates=2))
+        if self.compiled is not None:
+            # The default request's shapes (DLP N x B x H: the prior pass and the candidates'),
+            # twice: compiled now, not on a robot's first call; CUDA graphs record on the second.
+            with self.compiled.warming():
+                for _ in range(2):
+                    await plan(hydra_pb2.PlanOptions())
+            if self.compiled.failed:
+                log.warning("serving the eager decoder: %s", self.compiled.failed)
+            else:
+                log.info("intent decoder compiled (%s) for %d shape(s)", self.compiled.mode, self.compiled.graphs)
+        return time.perf_counter() - t0
