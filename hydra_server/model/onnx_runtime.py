@@ -14,10 +14,9 @@ VAE, codebooks (quantisation stays in torch: it is a few cosine products, and th
 the VQ outputs as tensors), query tokenizer and flow heads stay torch. Every planner then runs
 on it unchanged. Parity with torch: tests/test_onnx.py.
 
-Measured side by side (benchmarks/bench_precision.py --onnx, ``small``, 2 threads of this Xeon):
-DLP torch fp32 325 ms, torch bf16 207 ms, ONNX Runtime 576 ms; MPPI 118 / 80 / 225 ms, the same
-plans. ONNX Runtime does not pay here (why was not profiled), so it stays an option
-(``hydra-server --runtime onnxruntime``), torch the default.
+On a CPU, ONNX Runtime was slower than torch for the same plans (benchmarks/results/
+runtime_options.md), so it stays an option (``hydra-server --runtime onnxruntime``), torch the
+default.
 """
 
 from __future__ import annotations

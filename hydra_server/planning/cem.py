@@ -7,7 +7,7 @@ outside the model's manifold, the model rolls each one out (forward kinodynamics
 the decoder's conditions, poses masked), and every candidate's predicted frames
 I^_{t+1:t+h} are rendered — visual flow head (50 NFE) then the VAE decoder — to be compared with
 the goal image in pixel space. That per-candidate rendering is what makes this planner slow
-(>500 s for NWM/B in the paper) and is kept even when the goal has no image: it is part of how the
+(the slowest row of the paper's Table global_planning) and is kept even when the goal has no image: it is part of how the
 NWM loop works, and the benchmark measures exactly that.
 
 Cost per candidate: J = C_geo + pixel_weight * C_pix, with C_geo the L2 of the final predicted

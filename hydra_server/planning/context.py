@@ -139,8 +139,8 @@ class PlanningContext:
         poses (B, h, 3) and actions (B, h, 2).
 
         Always in fp32, autocast or not: these are the commands the robot executes, and at the
-        winner's batch of one the bf16 casts cost more than they save (small preset on an AMX
-        CPU: 23 ms under bf16 autocast against 14 ms in fp32, ``hydra-bench --precision bf16``)."""
+        winner's batch of one the bf16 casts cost more than they save
+        (benchmarks/results/runtime_options.md)."""
         m = self.model
         with torch.autocast(self.device.type, enabled=False):
             deltas = m.flow_decode_pose(m.pose_codebook.lookup(pose_codes), generator=generator)

@@ -14,7 +14,7 @@ deterministic image head's latents to the goal latent, only when the goal is vis
 discrete manifold VertiFormer cannot use C_prior, C_ent or C_vq, so they are absent here. The new
 nominal is the exponentially weighted average a_nom = sum_b w_b a_b, w = softmax(-J / lambda);
 after the last iteration the averaged sequence is rolled out once more for the plan's poses and
-codes. No pixel decoding anywhere: this is why MPPI is fast (~0.7 s in the paper).
+codes. No pixel decoding anywhere: this is why MPPI is fast (Table global_planning).
 
 Code constraints: the rollouts quantise through the context's forbidden masks, and the samples
 are clipped to the allowed action codes' envelope (:class:`ActionBox`); the weighted average of

@@ -14,10 +14,8 @@ iteration's tokens across iterations, so outputs are cloned there. On CPU the mo
 default (fused elementwise kernels around the matmuls; it needs a C++ compiler at run time: when
 compiling fails, the eager decoder is kept and the error logged).
 
-Measured (``benchmarks/bench_compile.py``, small preset, DLP 3 x 18 x 12, 2 CPU threads, eager
-and compiled interleaved in one process): fp32 379 -> 362 ms (1.05x), bf16 239 -> 258 ms (0.93x),
-same actions. It does not pay on this CPU, so it is off by default (``hydra-server --compile``);
-the launch-bound GPU case it targets is unmeasured. The eager decoder stays the reference
+It does not pay on a CPU (benchmarks/results/runtime_options.md), so it is off by default
+(``hydra-server --compile``); the launch-bound GPU case it targets is unmeasured. The eager decoder stays the reference
 (tests/test_compile.py checks the plans agree).
 """
 

@@ -1,9 +1,9 @@
 """The deadline policy of a plan: how long its search may run so that the reply is still in time.
 
 Time budget: ``min(options.budget_ms from receipt, the call's deadline)``, less a reserve for the
-winner's flow decode and the reply: 10 % of the call's time (at most 50 ms), or 1.5x what that
-tail took in recent plans of the same planner when more (at most half the call), so a slow or
-loaded device stops its search early enough to still answer. The planner stops at an iteration
+winner's flow decode and the reply: a tenth of the call's time (capped), or 1.5x what that tail
+took in recent plans of the same planner when more (at most half the call), so a slow or loaded
+device stops its search early enough to still answer. The planner stops at an iteration
 boundary near it and returns its best plan so far (``iterations_done < iterations_requested``).
 """
 
@@ -36,7 +36,7 @@ def planner_deadline(received: float, call_deadline: float | None, budget_s: flo
     """The planner's anytime deadline (monotonic): the request's budget from receipt, bounded by the
     call's deadline less the reply reserve; ``tail_s`` = the recent search-end-to-reply time.
 
-    end = min(received + budget, call_deadline - max(min(50 ms, 0.1 span), min(1.5 tail, 0.5 span)))
+    end = min(received + budget, call_deadline - max(min(cap, 0.1 span), min(1.5 tail, 0.5 span)))
     """
     ends = []
     if budget_s is not None:

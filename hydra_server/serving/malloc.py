@@ -3,13 +3,10 @@
 Every plan allocates the same large CPU tensors (a small-preset decoder pass: 18 candidates x 192
 tokens x 512 = 7 MB per activation) and frees them again. glibc's defaults serve blocks over its
 (dynamic) mmap threshold with fresh mappings and trim freed memory at the top of a heap, so the
-next plan touches brand-new pages: about 30,000 minor page faults per small DLP plan, each paid
+next plan touches brand-new pages: tens of thousands of minor page faults per plan, each paid
 inside the op that first writes the page (the bias copy of a linear layer, a GELU's output).
-Raising the mmap threshold to its maximum and not trimming keeps those pages mapped and reused:
-small DLP fp32 on 2 CPU threads 370 -> 342 ms in-process, faults per plan 30,327 -> 1, peak RSS
-+11 MiB; a ``hydra-server`` Plan (round trip) 403-408 -> 357-360 ms at fp32 and 257 -> 227 ms at
-the default bf16 (``--no-tune-malloc`` against the default; ``hydra-bench --no-tune-malloc``
-measures it in the harness).
+Raising the mmap threshold to its maximum and not trimming keeps those pages mapped and reused
+(``hydra-bench --no-tune-malloc`` measures the difference; benchmarks/results/runtime_options.md).
 
 The cost is that the process keeps its high-water mark of freed memory (bounded by one plan's
 peak working set, which the server repeats anyway). CUDA tensors are unaffected: they come from

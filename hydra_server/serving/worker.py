@@ -21,10 +21,9 @@ asyncio event loop stays free to accept, decode and answer while the worker comp
 Torch compute belongs on this thread alone. torch's CPU kernels run on OpenMP (libgomp), which
 keeps one thread team per thread that has started a parallel region, for that thread's life. Once
 the teams' threads outnumber the cores, libgomp throttles its spin-wait between regions (100 spins
-instead of 300,000), so every parallel op pays a futex wake-up. On 2 cores a small-preset DLP
-plan took 625 ms on a thread beside a second team against 371 ms alone
-(``benchmarks/bench_threads.py``), and a ``hydra-server`` Plan 571 ms when the model was loaded
-on the main thread against 386 ms now. So the server loads its model with
+instead of 300,000), so every parallel op pays a futex wake-up: on 2 cores a plan beside a
+second team is far slower (``benchmarks/bench_threads.py``; benchmarks/results/
+runtime_options.md). So the server loads its model with
 :func:`run_in_fresh_thread`, the wire layer decodes images to uint8 without running a torch
 kernel, and the planner scales them here.
 """
