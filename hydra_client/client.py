@@ -167,7 +167,8 @@ class HydraClient:
             goal_xy: (x, y[, yaw]) metres/radians in ``goal_frame`` ("robot" = robot frame at the
                 newest observation, "odom" = odometry frame).
             goal_image: goal view (uint8 RGB (H, W, 3), JPEG/PNG bytes); C_img only if goal_visible.
-            planner: "dlp", "cem" or "mppi".
+            planner: a name in :data:`hydra_client.planners.PLANNERS`: "dlp", or the "cem" / "mppi"
+                baselines.
             iterations, candidates, horizon, weights, constraints, budget_ms, seed: see
                 :func:`hydra_client.requests.options_proto`; None = server default.
             timeout: deadline in seconds (default: the client's); it also bounds the search.
@@ -205,8 +206,9 @@ class HydraClient:
             path: (N, 2) waypoints in metres, nearest first, in ``frame``; or None with ``subgoal``.
             subgoal: (x, y) metres in ``frame`` (used when ``path`` is None).
             frame: "robot" (robot frame at the newest observation) or "odom".
-            mode: "sampling" (prior candidates, truncated Chamfer cost) or "cfg"
-                (classifier-free guidance toward the subgoal).
+            mode: a name in :data:`hydra_client.planners.FOLLOW_MODES`: "sampling" (prior
+                candidates, truncated Chamfer cost) or "cfg" (classifier-free guidance toward the
+                subgoal).
             omega: guidance scale (> 0; > 1 allowed); None = server default (1.0).
         """
         if (path is None) == (subgoal is None):

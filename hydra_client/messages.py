@@ -303,7 +303,7 @@ class Plan:
         iterations_done / iterations_requested: fewer done = the time budget cut the search.
         timing: server-side milliseconds per stage (queue_ms, image_decode_ms, vae_ms, encode_ms,
             search_ms, decode_ms, total_ms, model_ms: the whole job on the model worker).
-        planner: "dlp", "cem", "mppi", "cfg" or "sampling".
+        planner: the name of its :data:`hydra_client.planners.TABLE` entry (a planner or a follow mode).
         request_id: also in the server log.
         pose_codes / action_codes: executed codebook indices (h,), int32.
     """

@@ -12,6 +12,7 @@ import numpy as np
 
 from hydra_client._proto import hydra_pb2 as pb
 from hydra_client.messages import IMAGE_FORMATS, _finite_vector, _image_to_proto
+from hydra_client.planners import FOLLOW, GOAL, enums
 
 __all__ = [
     "PLANNERS", "FOLLOW_MODES", "FRAMES",
@@ -19,8 +20,8 @@ __all__ = [
     "follow_mode_enum", "omega_value", "path_update",
 ]
 
-PLANNERS = {"dlp": pb.PLANNER_DLP, "cem": pb.PLANNER_CEM, "mppi": pb.PLANNER_MPPI}
-FOLLOW_MODES = {"sampling": pb.FOLLOW_MODE_SAMPLING, "cfg": pb.FOLLOW_MODE_CFG}
+PLANNERS = enums(GOAL)  # name -> PlannerKind, from hydra_client.planners
+FOLLOW_MODES = enums(FOLLOW)  # name -> FollowMode
 FRAMES = {"robot": pb.FRAME_ROBOT, "odom": pb.FRAME_ODOM}
 _WEIGHT_KEYS = ("img", "prior", "ent", "vq", "gamma")
 _CONSTRAINT_KEYS = ("max_speed", "no_left_turns", "no_right_turns")
@@ -94,8 +95,9 @@ def options_proto(
     """PlanOptions; None leaves the server default (the paper's N=3, B=18, H=12).
 
     Args:
-        planner: "dlp", "cem" or "mppi".
-        iterations / candidates / horizon: N, B, steps (1..H); positive integers.
+        planner: a name in :data:`hydra_client.planners.PLANNERS` (DLP or the CEM / MPPI baselines).
+        iterations / candidates / horizon: N, B, steps (1..H); positive integers. Which options
+            apply to which planner: ``options`` of its :data:`hydra_client.planners.TABLE` entry.
         weights: KPC weights, keys among img, prior, ent, vq (>= 0), gamma (in (0, 1)) and
             raw_units (bool: apply the lambdas to the raw terms instead of the per-iteration
             normalised ones, see ``CostWeights`` in the proto).

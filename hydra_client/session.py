@@ -279,7 +279,7 @@ class DriveSession:
     def set_path(self, path: Any, frame: str = "odom", mode: str = "sampling",
                  omega: Optional[float] = None, flush: bool = False) -> None:
         """Set/replace a reference path ((N, 2) metres, nearest first, in ``frame``): path
-        following ("sampling" or "cfg" mode) instead of a goal."""
+        following (a mode in :data:`hydra_client.planners.FOLLOW_MODES`) instead of a goal."""
         req = pb.DriveRequest(path=rq.path_update(path, frame, mode, omega))
         self._set_target(req, flush)
 
