@@ -48,3 +48,21 @@ def test_every_side_names_the_same_planners():
     assert set(FOLLOWERS) == set(rq.FOLLOW_MODES)
     assert serving_planners.FOLLOW_MODES == FOLLOWERS
     assert set(PLANNERS) == {n.removeprefix("PLANNER_").lower() for n in pb.PlannerKind.keys()} - {"unspecified"}
+
+
+def test_config_fields_by_their_own_names():
+    # A benchmark's knob (CEM's visual NFE, a fixed elite count) goes through the same factory.
+    cem = planner_config("cem", candidates=6, elites=2, visual_nfe=7)
+    assert (cem.candidates, cem.elites, cem.visual_nfe) == (6, 2, 7)
+    assert planner_config("cem", candidates=6).elites == 3  # the server's rule when elites is not given
+    with pytest.raises(ValueError, match=r"cem\.nope is invalid"):
+        planner_config("cem", nope=1)
+    with pytest.raises(ValueError, match=r"cfg\.num_candidates is invalid"):
+        planner_config("cfg", candidates=5, num_candidates=3)  # set twice
+
+
+def test_options_that_do_not_apply_are_ignored():
+    from hydra_server.planning.costs import KPCWeights
+
+    assert planner_config("cem", weights=KPCWeights(vq=0.0), omega=3.0) == planner_config("cem")
+    assert planner_config("sampling", iterations=9, weights=KPCWeights(vq=0.0)) == planner_config("sampling")

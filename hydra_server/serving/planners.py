@@ -1,10 +1,11 @@
 """Request options -> a configured planner: which planner, its N/B/horizon/weights, code
 constraints and seed (proto ``PlanOptions``, ``FollowMode``, ``omega``).
 
-Zero/unset option fields keep each planner's defaults; the planner itself comes from
-:mod:`hydra_server.planning.registry`, which says which options apply to which planner. Limits are
-checked here, in the handler, so a bad request is INVALID_ARGUMENT before it takes a queue slot.
-Constraints and the seed apply to every planner.
+Zero/unset option fields keep each planner's defaults. The enum names a
+:data:`hydra_client.planners.TABLE` entry, which says which options apply to it; the planner
+itself comes from :mod:`hydra_server.planning.registry`. Limits are checked here, in the handler,
+so a bad request is INVALID_ARGUMENT before it takes a queue slot. Constraints and the seed apply
+to every planner.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from dataclasses import dataclass, field
 import torch
 
 from hydra_client._proto import hydra_pb2
+from hydra_client.planners import FOLLOW, GOAL, PlannerEntry, from_enum
 
 from ..planning.base import Planner
 from ..planning.costs import KPCWeights
@@ -25,7 +27,7 @@ from .wire import WireError, check_enum
 __all__ = ["PlannerFactory", "PlannerChoice", "PLANNERS", "FOLLOW_MODES", "MAX_ITERATIONS", "MAX_CANDIDATES",
            "MAX_CANDIDATE_EVALUATIONS"]
 
-FOLLOW_MODES = FOLLOWERS
+FOLLOW_MODES = FOLLOWERS  # FollowPath's modes by name (GetModelInfo.follow_modes)
 # Request-size limits: far above the paper's 3 x 18 (DLP) and 33 (path following), low enough
 # that one request cannot hold the model worker for minutes or exhaust device memory.
 MAX_ITERATIONS = 64
@@ -120,6 +122,18 @@ class PlannerFactory:
         except ValueError as e:
             raise WireError(field, str(e)) from None
 
+    def _overrides(self, entry: PlannerEntry, c: dict, options: hydra_pb2.PlanOptions, field: str,
+                   omega: float | None = None) -> dict:
+        """The registry overrides for the options that apply to ``entry``, in the table's order;
+        the weights are parsed (so checked) only where they apply."""
+        out = {}
+        for k in entry.options:
+            if k == "weights":
+                out[k] = self._weights(options, f"{field}.weights")
+            else:
+                out[k] = omega if k == "omega" else c[k]
+        return out
+
     def _build(self, name: str, field: str, **overrides) -> Planner:
         try:
             return build_planner(name, self.model, self.motion, **overrides)
@@ -128,18 +142,10 @@ class PlannerFactory:
 
     # --- public ----------------------------------------------------------------------------
     def for_plan(self, options: hydra_pb2.PlanOptions, field: str = "options") -> PlannerChoice:
-        """Plan RPC: PLANNER_DLP (also for UNSPECIFIED), PLANNER_CEM or PLANNER_MPPI."""
-        kind = check_enum(f"{field}.planner", options.planner, hydra_pb2.PlannerKind)
+        """Plan RPC: the table's planner for ``options.planner`` (UNSPECIFIED = PLANNER_DLP)."""
+        entry = from_enum(GOAL, check_enum(f"{field}.planner", options.planner, hydra_pb2.PlannerKind))
         c = self._common(options, field)
-        args = dict(iterations=c["iterations"], candidates=c["candidates"], horizon=c["horizon"])
-        if kind == hydra_pb2.PLANNER_CEM:
-            name = "cem"
-        elif kind == hydra_pb2.PLANNER_MPPI:
-            name = "mppi"
-        else:
-            name = "dlp"
-            args["weights"] = self._weights(options, f"{field}.weights")
-        return self._choice(name, field, c, args)
+        return self._choice(entry.name, field, c, self._overrides(entry, c, options, field))
 
     def _choice(self, name: str, field: str, c: dict, args: dict) -> PlannerChoice:
         return PlannerChoice(self._build(name, field, **args), c["constraints"], c["generator"], c["budget_s"],
@@ -147,12 +153,12 @@ class PlannerFactory:
 
     def for_follow(self, mode: int, omega: float, options: hydra_pb2.PlanOptions, *, mode_field: str = "mode",
                    omega_field: str = "omega", field: str = "options") -> PlannerChoice:
-        """FollowPath: FOLLOW_MODE_SAMPLING (also for UNSPECIFIED) or FOLLOW_MODE_CFG; ``omega``
-        0 = the server default 1.0, > 1 allowed."""
-        kind = check_enum(mode_field, mode, hydra_pb2.FollowMode)
+        """FollowPath: the table's follow mode for ``mode`` (UNSPECIFIED = FOLLOW_MODE_SAMPLING);
+        ``omega`` 0 = the server default 1.0, > 1 allowed."""
+        entry = from_enum(FOLLOW, check_enum(mode_field, mode, hydra_pb2.FollowMode))
         if omega != 0 and not (math.isfinite(omega) and 0 < omega <= MAX_OMEGA):
             raise WireError(omega_field, f"expected a guidance scale in (0, {MAX_OMEGA:g}] (0 = default 1.0), "
                                          f"got {omega}")
         c = self._common(options, field)
-        args = dict(candidates=c["candidates"], horizon=c["horizon"], omega=float(omega) if omega else None)
-        return self._choice("cfg" if kind == hydra_pb2.FOLLOW_MODE_CFG else "sampling", field, c, args)
+        args = self._overrides(entry, c, options, field, omega=float(omega) if omega else None)
+        return self._choice(entry.name, field, c, args)
