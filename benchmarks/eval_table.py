@@ -21,12 +21,13 @@ import time
 from pathlib import Path
 
 from hydra_client import HydraClient
-from hydra_client.requests import PLANNERS as SEARCH_PLANNERS
+from hydra_client.planners import FOLLOW_MODES as FOLLOW_PATH_MODES
+from hydra_client.planners import PLANNERS as SEARCH_PLANNERS
 from hydra_sim.cli import charge_latency
 from hydra_sim.evaluate import ABLATIONS, EXECUTORS, FOLLOW_MODES, MAX_TIME, OUTCOMES, REFERENCES, evaluate
 from hydra_sim.scene import FAMILIES, FOLLOW_FAMILIES
 
-PLANNERS = tuple(SEARCH_PLANNERS) + REFERENCES
+PLANNERS = SEARCH_PLANNERS + REFERENCES
 SCENARIOS = FAMILIES + FOLLOW_FAMILIES
 # Path-following rows: follow-MODE follows the expert's route (hydra_sim.evaluate, --waypoint-spacing).
 FOLLOWERS = tuple(f"follow-{m}" for m in FOLLOW_MODES)
@@ -136,7 +137,7 @@ def main(argv=None) -> int:
                              max_time=args.max_time, progress=progress, weights=weights or None,
                              executor=args.executor, charge_latency=args.charge_latency, plot_dir=args.plot,
                              follow=follow, waypoint_spacing=spacing or 2.0,
-                             via=args.via if follow in ("cfg", "sampling") else "unary")
+                             via=args.via if follow in FOLLOW_PATH_MODES else "unary")
                 s["model"] = {"preset": info.preset, "trained": info.trained, "checkpoint": args.checkpoint}
                 s["wall_s"] = time.perf_counter() - t0
                 s["max_time_s"] = args.max_time

@@ -18,7 +18,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hydra_client.requests import PLANNERS
+from hydra_client.planners import PLANNERS
+from hydra_sim.evaluate import FOLLOW_MODES
 from hydra_sim.scene import ALL_FAMILIES, FAMILIES, FOLLOW_FAMILIES
 
 
@@ -85,7 +86,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--planner", default="dlp", choices=(*PLANNERS, "expert", "pursuit"),
                     help="expert = A* on the map (ceiling), pursuit = straight at the goal without a map (floor)")
     ev.add_argument("--scenario", default="obstructed", choices=FAMILIES + FOLLOW_FAMILIES)
-    ev.add_argument("--follow", choices=("cfg", "sampling", "dlp"),
+    ev.add_argument("--follow", choices=FOLLOW_MODES,
                     help="follow the expert's A* route (waypoints ahead, odometry frame) with FollowPath's cfg "
                          "or sampling mode, or with DLP to the next waypoint, instead of planning to the goal")
     ev.add_argument("--waypoint-spacing", type=float, default=2.0, metavar="M",

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from hydra_client import HydraClient
-from hydra_client.requests import PLANNERS
+from hydra_client.planners import PLANNERS
 from hydra_sim.evaluate import run_trial
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS
 
@@ -131,7 +131,7 @@ def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="hydra-demo", description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="demo", help="FILE, preset:NAME or demo (the shipped checkpoint)")
-    ap.add_argument("--planner", default="dlp", choices=tuple(PLANNERS))
+    ap.add_argument("--planner", default="dlp", choices=PLANNERS)
     ap.add_argument("--seed", type=int, default=7, help="obstructed scene seed")
     ap.add_argument("--out", default="hydra-demo.png")
     ap.add_argument("--device", default="auto")

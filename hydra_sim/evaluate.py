@@ -34,12 +34,16 @@ import statistics
 import time
 from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hydra_client import ChunkBlender, Deadman, HydraClient, PathTracker, observation
+from hydra_client.planners import FOLLOW_MODES as FOLLOW_PATH_MODES
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS, generate_scenario
-from hydra_sim.world import SimWorld
+
+if TYPE_CHECKING:  # pybullet loads with the first trial, not with hydra-sim's parser (FOLLOW_MODES)
+    from hydra_sim.world import SimWorld
 
 __all__ = ["TrialResult", "Route", "FOLLOW_MODES", "VIAS", "run_trial", "run_reference_trial", "evaluate", "classify", "plot_trial", "ABLATIONS",
            "SUCCESS_RADIUS", "MAX_TIME", "OUTCOMES", "EXECUTORS", "REFERENCES", "NEAR_RADIUS"]
@@ -50,9 +54,9 @@ MAX_TIME = 180.0  # seconds of simulated time (paper: 3 minutes)
 NEAR_RADIUS = 1.5
 TRACK_CHECK_S = 1.0  # seconds after a plan's stamp at which the tracking error is read
 OUTCOMES = ("success", "obstacle_contact", "wall_contact", "missed_lateral", "overshoot", "timeout")
-# Path following (Sec. "Path Following via Global Guidance"): FollowPath's modes, and DLP planning
-# to the next waypoint (the planner given the same sparse guidance).
-FOLLOW_MODES = ("cfg", "sampling", "dlp")
+# Path following (Sec. "Path Following via Global Guidance"): FollowPath's modes, and "dlp": the
+# simulator gives DLP the route's next waypoint as its goal (the planner given the same guidance).
+FOLLOW_MODES = (*FOLLOW_PATH_MODES, "dlp")
 VIAS = ("unary", "drive")  # how a path-following trial talks to the server
 EXECUTORS = ("actions", "track")
 REFERENCES = ("expert", "pursuit")
@@ -208,12 +212,15 @@ def run_trial(client: HydraClient, family: str, scene_seed: int, yaw_offset: flo
     the session's own ``command(now[, pose])`` (its blending or path tracking, and its deadman)."""
     if follow is not None and follow not in FOLLOW_MODES:
         raise ValueError(f"follow={follow!r} is invalid: expected one of {', '.join(FOLLOW_MODES)}")
-    if via not in VIAS or (via == "drive" and follow not in ("cfg", "sampling")):
-        raise ValueError(f"via={via!r} is invalid: expected one of {', '.join(VIAS)} ('drive' with follow cfg or sampling)")
+    if via not in VIAS or (via == "drive" and follow not in FOLLOW_PATH_MODES):
+        raise ValueError(f"via={via!r} is invalid: expected one of {', '.join(VIAS)} "
+                         f"('drive' with follow {' or '.join(FOLLOW_PATH_MODES)})")
     if executor not in EXECUTORS:
         raise ValueError(f"executor={executor!r} is invalid: expected one of {', '.join(EXECUTORS)}")
     if charge_latency is not None and not (math.isfinite(charge_latency) and charge_latency >= 0):
         raise ValueError(f"charge_latency={charge_latency!r} is invalid: expected seconds >= 0 or None (measured)")
+    from hydra_sim.world import SimWorld
+
     scenario = generate_scenario(family, scene_seed, start_yaw_offset=yaw_offset)
     world = SimWorld(scenario, image_size=image_size)
     world.reset()
@@ -345,6 +352,7 @@ def run_reference_trial(kind: str, family: str, scene_seed: int, yaw_offset: flo
     ``pursuit`` the same pure pursuit on the straight segment to the goal without a map (the
     floor a planner must beat: it drives into whatever is in the way)."""
     from hydra_sim.expert import ExpertParams, PurePursuit, plan_path
+    from hydra_sim.world import SimWorld
 
     if kind not in REFERENCES:
         raise ValueError(f"reference={kind!r} is invalid: expected one of {', '.join(REFERENCES)}")
