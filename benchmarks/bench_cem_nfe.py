@@ -20,7 +20,7 @@ import torch
 from hydra_server.benchmarking.workloads import build_planners, random_history
 from hydra_server.model.config import get_preset
 from hydra_server.model.hydra import HydraModel
-from hydra_server.planning.cem import CEMConfig, CEMPlanner
+from hydra_server.planning.registry import build_planner
 from hydra_server.planning.types import Goal
 
 _TIMED = ("decode_intents", "flow_decode_image", "decode_latents")
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     print(f"preset={args.preset} threads={torch.get_num_threads()} N={N} B={B} h={h}")
     print(f"DLP plan {t_dlp * 1e3:10.1f} ms")
     for nfe in (cfg.nfe_visual, args.nfe):
-        cem = CEMPlanner(model, CEMConfig(iterations=N, candidates=B, horizon=h, elites=4, visual_nfe=nfe))
+        cem = build_planner("cem", model, iterations=N, candidates=B, horizon=h, elites=4, visual_nfe=nfe)
         t, spent = _timed_plan(model, cem, history, goal)
         per = {k: v / (N * B) * 1e3 for k, v in spent.items()}  # ms per candidate
         other = (t - sum(spent.values())) / (N * B) * 1e3

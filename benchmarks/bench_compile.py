@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
     from hydra_server.benchmarking.workloads import random_history
     from hydra_server.model import HydraModel, get_preset
-    from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
+    from hydra_server.planning.registry import build_planner
     from hydra_server.planning.types import Goal
     from hydra_server.serving.compile import compile_decoder
     from hydra_server.model.precision import autocast_context
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
         torch.manual_seed(0)
         model = HydraModel(cfg).eval()
         history = random_history(cfg, torch.device("cpu"), torch.Generator().manual_seed(0), images=True)
-        planner = DiscreteLatentPlanner(model, DLPConfig(horizon=min(12, cfg.horizon)))
+        planner = build_planner("dlp", model, horizon=min(12, cfg.horizon))
         goal = Goal(position=[6.0, 1.0])
         compiled = compile_decoder(model)
         compiled_forward = model.decoder.forward

@@ -79,10 +79,11 @@ def histories(seeds, family="unobstructed", warm_steps=8, with_scene=False):
 
 def danger_visibility(model, seeds, dt: float = 0.25) -> dict:
     """Raw C_vq / C_ent of arcs that collide against arcs that stay free, and real vs grey frames."""
-    from hydra_server.planning import DiscreteLatentPlanner, Goal, History
+    from hydra_server.planning import Goal, History
     from hydra_server.planning.context import PlanningContext
     from hydra_server.planning.costs import NORMALISE_FLOORS, discount, visual_entropy, visual_quantisation_error
     from hydra_server.planning.kinematics import integrate_unicycle
+    from hydra_server.planning.registry import build_planner
     from hydra_sim.scene import ROBOT_RADIUS
 
     h = model.config.horizon
@@ -107,7 +108,7 @@ def danger_visibility(model, seeds, dt: float = 0.25) -> dict:
         spread_vq.append(float(vq.std(correction=0)))
         spread_ent.append(float(ent.std(correction=0)))
         goal = Goal(position=[3.0, 0.0])
-        planner = DiscreteLatentPlanner(model)
+        planner = build_planner("dlp", model)
         real = planner.plan(hist, goal, generator=torch.Generator().manual_seed(1))
         grey = History(poses=hist.poses, actions=hist.actions, images=torch.full_like(hist.images, 128))
         blind = planner.plan(grey, goal, generator=torch.Generator().manual_seed(1))
@@ -188,14 +189,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    from hydra_server.planning import CFGPathFollower, CodeMotionTable, DiscreteLatentPlanner, MPPIPlanner
-    from hydra_server.planning import SamplingPathFollower
+    from hydra_server.planning import CodeMotionTable
+    from hydra_server.planning.registry import build_planner
     from hydra_server.model.loading import load_model
 
     model = load_model(args.checkpoint, "cpu").model
     motion = CodeMotionTable(model)
-    planners = {"dlp": DiscreteLatentPlanner(model, motion=motion), "mppi": MPPIPlanner(model, motion=motion),
-                "cfg": CFGPathFollower(model, motion=motion), "sampling": SamplingPathFollower(model, motion=motion)}
+    planners = {name: build_planner(name, model, motion) for name in args.planners}
     hists = histories(args.seeds)
     out = {"demonstrations": demonstration_spread()}
     d = out["demonstrations"]

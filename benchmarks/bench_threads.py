@@ -30,7 +30,7 @@ def _case(case: str, preset: str, repeats: int, threads: int | None) -> dict:
 
     from hydra_server.benchmarking.workloads import random_history
     from hydra_server.model import HydraModel, get_preset
-    from hydra_server.planning.dlp import DiscreteLatentPlanner, DLPConfig
+    from hydra_server.planning.registry import build_planner
     from hydra_server.planning.types import Goal
     from hydra_server.serving.worker import run_in_fresh_thread
 
@@ -45,7 +45,7 @@ def _case(case: str, preset: str, repeats: int, threads: int | None) -> dict:
         return model, history
 
     def plans(model, history):
-        planner = DiscreteLatentPlanner(model, DLPConfig(iterations=3, candidates=18, horizon=min(12, cfg.horizon)))
+        planner = build_planner("dlp", model, iterations=3, candidates=18, horizon=min(12, cfg.horizon))
         goal = Goal(position=[6.0, 1.0])
         planner.plan(history, goal, generator=torch.Generator().manual_seed(1))  # warm-up
         ms = []

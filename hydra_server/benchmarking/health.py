@@ -40,8 +40,9 @@ import torch
 
 from ..model.geometry import integrate_deltas
 from ..model.tokenizer import patchify
-from ..planning import DiscreteLatentPlanner, Goal, History
+from ..planning import Goal, History
 from ..planning.costs import visual_entropy, visual_quantisation_error
+from ..planning.registry import build_planner
 from ..training.gnm import GNMDataset, LatentCache, load_frames, load_trajectories, split_trajectories
 from ..training.objective import compute_losses
 from .latent_probe import gated_scores, psnr, thumbnail, thumbnail_side
@@ -249,7 +250,7 @@ def health_report(model, dataset, *, frames: torch.Tensor, max_windows: int = 64
     prior_ade, prior_fde = displacement_errors(torch.cat(prior_xy), torch.cat(true_xy))
 
     # DLP toward the expert's final pose from single histories, with real and with grey frames.
-    planner = DiscreteLatentPlanner(model)
+    planner = build_planner("dlp", model)
     dlp_xy, dlp_true, dlp_shift = [], [], []
     for j, w in enumerate(idx[:dlp_windows].tolist()):
         b = dataset.batch([w])

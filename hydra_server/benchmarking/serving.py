@@ -130,7 +130,7 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
     under ``precision`` (the server's, as ``server`` was started with it)."""
     from hydra_client import HydraClient
 
-    from ..planning.dlp import DiscreteLatentPlanner, DLPConfig
+    from ..planning.registry import build_planner
     from ..serving import wire
     from ..model.precision import autocast_context
 
@@ -139,7 +139,7 @@ def grpc_overhead(model, server: LoopbackServer, *, iterations: int, candidates:
     K, S = c.context_length, c.image_size
     obs = synthetic_observations(c, seed=0)
     req = plan_request(obs, iterations=iterations, candidates=candidates, horizon=horizon, seed=seed)
-    planner = DiscreteLatentPlanner(model, DLPConfig(iterations=iterations, candidates=candidates, horizon=horizon))
+    planner = build_planner("dlp", model, iterations=iterations, candidates=candidates, horizon=horizon)
 
     def plan_here():
         # What the server does with the decoded request, minus the RPC: decode/validate, plan.
