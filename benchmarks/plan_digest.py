@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from hydra_client import HydraClient, observation
+from hydra_client.planners import FOLLOW_MODES, PLANNERS
 from hydra_server.benchmarking.faultproxy import ServerThread
 from hydra_server.model.loading import load_model
 
@@ -47,10 +48,10 @@ def main(argv=None) -> None:
             hist = history(info.context_length, info.image_size, seed)
             calls = {f"plan-{name}": (lambda name=name: client.plan(
                          hist, goal_xy=(2.5, -0.8 + 0.4 * seed), planner=name, seed=seed, budget_ms=600_000))
-                     for name in ("dlp", "mppi", "cem")}
+                     for name in PLANNERS}
             calls |= {f"follow-{mode}": (lambda mode=mode: client.follow_path(
                           hist, path=path, mode=mode, seed=seed, budget_ms=600_000))
-                      for mode in ("cfg", "sampling")}
+                      for mode in FOLLOW_MODES}
             for label, call in calls.items():
                 r = call()
                 print(f"seed {seed} {label:16s} {digest(r.actions, r.poses, r.candidate_costs)} "

@@ -9,26 +9,25 @@ never leaves: it fails with INTERNAL.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
-import secrets
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from hydra_client._proto import hydra_pb2
 
 from ..model.precision import autocast_context, resolve_precision
-from ..planning.batching import batchable_model, run_batched
-from ..planning.types import Deadline
+from ..planning.batching import batchable_model
 from . import wire
 from .config import ServerConfig
 from .deadline import ReplyTail, planner_deadline
 from .metrics import ServerMetrics
 from .plan_input import capture as capture_input
+from .plan_job import PlanJob, run_batch
 from .planners import PlannerChoice, PlannerFactory
 from .recorder import plan_record
 from .status import NonFinitePlan, validation
@@ -61,42 +60,6 @@ def check_finite_plan(plan) -> None:
         bad.append("cost terms")
     if bad:
         raise NonFinitePlan(f"planner {plan.planner!r} produced non-finite {', '.join(bad)}")
-
-
-class _PlanWork:
-    """One plan's inputs on their way to the worker, run alone or in a batch. ``record``: the plan
-    is recorded, so its draws must be replayable (``start_state``)."""
-
-    def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline, *, record: bool = False):
-        self.entries, self.goal, self.choice, self.deadline = entries, goal, choice, deadline
-        self.plan_end = 0.0  # time.monotonic() when the search and its decode ended
-        self.record = record
-        self.generator = choice.generator
-        if record and self.generator is None:
-            # A fresh seeded CPU generator (what a seeded request has) instead of torch's global
-            # RNG, whose state other work moves.
-            self.generator = torch.Generator().manual_seed(secrets.randbits(63))
-        self.start_state = None  # the generator's state when the plan started (recorded plans)
-
-    def _history(self, config):
-        if self.record:  # here, on the worker: a Drive session's generator moves on plan by plan
-            self.start_state = self.generator.get_state()
-        return wire.build_history(self.entries, config.image_size, config.context_length)
-
-    def plan(self, config, autocast):
-        """Alone, on the worker thread."""
-        history, ch = self._history(config), self.choice
-        with autocast():  # thread-local: entered on the worker thread
-            out = ch.planner.plan(history, self.goal, constraints=ch.constraints, deadline=self.deadline,
-                                  generator=self.generator)
-        self.plan_end = time.monotonic()
-        return out
-
-    def steps(self, config):
-        """The same plan as a generator of model calls, for a batch."""
-        ch = self.choice
-        return ch.planner.plan_steps(self._history(config), self.goal, constraints=ch.constraints,
-                                     deadline=self.deadline, generator=self.generator)
 
 
 class PlanPipeline:
@@ -192,12 +155,12 @@ class PlanPipeline:
         kind = type(choice.planner).__name__
         deadline = planner_deadline(call.received_mono, call.deadline, choice.budget_s, self.tail.get(kind))
         recording = call.rpc is not None and self.recorder is not None and self.recorder.enabled
-        request = _PlanWork(entries, goal, choice, deadline, record=recording)
+        request = PlanJob(entries, goal, choice, deadline, c, self.autocast, record=recording)
         batch = None
         if self.batching and choice.planner.batchable:
-            batch = Batchable(key="plan", run=self._plan_batch, payload=request)
-        done = await self.worker.submit(lambda job: request.plan(c, self.autocast), deadline=call.deadline,
-                                        batch=batch)
+            batch = Batchable(key="plan", run=functools.partial(run_batch, self.model, self.autocast),
+                              payload=request)
+        done = await self.worker.submit(request.plan, deadline=call.deadline, batch=batch)
         plan = done.value
         check_finite_plan(plan)
         timing = self._timing_ms(plan, queue_s=done.queue_seconds, run_s=done.run_seconds, decode_s=decode_s,
@@ -215,28 +178,6 @@ class PlanPipeline:
                 self.recorder.submit(plan_record(call.rpc, call.rid, call.robot_id, entries, goal, plan, timing,
                                                  inputs))
         return resp
-
-    def _plan_batch(self, jobs) -> list:
-        """Worker thread: several robots' batchable plans, their model passes shared
-        (``planning.batching``); a value or an exception per job, in order."""
-        c, works = self.config, [j.batch.payload for j in jobs]
-        results: list = [None] * len(jobs)
-        steps, index, alive = [], [], []
-        for i, (job, w) in enumerate(zip(jobs, works)):
-            try:
-                steps.append(w.steps(c))
-            except Exception as e:  # noqa: BLE001 -- this request's bad history, reported to it alone
-                results[i] = e
-                continue
-            index.append(i)
-            alive.append(lambda job=job: not job.cancelled())
-        with self.autocast():
-            out = run_batched(self.model, steps, alive)
-        end = time.monotonic()
-        for i, r in zip(index, out):
-            results[i] = r
-            works[i].plan_end = end
-        return results
 
     # --- warm-up ----------------------------------------------------------------------------------
     async def warm_up(self) -> float:
