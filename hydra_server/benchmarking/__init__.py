@@ -1,4 +1,4 @@
-"""The ``hydra-bench`` harness (the command is :mod:`.cli`), split by what each part measures:
+"""The ``hydra-bench`` harness (the command is :mod:`.cli`, its run :mod:`.bench`), split by what each part measures:
 
 - :mod:`.flops`: the analytic matmul-FLOP count of one DLP plan from the model's shapes, a
   ``FlopCounterMode`` cross-check that also counts the CPU attention kernel, and the measured

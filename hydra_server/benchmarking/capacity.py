@@ -440,9 +440,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="a robot is served when its p95 plan latency is within this (default 250 = one 4 Hz period)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
-    from .cli import _int_list, write_json
+    from .cli_common import int_list, write_json
 
-    robots, batches = _int_list(args.robots), _int_list(args.batch_max_robots)
+    robots, batches = int_list(args.robots), int_list(args.batch_max_robots)
     if robots is None or batches is None:
         ap.error("--robots / --batch-max-robots: expected comma-separated integers >= 1")
     from ..model.config import get_preset
@@ -458,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
                 bench = json.load(f)
             gbps = args.measured_gbps or bench.get("bandwidth_gbps") or measure_bandwidth(bench.get("device", "cpu"))
         else:
-            from .cli import run_bench
+            from .bench import run_bench
 
             bench = run_bench(args.preset, args.measure_device, 3, ["dlp"], sections=["stages", "roofline"],
                               iterations=args.iterations, candidates=args.candidates,
