@@ -7,7 +7,9 @@ checks ``sys.modules``).
 
 - :class:`HydraClient`: ``plan``, ``follow_path``, ``imagine``, ``model_info``, ``drive``.
 - :class:`DriveSession`: background Drive stream; ``send_observation`` never blocks the control
-  loop; ``command(now)`` gives a safe (v, w) at any rate (blending + deadman); reconnects.
+  loop; ``command(now)`` gives a safe (v, w) at any rate (blending + deadman); reconnects. Its
+  settings: :class:`DriveTarget`, :class:`DriveOptions`, :class:`LinkOptions`,
+  :class:`BlendOptions`, :class:`RecordOptions` (or ``drive()``'s flat keywords).
 - :func:`ensemble` / :class:`ChunkBlender`: ACT temporal ensembling of action chunks.
 - :class:`PathTracker`: follows the ensembled pose paths of the newest plans with odometry feedback.
 - :class:`Deadman`: bounded-deceleration stop on plan expiry or link loss.
@@ -24,6 +26,13 @@ from hydra_client.auth import tls_credentials
 from hydra_client.blending import Chunk, ChunkBlender, ensemble
 from hydra_client.client import HydraClient
 from hydra_client.deadman import Deadman
+from hydra_client.drive_options import (
+    BlendOptions,
+    DriveOptions,
+    DriveTarget,
+    LinkOptions,
+    RecordOptions,
+)
 from hydra_client.errors import HydraError
 from hydra_client.messages import (
     ImaginedFrame,
@@ -48,6 +57,11 @@ __all__ = [
     "ModelInfo",
     "DriveSession",
     "SessionStats",
+    "DriveTarget",
+    "DriveOptions",
+    "LinkOptions",
+    "BlendOptions",
+    "RecordOptions",
     "ChunkBlender",
     "Chunk",
     "ensemble",

@@ -14,13 +14,14 @@ from __future__ import annotations
 import threading
 import time
 import weakref
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Optional, Sequence
+from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import grpc
 
 from hydra_client._proto import hydra_pb2 as pb
 from hydra_client._proto import hydra_pb2_grpc as pb_grpc
 from hydra_client.auth import with_token
+from hydra_client.drive_options import drive_settings
 from hydra_client.errors import HydraError, from_rpc_error
 from hydra_client.messages import (
     ImaginedFrame,
@@ -31,10 +32,8 @@ from hydra_client.messages import (
     model_info_from_proto,
     plan_from_proto,
 )
+from hydra_client.session import DriveSession
 from hydra_client import requests as rq
-
-if TYPE_CHECKING:
-    from hydra_client.session import DriveSession
 
 __all__ = ["HydraClient", "DEFAULT_CHANNEL_OPTIONS"]
 
@@ -289,17 +288,19 @@ class HydraClient:
                                                  "GetModelInfo"))
 
     # ----------------------------------------------------------------------------------------
-    def drive(self, **kwargs: Any) -> "DriveSession":
+    def drive(self, **kwargs: Any) -> DriveSession:
         """Start a :class:`hydra_client.DriveSession` (background bidirectional Drive stream).
 
-        Keyword arguments are those of :class:`DriveSession` (goal/path, planner options,
-        blending, deadman, reconnect backoff, clock, ``record="run.mcap"``: an MCAP recording of
-        the session, :mod:`hydra_client.recording`).
+        Keyword arguments are those of :class:`DriveSession` (``target``, ``options``, ``link``,
+        ``blend``, ``record`` as :mod:`hydra_client.drive_options` dataclasses; deadman, clock,
+        ...), or the flat keywords those group: goal/path (``goal_xy=``, ``path=``, ...), planner
+        options (``planner=``, ``iterations=``, ...), reconnect (``backoff_initial=``,
+        ``stall_timeout=``, ...), blending (``m=``, ``max_chunks=``) and ``record="run.mcap"``
+        with ``record_max_mb=`` ... (an MCAP recording of the session, :mod:`hydra_client.recording`).
         """
-        from hydra_client.session import DriveSession  # session imports this module
-
         if self._closed:
             raise HydraError(grpc.StatusCode.CANCELLED, "client is closed")
+        kwargs = drive_settings(kwargs)
         kwargs.setdefault("robot_id", self.robot_id)
         kwargs.setdefault("metrics", self.metrics)
         session = DriveSession(self._stub, **kwargs)

@@ -23,13 +23,14 @@ Safety chain, every :meth:`command` call:
 3. When the newest accepted plan has expired, or no message came from the server for
    ``link_timeout``, the :class:`hydra_client.Deadman` ramps to zero with bounded deceleration.
 
-Reconnects: when the stream breaks (server restart, network loss, drain) the thread reopens it
-after an exponential backoff with jitter (``backoff_initial`` doubling up to ``backoff_max``,
-each delay drawn uniformly from [d/2, d]; reset once a new stream delivers a reply) and re-sends
-the session config, the current goal or path, and the last ``replay`` observations (so the server
-has its K-frame context at once). The stream has no overall deadline (it is meant to run for the
-whole mission); liveness is the link timeout, and a stream that stays silent for ``stall_timeout``
-seconds while observations are flowing is torn down and reopened (covers half-open TCP links).
+Reconnects (:class:`hydra_client.LinkOptions`): when the stream breaks (server restart, network
+loss, drain) the thread reopens it after an exponential backoff with jitter (``backoff_initial``
+doubling up to ``backoff_max``, each delay drawn uniformly from [d/2, d]; reset once a new stream
+delivers a reply) and re-sends the session config, the current goal or path, and the last
+``replay`` observations (so the server has its K-frame context at once). The stream has no overall
+deadline (it is meant to run for the whole mission); liveness is the link timeout, and a stream that
+stays silent for ``stall_timeout`` seconds while observations are flowing is torn down and reopened
+(covers half-open TCP links).
 
 Clocks: stamps, ``now`` and ``clock()`` must all be the ROBOT clock (default ``time.monotonic``);
 the server only copies stamps, so no clock synchronisation with the server is needed. Backoff and
@@ -47,13 +48,21 @@ import random
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import grpc
 
 from hydra_client._proto import hydra_pb2 as pb
-from hydra_client.blending import DEFAULT_M, DEFAULT_MAX_CHUNKS, ChunkBlender
+from hydra_client.blending import ChunkBlender
 from hydra_client.deadman import Deadman
+from hydra_client.drive_options import (
+    BlendOptions,
+    DriveOptions,
+    DriveTarget,
+    LinkOptions,
+    RecordOptions,
+    or_default,
+)
 from hydra_client.errors import from_rpc_error
 from hydra_client.messages import Plan, _observation_like, plan_from_proto
 from hydra_client.tracking import PathTracker
@@ -103,105 +112,70 @@ class DriveSession:
 
     Args:
         stub: a ``HydraPlannerStub``.
-        goal_xy, goal_image, goal_visible, goal_frame: initial goal (see :meth:`set_goal`).
-        path, path_frame, mode, omega: initial reference path instead (see :meth:`set_path`).
-        planner, iterations, candidates, horizon, weights, constraints, budget_ms, seed,
-        omit_candidates: PlanOptions of the session (sent in the DriveConfig). Candidates are
-            omitted by default: a control loop does not need the branch tree.
+        target: the first goal or reference path (:class:`DriveTarget`; default: none yet, see
+            :meth:`set_goal` / :meth:`set_path`).
+        options: PlanOptions of the session, sent in the DriveConfig (:class:`DriveOptions`).
+            Candidates are omitted by default: a control loop does not need the branch tree.
+        link: reconnect backoff, replayed observations, stall timeout (:class:`LinkOptions`).
+        blend: temporal-ensembling exponent and chunk bound (:class:`BlendOptions`).
+        record: an MCAP recording (:class:`RecordOptions`; None = none): the session's frames,
+            odometry, goal, plans, commands and link events, Foxglove-ready
+            (:mod:`hydra_client.recording`; needs the ``[record]`` extra). Never blocks the control
+            loop; a writer failure ends the recording with one logged error, not the drive. See
+            ``recorder``.
         robot_id: free text for the server's logs.
-        m, max_chunks: temporal-ensembling exponent and chunk bound (:class:`ChunkBlender`).
         deadman: a :class:`Deadman` (default: 1 m/s^2, 2 rad/s^2, 0.5 s link timeout).
         clock: robot clock, seconds; the clock of the stamps and of ``command(now)``.
-        backoff_initial, backoff_max: reconnect backoff, seconds.
-        replay: observations re-sent after a reconnect (the model's context K = 8).
-        stall_timeout: seconds of server silence (while observations flow) after which the
-            stream is reopened; None disables.
         start: start the background thread now.
         metrics: optional :class:`hydra_client.ClientMetrics` (round trip, plan age, deadman
             stops, reconnects, observation bytes, commands).
-        record: path of a new ``.mcap`` file: the session's frames, odometry, goal, plans,
-            commands and link events, Foxglove-ready (:mod:`hydra_client.recording`; needs the
-            ``[record]`` extra). Rotates past ``record_max_mb`` to ``NAME-1.mcap``, ``NAME-2.mcap``,
-            ...; at most ``record_max_files`` kept (oldest deleted). Never blocks the control loop
-            (``record_queue`` records wait for the writer; more are dropped and counted); a writer
-            failure ends the recording with one logged error, not the drive. See ``recorder``.
     """
 
     def __init__(
         self,
         stub: Any,
         *,
-        goal_xy: Optional[Sequence[float]] = None,
-        goal_image: Optional[Any] = None,
-        goal_visible: bool = False,
-        goal_frame: str = "odom",
-        path: Optional[Any] = None,
-        path_frame: str = "odom",
-        mode: str = "sampling",
-        omega: Optional[float] = None,
-        planner: str = "dlp",
-        iterations: Optional[int] = None,
-        candidates: Optional[int] = None,
-        horizon: Optional[int] = None,
-        weights: Optional[Mapping[str, float]] = None,
-        constraints: Optional[Mapping[str, Any]] = None,
-        budget_ms: Optional[float] = None,
-        seed: Optional[int] = None,
-        omit_candidates: bool = True,
+        target: Optional[DriveTarget] = None,
+        options: Optional[DriveOptions] = None,
+        link: Optional[LinkOptions] = None,
+        blend: Optional[BlendOptions] = None,
+        record: Optional[RecordOptions] = None,
         robot_id: str = "",
-        m: float = DEFAULT_M,
-        max_chunks: int = DEFAULT_MAX_CHUNKS,
         deadman: Optional[Deadman] = None,
         clock: Callable[[], float] = time.monotonic,
-        backoff_initial: float = 0.1,
-        backoff_max: float = 2.0,
-        replay: int = 8,
-        stall_timeout: Optional[float] = 5.0,
         start: bool = True,
         metrics: Any = None,
-        record: Optional[Any] = None,
-        record_max_mb: float = 256.0,
-        record_max_files: int = 8,
-        record_queue: int = 256,
     ):
-        if not (backoff_initial > 0 and backoff_max >= backoff_initial):
-            raise ValueError(f"backoff_initial/backoff_max: need 0 < backoff_initial <= backoff_max, "
-                             f"got {backoff_initial}, {backoff_max}")
-        if int(replay) < 0:
-            raise ValueError(f"replay: must be >= 0, got {replay}")
-        if stall_timeout is not None and not stall_timeout > 0:
-            raise ValueError(f"stall_timeout: must be > 0 seconds or None, got {stall_timeout}")
-        if path is not None and (goal_xy is not None or goal_image is not None):
-            raise ValueError("path: give either a goal (goal_xy/goal_image) or a path, not both")
+        target = or_default(target, DriveTarget, "target")
+        options = or_default(options, DriveOptions, "options")
+        link = or_default(link, LinkOptions, "link")
+        blend = or_default(blend, BlendOptions, "blend")
+        record = or_default(record, RecordOptions, "record")
         self._stub = stub
-        self._config = pb.DriveConfig(
-            options=rq.options_proto(planner, iterations, candidates, horizon, weights, constraints,
-                                     budget_ms, seed, omit_candidates),
-            robot_id=str(robot_id),
-        )
+        self._config = pb.DriveConfig(options=options.proto(), robot_id=str(robot_id))
         self._clock = clock
         self.metrics = metrics
-        self._blender = ChunkBlender(m=m, max_chunks=max_chunks, metrics=metrics)
+        self._blender = ChunkBlender(m=blend.m, max_chunks=blend.max_chunks, metrics=metrics)
         # The plans' pose paths, for command(now, pose=...): lifted into odometry with the pose
         # each plan was planned from (remembered per sent stamp, bounded like _sent_at).
-        self._tracker = PathTracker(m=m, max_chunks=max_chunks)
+        self._tracker = PathTracker(m=blend.m, max_chunks=blend.max_chunks)
         self._given_poses: "collections.OrderedDict[float, tuple]" = collections.OrderedDict()
         self.deadman = deadman if deadman is not None else Deadman(metrics=metrics)
-        self._backoff_initial = float(backoff_initial)
-        self._backoff_max = float(backoff_max)
-        self._stall_timeout = stall_timeout
+        self._backoff_initial = float(link.backoff_initial)
+        self._backoff_max = float(link.backoff_max)
+        self._stall_timeout = link.stall_timeout
         self._rng = random.Random()
 
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._closed = threading.Event()
-        self._target: Optional[pb.DriveRequest] = None  # the current goal or path, re-sent on reconnect
+        self._target: Optional[pb.DriveRequest] = target.request()  # the current goal or path, re-sent on reconnect
         self._target_anchor: Optional[tuple] = None  # odometry pose when a robot-frame target was set
         self._last_given_pose: Optional[tuple] = None
         self._pending_target = False
         self._pending_obs: Optional[pb.Observation] = None
         self._last_given_stamp: Optional[float] = None
-        self._sent = collections.deque(maxlen=int(replay))  # replayed after a reconnect
+        self._sent = collections.deque(maxlen=int(link.replay))  # replayed after a reconnect
         # stamp -> monotonic send time of the last few observations, for the Drive round trip.
         self._sent_at: "collections.OrderedDict[float, float]" = collections.OrderedDict()
         self._conn: Optional[_Conn] = None
@@ -215,16 +189,12 @@ class DriveSession:
         self._server_dropped = 0
         self._last_error: Optional[str] = None
 
-        if goal_xy is not None or goal_image is not None:
-            self._target = pb.DriveRequest(goal=rq.goal_proto(goal_xy, goal_image, goal_visible, goal_frame))
-        elif path is not None:
-            self._target = pb.DriveRequest(path=rq.path_update(path, path_frame, mode, omega))
         self.recorder = None  # a hydra_client.recording.SessionRecorder while recording
-        if record is not None:  # last: every other argument is checked, no thread left behind
+        if record.path is not None:  # last: every other argument is checked, no thread left behind
             from hydra_client.recording import SessionRecorder  # needs the [record] extra
 
-            self.recorder = SessionRecorder(record, max_mb=record_max_mb, max_files=record_max_files,
-                                            queue_size=record_queue)
+            self.recorder = SessionRecorder(record.path, max_mb=record.max_mb, max_files=record.max_files,
+                                            queue_size=record.queue)
             if self._target is not None:
                 self.recorder.on_goal(self._target)
 

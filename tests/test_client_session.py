@@ -4,17 +4,32 @@ The fake server answers every Drive observation with a constant-velocity plan st
 observation, so the client's streaming, sanity checks, deadman and reconnection can be tested
 quickly and deterministically. The real server is exercised in test_client_server.py.
 """
+import inspect
+import re
 import threading
 import time
 from concurrent import futures
+from dataclasses import replace
 
 import grpc
 import numpy as np
 import pytest
 
-from hydra_client import Deadman, HydraClient, HydraError, observation
+from hydra_client import (
+    BlendOptions,
+    Deadman,
+    DriveOptions,
+    DriveSession,
+    DriveTarget,
+    HydraClient,
+    HydraError,
+    LinkOptions,
+    RecordOptions,
+    observation,
+)
 from hydra_client._proto import hydra_pb2 as pb
 from hydra_client._proto import hydra_pb2_grpc as pb_grpc
+from hydra_client.drive_options import drive_settings
 from hydra_client.messages import pack_array
 
 H, DT, V = 12, 0.25, 0.5
@@ -182,6 +197,64 @@ def test_drive_session_streams_config_goal_and_produces_commands(fake):
         # After close the command ramps down; it is zero at the latest one ramp later.
         t = time.monotonic()
         assert s.command(t + 1.0) == (0.0, 0.0)
+
+
+def test_drive_takes_its_settings_as_dataclasses_or_as_flat_keywords(fake):
+    servicer, _, port = fake
+    flat = {"goal_xy": (3.0, 1.0), "goal_frame": "robot", "planner": "cem", "iterations": 2,
+            "weights": {"img": 0.5}, "seed": 7, "backoff_initial": 0.05, "backoff_max": 0.2, "replay": 2,
+            "m": 0.0, "max_chunks": 3}
+    grouped = {"target": DriveTarget(goal_xy=(3.0, 1.0), goal_frame="robot"),
+               "options": DriveOptions(planner="cem", iterations=2, weights={"img": 0.5}),
+               "seed": 7,  # a flat keyword over its group's dataclass
+               "link": LinkOptions(backoff_initial=0.05, backoff_max=0.2, replay=2),
+               "blend": BlendOptions(m=0.0, max_chunks=3)}
+    with HydraClient(f"127.0.0.1:{port}") as c:
+        for kw in (flat, grouped):
+            s = c.drive(**kw)
+            try:
+                s.send_observation(observation(time.monotonic(), None, (0.0, 0.0, 0.0), (V, 0.0)))
+                assert s.wait_for_plan(2.0) is not None and s.blender_m == 0.0
+            finally:
+                s.close()
+    a, b = servicer.streams
+    assert a[:2] == b[:2]  # the same DriveConfig and goal on the wire
+    assert a[0].config.options.planner == pb.PLANNER_CEM and a[0].config.options.seed == 7
+    assert a[0].config.options.weights.img == 0.5 and a[1].goal.frame == pb.FRAME_ROBOT
+
+
+def test_flat_keywords_fold_into_their_dataclass(tmp_path):
+    clock = time.monotonic
+    out = drive_settings({"goal_xy": (1.0, 0.0), "planner": "cem", "backoff_max": 1.0, "m": 0.0,
+                          "record": tmp_path / "x.mcap", "record_queue": 4, "clock": clock, "start": False})
+    assert out == {"target": DriveTarget(goal_xy=(1.0, 0.0)), "options": DriveOptions(planner="cem"),
+                   "link": LinkOptions(backoff_max=1.0), "blend": BlendOptions(m=0.0),
+                   "record": RecordOptions(tmp_path / "x.mcap", queue=4), "clock": clock, "start": False}
+    rec = RecordOptions(tmp_path / "y.mcap")
+    assert drive_settings({"record": rec, "record_max_mb": 1}) == {"record": replace(rec, max_mb=1)}
+    assert drive_settings({"record": rec}) == {"record": rec}
+    assert len(inspect.signature(DriveSession).parameters) <= 15
+
+
+def test_drive_settings_are_validated_naming_the_field(tmp_path):
+    for make, field in [
+        (lambda: DriveTarget(goal_xy=(1.0, 0.0), path=[[1.0, 0.0]]), "path"),
+        (lambda: DriveTarget(goal_xy=(1.0,)), "goal_xy"),
+        (lambda: DriveTarget(path=[[1.0, 0.0]], mode="fast"), "mode"),
+        (lambda: DriveOptions(planner="astar"), "planner"),
+        (lambda: DriveOptions(iterations=0), "iterations"),
+        (lambda: LinkOptions(backoff_initial=0), "backoff_initial"),
+        (lambda: LinkOptions(replay=-1), "replay"),
+        (lambda: LinkOptions(stall_timeout=0), "stall_timeout"),
+        (lambda: BlendOptions(max_chunks=0), "max_chunks"),
+        (lambda: BlendOptions(m=float("nan")), "m"),
+        (lambda: RecordOptions(tmp_path / "run.bag"), "record"),
+        (lambda: RecordOptions(max_files=0), "record_max_files"),
+        (lambda: drive_settings({"options": "cem", "seed": 1}), "options"),
+        (lambda: DriveSession(None, link="fast", start=False), "link"),
+    ]:
+        with pytest.raises(ValueError, match=f"^{re.escape(field)}[:/]"):
+            make()
 
 
 def test_drive_session_tracks_the_plans_paths_when_given_the_pose(fake):

@@ -4,6 +4,7 @@ benchmarking may import it. And no two modules of hydra_server, hydra_client and
 each other, directly or around a circle."""
 
 import ast
+from itertools import pairwise
 from pathlib import Path
 
 import pytest
@@ -100,10 +101,10 @@ def import_cycles(graph: dict[str, dict]) -> list[list[str]]:
     stack: list[str] = []
     on_stack: set[str] = set()
     groups: list[set[str]] = []
-    for root in graph:  # Tarjan's algorithm, iteratively: the graph is deeper than Python's stack likes
+    for root, edges in graph.items():  # Tarjan's algorithm, iteratively: no recursion limit to mind
         if root in index:
             continue
-        work = [(root, iter(graph[root]))]
+        work = [(root, iter(edges))]
         index[root] = low[root] = len(index)
         stack.append(root)
         on_stack.add(root)
@@ -153,7 +154,9 @@ def _circle(graph: dict[str, dict], group: set[str]) -> list[str]:
 
 
 def _describe(graph: dict, cycle: list[str]) -> str:
-    return " -> ".join(f"{a} ({graph[a][b][0]}:{graph[a][b][1]})" for a, b in zip(cycle, cycle[1:])) + f" -> {cycle[-1]}"
+    """``a (file:line) -> b (file:line) -> a``: each import where it stands."""
+    steps = [f"{a} ({graph[a][b][0]}:{graph[a][b][1]})" for a, b in pairwise(cycle)]
+    return " -> ".join([*steps, cycle[-1]])
 
 
 def test_no_import_cycles():
