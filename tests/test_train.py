@@ -8,11 +8,17 @@ import torch
 
 from hydra_server.model.checkpoint import load_checkpoint, read_checkpoint_metadata
 from hydra_server.training.synthetic import write_synthetic_gnm
-from hydra_server.training.trainer import (TrainError, lr_factor, load_optimizer_state, optimizer_path,
-                                           save_optimizer_state, train)
+from hydra_server.training.trainer import (
+    TrainError,
+    load_optimizer_state,
+    lr_factor,
+    optimizer_path,
+    save_optimizer_state,
+    train,
+)
 
 STEPS = 150
-QUIET = dict(progress=False, log=lambda message: None)
+QUIET = {"progress": False, "log": lambda message: None}
 
 
 @pytest.fixture(scope="module")
@@ -215,6 +221,24 @@ def test_train_errors(data_dir, tmp_path):
         train("tiny", [data_dir], tmp_path / "x.safetensors", minutes=1, schedule="cosine", **QUIET)
 
 
+def test_train_config_names_the_bad_field(data_dir, tmp_path):
+    from hydra_server.training.config import TrainConfig
+
+    ok = {"data_dirs": [data_dir], "out": tmp_path / "x.safetensors", "model_config": "tiny", "steps": 1}
+    for bad, needle in [({"batch_size": 0}, "batch_size=0 "), ({"val_fraction": 1.0}, "val_fraction=1.0 "),
+                        ({"precision": "fp16"}, "precision='fp16' "), ({"lr": -1.0}, "lr=-1.0 "),
+                        ({"schedule": "step"}, "schedule='step' "), ({"vae_steps": 0}, "vae_steps=0 "),
+                        ({"checkpoint_minutes": None}, "checkpoint_minutes=None "),
+                        ({"model_config": "huge"}, "unknown preset 'huge'"), ({"data_dirs": []}, "no data directory"),
+                        ({"out": None}, "out=None "), ({"vae": "v", "resume": "r.safetensors"}, "--vae cannot")]:
+        with pytest.raises(TrainError, match=needle):
+            TrainConfig(**{**ok, **bad})
+    config = TrainConfig(**{**ok, "data_dirs": str(data_dir)})
+    assert config.data_dirs == (data_dir,) and config.model_config.name == "tiny"
+    with pytest.raises(TypeError, match="takes no other settings"):
+        train(config, steps=2, **QUIET)
+
+
 def test_cli_trains_takes_a_vae_and_reports_errors(first_run, data_dir, tmp_path, capsys):
     from hydra_server.training.cli import main
 
@@ -347,7 +371,7 @@ def test_sigterm_saves_a_checkpoint_and_exits_130(first_run, data_dir, tmp_path)
            "--data", str(data_dir), "--preset", "tiny", "--out", str(out), "--minutes", "10", "--vae",
            str(first_run.checkpoint), "--val-every", "5", "--no-progress"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # noqa: PLW1509
     log = []
     for line in proc.stderr:  # wait until it trains (a validation line after step 5)
         log.append(line)

@@ -42,14 +42,16 @@ def _curves(root: Path, data: Path) -> dict:
     from safetensors import safe_open
 
     from hydra_server.model.checkpoint import read_checkpoint_metadata
+    from hydra_server.training.config import TrainConfig
     from hydra_server.training.trainer import optimizer_path, train
 
     common = {"vae_steps": 2, "warmup_steps": 2, "val_every": STEPS, "seed": 0, "schedule_epochs": SCHEDULE_EPOCHS,
               **QUIET}
     straight = train("tiny", [data], root / "straight.safetensors", steps=STEPS, **common)
     half = train("tiny", [data], root / "half.safetensors", steps=STEPS // 2, **common)
-    resumed = train(None, [data], root / "resumed.safetensors", steps=STEPS - STEPS // 2, resume=half.checkpoint,
-                    warmup_steps=2, val_every=STEPS, **QUIET)
+    # (the TrainConfig form of the keyword calls above)
+    resumed = train(TrainConfig(data_dirs=[data], out=root / "resumed.safetensors", steps=STEPS - STEPS // 2,
+                                resume=half.checkpoint, warmup_steps=2, val_every=STEPS), **QUIET)
     with safe_open(str(optimizer_path(half.checkpoint)), framework="pt", device="cpu") as f:
         optim_meta, optim_keys = sorted(f.metadata()), sorted(f.keys())
     return {

@@ -8,7 +8,7 @@
 ``--steps`` and ``--minutes`` the first limit reached ends the run. ``--vae`` takes the VAE from an
 existing hydra-nav checkpoint (or a local diffusers AutoencoderKL folder) instead of fitting one.
 Ctrl-C, SIGINT and SIGTERM save a checkpoint and exit with status 130. Any error is one line on stderr and exit
-status 2. See :mod:`hydra_server.training.trainer` for what is trained and recorded.
+status 2. docs/training.md describes what is trained and recorded.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ import logging
 import shlex
 import signal
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from ..model.config import get_preset, parse_overrides, preset_names
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
 def _positive_int(text: str) -> int:
@@ -168,21 +168,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = shlex.join([prog, *(sys.argv[1:] if argv is None else list(argv))])
     previous = _stop_on_signals()
     try:
+        from .config import TrainConfig
         from .trainer import train
 
         if args.init == "demo":
             from ..model.loading import DEMO_CHECKPOINT
 
             args.init = str(DEMO_CHECKPOINT)
-        result = train(preset, args.data, args.out, minutes=args.minutes, steps=args.steps, resume=args.resume,
-                       vae=args.vae, seed=args.seed, device=args.device, batch_size=args.batch_size,
-                       val_every=args.val_every, checkpoint_minutes=args.checkpoint_minutes,
-                       vae_steps=args.vae_steps, vae_minutes=args.vae_minutes, vae_batch_size=args.vae_batch_size,
-                       frame_step=args.frame_step, val_fraction=args.val_fraction, split_seed=args.split_seed,
-                       schedule=args.lr_schedule, warmup_steps=args.warmup_steps, lr=args.lr,
-                       progress=not args.no_progress, command=command, precision=args.precision,
-                       schedule_epochs=args.schedule_epochs, init=args.init,
-                       recentre_image_codes=args.recentre_image_codes, latent_store=args.latent_cache)
+        config = TrainConfig(
+            data_dirs=args.data, out=args.out, model_config=preset, steps=args.steps, minutes=args.minutes,
+            resume=args.resume, init=args.init, recentre_image_codes=args.recentre_image_codes, vae=args.vae,
+            vae_steps=args.vae_steps, vae_minutes=args.vae_minutes, vae_batch_size=args.vae_batch_size,
+            seed=args.seed, device=args.device, batch_size=args.batch_size, frame_step=args.frame_step,
+            val_fraction=args.val_fraction, split_seed=args.split_seed, val_every=args.val_every,
+            checkpoint_minutes=args.checkpoint_minutes, schedule=args.lr_schedule, warmup_steps=args.warmup_steps,
+            lr=args.lr, precision=args.precision, schedule_epochs=args.schedule_epochs,
+            latent_store=args.latent_cache, command=command)
+        result = train(config, progress=not args.no_progress)
     except (ValueError, OSError) as e:  # TrainError, GNMError, CheckpointError are ValueErrors
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2

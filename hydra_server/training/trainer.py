@@ -1,56 +1,7 @@
-"""Train Hydra on GNM-format data: VAE fit (when needed), latent cache, AdamW loop, validation,
-atomic checkpoints with provenance, and exact resume.
-
-What :func:`train` does, in order:
-
-1. Loads every trajectory (:mod:`.gnm`), splits them by trajectory (seeded hash of the folder
-   name, ``val_fraction`` 0.1) and builds the training and validation windows.
-2. Gets the frozen VAE: from the resumed checkpoint; or ``vae`` (a :class:`VAEAdapter`, a
-   hydra-nav checkpoint whose embedded VAE is taken, or a local diffusers folder); or, for a
-   preset without a pretrained VAE, fits one on the training frames (:mod:`.vae_fit`), which also
-   sets its ``scaling_factor`` from the data. The model config's ``vae`` becomes the VAE's config,
-   so a checkpoint rebuilds exactly this VAE.
-3. Encodes every frame once into an in-memory :class:`~.gnm.LatentCache` (float16), so the
-   training loop never runs the VAE.
-4. Trains with :func:`~hydra_server.training.objective.build_optimizer` (AdamW, lr/weight decay from
-   the config) and :func:`~hydra_server.training.objective.optimizer_step` (gradient accumulation by
-   the config's ``grad_accum_steps`` when > 1), under bf16 autocast on a CUDA device that has it
-   (``precision``; a CPU trains the model in fp32, and fits the VAE in bf16 where it runs it
-   natively). The curriculum epoch is 1 + (samples seen / training windows) x epochs / ``schedule_epochs``: the curriculum is laid out over the planned run, so its warm-up
-   (the config's 10 of 60 epochs) completes however short the run. ``init`` warm-starts a new
-   run from a checkpoint's weights. Learning-rate schedule: linear warmup over
-   ``warmup_steps`` (default 100), then constant (``schedule="constant"``, the default: a run
-   bounded by minutes has no known end) or a cosine decay to 10 % of the peak at the last step
-   (``schedule="cosine"``, needs ``steps``; on resume it spans step 0 to the new last step).
-5. Every ``val_every`` steps (and before the first and after the last), computes the validation
-   losses: :func:`~hydra_server.training.objective.compute_losses` in eval mode (no dropout, no EMA
-   codebook updates), under ``no_grad``, on a fixed set of validation windows, with a generator
-   reseeded each time and the end-of-curriculum mask distribution, so successive numbers are
-   comparable.
-6. Saves a checkpoint (:func:`~hydra_server.model.checkpoint.save_checkpoint`, atomic) every
-   ``checkpoint_minutes`` and at the end (also on Ctrl-C), with the optimizer state beside it.
-
-Data order: window order in epoch e is a permutation seeded by (seed, e), and the position in it
-is the number of samples seen, so a resumed run draws the batches the uninterrupted run would have
-drawn. The loss generator (mask states, flow noise, target horizons) and torch's global RNG (VQ
-dead-code restarts) are saved with the optimizer state and restored too.
-
-Checkpoint metadata (strings; JSON where structured): ``trained`` = "true", ``preset``,
-``command`` (this invocation), ``reproduce`` (the exact command that rebuilds this checkpoint:
-this run's settings with ``--steps`` set to the steps actually run and ``--vae-steps`` to the VAE
-steps actually fitted, so a run bounded by ``--minutes`` is reproducible; a resumed run's is its
-parent's ``reproduce`` joined with `` && ``), ``seed``, ``data`` (directories, trajectories,
-windows, frames, dropped backward windows, per split), ``val_losses`` and ``train_losses``
-(JSON), ``steps`` (total optimizer steps), ``samples_seen``, ``epochs``, ``wall_time_s``
-(cumulative over resumed runs), ``run_wall_time_s``, ``vae`` (JSON: source, fit report), and
-``optimizer`` (JSON: lr, schedule, batch size).
-
-Optimizer state: safetensors holds tensors only, so the AdamW state is a second file
-``OUT.optim.safetensors`` (:func:`optimizer_path`) — per parameter ``exp_avg``, ``exp_avg_sq`` and
-``step`` (a tensor), keyed by parameter name; the param-group hyper-parameters and parameter names
-as JSON metadata; RNG states as uint8 tensors. Never a pickle. Resume restores it when present and
-written at the same step as the checkpoint (they are written optimizer first, checkpoint second;
-a mismatch, e.g. after a crash between the two, is reported and the optimizer starts fresh).
+"""Train Hydra on GNM-format data: :func:`train` runs one :class:`~.config.TrainConfig` through
+its stages (data, VAE, latent cache, model, optimizer and resume, the loop, checkpoints) and
+writes a checkpoint with its provenance, from which a later run resumes exactly.
+docs/training.md describes the stages, the checkpoint metadata and the resume contract.
 """
 
 from __future__ import annotations
@@ -64,32 +15,54 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from ..model.checkpoint import atomic_save_safetensors, load_checkpoint, read_checkpoint_metadata, save_checkpoint
-from ..model.config import PRESETS, HydraConfig, get_preset
+from ..model.checkpoint import (
+    load_checkpoint,
+    read_checkpoint_metadata,
+    save_checkpoint,
+)
+from ..model.config import PRESETS, HydraConfig
 from ..model.geometry import poses_to_deltas
 from ..model.hydra import HydraModel
 from ..model.loading import resolve_device
 from ..model.precision import autocast_context, resolve_precision
 from ..model.vae import VAEAdapter
 from ..model.vq import VectorQuantizer
-from .gnm import GNMDataset, LatentCache, Trajectory, load_frames, load_trajectories, split_trajectories
+from .config import TrainConfig, TrainError
+from .gnm import (
+    GNMDataset,
+    LatentCache,
+    Trajectory,
+    load_frames,
+    load_trajectories,
+    split_trajectories,
+)
 from .objective import build_optimizer, compute_losses, optimizer_step
-from .vae_fit import fit_vae
+from .optimizer_state import load_optimizer_state, optimizer_path, save_optimizer_state
+from .vae_fit import VAEFitReport, fit_vae
 
-__all__ = ["TrainResult", "train", "optimizer_path", "save_optimizer_state", "load_optimizer_state",
-           "resolve_device", "lr_factor", "DEFAULT_VAE_STEPS", "TrainError"]
+__all__ = [
+    "DEFAULT_VAE_STEPS",
+    "TrainConfig",
+    "TrainError",
+    "TrainResult",
+    "load_optimizer_state",
+    "lr_factor",
+    "optimizer_path",
+    "resolve_device",
+    "save_optimizer_state",
+    "train",
+]
 
 log_ = logging.getLogger(__name__)
 
-OPTIM_FORMAT = "hydra-nav-optimizer"
-OPTIM_FORMAT_VERSION = "1"
 # VAE fit length when neither vae_steps nor vae_minutes is given (small preset: ~1.4 s a step at
 # batch 32 on 2 CPU cores, so ~45 min; with a --minutes budget the fit takes at most 20 % of it).
 DEFAULT_VAE_STEPS = 2000
@@ -103,10 +76,6 @@ VAE_VAL_FRAMES = 512
 VAL_BATCHES = 8
 VAL_SEED = 12345
 COSINE_FLOOR = 0.1
-
-
-class TrainError(ValueError):
-    """Bad training input (data, options, resume files); the message says what and where."""
 
 
 @dataclass
@@ -128,13 +97,6 @@ class TrainResult:
     metadata: dict[str, str] = field(default_factory=dict)
 
 
-# --- small helpers ---------------------------------------------------------------------------------
-def optimizer_path(checkpoint: str | os.PathLike[str]) -> Path:
-    """``OUT.safetensors`` -> ``OUT.optim.safetensors``."""
-    p = Path(checkpoint)
-    return p.with_name(p.name[:-len(".safetensors")] + ".optim.safetensors" if p.name.endswith(".safetensors")
-                       else p.name + ".optim.safetensors")
-
 
 def lr_factor(step: int, *, warmup_steps: int, schedule: str, total_steps: int | None) -> float:
     """Multiplier of the peak learning rate for optimizer step ``step`` (0-based)."""
@@ -148,100 +110,6 @@ def lr_factor(step: int, *, warmup_steps: int, schedule: str, total_steps: int |
         raise TrainError(f"schedule={schedule!r} is invalid: expected 'constant' or 'cosine'")
     return f
 
-
-def _save_checkpoint(model: HydraModel, out: Path, meta: dict[str, str]) -> None:
-    """save_checkpoint (atomic: a reader sees the old file or the new one)."""
-    save_checkpoint(model, out, meta)
-
-
-# --- optimizer state (safetensors, never pickle) -----------------------------------------------------
-def _param_names(model: torch.nn.Module) -> dict[int, str]:
-    return {id(p): name for name, p in model.named_parameters()}
-
-
-def save_optimizer_state(optimizer: torch.optim.Optimizer, model: torch.nn.Module, path: str | os.PathLike[str],
-                         *, metadata: dict[str, str] | None = None,
-                         extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
-    """Write the optimizer state as safetensors (tensors + JSON metadata), atomically."""
-    path = Path(path)
-    names = _param_names(model)
-    tensors: dict[str, torch.Tensor] = {}
-    groups = []
-    for group in optimizer.param_groups:
-        hyper = {k: v for k, v in group.items() if k != "params"}
-        hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in hyper.items()}
-        groups.append({"hyper": hyper, "params": [names[id(p)] for p in group["params"]]})
-        for p in group["params"]:
-            for key, value in optimizer.state.get(p, {}).items():
-                if not isinstance(value, torch.Tensor):
-                    value = torch.tensor(value)
-                tensors[f"state.{names[id(p)]}.{key}"] = value.detach().to("cpu", copy=True).contiguous()
-    for key, value in (extra_tensors or {}).items():
-        tensors[key] = value.detach().to("cpu", copy=True).contiguous()
-    meta = {"format": OPTIM_FORMAT, "format_version": OPTIM_FORMAT_VERSION, "optimizer": type(optimizer).__name__,
-            "param_groups": json.dumps(groups)}
-    meta.update(metadata or {})
-    atomic_save_safetensors(tensors, path, meta)
-    return path
-
-
-def load_optimizer_state(optimizer: torch.optim.Optimizer, model: torch.nn.Module,
-                         path: str | os.PathLike[str]) -> tuple[dict[str, str], dict[str, torch.Tensor]]:
-    """Restore what :func:`save_optimizer_state` wrote into ``optimizer`` (built over ``model``).
-    Returns (metadata, extra tensors). Raises TrainError naming the mismatch."""
-    from safetensors import SafetensorError, safe_open
-
-    path = Path(path)
-    try:
-        with safe_open(str(path), framework="pt", device="cpu") as f:
-            meta = dict(f.metadata() or {})
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError) as e:
-        raise TrainError(f"optimizer state {str(path)!r} is not a readable safetensors file: {e}") from None
-    if meta.get("format") != OPTIM_FORMAT or meta.get("format_version") != OPTIM_FORMAT_VERSION:
-        raise TrainError(f"optimizer state {str(path)!r}: format {meta.get('format')!r} version "
-                         f"{meta.get('format_version')!r}, expected {OPTIM_FORMAT!r} {OPTIM_FORMAT_VERSION!r}")
-    if meta.get("optimizer") != type(optimizer).__name__:
-        raise TrainError(f"optimizer state {str(path)!r} is for {meta.get('optimizer')}, "
-                         f"not {type(optimizer).__name__}")
-    try:
-        groups = json.loads(meta["param_groups"])
-    except (KeyError, json.JSONDecodeError) as e:
-        raise TrainError(f"optimizer state {str(path)!r}: unreadable param_groups metadata ({e})") from None
-    names = _param_names(model)
-    if len(groups) != len(optimizer.param_groups):
-        raise TrainError(f"optimizer state {str(path)!r}: {len(groups)} parameter groups, the optimizer has "
-                         f"{len(optimizer.param_groups)}")
-    state_dict: dict[str, Any] = {"state": {}, "param_groups": []}
-    index = 0
-    for saved, group in zip(groups, optimizer.param_groups):
-        current = [names[id(p)] for p in group["params"]]
-        if saved["params"] != current:
-            diff = sorted(set(saved["params"]) ^ set(current))[:5]
-            raise TrainError(f"optimizer state {str(path)!r} was saved for different parameters "
-                             f"(e.g. {', '.join(diff) or 'a different order'})")
-        hyper = dict(saved["hyper"])
-        if "betas" in hyper:
-            hyper["betas"] = tuple(hyper["betas"])
-        ids = []
-        for name, p in zip(current, group["params"]):
-            entry = {}
-            for key in ("step", "exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
-                t = tensors.get(f"state.{name}.{key}")
-                if t is None:
-                    continue
-                if key != "step" and t.shape != p.shape:
-                    raise TrainError(f"optimizer state {str(path)!r}: {name}.{key} has shape {tuple(t.shape)}, "
-                                     f"the parameter {tuple(p.shape)}")
-                entry[key] = t
-            if entry:
-                state_dict["state"][index] = entry
-            ids.append(index)
-            index += 1
-        state_dict["param_groups"].append({**hyper, "params": ids})
-    optimizer.load_state_dict(state_dict)
-    extra = {k: v for k, v in tensors.items() if not k.startswith("state.")}
-    return meta, extra
 
 
 # --- data ----------------------------------------------------------------------------------------
@@ -275,7 +143,7 @@ def _vae_frames(trajectories: Sequence[Trajectory], size: int, max_frames: int) 
     return load_frames(paths, size)
 
 
-def _get_vae(vae: Any, config: HydraConfig, device: torch.device) -> tuple[VAEAdapter, dict[str, Any]]:
+def _given_vae(vae: Any, config: HydraConfig, device: torch.device) -> tuple[VAEAdapter, dict[str, Any]]:
     """A VAEAdapter from an adapter, a hydra-nav checkpoint or a diffusers folder."""
     if isinstance(vae, VAEAdapter):
         return vae, {"source": "given"}
@@ -387,383 +255,6 @@ def _start_from(path: Path, flag: str, config: HydraConfig | None) -> tuple[Hydr
     return model, meta, model.config
 
 
-# --- the entry point -----------------------------------------------------------------------------
-def train(
-    config: HydraConfig | str | None,
-    data_dirs: Sequence[str | os.PathLike[str]] | str,
-    out: str | os.PathLike[str],
-    minutes: float | None = None,
-    steps: int | None = None,
-    resume: str | os.PathLike[str] | None = None,
-    vae: VAEAdapter | str | os.PathLike[str] | None = None,
-    seed: int = 0,
-    device: str | torch.device = "auto",
-    batch_size: int | None = None,
-    val_every: int = 200,
-    *,
-    checkpoint_minutes: float = 10.0,
-    vae_steps: int | None = None,
-    vae_minutes: float | None = None,
-    vae_batch_size: int = 32,
-    frame_step: int = 1,
-    val_fraction: float = 0.1,
-    split_seed: int = 0,
-    schedule: str = "constant",
-    warmup_steps: int = 100,
-    lr: float | None = None,
-    progress: bool = True,
-    command: str | None = None,
-    log: Callable[[str], None] | None = None,
-    precision: str = "auto",
-    schedule_epochs: float | None = None,
-    init: str | os.PathLike[str] | None = None,
-    recentre_image_codes: bool = False,
-    latent_store: str | os.PathLike[str] | None = None,
-) -> TrainResult:
-    """Train (or continue training) a Hydra model on GNM data and write ``out`` (see the module
-    docstring). ``steps`` counts the optimizer steps of *this* call (a resumed run continues the
-    step count); ``minutes`` bounds this call's wall time, VAE fit and caching included; give at
-    least one. ``config`` is a HydraConfig or preset name (may be None with ``resume``: the
-    checkpoint's config is used).
-
-    ``precision``: ``auto`` = bf16 autocast on CUDA with bf16, else fp32 (a CPU trains the model in
-    fp32; the VAE fit takes bf16 wherever the device runs it natively). ``schedule_epochs``: the
-    length (epochs) the infilling curriculum is laid out over -- its warm-up takes the config's share of it
-    (curriculum_warmup_epochs / epochs, the paper's 10 of 60) -- default the end of this run when
-    ``steps`` is given (resumed: the parent's), else the config's ``epochs``. ``init``: a
-    checkpoint whose weights (model and VAE) start this run; its optimizer, step count and
-    curriculum position do not carry over (unlike ``resume``). ``recentre_image_codes`` (with
-    ``init``): turn the image quantiser's centring on and refit its codebook by spherical k-means on
-    the warm-started model's own centred image intents (see :func:`recentre_image_codebook`).
-    ``latent_store``: a directory that keeps each trajectory's latents on disk for later runs with
-    the same VAE (:mod:`.latent_store`)."""
-    t_start = time.monotonic()
-    emit = log or _default_log(progress)
-    if steps is None and minutes is None:
-        raise TrainError("give a training length: steps or minutes")
-    if steps is not None and (not isinstance(steps, int) or steps < 0):
-        raise TrainError(f"steps={steps!r} is invalid: expected an integer >= 0")
-    if minutes is not None and not minutes > 0:
-        raise TrainError(f"minutes={minutes!r} is invalid: expected a positive number")
-    if val_every < 1:
-        raise TrainError(f"val_every={val_every!r} is invalid: expected an integer >= 1")
-    if schedule == "cosine" and steps is None:
-        raise TrainError("the cosine schedule needs steps (a run bounded by minutes only has no known end)")
-    if schedule_epochs is not None and not (math.isfinite(schedule_epochs) and schedule_epochs > 0):
-        raise TrainError(f"schedule_epochs={schedule_epochs!r} is invalid: expected a number of epochs > 0")
-    if recentre_image_codes and init is None:
-        raise TrainError("--recentre-image-codes needs --init: it refits a warm-started model's image codebook "
-                         "(a fresh model's config centres already, a resumed run keeps its codebook)")
-    if init is not None and resume is not None:
-        raise TrainError("--init cannot be combined with --resume: resume continues a run, init starts one")
-    deadline = t_start + 60.0 * minutes if minutes is not None else math.inf
-    out = Path(out)
-    if out.suffix != ".safetensors":
-        raise TrainError(f"out {str(out)!r}: expected a .safetensors file name")
-    if not out.parent.is_dir():
-        raise TrainError(f"out {str(out)!r}: directory {str(out.parent)!r} does not exist")
-    dev = resolve_device(device)
-    if isinstance(data_dirs, (str, os.PathLike)):
-        data_dirs = [data_dirs]
-    data_dirs = [Path(d) for d in data_dirs]
-    if not data_dirs:
-        raise TrainError("no data directory given")
-
-    # --- configuration, resumed state ----------------------------------------------------------
-    resumed_meta: dict[str, str] = {}
-    init_meta: dict[str, str] = {}
-    model: HydraModel | None = None
-    if isinstance(config, str):
-        config = get_preset(config)
-    if resume is not None:
-        if vae is not None:
-            raise TrainError("--vae cannot be combined with --resume: a resumed run keeps its checkpoint's VAE")
-        resume = Path(resume)
-        model, resumed_meta, config = _start_from(resume, "--resume", config)
-    if init is not None:
-        if vae is not None:
-            raise TrainError("--vae cannot be combined with --init: the run starts from the checkpoint's VAE")
-        init = Path(init)
-        model, init_meta, config = _start_from(init, "--init", config)
-    if config is None:
-        raise TrainError("give a preset (or resume from a checkpoint)")
-    B = batch_size or config.batch_size
-    if B < 1:
-        raise TrainError(f"batch_size={B!r} is invalid: expected an integer >= 1")
-
-    # --- data ----------------------------------------------------------------------------------
-    trajectories = load_trajectories(data_dirs, dt=config.dt, frame_step=frame_step)
-    train_trajs, val_trajs = split_trajectories(trajectories, val_fraction, split_seed)
-    train_set = GNMDataset(train_trajs, config)
-    val_set = GNMDataset(val_trajs, config)
-    if len(train_set) == 0:
-        raise TrainError(f"no training window in {', '.join(map(str, data_dirs))}: trajectories need more than "
-                         f"K + H = {config.context_length + config.horizon} frames of forward motion "
-                         f"({train_set.summary()})")
-    data_summary = {
-        "dirs": [str(d.resolve()) for d in data_dirs], "frame_step": frame_step, "val_fraction": val_fraction,
-        "split_seed": split_seed,
-        "trajectories": len(trajectories), "frames": train_set.num_frames + val_set.num_frames,
-        "windows": len(train_set) + len(val_set),
-        "dropped_backward_windows": train_set.dropped_backward + val_set.dropped_backward,
-        "dropped_perturbed_windows": train_set.dropped_perturbed + val_set.dropped_perturbed,
-        "train": train_set.summary(), "val": val_set.summary(),
-        "val_trajectories": [t.name for t in val_trajs][:50],
-    }
-    emit(f"data: {len(trajectories)} trajectories ({len(train_trajs)} train / {len(val_trajs)} val), "
-         f"{data_summary['frames']} frames, {len(train_set)} train / {len(val_set)} val windows, "
-         f"{data_summary['dropped_backward_windows']} backward and {data_summary['dropped_perturbed_windows']} "
-         f"perturbed windows dropped")
-
-    # --- VAE -----------------------------------------------------------------------------------
-    vae_info: dict[str, Any]
-    vae_report = None
-    torch.manual_seed(seed)
-    if model is not None:
-        adapter = model.vae
-        vae_info = {"source": f"resumed checkpoint {resume.resolve()}" if resume is not None
-                    else f"init checkpoint {Path(init).resolve()}"}
-        prev_vae = (resumed_meta or init_meta).get("vae")
-        if prev_vae:
-            try:
-                vae_info["parent"] = json.loads(prev_vae)
-            except json.JSONDecodeError:
-                pass
-    elif vae is not None:
-        adapter, vae_info = _get_vae(vae, config, dev)
-        _check_vae_fits(adapter, config, "--vae")
-    else:
-        if config.name == "paper":
-            emit("warning: the paper preset uses the pretrained SD AutoencoderKL (sd-vae-ft-ema); pass it as "
-                 "--vae DIR (a local diffusers folder) rather than fitting an SD-size VAE from scratch")
-        if vae_steps is None and vae_minutes is None:
-            vae_steps = DEFAULT_VAE_STEPS
-            if minutes is not None:
-                vae_minutes = VAE_BUDGET_SHARE * minutes
-        emit(f"vae: fitting a {config.vae.block_out_channels} AutoencoderKL on the training frames "
-             f"({vae_steps if vae_steps is not None else 'no step limit'} steps"
-             f"{f', at most {vae_minutes:.1f} min' if vae_minutes else ''})")
-        train_frames = _vae_frames(train_trajs, config.image_size, VAE_MAX_FRAMES)
-        val_frames = _vae_frames(val_trajs, config.image_size, VAE_VAL_FRAMES) if val_trajs else None
-        try:  # auto: bf16 where the device runs it natively (a VAE step is convolutions, where it pays)
-            vae_precision = resolve_precision(precision, dev)
-        except ValueError as e:
-            raise TrainError(f"--precision: {e}") from None
-        adapter, vae_report = fit_vae(train_frames, config.vae, config.image_size, val_frames=val_frames,
-                                      steps=vae_steps, minutes=vae_minutes, batch_size=vae_batch_size, seed=seed,
-                                      device=dev, progress=progress, log=emit, precision=vae_precision)
-        del train_frames, val_frames
-        vae_info = {"source": "fitted", "precision": vae_precision, **vae_report.to_dict()}
-    config = config.replace(vae=adapter.vae_config)
-
-    # --- model, cache, optimizer ---------------------------------------------------------------
-    if model is None:
-        torch.manual_seed(seed)
-        model = HydraModel(config, adapter)
-    model = model.to(dev)
-    t_cache = time.monotonic()
-    cache = LatentCache.build(model.vae, trajectories, device=dev, batch_size=64, store=latent_store)
-    train_set.attach_latents(cache)
-    val_set.attach_latents(cache)
-    emit(f"latent cache: {len(cache)} frames encoded in {time.monotonic() - t_cache:.1f} s "
-         f"({cache.latents.numel() * cache.latents.element_size() / 2**20:.1f} MiB on {dev})")
-    if resume is None and init is None:  # a resumed or warm-started model keeps the statistics it trained with
-        fit_target_statistics(model, train_set)
-    recentred: dict[str, float] | None = None
-    if recentre_image_codes:
-        recentred = recentre_image_codebook(model, train_set, B, dev, seed=seed)
-        config = model.config
-        emit(f"image codebook refitted on centred intents: perplexity {recentred['perplexity_before']:.1f} -> "
-             f"{recentred['perplexity_after']:.1f}, mean-intent share {recentred['mean_share']:.3f}, "
-             f"{int(recentred['intents'])} intents")
-    target_stats = {name: {"mean": [round(v, 6) for v in t.mean.tolist()], "std": [round(v, 6) for v in t.std.tolist()]}
-                    for name, t in (("pose_deltas", model.pose_target), ("actions", model.action_target))}
-    emit(f"target statistics: {json.dumps(target_stats)}")
-
-    optimizer = build_optimizer(model)
-    base_lr = lr if lr is not None else config.learning_rate
-    start_step = int(resumed_meta.get("steps", "0") or 0) if resume is not None else 0
-    samples_seen = int(resumed_meta.get("samples_seen", "0") or 0) if resume is not None else 0
-    loss_gen = torch.Generator().manual_seed(seed)
-    optimizer_restored = False
-    if resume is not None:
-        opath = optimizer_path(resume)
-        if opath.exists():
-            ometa, extra = load_optimizer_state(optimizer, model, opath)
-            if ometa.get("steps") != resumed_meta.get("steps"):
-                emit(f"warning: {opath} is from step {ometa.get('steps')}, the checkpoint from step "
-                     f"{resumed_meta.get('steps')}; starting with a fresh optimizer state")
-                optimizer = build_optimizer(model)
-            else:
-                optimizer_restored = True
-                if "rng.loss_generator" in extra:
-                    loss_gen.set_state(extra["rng.loss_generator"])
-                if "rng.torch" in extra:
-                    torch.set_rng_state(extra["rng.torch"])
-                if "rng.cuda" in extra and dev.type == "cuda":
-                    torch.cuda.set_rng_state(extra["rng.cuda"])
-        else:
-            emit(f"note: no optimizer state beside {resume} ({opath.name}); AdamW starts fresh")
-        if not optimizer_restored:
-            torch.manual_seed(seed + start_step)
-            loss_gen.manual_seed(seed + start_step)
-    total_steps = start_step + steps if steps is not None else None
-    accum = max(1, config.grad_accum_steps)
-    try:
-        # auto trains the model in fp32 on a CPU: bf16 autocast ran a small-p4 step at 0.87x on an
-        # AMX Xeon (the casts outweigh the faster matmuls at these widths); CUDA takes bf16 where it has it.
-        prec = resolve_precision("fp32" if precision == "auto" and dev.type == "cpu" else precision, dev)
-    except ValueError as e:
-        raise TrainError(f"--precision: {e}") from None
-    autocast = autocast_context(prec, dev)
-    if schedule_epochs is None:
-        if resume is not None and resumed_meta.get("schedule_epochs"):
-            schedule_epochs = float(resumed_meta["schedule_epochs"])
-        elif total_steps:  # (a 0-step run, e.g. a VAE fit only, keeps the config's layout)
-            schedule_epochs = total_steps * B * accum / len(train_set)
-        else:
-            schedule_epochs = float(config.epochs)
-    # The curriculum runs on a clock that reaches the config's last epoch at the schedule's end, so
-    # its warm-up completes in a run of any length (3 epochs of a 60-epoch schedule never left it).
-    curriculum_scale = config.epochs / schedule_epochs
-    emit(f"precision {prec}; curriculum laid out over {schedule_epochs:.3g} epochs (warm-up done at epoch "
-         f"{config.curriculum_warmup_epochs / curriculum_scale:.3g})")
-    sampler = _Sampler(len(train_set), seed)
-    val_windows = (torch.linspace(0, len(val_set) - 1, min(len(val_set), VAL_BATCHES * B)).round().long()
-                   if len(val_set) else torch.zeros(0, dtype=torch.long))
-
-    step = start_step
-    running: dict[str, float] = {}
-    val_history: list[dict[str, Any]] = []
-    train_history: list[dict[str, Any]] = []
-    val_losses: dict[str, float] | None = None
-
-    def validate() -> None:
-        nonlocal val_losses
-        if len(val_windows):
-            val_losses = _validate(model, val_set, val_windows, B, dev)
-            val_history.append({"step": step, "losses": val_losses})
-
-    prev_wall = float(resumed_meta.get("wall_time_s", "0") or 0) if resume is not None else 0.0
-
-    def metadata(interrupted: bool) -> dict[str, str]:
-        run_wall = time.monotonic() - t_start
-        this = _reproduce_command(config, data_dirs, out, step - start_step, seed, B, frame_step, dev, resume,
-                                  vae, vae_report, schedule, warmup_steps, lr, val_fraction, split_seed,
-                                  prec, schedule_epochs, init, recentre_image_codes)
-        parent = resumed_meta.get("reproduce") if resume is not None else init_meta.get("reproduce")
-        meta = {
-            "trained": "true", "preset": config.name,
-            "command": command or f"(python API) {this}",
-            "reproduce": f"{parent} && {this}" if parent else this,
-            "seed": str(seed), "data": json.dumps(data_summary, sort_keys=True),
-            "val_losses": json.dumps(val_losses, sort_keys=True),
-            "train_losses": json.dumps(running, sort_keys=True),
-            "steps": str(step), "samples_seen": str(samples_seen),
-            "epochs": f"{samples_seen / len(train_set):.6g}",
-            "schedule_epochs": f"{schedule_epochs:.9g}", "precision": prec,
-            "wall_time_s": f"{prev_wall + run_wall:.3f}", "run_wall_time_s": f"{run_wall:.3f}",
-            "vae": json.dumps(vae_info, sort_keys=True),
-            "target_statistics": json.dumps(target_stats, sort_keys=True),
-            "optimizer": json.dumps({"name": "AdamW", "lr": base_lr, "weight_decay": config.weight_decay,
-                                     "schedule": schedule, "warmup_steps": warmup_steps,
-                                     "total_steps": total_steps, "batch_size": B, "grad_accum_steps": accum,
-                                     "grad_clip": config.grad_clip}, sort_keys=True),
-            "device": dev.type, "torch": torch.__version__,
-        }
-        if resume is not None:
-            meta["resumed_from"] = str(Path(resume).resolve())
-        if init is not None:
-            meta["init_from"] = str(Path(init).resolve())
-        if recentred is not None:
-            meta["recentred_image_codes"] = json.dumps(recentred, sort_keys=True)
-        if interrupted:
-            meta["interrupted"] = "true"
-        return meta
-
-    def save(interrupted: bool = False) -> None:
-        meta = metadata(interrupted)
-        extra = {"rng.loss_generator": loss_gen.get_state(), "rng.torch": torch.get_rng_state()}
-        if dev.type == "cuda":
-            extra["rng.cuda"] = torch.cuda.get_rng_state()
-        # Optimizer first, checkpoint second: a checkpoint never points at an older optimizer file.
-        save_optimizer_state(optimizer, model, optimizer_path(out),
-                             metadata={"steps": meta["steps"], "samples_seen": meta["samples_seen"]},
-                             extra_tensors=extra)
-        _save_checkpoint(model, out, meta)
-
-    validate()
-    if val_losses is not None:
-        emit(f"step {step}: val loss {val_losses['loss']:.4f}")
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, initial=0, desc="hydra-train", unit="step", dynamic_ncols=True)
-    last_ckpt = time.monotonic()
-    interrupted = False
-    t_loop = time.monotonic()
-    start_samples = samples_seen
-    try:
-        while (total_steps is None or step < total_steps) and time.monotonic() < deadline:
-            epoch = 1.0 + samples_seen / len(train_set) * curriculum_scale  # the curriculum's epoch
-            for group in optimizer.param_groups:
-                group["lr"] = base_lr * lr_factor(step, warmup_steps=warmup_steps, schedule=schedule,
-                                                  total_steps=total_steps)
-            if accum == 1:
-                batch = train_set.batch(sampler.indices(samples_seen, B), device=dev)
-                losses = optimizer_step(model, optimizer, batch, epoch=epoch, generator=loss_gen, autocast=autocast)
-                samples_seen += B
-            else:
-                losses = _accumulated_step(model, optimizer, train_set, sampler, samples_seen, B, accum, epoch,
-                                           loss_gen, dev, autocast)
-                samples_seen += B * accum
-            step += 1
-            if not math.isfinite(losses["loss"]):
-                raise TrainError(f"step {step}: the training loss is {losses['loss']} (diverged); lower the "
-                                 f"learning rate or check the data")
-            for k, v in losses.items():
-                if k == "target_horizon":
-                    continue
-                running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
-            train_history.append({"step": step, "loss": losses["loss"]})
-            if step % val_every == 0:
-                validate()
-                if val_losses is not None:  # a line per validation: the run's log (bars are off in the background)
-                    rate = (samples_seen - start_samples) / max(time.monotonic() - t_loop, 1e-9)
-                    emit(f"step {step}: {samples_seen} samples, {rate:.1f} samples/s; val "
-                         + ", ".join(f"{k} {v:.4g}" for k, v in val_losses.items()))
-            if bar is not None:
-                post = {"loss": f"{running['loss']:.3f}", "img": f"{running['flow_image']:.3f}",
-                        "pose": f"{running['flow_pose']:.3f}", "act": f"{running['flow_action']:.3f}"}
-                if val_losses is not None:
-                    post["val"] = f"{val_losses['loss']:.3f}"
-                bar.set_postfix(post, refresh=False)
-                bar.update(1)
-            if time.monotonic() - last_ckpt >= 60.0 * checkpoint_minutes:
-                save()
-                last_ckpt = time.monotonic()
-    except KeyboardInterrupt:
-        interrupted = True
-        emit(f"interrupted at step {step}: saving {out}")
-    finally:
-        if bar is not None:
-            bar.close()
-    loop_s = time.monotonic() - t_loop
-    if not val_history or val_history[-1]["step"] != step:
-        validate()
-    save(interrupted)
-    meta = metadata(interrupted)
-    sps = (step - start_step) / loop_s if loop_s > 0 else 0.0
-    emit(f"wrote {out} at step {step} ({step - start_step} steps this run, {sps:.3f} steps/s at batch {B}); "
-         f"val loss {val_losses['loss']:.4f}" if val_losses else f"wrote {out} at step {step}")
-    return TrainResult(checkpoint=out, steps=step, start_step=start_step, samples_seen=samples_seen,
-                       val_losses=val_losses, train_losses=dict(running), val_history=val_history,
-                       train_history=train_history, optimizer_restored=optimizer_restored, interrupted=interrupted,
-                       wall_time_s=time.monotonic() - t_start, data=data_summary, vae=vae_info,
-                       steps_per_second=sps, metadata=meta)
-
-
 def fit_target_statistics(model: HydraModel, dataset: GNMDataset, max_windows: int = 20000) -> None:
     """Fit the model's pose-delta and action standardisation (see ``model.normalizer``) on up
     to ``max_windows`` evenly spaced training windows' future steps."""
@@ -809,35 +300,472 @@ def _default_log(progress: bool) -> Callable[[str], None]:
     return emit
 
 
-def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path, steps: int, seed: int, B: int,
-                       frame_step: int, device: torch.device, resume: Any, vae: Any, vae_report: Any, schedule: str,
-                       warmup_steps: int, lr: float | None, val_fraction: float, split_seed: int,
-                       precision: str = "fp32", schedule_epochs: float | None = None, init: Any = None,
-                       recentre_image_codes: bool = False) -> str:
-    parts = ["hydra-train", "--data", *[str(d.resolve()) for d in data_dirs], "--preset", config.name,
-             "--out", str(out.resolve()), "--steps", str(steps), "--seed", str(seed), "--batch-size", str(B),
-             "--frame-step", str(frame_step), "--device", device.type, "--lr-schedule", schedule,
-             "--warmup-steps", str(warmup_steps), "--precision", precision]
+# --- what the stages hand on -----------------------------------------------------------------------
+@dataclass
+class _Origin:
+    """The checkpoint this run resumes or starts from; no model = a fresh one."""
+    config: HydraConfig  # the given one, or the checkpoint's
+    model: HydraModel | None = None
+    resumed: dict[str, str] = field(default_factory=dict)  # the resumed checkpoint's metadata
+    init: dict[str, str] = field(default_factory=dict)  # the init checkpoint's metadata
+
+    @property
+    def parent(self) -> dict[str, str]:
+        return self.resumed or self.init
+
+
+@dataclass
+class _Data:
+    trajectories: list[Trajectory]
+    train_trajs: list[Trajectory]
+    val_trajs: list[Trajectory]
+    train_set: GNMDataset
+    val_set: GNMDataset
+    summary: dict[str, Any]  # the checkpoint's "data"
+
+
+@dataclass
+class _VAE:
+    adapter: VAEAdapter
+    info: dict[str, Any]  # the checkpoint's "vae"
+    report: VAEFitReport | None = None  # when fitted here
+
+
+@dataclass(frozen=True)
+class _Schedule:
+    """How the run steps: its length, learning rate, precision and curriculum layout."""
+    base_lr: float
+    total_steps: int | None  # None: bounded by minutes only
+    accum: int  # micro-batches per optimizer step
+    precision: str  # resolved: fp32 or bf16
+    autocast: Any  # a context manager factory for the model calls
+    schedule_epochs: float
+    # The curriculum runs on a clock that reaches the config's last epoch at the schedule's end, so
+    # its warm-up completes in a run of any length (3 epochs of a 60-epoch schedule never left it).
+    curriculum_scale: float
+
+
+@dataclass
+class _Run:
+    """One run's settings as resolved (config, preset, resumed checkpoint) and the state that the
+    loop advances and each checkpoint records."""
+    cfg: TrainConfig
+    config: HydraConfig  # the model's config, with its VAE's
+    device: torch.device
+    batch_size: int
+    t_start: float
+    data: _Data
+    origin: _Origin
+    vae: _VAE
+    model: HydraModel
+    target_stats: dict[str, Any]
+    recentred: dict[str, float] | None
+    optimizer: torch.optim.Optimizer
+    loss_gen: torch.Generator
+    start_step: int
+    samples_seen: int
+    optimizer_restored: bool
+    schedule: _Schedule
+    step: int = 0
+    running: dict[str, float] = field(default_factory=dict)  # exponential averages of the loss terms
+    val_history: list[dict[str, Any]] = field(default_factory=list)
+    train_history: list[dict[str, Any]] = field(default_factory=list)
+    val_losses: dict[str, float] | None = None
+
+
+# --- stages ----------------------------------------------------------------------------------------
+def _load_origin(cfg: TrainConfig) -> _Origin:
+    """The resumed or init checkpoint's model, metadata and config (TrainConfig makes them exclusive)."""
+    origin = _Origin(config=cfg.model_config)
+    if cfg.resume is not None:
+        origin.model, origin.resumed, origin.config = _start_from(cfg.resume, "--resume", origin.config)
+    if cfg.init is not None:
+        origin.model, origin.init, origin.config = _start_from(cfg.init, "--init", origin.config)
+    return origin
+
+
+def _load_data(cfg: TrainConfig, config: HydraConfig, emit: Callable[[str], None]) -> _Data:
+    """Every trajectory, split by trajectory, as training and validation windows."""
+    trajectories = load_trajectories(cfg.data_dirs, dt=config.dt, frame_step=cfg.frame_step)
+    train_trajs, val_trajs = split_trajectories(trajectories, cfg.val_fraction, cfg.split_seed)
+    train_set = GNMDataset(train_trajs, config)
+    val_set = GNMDataset(val_trajs, config)
+    if len(train_set) == 0:
+        raise TrainError(f"no training window in {', '.join(map(str, cfg.data_dirs))}: trajectories need more than "
+                         f"K + H = {config.context_length + config.horizon} frames of forward motion "
+                         f"({train_set.summary()})")
+    summary = {
+        "dirs": [str(d.resolve()) for d in cfg.data_dirs], "frame_step": cfg.frame_step,
+        "val_fraction": cfg.val_fraction, "split_seed": cfg.split_seed,
+        "trajectories": len(trajectories), "frames": train_set.num_frames + val_set.num_frames,
+        "windows": len(train_set) + len(val_set),
+        "dropped_backward_windows": train_set.dropped_backward + val_set.dropped_backward,
+        "dropped_perturbed_windows": train_set.dropped_perturbed + val_set.dropped_perturbed,
+        "train": train_set.summary(), "val": val_set.summary(),
+        "val_trajectories": [t.name for t in val_trajs][:50],
+    }
+    emit(f"data: {len(trajectories)} trajectories ({len(train_trajs)} train / {len(val_trajs)} val), "
+         f"{summary['frames']} frames, {len(train_set)} train / {len(val_set)} val windows, "
+         f"{summary['dropped_backward_windows']} backward and {summary['dropped_perturbed_windows']} "
+         f"perturbed windows dropped")
+    return _Data(trajectories, train_trajs, val_trajs, train_set, val_set, summary)
+
+
+def _load_vae(cfg: TrainConfig, config: HydraConfig, origin: _Origin, data: _Data, dev: torch.device,
+              emit: Callable[[str], None], progress: bool) -> _VAE:
+    """The frozen VAE: the starting checkpoint's, the given one, or one fitted on the training frames."""
+    torch.manual_seed(cfg.seed)
+    if origin.model is not None:
+        info: dict[str, Any] = {"source": f"resumed checkpoint {cfg.resume.resolve()}" if cfg.resume is not None
+                                else f"init checkpoint {cfg.init.resolve()}"}
+        if origin.parent.get("vae"):
+            try:
+                info["parent"] = json.loads(origin.parent["vae"])
+            except json.JSONDecodeError:
+                pass
+        return _VAE(origin.model.vae, info)
+    if cfg.vae is not None:
+        adapter, info = _given_vae(cfg.vae, config, dev)
+        _check_vae_fits(adapter, config, "--vae")
+        return _VAE(adapter, info)
+    if config.name == "paper":
+        emit("warning: the paper preset uses the pretrained SD AutoencoderKL (sd-vae-ft-ema); pass it as "
+             "--vae DIR (a local diffusers folder) rather than fitting an SD-size VAE from scratch")
+    vae_steps, vae_minutes = cfg.vae_steps, cfg.vae_minutes
+    if vae_steps is None and vae_minutes is None:
+        vae_steps = DEFAULT_VAE_STEPS
+        if cfg.minutes is not None:
+            vae_minutes = VAE_BUDGET_SHARE * cfg.minutes
+    emit(f"vae: fitting a {config.vae.block_out_channels} AutoencoderKL on the training frames "
+         f"({vae_steps if vae_steps is not None else 'no step limit'} steps"
+         f"{f', at most {vae_minutes:.1f} min' if vae_minutes else ''})")
+    train_frames = _vae_frames(data.train_trajs, config.image_size, VAE_MAX_FRAMES)
+    val_frames = _vae_frames(data.val_trajs, config.image_size, VAE_VAL_FRAMES) if data.val_trajs else None
+    try:  # auto: bf16 where the device runs it natively (a VAE step is convolutions, where it pays)
+        precision = resolve_precision(cfg.precision, dev)
+    except ValueError as e:
+        raise TrainError(f"--precision: {e}") from None
+    adapter, report = fit_vae(train_frames, config.vae, config.image_size, val_frames=val_frames,
+                              steps=vae_steps, minutes=vae_minutes, batch_size=cfg.vae_batch_size, seed=cfg.seed,
+                              device=dev, progress=progress, log=emit, precision=precision)
+    del train_frames, val_frames
+    return _VAE(adapter, {"source": "fitted", "precision": precision, **report.to_dict()}, report)
+
+
+def _attach_latent_cache(model: HydraModel, data: _Data, dev: torch.device, store: Any,
+                         emit: Callable[[str], None]) -> None:
+    """Encode every frame once (or read it from ``store``), so the loop never runs the VAE."""
+    t_cache = time.monotonic()
+    cache = LatentCache.build(model.vae, data.trajectories, device=dev, batch_size=64, store=store)
+    data.train_set.attach_latents(cache)
+    data.val_set.attach_latents(cache)
+    emit(f"latent cache: {len(cache)} frames encoded in {time.monotonic() - t_cache:.1f} s "
+         f"({cache.latents.numel() * cache.latents.element_size() / 2**20:.1f} MiB on {dev})")
+
+
+def _prepare_model(cfg: TrainConfig, config: HydraConfig, origin: _Origin, vae: _VAE, data: _Data,
+                   dev: torch.device, batch_size: int, emit: Callable[[str], None]
+                   ) -> tuple[HydraModel, dict[str, Any], dict[str, float] | None]:
+    """The model on ``dev`` with its latent cache and target statistics: (model, target
+    statistics, recentring report)."""
+    model = origin.model
+    if model is None:
+        torch.manual_seed(cfg.seed)
+        model = HydraModel(config, vae.adapter)
+    model = model.to(dev)
+    _attach_latent_cache(model, data, dev, cfg.latent_store, emit)
+    if origin.model is None:  # a resumed or warm-started model keeps the statistics it trained with
+        fit_target_statistics(model, data.train_set)
+    recentred: dict[str, float] | None = None
+    if cfg.recentre_image_codes:
+        recentred = recentre_image_codebook(model, data.train_set, batch_size, dev, seed=cfg.seed)
+        emit(f"image codebook refitted on centred intents: perplexity {recentred['perplexity_before']:.1f} -> "
+             f"{recentred['perplexity_after']:.1f}, mean-intent share {recentred['mean_share']:.3f}, "
+             f"{int(recentred['intents'])} intents")
+    target_stats = {name: {"mean": [round(v, 6) for v in t.mean.tolist()], "std": [round(v, 6) for v in t.std.tolist()]}
+                    for name, t in (("pose_deltas", model.pose_target), ("actions", model.action_target))}
+    emit(f"target statistics: {json.dumps(target_stats)}")
+    return model, target_stats, recentred
+
+
+def _restore_optimizer(cfg: TrainConfig, origin: _Origin, model: HydraModel, dev: torch.device,
+                       emit: Callable[[str], None]) -> tuple[torch.optim.Optimizer, torch.Generator, bool]:
+    """AdamW over ``model`` and the loss generator: with resume, restored from the optimizer file
+    beside the checkpoint (with the RNG states) when it is from the same step. Returns
+    (optimizer, loss generator, whether the state was restored)."""
+    optimizer = build_optimizer(model)
+    loss_gen = torch.Generator().manual_seed(cfg.seed)
+    if cfg.resume is None:
+        return optimizer, loss_gen, False
+    restored = False
+    opath = optimizer_path(cfg.resume)
+    if opath.exists():
+        ometa, extra = load_optimizer_state(optimizer, model, opath)
+        if ometa.get("steps") != origin.resumed.get("steps"):
+            emit(f"warning: {opath} is from step {ometa.get('steps')}, the checkpoint from step "
+                 f"{origin.resumed.get('steps')}; starting with a fresh optimizer state")
+            optimizer = build_optimizer(model)
+        else:
+            restored = True
+            if "rng.loss_generator" in extra:
+                loss_gen.set_state(extra["rng.loss_generator"])
+            if "rng.torch" in extra:
+                torch.set_rng_state(extra["rng.torch"])
+            if "rng.cuda" in extra and dev.type == "cuda":
+                torch.cuda.set_rng_state(extra["rng.cuda"])
+    else:
+        emit(f"note: no optimizer state beside {cfg.resume} ({opath.name}); AdamW starts fresh")
+    if not restored:
+        start_step = int(origin.resumed.get("steps", "0") or 0)
+        torch.manual_seed(cfg.seed + start_step)
+        loss_gen.manual_seed(cfg.seed + start_step)
+    return optimizer, loss_gen, restored
+
+
+def _plan_schedule(cfg: TrainConfig, config: HydraConfig, origin: _Origin, start_step: int, batch_size: int,
+                   train_windows: int, dev: torch.device, emit: Callable[[str], None]) -> _Schedule:
+    """The run's length, learning rate, precision and curriculum layout (resumed: the parent's)."""
+    total_steps = start_step + cfg.steps if cfg.steps is not None else None
+    accum = max(1, config.grad_accum_steps)
+    try:
+        # auto trains the model in fp32 on a CPU: bf16 autocast ran a small-p4 step at 0.87x on an
+        # AMX Xeon (the casts outweigh the faster matmuls at these widths); CUDA takes bf16 where it has it.
+        precision = resolve_precision("fp32" if cfg.precision == "auto" and dev.type == "cpu" else cfg.precision, dev)
+    except ValueError as e:
+        raise TrainError(f"--precision: {e}") from None
+    schedule_epochs = cfg.schedule_epochs
+    if schedule_epochs is None:
+        if cfg.resume is not None and origin.resumed.get("schedule_epochs"):
+            schedule_epochs = float(origin.resumed["schedule_epochs"])
+        elif total_steps:  # (a 0-step run, e.g. a VAE fit only, keeps the config's layout)
+            schedule_epochs = total_steps * batch_size * accum / train_windows
+        else:
+            schedule_epochs = float(config.epochs)
+    curriculum_scale = config.epochs / schedule_epochs
+    emit(f"precision {precision}; curriculum laid out over {schedule_epochs:.3g} epochs (warm-up done at epoch "
+         f"{config.curriculum_warmup_epochs / curriculum_scale:.3g})")
+    return _Schedule(base_lr=cfg.lr if cfg.lr is not None else config.learning_rate, total_steps=total_steps,
+                     accum=accum, precision=precision, autocast=autocast_context(precision, dev),
+                     schedule_epochs=schedule_epochs, curriculum_scale=curriculum_scale)
+
+
+def _validate_now(run: _Run, windows: torch.Tensor) -> None:
+    if len(windows):
+        run.val_losses = _validate(run.model, run.data.val_set, windows, run.batch_size, run.device)
+        run.val_history.append({"step": run.step, "losses": run.val_losses})
+
+
+def _train_step(run: _Run, sampler: _Sampler) -> None:
+    """One optimizer step (``accum`` micro-batches) at the run's position in the data order."""
+    train_set, B, plan = run.data.train_set, run.batch_size, run.schedule
+    epoch = 1.0 + run.samples_seen / len(train_set) * plan.curriculum_scale  # the curriculum's epoch
+    for group in run.optimizer.param_groups:
+        group["lr"] = plan.base_lr * lr_factor(run.step, warmup_steps=run.cfg.warmup_steps, schedule=run.cfg.schedule,
+                                               total_steps=plan.total_steps)
+    if plan.accum == 1:
+        batch = train_set.batch(sampler.indices(run.samples_seen, B), device=run.device)
+        losses = optimizer_step(run.model, run.optimizer, batch, epoch=epoch, generator=run.loss_gen,
+                                autocast=plan.autocast)
+        run.samples_seen += B
+    else:
+        losses = _accumulated_step(run.model, run.optimizer, train_set, sampler, run.samples_seen, B, plan.accum,
+                                   epoch, run.loss_gen, run.device, plan.autocast)
+        run.samples_seen += B * plan.accum
+    run.step += 1
+    if not math.isfinite(losses["loss"]):
+        raise TrainError(f"step {run.step}: the training loss is {losses['loss']} (diverged); lower the "
+                         f"learning rate or check the data")
+    for k, v in losses.items():
+        if k == "target_horizon":
+            continue
+        run.running[k] = v if k not in run.running else 0.9 * run.running[k] + 0.1 * v
+    run.train_history.append({"step": run.step, "loss": losses["loss"]})
+
+
+def _loop(run: _Run, emit: Callable[[str], None], progress: bool) -> tuple[bool, float]:
+    """Train until the step count or the deadline (or Ctrl-C), validating every ``val_every``
+    steps and checkpointing every ``checkpoint_minutes``. Returns (interrupted, loop seconds)."""
+    cfg, B = run.cfg, run.batch_size
+    deadline = run.t_start + 60.0 * cfg.minutes if cfg.minutes is not None else math.inf
+    sampler = _Sampler(len(run.data.train_set), cfg.seed)
+    val_set = run.data.val_set
+    val_windows = (torch.linspace(0, len(val_set) - 1, min(len(val_set), VAL_BATCHES * B)).round().long()
+                   if len(val_set) else torch.zeros(0, dtype=torch.long))
+    _validate_now(run, val_windows)
+    if run.val_losses is not None:
+        emit(f"step {run.step}: val loss {run.val_losses['loss']:.4f}")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=0, desc="hydra-train", unit="step", dynamic_ncols=True)
+    last_ckpt = time.monotonic()
+    interrupted = False
+    t_loop = time.monotonic()
+    start_samples = run.samples_seen
+    try:
+        total = run.schedule.total_steps
+        while (total is None or run.step < total) and time.monotonic() < deadline:
+            _train_step(run, sampler)
+            if run.step % cfg.val_every == 0:
+                _validate_now(run, val_windows)
+                if run.val_losses is not None:  # a line per validation: the run's log (bars are off in the background)
+                    rate = (run.samples_seen - start_samples) / max(time.monotonic() - t_loop, 1e-9)
+                    emit(f"step {run.step}: {run.samples_seen} samples, {rate:.1f} samples/s; val "
+                         + ", ".join(f"{k} {v:.4g}" for k, v in run.val_losses.items()))
+            if bar is not None:
+                post = {"loss": f"{run.running['loss']:.3f}", "img": f"{run.running['flow_image']:.3f}",
+                        "pose": f"{run.running['flow_pose']:.3f}", "act": f"{run.running['flow_action']:.3f}"}
+                if run.val_losses is not None:
+                    post["val"] = f"{run.val_losses['loss']:.3f}"
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
+            if time.monotonic() - last_ckpt >= 60.0 * cfg.checkpoint_minutes:
+                _save(run)
+                last_ckpt = time.monotonic()
+    except KeyboardInterrupt:
+        interrupted = True
+        emit(f"interrupted at step {run.step}: saving {cfg.out}")
+    finally:
+        if bar is not None:
+            bar.close()
+    loop_s = time.monotonic() - t_loop
+    if not run.val_history or run.val_history[-1]["step"] != run.step:
+        _validate_now(run, val_windows)
+    return interrupted, loop_s
+
+
+# --- checkpoints -------------------------------------------------------------------------------------
+def _run_metadata(run: _Run, interrupted: bool) -> dict[str, str]:
+    """The checkpoint's metadata at the run's current step (docs/training.md lists the keys)."""
+    cfg, origin, plan = run.cfg, run.origin, run.schedule
+    run_wall = time.monotonic() - run.t_start
+    this = _reproduce_command(cfg, run.config, run.step - run.start_step, run.batch_size, run.device, run.vae.report,
+                              plan.precision, plan.schedule_epochs)
+    parent = origin.resumed.get("reproduce") if cfg.resume is not None else origin.init.get("reproduce")
+    prev_wall = float(origin.resumed.get("wall_time_s", "0") or 0) if cfg.resume is not None else 0.0
+    train_windows = len(run.data.train_set)
+    meta = {
+        "trained": "true", "preset": run.config.name,
+        "command": cfg.command or f"(python API) {this}",
+        "reproduce": f"{parent} && {this}" if parent else this,
+        "seed": str(cfg.seed), "data": json.dumps(run.data.summary, sort_keys=True),
+        "val_losses": json.dumps(run.val_losses, sort_keys=True),
+        "train_losses": json.dumps(run.running, sort_keys=True),
+        "steps": str(run.step), "samples_seen": str(run.samples_seen),
+        "epochs": f"{run.samples_seen / train_windows:.6g}",
+        "schedule_epochs": f"{plan.schedule_epochs:.9g}", "precision": plan.precision,
+        "wall_time_s": f"{prev_wall + run_wall:.3f}", "run_wall_time_s": f"{run_wall:.3f}",
+        "vae": json.dumps(run.vae.info, sort_keys=True),
+        "target_statistics": json.dumps(run.target_stats, sort_keys=True),
+        "optimizer": json.dumps({"name": "AdamW", "lr": plan.base_lr, "weight_decay": run.config.weight_decay,
+                                 "schedule": cfg.schedule, "warmup_steps": cfg.warmup_steps,
+                                 "total_steps": plan.total_steps, "batch_size": run.batch_size,
+                                 "grad_accum_steps": plan.accum, "grad_clip": run.config.grad_clip}, sort_keys=True),
+        "device": run.device.type, "torch": torch.__version__,
+    }
+    if cfg.resume is not None:
+        meta["resumed_from"] = str(cfg.resume.resolve())
+    if cfg.init is not None:
+        meta["init_from"] = str(cfg.init.resolve())
+    if run.recentred is not None:
+        meta["recentred_image_codes"] = json.dumps(run.recentred, sort_keys=True)
+    if interrupted:
+        meta["interrupted"] = "true"
+    return meta
+
+
+def _save(run: _Run, interrupted: bool = False) -> None:
+    """The optimizer file (with the RNG states), then the checkpoint (both atomic)."""
+    meta = _run_metadata(run, interrupted)
+    extra = {"rng.loss_generator": run.loss_gen.get_state(), "rng.torch": torch.get_rng_state()}
+    if run.device.type == "cuda":
+        extra["rng.cuda"] = torch.cuda.get_rng_state()
+    # Optimizer first, checkpoint second: a checkpoint never points at an older optimizer file.
+    save_optimizer_state(run.optimizer, run.model, optimizer_path(run.cfg.out),
+                         metadata={"steps": meta["steps"], "samples_seen": meta["samples_seen"]},
+                         extra_tensors=extra)
+    save_checkpoint(run.model, run.cfg.out, meta)
+
+
+# --- the entry point -----------------------------------------------------------------------------
+def train(config: TrainConfig | HydraConfig | str | None, data_dirs: Any = None, out: Any = None, *,
+          log: Callable[[str], None] | None = None, progress: bool = True, **settings: Any) -> TrainResult:
+    """Train (or continue training) a Hydra model on GNM data and write its checkpoint.
+
+    ``train(TrainConfig(...))``, or ``train(model_config, data_dirs, out, **settings)`` with
+    :class:`TrainConfig`'s field names as keywords (``model_config`` a HydraConfig, a preset name
+    or None with ``resume``/``init``). ``log`` takes each progress line (default: the logger, or
+    above the tqdm bars with ``progress``)."""
+    t_start = time.monotonic()
+    if isinstance(config, TrainConfig):
+        if data_dirs is not None or out is not None or settings:
+            raise TypeError("train(TrainConfig) takes no other settings: set them in the TrainConfig")
+        cfg = config
+    else:
+        cfg = TrainConfig(data_dirs=data_dirs, out=out, model_config=config, **settings)
+    emit = log or _default_log(progress)
+    if not cfg.out.parent.is_dir():
+        raise TrainError(f"out {str(cfg.out)!r}: directory {str(cfg.out.parent)!r} does not exist")
+    dev = resolve_device(cfg.device)
+    origin = _load_origin(cfg)
+    data = _load_data(cfg, origin.config, emit)
+    vae = _load_vae(cfg, origin.config, origin, data, dev, emit, progress)
+    model_config = origin.config.replace(vae=vae.adapter.vae_config)
+    batch_size = cfg.batch_size or model_config.batch_size
+    model, target_stats, recentred = _prepare_model(cfg, model_config, origin, vae, data, dev, batch_size, emit)
+    if recentred is not None:
+        model_config = model.config
+    optimizer, loss_gen, restored = _restore_optimizer(cfg, origin, model, dev, emit)
+    resumed = origin.resumed  # (empty without resume)
+    start_step = int(resumed.get("steps", "0") or 0)
+    schedule = _plan_schedule(cfg, model_config, origin, start_step, batch_size, len(data.train_set), dev, emit)
+    run = _Run(cfg=cfg, config=model_config, device=dev, batch_size=batch_size, t_start=t_start, data=data,
+               origin=origin, vae=vae, model=model, target_stats=target_stats, recentred=recentred,
+               optimizer=optimizer, loss_gen=loss_gen, optimizer_restored=restored, schedule=schedule,
+               start_step=start_step, step=start_step, samples_seen=int(resumed.get("samples_seen", "0") or 0))
+    interrupted, loop_s = _loop(run, emit, progress)
+    _save(run, interrupted)
+    meta = _run_metadata(run, interrupted)
+    steps = run.step - run.start_step
+    sps = steps / loop_s if loop_s > 0 else 0.0
+    emit(f"wrote {cfg.out} at step {run.step} ({steps} steps this run, {sps:.3f} steps/s at batch {batch_size}); "
+         f"val loss {run.val_losses['loss']:.4f}" if run.val_losses else f"wrote {cfg.out} at step {run.step}")
+    return TrainResult(checkpoint=cfg.out, steps=run.step, start_step=run.start_step, samples_seen=run.samples_seen,
+                       val_losses=run.val_losses, train_losses=dict(run.running), val_history=run.val_history,
+                       train_history=run.train_history, optimizer_restored=restored, interrupted=interrupted,
+                       wall_time_s=time.monotonic() - t_start, data=data.summary, vae=vae.info,
+                       steps_per_second=sps, metadata=meta)
+
+
+def _reproduce_command(cfg: TrainConfig, config: HydraConfig, steps: int, B: int, device: torch.device,
+                       vae_report: VAEFitReport | None, precision: str, schedule_epochs: float | None) -> str:
+    """The hydra-train command that rebuilds this run's checkpoint: its settings with ``--steps``
+    the steps actually run and, for a fitted VAE, ``--vae-steps`` the steps actually fitted."""
+    parts = ["hydra-train", "--data", *[str(d.resolve()) for d in cfg.data_dirs], "--preset", config.name,
+             "--out", str(cfg.out.resolve()), "--steps", str(steps), "--seed", str(cfg.seed), "--batch-size", str(B),
+             "--frame-step", str(cfg.frame_step), "--device", device.type, "--lr-schedule", cfg.schedule,
+             "--warmup-steps", str(cfg.warmup_steps), "--precision", precision]
     if schedule_epochs is not None:
         parts += ["--schedule-epochs", f"{schedule_epochs:.9g}"]
-    if lr is not None:
-        parts += ["--lr", repr(float(lr))]
-    if val_fraction != 0.1:
-        parts += ["--val-fraction", repr(float(val_fraction))]
-    if split_seed != 0:
-        parts += ["--split-seed", str(split_seed)]
-    if resume is not None:
-        parts += ["--resume", str(Path(resume).resolve())]
-    elif init is not None:
-        parts += ["--init", str(Path(init).resolve())]
-        if recentre_image_codes:
+    if cfg.lr is not None:
+        parts += ["--lr", repr(float(cfg.lr))]
+    if cfg.val_fraction != 0.1:
+        parts += ["--val-fraction", repr(float(cfg.val_fraction))]
+    if cfg.split_seed != 0:
+        parts += ["--split-seed", str(cfg.split_seed)]
+    if cfg.resume is not None:
+        parts += ["--resume", str(cfg.resume.resolve())]
+    elif cfg.init is not None:
+        parts += ["--init", str(cfg.init.resolve())]
+        if cfg.recentre_image_codes:
             parts += ["--recentre-image-codes"]
     elif vae_report is not None:
         parts += ["--vae-steps", str(vae_report.steps), "--vae-batch-size", str(vae_report.batch_size)]
-    elif isinstance(vae, (str, os.PathLike)):
-        parts += ["--vae", str(Path(vae).resolve())]
+    elif isinstance(cfg.vae, (str, os.PathLike)):
+        parts += ["--vae", str(Path(cfg.vae).resolve())]
     preset = PRESETS.get(config.name)
-    started = resume is not None or init is not None  # the checkpoint's config: its parent's reproduce made it
+    started = cfg.resume is not None or cfg.init is not None  # the checkpoint's config: its parent's reproduce made it
     if preset is not None and not started:
         # --set (hydra-train's parse_overrides) for every field that differs from the preset; the vae
         # is the fitted or given VAE's, which the rest of the command rebuilds.
@@ -849,6 +777,6 @@ def _reproduce_command(config: HydraConfig, data_dirs: Sequence[Path], out: Path
     text = shlex.join(parts)
     if preset is None or (started and dataclasses.replace(preset, vae=config.vae) != config):
         text += "  # NOTE: the model config differs from the preset; see model_config"
-    if isinstance(vae, VAEAdapter):
+    if isinstance(cfg.vae, VAEAdapter):
         text += "  # NOTE: the VAE was passed in from Python"
     return text
