@@ -1,91 +1,9 @@
 """GNM-format navigation datasets (the GNM / ViNT / NoMaD corpus layout) as Hydra training windows.
 
-Layout (docs/DESIGN.md §2): a dataset directory holds one folder per trajectory::
-
-    DATASET/
-      some_trajectory/
-        0.jpg 1.jpg ... T.jpg     RGB frames at 4 Hz
-        traj_data.pkl             {"position": (T+1, 2), "yaw": (T+1,)} numpy arrays, odometry frame
-        actions.npy               optional (T+1, 2): (v m/s, w rad/s), the command executed after frame t
-        perturbed.npy             optional (T+1,) bool: the command after frame t was a perturbation
-                                  (``hydra-sim record --perturb-rate``), not the expert's own
-
-A folder is a trajectory when it holds ``traj_data.pkl``; other entries are skipped. A directory
-given on the command line that itself holds ``traj_data.pkl`` is read as one trajectory.
-
-Reading ``traj_data.pkl`` safely
---------------------------------
-The format forces pickle: the corpus ships its poses only as pickled dicts of numpy arrays, and a
-plain ``pickle.load`` of a downloaded file runs whatever code the file names. This module never
-does that. :func:`load_traj_data` reads the file with :class:`RestrictedUnpickler`, whose
-``find_class`` resolves exactly these globals and refuses every other one with an error naming the
-class and the file, *before* anything is called:
-
-==========================================================  ==========================================
-global (as the pickle names it)                             why a dict of numpy arrays needs it
-==========================================================  ==========================================
-``numpy._core.multiarray._reconstruct`` (numpy >= 2),       every ndarray pickled with protocol <= 4
-``numpy.core.multiarray._reconstruct`` (numpy 1.x)          starts as ``_reconstruct(ndarray, (0,), b'b')``
-``numpy.ndarray``                                           that call's first argument
-``numpy.dtype``                                             the arrays' element types
-``numpy._core.multiarray.scalar``, ``numpy.core...scalar``  numpy scalars (e.g. a ``np.float64`` value)
-``numpy._core.numeric._frombuffer``, ``numpy.core...``      ndarrays pickled with protocol 5
-``_codecs.encode``                                          raw array bytes in protocols 0-2 (py2-era
-                                                            files); latin-1 only
-==========================================================  ==========================================
-
-Dicts, lists, tuples, strings, numbers and bytes need no global at all. The allowed names are
-not handed to the pickle as they are: each resolves to a wrapper that checks its arguments, so
-the file cannot, for instance, call ``ndarray((10**12,))`` to allocate memory
-(``_reconstruct`` only builds the empty ``ndarray`` numpy itself writes, ``numpy.ndarray`` is a
-token only ``_reconstruct`` accepts, object dtypes — which would let the file embed arbitrary
-objects — are refused, ``_codecs.encode`` accepts the latin-1 codec only). Names are matched
-exactly, so dotted names (``numpy.ndarray.tofile``) and other numpy functions (``numpy.load``)
-are refused too. Out-of-band buffers and persistent ids are refused (the stdlib default). The file
-must be at most :data:`MAX_PKL_BYTES`; its arrays are then validated (shapes, lengths,
-finiteness) with errors naming the file and the field. ``actions.npy`` and ``perturbed.npy``
-are read with ``numpy.load(allow_pickle=False)``.
-
-Windows
--------
-A window at time t (frame index in the trajectory, after optional ``frame_step`` subsampling of
-a faster dataset) holds the K = ``context_length`` history frames t-K+1..t and the H = ``horizon``
-future frames t+1..t+H, so t runs over K..T-H (t >= K because the history's first action
-a_{t-K} is the command executed after frame t-K). Poses are expressed in the robot frame of
-frame t (:func:`hydra_server.model.geometry.to_frame`): the newest history pose is the origin.
-History actions are a_{t-K}..a_{t-1}, future actions a_t..a_{t+H-1}; the batch keys are exactly
-those of :mod:`hydra_server.training.objective`. As in GNM's data processing, a window in which the
-robot drives backwards (a future step's forward displacement below -0.05 m) is dropped; the
-dataset counts them (:attr:`GNMDataset.dropped_backward`). When the trajectory has
-``perturbed.npy`` (perturbed demonstrations), a window whose future actions a_t..a_{t+H-1}
-include a perturbed command is dropped too, so the model learns the recoveries (and the close
-approaches in histories and futures) but never the perturbation itself as expert behaviour;
-histories may hold perturbed steps. Each dropped window is counted once, backward first
-(:attr:`GNMDataset.dropped_perturbed`, ``dropped_perturbed_windows`` in the summary).
-``perturbed.npy`` is read with ``numpy.load(allow_pickle=False)`` and must be a bool array of
-shape (T+1,); with ``frame_step`` k > 1 a kept step is perturbed when any of its k commands was.
-
-Actions come from ``actions.npy`` when present. Otherwise (real GNM data) they are derived from
-consecutive poses: w_t = wrap(yaw_{t+1} - yaw_t) / dt and v_t = dx_t / dt, where dx_t is the
-forward displacement of pose t+1 in the frame of pose t, times the unicycle arc correction
-theta / sin(theta) (theta = the yaw change; the factor makes a constant-(v, w) unicycle step
-invert exactly, is 1 for straight motion, 1.01 at 1 rad/s and is capped at pi/2 for implausible
-turns). The last frame's action, which no window uses, repeats the previous one. With
-``frame_step`` k > 1, frames, poses and yaws are taken every k-th frame, and given actions are
-averaged over each k-frame interval (the command applied on average between two kept frames).
-
-Images are read with OpenCV, converted to RGB, centre-cropped to at most a 4:3 aspect ratio (the
-server refuses wider images and asks the robot to crop toward square, so training sees what
-serving sees) and resized to the preset's S x S with ``cv2.INTER_AREA`` — the server's own resize
-(``hydra_server/serving/wire.py``) — as float in [0, 1], shape (3, S, S).
-
-Train/validation split: by trajectory, never by window (neighbouring windows share frames), from
-a seeded SHA-256 hash of the trajectory folder's name: the split is deterministic, independent of
-the order and location of the directories, and a trajectory keeps its side when others are added.
-
-Latent cache (:class:`LatentCache`): every frame is encoded once by the frozen VAE (batched,
-``no_grad``) and its latent kept in memory (float16 by default: 512 bytes a frame for the
-``small`` preset), so training never runs the VAE; windows then index into the cache.
+Reads trajectory folders (``traj_data.pkl`` with a restricted unpickler, never ``pickle.load``),
+derives actions, builds the windows, splits by trajectory and caches the frames' VAE latents
+(:class:`LatentCache`). docs/training.md §1 describes the layout, the allowed pickle globals, the
+windows and the split.
 """
 
 from __future__ import annotations
@@ -96,10 +14,11 @@ import logging
 import math
 import os
 import pickle
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -113,10 +32,10 @@ if TYPE_CHECKING:
     from ..model.vae import VAEAdapter
 
 __all__ = [
-    "GNMError", "UnsafePickleError", "MAX_PKL_BYTES", "MAX_ASPECT", "BACKWARD_THRESHOLD_M", "RestrictedUnpickler",
-    "load_traj_data",
-    "Trajectory", "load_trajectory", "find_trajectories", "load_trajectories", "split_trajectories",
-    "split_fraction", "derive_actions", "load_image", "load_frames", "LatentCache", "GNMDataset",
+    "BACKWARD_THRESHOLD_M", "MAX_ASPECT", "MAX_PKL_BYTES", "GNMDataset", "GNMError", "LatentCache",
+    "RestrictedUnpickler", "Trajectory", "UnsafePickleError", "derive_actions", "find_trajectories",
+    "load_frames", "load_image", "load_traj_data", "load_trajectories", "load_trajectory", "split_fraction",
+    "split_trajectories"
 ]
 
 log = logging.getLogger(__name__)
@@ -226,8 +145,8 @@ _ALLOWED_GLOBALS[("_codecs", "encode")] = _latin1_encode
 
 
 class RestrictedUnpickler(pickle.Unpickler):
-    """An unpickler that can build dicts of numeric numpy arrays and nothing else (see the module
-    docstring for the exact list of globals and why each is needed)."""
+    """An unpickler that can build dicts of numeric numpy arrays and nothing else (docs/training.md
+    §1 lists the globals it resolves and why each is needed)."""
 
     def __init__(self, file: io.BufferedIOBase, *, source: str = "<pickle>") -> None:
         # latin1 is numpy's documented way to read arrays pickled by Python 2 (GNM's older data).
@@ -291,7 +210,7 @@ def _as_float_array(value: Any, path: Path, name: str) -> np.ndarray:
 
 
 def derive_actions(positions: np.ndarray, yaw: np.ndarray, dt: float) -> np.ndarray:
-    """(v, w) commands from consecutive odometry poses (see the module docstring): (N, 2) float64."""
+    """(v, w) commands from consecutive odometry poses (docs/training.md §1): (N, 2) float64."""
     n = len(positions)
     out = np.zeros((n, 2), np.float64)
     if n < 2:
@@ -452,7 +371,7 @@ def load_trajectories(data_dirs: Sequence[str | os.PathLike[str]] | str | os.Pat
 
 def split_fraction(name: str, seed: int = 0) -> float:
     """Position of a trajectory name in [0, 1), from SHA-256 of ``"{seed}:{name}"``."""
-    digest = hashlib.sha256(f"{seed}:{name}".encode("utf-8")).digest()
+    digest = hashlib.sha256(f"{seed}:{name}".encode()).digest()
     return int.from_bytes(digest[:8], "big") / 2.0 ** 64
 
 
@@ -520,10 +439,10 @@ class LatentCache:
 
     @classmethod
     @torch.no_grad()
-    def build(cls, vae: "VAEAdapter", trajectories: Iterable[Trajectory], *, batch_size: int = 64,
+    def build(cls, vae: VAEAdapter, trajectories: Iterable[Trajectory], *, batch_size: int = 64,
               device: str | torch.device | None = None, dtype: torch.dtype = torch.float16, workers: int = 2,
               progress: Callable[[int, int], None] | None = None,
-              store: str | os.PathLike[str] | None = None) -> "LatentCache":
+              store: str | os.PathLike[str] | None = None) -> LatentCache:
         """Encode every frame once with the frozen VAE (posterior mean x scaling factor).
         ``store``: a directory of latents on disk (:mod:`.latent_store`): trajectories found there
         are read instead of encoded, and the ones encoded are added."""
@@ -586,7 +505,7 @@ class LatentCache:
 
 # --- the dataset ---------------------------------------------------------------------------------
 class GNMDataset(torch.utils.data.Dataset):
-    """Training windows over GNM trajectories (see the module docstring).
+    """Training windows over GNM trajectories (docs/training.md §1).
 
     ``dataset[i]`` is one window without a batch dimension; :meth:`batch` gathers many at once
     (vectorised, the trainer's path). Images come from disk (``hist_images``/``fut_images``, float
@@ -594,7 +513,7 @@ class GNMDataset(torch.utils.data.Dataset):
     ``hist_latents``/``fut_latents`` (float32) come from memory.
     """
 
-    def __init__(self, trajectories: Sequence[Trajectory], config: "HydraConfig", *,
+    def __init__(self, trajectories: Sequence[Trajectory], config: HydraConfig, *,
                  backward_threshold: float = BACKWARD_THRESHOLD_M, latent_cache: LatentCache | None = None) -> None:
         self.config = config
         self.trajectories = list(trajectories)
@@ -641,9 +560,9 @@ class GNMDataset(torch.utils.data.Dataset):
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
-    def from_dirs(cls, data_dirs: Sequence[str | os.PathLike[str]] | str, config: "HydraConfig", *,
+    def from_dirs(cls, data_dirs: Sequence[str | os.PathLike[str]] | str, config: HydraConfig, *,
                   split: str = "all", val_fraction: float = 0.1, split_seed: int = 0, frame_step: int = 1,
-                  backward_threshold: float = BACKWARD_THRESHOLD_M) -> "GNMDataset":
+                  backward_threshold: float = BACKWARD_THRESHOLD_M) -> GNMDataset:
         """Load directories and keep the ``split`` ("train", "val" or "all") trajectories."""
         trajectories = load_trajectories(data_dirs, dt=config.dt, frame_step=frame_step)
         if split != "all":
