@@ -6,7 +6,7 @@ bf16, reductions and the VQ/cost arithmetic that autocast keeps in fp32 stay fp3
 winner's flow decode into executed commands runs fp32 regardless), or ``auto``
 (default): bf16 on CUDA devices with bf16 support and on CPUs with AMX or AVX512-BF16, else fp32.
 
-Speed-ups are measured by benchmarks/bench_precision.py (benchmarks/results/bench_small_cpu.md).
+Speed-ups are measured by benchmarks/bench_precision.py (benchmarks/results/runtime_options.md).
 Tolerance against fp32 (tests/test_precision.py):
 context tokens, pose logits and decoded poses/actions agree within 5 % of their scale. A code
 choice can still flip where two candidates' costs lie within bf16 rounding of each other.
@@ -18,7 +18,7 @@ import contextlib
 
 import torch
 
-__all__ = ["PRECISIONS", "resolve_precision", "autocast_context", "fast_bf16"]
+__all__ = ["PRECISIONS", "autocast_context", "fast_bf16", "resolve_precision"]
 
 PRECISIONS = ("auto", "fp32", "bf16")
 

@@ -9,9 +9,10 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["GOAL_COSTS", "TURN_RADIUS", "goal_reach_cost", "NORMALISE_FLOORS", "KPCWeights", "spread", "discount", "kpc_reference", "geometric_goal_cost", "visual_goal_cost", "prior_nll", "visual_entropy",
-           "visual_quantisation_error", "kpc_cost", "subgoal_tracking_cost", "chamfer_path_cost",
-           "prior_deviation", "path_cost"]
+__all__ = ["GOAL_COSTS", "NORMALISE_FLOORS", "TURN_RADIUS", "KPCWeights", "chamfer_path_cost", "discount",
+           "geometric_goal_cost", "goal_reach_cost", "kpc_cost", "kpc_reference", "path_cost",
+           "prior_deviation", "prior_nll", "spread", "subgoal_tracking_cost", "visual_entropy",
+           "visual_goal_cost", "visual_quantisation_error"]
 
 
 # Largest accepted KPC weight: six orders of magnitude above the defaults, far below float32's range.
@@ -86,7 +87,8 @@ def geometric_goal_cost(poses: torch.Tensor, goal_xy: torch.Tensor | None, reduc
     The closest-approach form rewards passing through the goal, and is identical to the paper's
     while the goal is beyond reach (the closest point is then the last); it is an option
     (DLPConfig.goal_cost), not the default: its gain on the tuning scenes did not carry over to
-    held-out ones. Zero without a goal position (image-only goal)."""
+    held-out ones (benchmarks/results/demo_closed_loop.md, "Later experiments"). Zero without a
+    goal position (image-only goal)."""
     if reduce not in GOAL_COSTS:
         raise ValueError(f"reduce={reduce!r} is invalid: expected one of {', '.join(GOAL_COSTS)}")
     if goal_xy is None:
