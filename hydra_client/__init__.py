@@ -3,24 +3,11 @@
 A robot talks to a ``hydra-server`` (the GPU workstation holding the Hydra navigation World Action
 Model) over gRPC (``hydra.v1``). This package depends only on grpcio, protobuf, numpy and
 opencv-python-headless, and never imports torch or hydra_server, directly or indirectly (a test
-checks ``sys.modules``).
-
-- :class:`HydraClient`: ``plan``, ``follow_path``, ``imagine``, ``model_info``, ``drive``.
-- :class:`DriveSession`: background Drive stream; ``send_observation`` never blocks the control
-  loop; ``command(now)`` gives a safe (v, w) at any rate (blending + deadman); reconnects. Its
-  settings: :class:`DriveTarget`, :class:`DriveOptions`, :class:`LinkOptions`,
-  :class:`BlendOptions`, :class:`RecordOptions` (or ``drive()``'s flat keywords).
-- :func:`ensemble` / :class:`ChunkBlender`: ACT temporal ensembling of action chunks.
-- :class:`PathTracker`: follows the ensembled pose paths of the newest plans with odometry feedback.
-- :class:`Deadman`: bounded-deceleration stop on plan expiry or link loss.
-- ``client.drive(..., record="run.mcap")``: the session as Foxglove-ready MCAP
-  (:mod:`hydra_client.recording`, the optional ``[record]`` extra; never stalls the control loop).
-- :func:`tls_credentials`: TLS / mutual-TLS credentials; ``HydraClient(token=...)`` for bearer tokens.
-- :func:`observation`, :func:`encode_image`: message helpers; :class:`Plan`,
-  :class:`ImaginedFrame`, :class:`ModelInfo`: replies as numpy.
-
-Units SI (m, rad, s); stamps on the robot's clock; plans in the robot frame of the newest
-observation.
+checks ``sys.modules``), so it installs on a robot's computer. :class:`HydraClient` makes the
+calls; :class:`DriveSession` turns the Drive stream into a safe (v, w) at any control rate
+(:class:`ChunkBlender` or :class:`PathTracker`, then :class:`Deadman`). Every piece:
+docs/client.md §1. Units SI (m, rad, s); stamps on the robot's clock; plans in the robot frame of
+the newest observation.
 """
 from hydra_client.auth import tls_credentials
 from hydra_client.blending import Chunk, ChunkBlender, ensemble

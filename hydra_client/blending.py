@@ -1,33 +1,11 @@
 """Temporal ensembling of overlapping action chunks (ACT, Zhao et al. 2023, Sec. 3.3).
 
-Every plan is an action chunk: h commands, step k for robot-clock time
-[stamp + k*dt, stamp + (k+1)*dt), where ``stamp`` is the stamp of the observation it was planned
-from. Replanning at the model rate means several chunks cover the same instant. For a query time
-tau, every chunk that is still valid contributes its action for step floor((tau - stamp) / dt),
-and the command is their weighted mean with
-
-    w_i = exp(-m * i),   i = 0 for the OLDEST contributing chunk (ACT's convention).
-
-- m > 0 favours older chunks: smoother, but slower to take in new observations (ACT uses
-  m = 0.01 at 50 Hz with ~100 overlapping chunks, i.e. nearly uniform weights).
-- m = 0 is a uniform mean.
-- m < 0 favours newer chunks: more reactive, less smoothing.
-
-Default ``DEFAULT_M = -0.5``: at 4 Hz a navigation chunk is 3 s long, so up to 12 chunks overlap and
-the oldest were planned from views up to 3 s old. A uniform or older-favouring mean would let one
-fresh plan that sees an obstacle be out-voted by stale ones (an 8-chunk uniform mean moves only
-1/8 of the way toward it). With m = -0.5 each chunk weighs exp(0.5) ~ 1.65x its predecessor: the
-newest chunk carries ~40% of the weight when 8 overlap, the last ~3 chunks (~0.75 s) about 80%, so
-plan-to-plan jitter of the stochastic planner is still averaged over a few plans while the
-command follows a new plan within about two planning periods.
-
-Alignment uses only the chunks' own stamps and the query time, all on the ROBOT's clock (the server
-copies stamps, never substitutes its own), so no cross-host clock synchronisation is needed.
-
-A chunk never contributes at or after its valid_until (= stamp + h*dt, or earlier if the server
-says so), nor before its stamp.
-
-Pure numpy; never imports torch.
+Replanning at the model rate means several chunks cover the same instant; the command is their
+weighted mean, w_i = exp(-m * i) with i = 0 the oldest chunk. The default m = -0.5 favours newer
+chunks: a fresh plan that sees an obstacle must not be out-voted by stale ones, while a few plans'
+jitter is still averaged. Chunks are aligned by their own observation stamps on the robot's
+clock, so no clock synchronisation with the server is needed. The weights and the choice of m:
+docs/client.md §3. Pure numpy; never imports torch.
 """
 from __future__ import annotations
 
@@ -135,7 +113,7 @@ class ChunkBlender:
     """Keeps the most recent chunks and blends them (not thread-safe; DriveSession locks around it).
 
     Args:
-        m: ACT weight exponent (see the module docstring; default favours newer chunks).
+        m: ACT weight exponent (docs/client.md §3; default favours newer chunks).
         max_chunks: at most this many chunks are kept; adding one more evicts the oldest (by stamp).
             8 covers 2 s of replanning at 4 Hz, where newer-favouring weights make older chunks
             negligible anyway, and bounds the per-tick cost.

@@ -1,27 +1,11 @@
 """Deadman: the robot never keeps moving on a stale plan or a dead link (docs/DESIGN.md §6).
 
-Every control tick the caller hands over the blended command (None when no valid chunk covers
-now) and whether the link is alive. While both are good the command passes through unchanged.
-Otherwise the deadman ramps linearly to zero from the last command it SENT, starting at the time
-that command was sent:
-
-    (v, w)(t) = (v0, w0) * max(0, 1 - (t - t0) / T),   T = max(|v0| / max_decel_v, |w0| / max_decel_w)
-
-- Both components share one ramp so the robot stops along the arc it was driving (constant
-  curvature v/w) instead of swerving, and each stays within its own deceleration bound:
-  |dv/dt| = |v0| / T <= max_decel_v, |dw/dt| = |w0| / T <= max_decel_w.
-- Documented bound: zero velocity is reached within T seconds of the last valid command, i.e.
-  within |v0| / max_decel_v seconds for the linear speed (and |w0| / max_decel_w for the yaw
-  rate); it is exactly zero from then on, whatever the control rate.
-- The ramp never jumps (the change per tick is at most max_decel * tick) and never outputs a
-  command taken from the expired plan: only the last command sent while the plan was valid,
-  scaled down.
-- Recovery: the first tick with a valid command and a live link passes that command through
-  again. There is no acceleration limit on recovery; robot base controllers normally have their
-  own, and holding the robot back from a fresh valid plan is not a safety measure.
-
-Times are seconds on the robot clock used for the control loop (the same clock as the observation
-stamps). Pure Python; never imports torch.
+While the blended command is valid and the link alive, it passes through unchanged; otherwise
+the deadman ramps linearly to zero from the last command it sent, both components on one ramp
+(so the robot stops along the arc it was driving) and each within its own deceleration bound.
+It never outputs a command from the expired plan, reaches exactly zero within a documented time,
+and passes the first valid command through again. The ramp and its bounds: docs/client.md §5.
+Times are seconds on the control loop's robot clock. Pure Python; never imports torch.
 """
 from __future__ import annotations
 

@@ -3,24 +3,10 @@
 these say what the robot lived through: the round trip over its link, how old a plan was when
 the robot first drove on it, and how often the deadman had to stop it.
 
-==================================  =========  ========  =============================================
-metric                              type       labels    meaning
-==================================  =========  ========  =============================================
-hydra_client_rtt_seconds            histogram  rpc       request sent -> reply received (Drive:
-                                                         observation sent -> plan from it received)
-hydra_client_plan_age_seconds       histogram            robot clock minus the plan's observation
-                                                         stamp when the plan is first executed
-hydra_client_deadman_stops_total    counter    reason    stopping ramps started: link (server
-                                                         silent) or stale (no valid plan covers now)
-hydra_client_reconnects_total       counter              Drive streams reopened
-hydra_client_observation_bytes      histogram            serialized size of each observation sent
-hydra_client_commands_total         counter              control commands issued; rate() = loop Hz
-==================================  =========  ========  =============================================
-
 Pass one :class:`ClientMetrics` to :class:`~hydra_client.HydraClient` (``metrics=``), which hands
 it to its Drive sessions; give it to a :class:`~hydra_client.ChunkBlender` and
-:class:`~hydra_client.Deadman` you drive yourself. ``registry`` lets the robot application put
-these next to its own metrics; ``port`` serves them on their own /metrics endpoint.
+:class:`~hydra_client.Deadman` you drive yourself. The metric catalogue: deploy/README.md,
+"Robot client".
 """
 from __future__ import annotations
 

@@ -1,44 +1,12 @@
 """DriveSession: the robot's side of the bidirectional Drive stream.
 
 The robot's control loop calls :meth:`DriveSession.send_observation` (never blocks on the network:
-a latest-wins slot, the newest observation replaces one not yet sent) and
-:meth:`DriveSession.command` at its own control rate; a background thread runs the gRPC stream.
-
-::
-
-    session = client.drive(goal_xy=(5.0, 0.0), goal_frame="odom")
-    while running:
-        session.send_observation(observation(stamp=now(), image=rgb, pose=odom, last_action=cmd))
-        cmd = session.command(now())          # (v m/s, w rad/s), safe at any time
-        robot.send(cmd)
-    session.close()
-
-Safety chain, every :meth:`command` call:
-
-1. Plans are ACT-ensembled (:mod:`hydra_client.blending`) on their observation stamps.
-2. A plan whose observation_stamp is not newer than one already accepted is ignored (a reordered
-   or replayed reply never rolls the robot back onto an older plan, nor re-plans an observation
-   already planned on, e.g. a context observation re-sent after a reconnect); a plan that arrives
-   at or after its valid_until is ignored.
-3. When the newest accepted plan has expired, or no message came from the server for
-   ``link_timeout``, the :class:`hydra_client.Deadman` ramps to zero with bounded deceleration.
-
-Reconnects (:class:`hydra_client.LinkOptions`): when the stream breaks (server restart, network
-loss, drain) the thread reopens it after an exponential backoff with jitter (``backoff_initial``
-doubling up to ``backoff_max``, each delay drawn uniformly from [d/2, d]; reset once a new stream
-delivers a reply) and re-sends the session config, the current goal or path, and the last
-``replay`` observations (so the server has its K-frame context at once). The stream has no overall
-deadline (it is meant to run for the whole mission); liveness is the link timeout, and a stream that
-stays silent for ``stall_timeout`` seconds while observations are flowing is torn down and reopened
-(covers half-open TCP links).
-
-Clocks: stamps, ``now`` and ``clock()`` must all be the ROBOT clock (default ``time.monotonic``);
-the server only copies stamps, so no clock synchronisation with the server is needed. Backoff and
-stall timers use ``time.monotonic`` (real time).
-
-Goals and paths default to the ODOMETRY frame here: a session lives while the robot moves, and a
-robot-frame goal would be re-interpreted relative to each new observation (and again on a
-reconnect).
+the newest observation replaces one not yet sent) and :meth:`DriveSession.command` at its own
+rate; a background thread runs the gRPC stream and reconnects with backoff when it breaks. Each
+``command`` is safe whatever the link does: plans are ensembled on their stamps, an older or
+expired plan is never taken up, and the deadman stops the robot when the newest plan expires or
+the server falls silent. Stamps are on the robot's clock; goals and paths default to the odometry
+frame. The safety chain, reconnects and clocks: docs/client.md §2.
 """
 from __future__ import annotations
 

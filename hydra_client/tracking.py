@@ -1,21 +1,11 @@
 """Follow the plans' pose paths at the control rate, with odometry feedback.
 
 An action chunk executed open loop realises its plan only as well as the robot's response matches
-the unicycle model; a drifting or accelerating robot falls off the path and the next plan starts
-from there. :class:`PathTracker` instead keeps every live plan's *pose path*, lifted into the
-odometry frame with the pose of the observation it was planned from, and at each control tick
-
-1. ensembles the paths (ACT weights, as :mod:`hydra_client.blending`): each live plan's reference
-   pose at tau + lookahead, interpolated between its waypoints (waypoint 0 is the planned-from
-   pose at the plan's stamp), weighted w_i = exp(-m i), i = 0 the oldest; x, y by weighted mean,
-   yaw by the weighted circular mean;
-2. steers onto it with Eq. arc (as the server derives a plan's actions): the constant (v, w) arc
-   from the current odometry pose through the reference point in ``lookahead`` seconds,
-   w = 2 atan2(l_y, l_x) / T, v = c (phi / 2) / sin(phi / 2) / T; below ``min_speed`` the step
-   turns by the reference's heading instead (turns in place).
-
-Like the blender it answers None when no plan covers tau (all expired or none yet): the caller
-must stop (:class:`hydra_client.Deadman`), never reuse an old command. Pure numpy; never imports torch.
+the unicycle model; a drifting robot falls off the path. :class:`PathTracker` keeps every live
+plan's pose path in the odometry frame, ensembles them (ACT weights) at a lookahead point and
+steers onto it with Eq. arc. Like the blender it answers None when no plan covers the time: the
+caller must stop (:class:`hydra_client.Deadman`), never reuse an old command. Details:
+docs/client.md §4. Pure numpy; never imports torch.
 """
 from __future__ import annotations
 

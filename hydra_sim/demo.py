@@ -2,18 +2,10 @@
 
 Starts a ``hydra-server`` on the demo checkpoint (or ``--checkpoint``) on a loopback port, drives
 one obstructed scenario through ``hydra_client`` exactly as ``hydra-sim eval`` does, prints the
-summary and writes a PNG with three panels:
-
-- the top-down map (occupancy, start, goal) with the driven path beside the paths the planner
-  scored and the robot then executed (each plan's elite, from where it was planned);
-- the candidate branch tree of one plan (cf. App. "RViz Branch Trees"): every evaluated candidate
-  in green, the elite in purple, drawn in the world frame from the robot's pose at that plan;
-- a strip of the robot's ego frames after that plan above the model's imagined frames for the
-  commands actually executed (server-streamed Imagine).
-
-Each panel has a title, the map a legend, and the picture's header the trial's outcome.
-
-The server side needs the ``[server]`` extra (torch); it is imported only here.
+summary and writes a PNG: the driven path beside the plans scored and executed, one plan's
+candidate branch tree, and the robot's frames above the model's imagined ones. What each panel
+shows: docs/simulator.md §6. The server side needs the ``[server]`` extra (torch); it is imported
+only here.
 """
 
 from __future__ import annotations

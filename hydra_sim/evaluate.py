@@ -1,30 +1,13 @@
 """Closed-loop evaluation against a running ``hydra-server`` (Sec. "Planning: Real-Time Feasibility
 via Discrete Search", Table global_planning, Table avoidance_cost_ablation).
 
-Protocol (the paper's): goal about 8 m away; trial i uses scene seed ``seed + i // 5`` and start
-heading ``PAPER_START_YAW_OFFSETS[i % 5]`` (-40..40 deg); success = within 0.5 m of the goal in
-under 3 minutes of simulated time without a collision.
-
-The simulated robot talks to the server only through :class:`hydra_client.HydraClient` (unary
-Plan) and executes each plan behind its :class:`hydra_client.Deadman`, as a real robot would,
-with one of two executors: ``actions`` (the action chunks, temporally ensembled by
-:class:`hydra_client.ChunkBlender`) or ``track`` (the plans' pose paths, ensembled and followed
-with odometry feedback by :class:`hydra_client.PathTracker`). Simulated time advances by the plan
-latency while the robot keeps executing what it had: ``charge_latency=None`` charges the measured
-latency (what a user of this machine gets), a number charges that many seconds per plan (the
-paper's 0.9 s, say: compares models across machines and loads).
-
-With ``follow`` set, the robot follows a global planner's route instead of planning to the goal:
-the expert's A* route on the map (:class:`Route`), sampled every ``waypoint_spacing`` metres and
-re-sent at every replan as the waypoints still ahead, in the odometry frame, to FollowPath
-(``cfg`` or ``sampling``), or as DLP's goal (the next waypoint, ``dlp``).
-
-Every trial is classified (:data:`OUTCOMES`, :func:`classify`) and records its closest approach to
-the goal, its driven path, its last plans (world frame, for :func:`plot_trial`) and the
-closed-loop tracking error: ``TRACK_CHECK_S`` after each plan's stamp, the distance from where the
-robot was to where the plan put it then (timing included) and to the plan's path (cross-track). Reference rows (:func:`run_reference_trial`) bound the table:
-``expert`` (the demonstrator: A* on the map, pure pursuit) and ``pursuit`` (pure pursuit straight
-at the goal, no map).
+The paper's protocol (goal ~8 m away, 5 start headings per scene seed, success within 0.5 m and
+3 minutes without a collision), with the simulated robot talking to the server only through
+:class:`hydra_client.HydraClient` and executing each plan behind its deadman, as a real robot
+would. Simulated time advances by the plan latency (measured, or a fixed charge that compares
+models across machines); ``follow`` follows the expert's A* route through FollowPath instead.
+Every trial is classified and records why it ended; ``expert`` and ``pursuit`` reference rows
+bound the table. Executors, latency charge and what a trial records: docs/simulator.md §5.
 """
 
 from __future__ import annotations

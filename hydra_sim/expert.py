@@ -1,54 +1,13 @@
 """The demonstration expert: A* on the inflated occupancy grid, smoothing, pure pursuit.
 
-Planning. The scenario's 0.1 m grid is inflated by ``ROBOT_RADIUS + clearance`` (the clearance,
-0.25-0.45 m beyond the robot's 0.2 m radius, is drawn per episode), and A* searches it
-8-connected (no diagonal squeezing between two occupied cells) with the cost
-``step_length * (1 + clearance_weight * max(0, 1 - (d - inflation) / clearance_falloff))``, where
-``d`` is the distance (m) to the nearest obstacle cell (averaged over the two cells of a move):
-paths keep away from obstacles where there is room; the octile-distance heuristic stays
-admissible since every move costs at least its length. If the start or goal cell is
-inside the inflation (it never is for generated scenarios), the search starts from the nearest
-free cell within 0.5 m of it; otherwise planning fails.
-
-Smoothing. String pulling (greedy shortcuts whose segments stay free in the inflated grid), then
-resampling at 5 cm and a moving average (window ~0.6 m, endpoints pinned); the smoothed path is
-kept only if it stays free in the grid inflated by ``ROBOT_RADIUS + 0.05``, else the shortcut path
-is used.
-
-Tracking. Pure pursuit at 4 Hz: the target is the path point ``lookahead`` metres of arc ahead of
-the closest point (progress is monotone); with heading error above ``rotate_angle`` the robot turns
-in place, otherwise it drives the pursuit arc at the cruise speed, slowed for curvature
-(``|w| <= 0.8 max_yaw_rate``), for heading error (``cos``) and for the goal (``v <= sqrt(2 a d)``
-and ``v <= goal_gain * d``). A safety governor then sheds speed (never faster than the
-deceleration limit) while holding the command for 0.75 s would bring the robot within 0.1 m of
-an obstacle (the swing of a pursuit arc right after turning in place). The expert rate-limits
-its own commands with the robot's acceleration limits, so what it commands is what the robot
-executes (``actions`` equal the applied commands).
-
-Variation. :meth:`ExpertParams.sample` draws, from the episode seed, the cruise speed (0.4-1.0
-m/s), lookahead (0.6-1.2 m), clearance (0.25-0.45 m), clearance weight, rotate-in-place angle
-(40-70 deg) and the stop radius (0.2-0.35 m): every demonstration drives a little differently.
-
-Perturbation (DART-style noise injection, off unless :func:`run_episode` gets an enabled
-:class:`PerturbParams`). Bursts start at the events of a Poisson process (``rate`` per second of
-unperturbed driving, exponential gaps) and last ``duration`` (1-2 s); during one, a half-sine
-yaw-rate offset (peak 0.5-1 x ``yaw_rate``, toward the side of the nearer obstacle with
-probability ``toward``) and optionally a speed offset are added to the expert's desired command,
-which then goes through the same rate limits, bounds and safety governor as the expert's own:
-the robot drifts off its path (the governor still sheds speed, so it comes close to obstacles;
-a collision still ends the episode). When a burst ends the expert re-plans A* from its current
-pose (``replan``) and pursues the new path. In perturbed episodes only, the pursuit aims
-``ESCAPE_LOOKAHEAD`` (0.3 m) ahead on its path on the step after the governor held it still
-(the lookahead target of a robot pushed against a wall can lie across the wall's corner, where
-the governor would hold it forever). All draws come from the perturbation seed (an independent
-stream); without perturbation nothing of this runs and episodes are exactly the unperturbed ones.
-The episode records which commands were perturbed (``perturbed``) and what the expert alone
-would have commanded (``nominal``). :func:`clearance` measures the body's clearance along a path
-on the occupancy grid.
-
-Success: the episode ends when the robot is within ``stop_radius`` of the goal (success when also
-within 0.5 m and without collision); it fails on a collision, when A* finds no path, or at the
-time limit (180 s, the paper's 3 minutes).
+It drives the demonstrations the model learns from, so it must reach the goal while keeping
+clear of obstacles, and drive a little differently every episode (:meth:`ExpertParams.sample`
+draws its speed, lookahead, clearance and the rest from the episode seed). What it commands is
+what the robot executes: it rate-limits its own commands with the robot's limits, behind a safety
+governor that sheds speed near obstacles. With a :class:`PerturbParams` it injects DART-style
+bursts of noise and recovers from them, so the data shows close approaches and recoveries; all
+perturbation draws come from their own stream, so without it episodes are unchanged. The search
+cost, smoothing, pursuit and perturbation: docs/simulator.md §3.
 """
 from __future__ import annotations
 

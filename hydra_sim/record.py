@@ -1,46 +1,12 @@
 """Record expert demonstrations in the GNM dataset layout.
 
-One folder per trajectory, ``<family>_<index:06d>/``:
-
-- ``0.jpg ... T.jpg``: the ego frames (RGB, JPEG quality 95); frame t is rendered at pose t.
-- ``traj_data.pkl``: ``pickle.dump`` of ``{"position": (T+1, 2) float64, "yaw": (T+1,) float64}``
-  in the odometry frame (the start pose is the origin) -- the GNM format, plain numpy arrays only.
-- ``actions.npy``: (T+1, 2) float32 commanded (v m/s, w rad/s); row t is the command executed
-  after frame t, the last row repeats row T-1 (``np.save(..., allow_pickle=False)``).
-- ``meta.json``: family, layout, scenario seed (``generate_scenario(family, seed)`` rebuilds it),
-  start heading offset, expert parameters, success, goal in the odometry frame, limits, and so on.
-- ``perturbed.npy`` (only when perturbation is on): (T+1,) bool, row t True when the command
-  after frame t (``actions.npy`` row t) was perturbed; the last row repeats row T-1
-  (``np.save(..., allow_pickle=False)``). The GNM loader drops every training window whose future
-  actions include a perturbed one (:mod:`hydra_server.training.gnm`).
-
-Dataset-level ``dataset.json`` holds the arguments and the kept/discarded counts.
-
-Perturbed demonstrations (DART-style noise injection, off by default). The expert's paths keep
-clear of obstacles, so plain demonstrations never show a close approach nor a recovery. With
-``perturb`` (a :class:`~hydra_sim.expert.PerturbParams`; CLI ``--perturb-rate R`` > 0) bursts start
-at the events of a Poisson process (``--perturb-rate``, bursts per second of unperturbed driving,
-default off; 0.1 is the suggested value) and last ``--perturb-duration LO HI`` seconds (default
-1 2); during a burst a half-sine yaw-rate offset of peak 0.5-1 x ``--perturb-yaw-rate`` (rad/s,
-default 1.2) and optionally a speed offset of up to +-``--perturb-speed`` (m/s, default 0) is
-added to the expert's command, which is then rate-limited, bounded and governed like the
-expert's own, so the robot drifts off its path; the burst turns toward the side of the nearer
-obstacle with probability ``--perturb-toward`` (default 1; 0.5 = a fair coin). After a burst the
-expert re-plans A* from where it finds itself (``--perturb-recovery replan``, default; ``pursuit``
-keeps tracking the old path) and recovers; the safety governor stays on, and a collision still
-ends and discards the attempt. The perturbation draws from its own stream,
-:func:`~hydra_sim.expert.perturb_seed` of the expert seed, so the scenario and the expert
-parameters of an attempt are those of the unperturbed recording. With perturbation off nothing
-changes: the recording is bit-identical to one made without this option. The parameters go into
-``dataset.json`` (``perturbation``) and each ``meta.json`` (``perturbation``: the parameters, the
-seed, the bursts as [first step, steps], the perturbed step count, the re-plans and the episode's
-minimum clearance), only when perturbation is on.
-
-Determinism: episode ``i`` of a run with base seed ``S`` tries scenario/expert seeds derived from
-``SeedSequence([S, i, attempt])``; a failed attempt (no A* path, collision, timeout) is discarded
-and counted, and the next attempt draws a new scenario, up to ``max_attempts``. The output
-therefore does not depend on ``workers``. Family of episode i: ``families[i % len(families)]``.
-Each folder is written under a temporary name and renamed when complete.
+One folder per trajectory (``<family>_<index:06d>/``: frames, ``traj_data.pkl``, ``actions.npy``,
+``meta.json``, and ``perturbed.npy`` when perturbation is on), so ``hydra-train`` reads simulated
+and real datasets alike. Every episode is reproducible from the base seed (episode ``i`` tries
+seeds derived from ``SeedSequence([S, i, attempt])``; a failed attempt is discarded and counted),
+so the output does not depend on ``workers``, and each folder appears only when complete. With
+perturbation off the recording is bit-identical to one made without the option. The layout, the
+perturbation flags and what ``meta.json`` and ``dataset.json`` hold: docs/simulator.md §4.
 """
 from __future__ import annotations
 

@@ -1,44 +1,13 @@
 """Seeded scenario generator: rooms and corridors with walls and obstacles, as pure data.
 
 A scenario is fully determined by ``(family, seed)`` (plus, optionally, the start heading offset an
-evaluator chooses): :func:`generate_scenario` draws every number from
-``np.random.default_rng(SeedSequence([crc32(family), seed]))``, so the same pair gives the same
-walls, obstacles, colours, textures, start and goal on any machine, and the same rendered images.
-
-Families (the paper's close-range evaluation, Sec. "Experiments": a goal ~8 m away, 5 starting
-orientations within +-40 deg of the goal direction):
-
-- ``unobstructed``: a rectangular room; the goal 7.5-8.5 m from the start; clutter only away from
-  the straight start->goal segment, which is free even inflated by :data:`PLAN_INFLATION_MAX`.
-- ``obstructed``: the same kind of room with 1-2 obstacles placed on the start->goal segment (it is
-  blocked for the robot's footprint) while a detour exists for the most cautious expert.
-- ``corner``: an L-shaped corridor (1.8-2.8 m wide), turning left or right; the goal lies in the
-  second leg, ~8 m of path from the start and out of line of sight from it (the inner corner hides
-  it). Its reference heading is the first leg's direction rather than the (wall-facing) bearing.
-- ``obstructed_goal`` (path following): a room whose goal, 6-9 m away, sits 0.8-1.5 m behind a
-  wide obstacle (1.6-3 m across the line of sight): blocked and hidden from the start.
-- ``long_distance`` (path following): a 22-27 m hall split lengthwise by a divider wall with a
-  fork: the side the start and goal lie on is closed by a cross wall (a dead end), so the route
-  (20-30 m) must cross to the other side at the fork; clutter along the way.
-- ``corridor`` (path following): an S-shaped indoor corridor 1.9-2.4 m wide (a left then a right
-  turn, or mirrored), 10-15 m of path, the goal in the last leg.
-- ``training`` (demonstrations): layouts of the three kinds with wider ranges (goal 4-10 m, start
-  heading offset uniform in +-60 deg), plus ``roam``: a bigger room, possibly split by a partition
-  wall with a doorway, scattered obstacles, a random start heading and a random reachable goal.
-  ``Scenario.layout`` says which kind was drawn.
-
-Coordinates: the scenario is laid out in a *world* frame (metres, yaw in rad, CCW from +x). The
-simulator reports poses in the robot's *odometry* frame, which is the start pose (see
-``hydra_sim.world``); nothing here depends on it.
-
-``start_yaw_offset`` (rad) rotates the start heading away from the reference heading
-(``heading_ref``: the start->goal bearing, or the corridor direction for ``corner``);
-:data:`PAPER_START_YAW_OFFSETS` are the five evaluation headings. The geometry never depends on it:
-``generate_scenario(f, s, start_yaw_offset=o)`` equals ``generate_scenario(f, s).with_start_yaw_offset(o)``.
-
-Occupancy: :meth:`Scenario.occupancy` rasterises every wall and obstacle footprint at 0.1 m
-(conservatively: a cell is occupied when the shape grown by half a cell diagonal covers its
-centre); :meth:`OccupancyGrid.inflate` grows it by a radius (exact Euclidean distance transform).
+evaluator chooses): :func:`generate_scenario` draws every number from one seeded generator, so the
+same pair gives the same walls, obstacles, textures, start and goal, and the same rendered images,
+on any machine. The families are the paper's close-range evaluation (``unobstructed``,
+``obstructed``, ``corner``), its path-following scenes (``obstructed_goal``, ``long_distance``,
+``corridor``) and ``training`` for demonstrations. Scenarios are laid out in a world frame; the
+start heading offset never changes the geometry; :meth:`Scenario.occupancy` rasterises it at
+0.1 m. Each family, the frames and the occupancy grid: docs/simulator.md §1.
 """
 from __future__ import annotations
 

@@ -1,39 +1,12 @@
 """SimWorld: a pybullet (DIRECT, TinyRenderer) world for one :class:`~hydra_sim.scene.Scenario`.
 
-Robot. A kinematic differential-drive (unicycle) robot with a cylindrical collision body of radius
-:data:`~hydra_sim.scene.ROBOT_RADIUS` (0.2 m, Jackal-sized) and 0.3 m height, 3 cm above the floor.
-A dynamic Husky URDF would add wheel slip and tuning for no benefit to the model's data (whose
-actions are (v, w) commands), so the body is moved with ``resetBasePositionAndOrientation`` along
-the exact unicycle arc. Its only visual is a speck buried under the floor: the ego camera never sees it.
-
-Collisions are detected by the physics engine, by contact: at every substep of at most
-``collision_step`` metres (and 0.1 rad) along the arc, the broadphase (``getOverlappingObjects``)
-picks the candidate walls/obstacles and ``getClosestPoints(robot, body, 0)`` reports any contact
-or penetration. On contact the robot stays at the last contact-free substep pose and stops (its
-velocity state drops to zero), and the step reports ``collided=True``; driving away again works.
-
-Command limits. ``step(v, w)`` holds the *applied* command constant for ``dt``; it is the commanded
-one clipped to ``|dv| <= max_accel*dt``, ``|dw| <= max_yaw_accel*dt`` from the previous applied
-command, then to ``|v| <= max_speed``, ``|w| <= max_yaw_rate`` (reverse is allowed).
-``advance(seconds, v, w)`` does the same over any duration, in pieces of at most ``dt`` (the
-acceleration limit scaled by each piece's length), so an evaluator can let simulated time pass
-during plan latency while the robot keeps executing its current command.
-
-Frames. ``pose()`` is in the robot's odometry frame: the start pose at ``reset()`` is (0, 0, 0),
-x forward, yaw CCW; odometry is perfect (no drift). ``world_pose()`` is in the scenario's frame,
-``goal_odom()`` the goal in the odometry frame.
-
-Camera. ``render()`` returns the ego view as uint8 (S, S, 3) RGB: pinhole, 90 deg field of view
-(square image: horizontal = vertical), at ``camera_height`` (0.4 m) on the robot's centre, looking
-along its heading pitched down by ``camera_pitch_deg``; TinyRenderer, no shadows. With
-``supersample`` = k > 1 the image is rendered at k*S and area-averaged down (anti-aliasing: the
-TinyRenderer samples textures nearest-neighbour, which flickers badly at 64 px).
-``render_labels_at`` also returns what each pixel shows (floor/ceiling, wall, obstacle, or an edge),
-from pybullet's segmentation mask.
-
-Textures: each :class:`~hydra_sim.scene.Texture` is written once as a PNG into a private temporary
-folder (pybullet's ``loadTexture`` needs a file) and mapped with metric UVs (``scale`` metres per
-repeat) onto mesh visuals built here; collision shapes stay primitive boxes/cylinders.
+A kinematic unicycle robot (a 0.2 m cylinder moved along the exact arc of its command, which is
+all the model's (v, w) data needs), collisions found by pybullet's contact queries along each
+arc, command limits applied as a real base would, perfect odometry in the start pose's frame, and
+an ego camera (90 deg pinhole, optional supersampling against texture flicker) with per-pixel
+labels from the segmentation mask. ``advance`` lets simulated time pass during plan latency while
+the robot keeps executing its command. Robot, collisions, limits, frames, camera and textures:
+docs/simulator.md §2.
 """
 from __future__ import annotations
 

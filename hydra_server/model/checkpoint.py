@@ -1,20 +1,12 @@
 """Safe checkpoints: one ``.safetensors`` file, configuration in its metadata, never a pickle.
 
-Layout (``format_version`` 1):
-
-- tensors: the model's full ``state_dict`` (parameters and buffers such as the EMA codebooks);
-  the frozen VAE under the ``vae.`` prefix unless the checkpoint references a VAE folder;
-- metadata (all strings): ``format`` = ``"hydra-nav"``, ``format_version`` = ``"1"``,
-  ``model_config`` (``HydraConfig.to_json()``), ``vae_config`` (the VAE's ``VAEConfig`` as
-  JSON), ``vae_source`` (``"embedded"`` or the path of a local diffusers folder, relative to the
-  checkpoint's directory so that a checkpoint and its VAE folder can be moved together), plus
-  any caller-supplied entries.
-
-Loading reads the header first and checks it completely (format, config, every key, shape and
-dtype) before a single tensor is copied, so a wrong file fails with a message that names what is
-wrong instead of a half-loaded model. A ``.pt``-style file is refused outright: converting it
-once with ``hydra-convert`` (which uses ``torch.load(weights_only=True)``) keeps unpickling out
-of the serving path.
+A checkpoint travels between machines (training, serving, CI), so it must carry what builds its
+model and must not be able to run code when loaded. The tensors are the model's full
+``state_dict`` (the frozen VAE under ``vae.`` unless a VAE folder is referenced); the metadata
+holds the format version and the model and VAE configs as JSON. Loading checks the whole header
+(format, config, every key, shape and dtype) before copying a tensor, so a wrong file fails with
+a message naming what is wrong, never as a half-loaded model; ``.pt`` files are refused
+(``hydra-convert`` converts them once). The layout: docs/model.md §4.
 """
 
 from __future__ import annotations

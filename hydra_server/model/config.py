@@ -2,18 +2,9 @@
 
 Every default carries the reason it has that value. Paper values come from the Hydra paper's
 Table "hyperparameters" (App. "Architecture and Implementation Details"); the rest are choices
-this project fixes where the paper is silent (see ``docs/DESIGN.md`` §3).
-
-Presets (trainable parameters, VAE excluded; ``hydra-model-info --preset NAME`` prints them):
-
-============  ===================  ===========================================================
-name          trainable params     use
-============  ===================  ===========================================================
-``paper``     143.30 M             the paper's model (143.29 M in Table global_planning)
-``small``     ~8.45 M              trainable and servable on 2 CPU cores (64² images)
-``small-p4``  ~8.46 M              ``small`` with 4x4 latent patches: the CPU training preset
-``tiny``      ~0.3 M               unit tests: builds and runs a forward pass in milliseconds
-============  ===================  ===========================================================
+this project fixes where the paper is silent (see ``docs/DESIGN.md`` §3). The presets
+(``paper``, ``small``, ``small-p4``, ``tiny``) and what each is for: docs/model.md §1
+(``hydra-model-info --preset NAME`` prints their parameter counts).
 """
 
 from __future__ import annotations

@@ -1,23 +1,12 @@
 """The Hydra World Action Model (Sec. "Hydra"; docs/DESIGN.md §3).
 
-Data flow and shapes (B batch, K history, h <= H future steps, P tokens per frame, d model width,
-D code width, C x h_l x w_l VAE latent):
-
-    images (B, K, 3, S, S) --VAE--> latents (B, K, C, h_l, w_l)
-    encode_history(latents, poses (B, K, 3), actions (B, K, 2))      -> ctx (B, H*P, d)
-    intent_queries(future poses (B, h, 3) | None, actions (B, h, 2) | None) -> q (B, h, d)
-    decode_intents(ctx, q)   -> Intents: tokens (B, h, P, d), and per modality a VQOutput
-                                 image (B, h, P, ...), pose (B, h, ...), action (B, h, ...)
-    decode_deterministic(intents) -> pose deltas (B, h, 3), actions (B, h, 2), latents (B, h, C, h_l, w_l)
-    flow_decode_pose / flow_decode_action / flow_decode_image: the same from the flow heads
-
-Poses going in are in the robot frame at t; pose outputs are per-step body-frame deltas
-(see :mod:`.geometry`), integrated with :func:`.geometry.integrate_deltas`.
-
-``decode_intents`` accepts a context of batch 1 with B queries: the memory keys/values are then
-computed once and shared by all B candidates (the planners' hot path). More generally a context of
-batch Bm serves B = Bm * n queries, n consecutive ones per memory (several robots' candidates in
-one pass, ``planning.batching``).
+:class:`HydraModel` holds the VAE, the history encoder, the intent decoder, the three codebooks
+and the deterministic and flow heads, and exposes each stage as its own call
+(``encode_history``, ``intent_queries``, ``decode_intents``, ``decode_deterministic``,
+``flow_decode_*``) so the planners can run the encoder once per request and the decoder once per
+search iteration. ``decode_intents`` shares one context's memory among many candidate queries
+(and several robots' contexts among theirs), which is the planners' hot path. Data flow and
+tensor shapes: docs/model.md §2.
 """
 
 from __future__ import annotations

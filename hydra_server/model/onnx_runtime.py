@@ -1,22 +1,11 @@
 """ONNX export of the encoder, decoder and deterministic heads, and an ONNX Runtime path for them.
 
-    hydra-export-onnx --checkpoint FILE|demo|preset:NAME --out DIR
-
-writes ``DIR/encoder.onnx`` (history -> context tokens), ``DIR/decoder.onnx`` (context + intent
-queries -> intent tokens; the memory K/V projection is inside), ``DIR/heads.onnx`` (pose/action
-codes -> physical deltas/actions) and ``DIR/manifest.json`` (the model config they came from).
-Batch dimensions are dynamic (encoder batch, decoder candidates), as is the decoder's horizon h.
-Export uses the dynamo exporter (``torch.onnx.export(..., dynamo=True)``, needs onnxscript).
-
-:func:`use_onnxruntime` swaps a loaded model's ``encode_history``, ``memory_kv``,
-``decode_intents``, ``pose_det`` and ``action_det`` for ONNX Runtime sessions (CPU provider); the
-VAE, codebooks (quantisation stays in torch: it is a few cosine products, and the planners need
-the VQ outputs as tensors), query tokenizer and flow heads stay torch. Every planner then runs
-on it unchanged. Parity with torch: tests/test_onnx.py.
-
-On a CPU, ONNX Runtime was slower than torch for the same plans (benchmarks/results/
-runtime_options.md), so it stays an option (``hydra-server --runtime onnxruntime``), torch the
-default.
+``hydra-export-onnx --checkpoint FILE|demo|preset:NAME --out DIR`` writes the three graphs and a
+manifest; :func:`use_onnxruntime` swaps a loaded model's encoder, decoder and deterministic heads
+for ONNX Runtime sessions, so every planner runs on it unchanged (the VAE, the quantisation and
+the flow heads stay torch). On a CPU it was slower than torch for the same plans
+(benchmarks/results/runtime_options.md), so it stays an option (``hydra-server --runtime
+onnxruntime``), torch the default. Files, dynamic axes and parity: docs/model.md §5.
 """
 
 from __future__ import annotations

@@ -1,28 +1,12 @@
 """Vector-quantised bottleneck with cosine matching and EMA codebooks (Sec. "The Discrete Bottleneck").
 
-Matching is by cosine similarity: intents and codes are compared on the unit sphere, the
-logits a planner samples from are ``cos(z, e_c) / temperature`` (Eq. gumbel's s_{t,c}), and the
-quantisation error that Manifold Rejection scores is the cosine distance ``1 - max_c cos(z, e_c)``
-(Sec. "Latent Optimization", C_vq). Codes are kept as EMA running means of the (normalised)
-intents assigned to them (van den Oord et al. 2017, App. A.1) and used normalised; a code whose
-EMA usage falls below a threshold is restarted on a random intent of the current batch, which
-also initialises the codebook from data on the first training step (usage starts at zero).
-
-Centring (``centre=True``): intents are matched after subtracting an EMA of their batch mean.
-Cosine matching only sees directions, and when the intents share a large common component the
-whole codebook collapses onto that one direction: a trained ``small`` model's image intents had a
-mean of squared norm 255 against a spread (total variance) of 21, so its 512 image codes had a mean
-pairwise cosine of 0.997, a quantisation error of 0.000 for every candidate and a det-head MSE equal
-to the data variance. Subtracting the running mean puts the spread, not the offset, on the sphere
-(centred intents of the same model: mean pairwise cosine 0.04). The mean is a buffer, frozen at
-inference, so planning sees the same matching as training.
-
-Fitted on ground-truth futures (``fit_on="targets"``): the EMA update and dead-code restarts use
-embeddings of the ground-truth future (:mod:`.anchor`) given to :meth:`VectorQuantizer.fit_targets`
-instead of the model's own intents, so every code is a future that was seen, and an intent with no
-near code (C_vq) is a future unlike any seen. With ``learn_temperature`` the logits' temperature is
-a trained parameter (the objective's cross-entropy against the ground-truth code calibrates it),
-so the entropy C_ent reads is that of a fitted categorical, not of a fixed cos / 0.1.
+The codebooks are what make Hydra's futures discrete: planners sample codes from cosine logits
+(Eq. gumbel), and the distance of an intent to its nearest code is the quantisation error that
+Manifold Rejection scores (C_vq). Codes are EMA means of the intents (or, ``fit_on="targets"``, of
+ground-truth future embeddings) assigned to them, with dead-code restarts; ``centre=True``
+matches intents after subtracting their running mean, so a shared offset cannot collapse the
+codebook onto one direction; ``learn_temperature`` calibrates the logits so C_ent reads a fitted
+categorical. Why each of these exists: docs/model.md §3.
 """
 
 from __future__ import annotations

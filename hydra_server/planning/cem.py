@@ -1,25 +1,13 @@
 """The NWM baseline: CEM over continuous action sequences, every candidate decoded to pixels
-(Sec. "Problem Formulation", Eq. wm_dynamics; Sec. "Planning: Real-Time Feasibility via Discrete
-Search", Table global_planning: NWM/B, Continuous (CEM), 3 iterations x 18 samples x length 12).
+(Sec. "Problem Formulation", Eq. wm_dynamics; Table global_planning: NWM/B, Continuous (CEM),
+3 iterations x 18 samples x length 12).
 
-The model is used as a *decoupled* world model: the planner proposes actions a_{t:t+h-1} from
-outside the model's manifold, the model rolls each one out (forward kinodynamics: the actions are
-the decoder's conditions, poses masked), and every candidate's predicted frames
-I^_{t+1:t+h} are rendered — visual flow head (50 NFE) then the VAE decoder — to be compared with
-the goal image in pixel space. That per-candidate rendering is what makes this planner slow
-(the slowest row of the paper's Table global_planning) and is kept even when the goal has no image: it is part of how the
-NWM loop works, and the benchmark measures exactly that.
-
-Cost per candidate: J = C_geo + pixel_weight * C_pix, with C_geo the L2 of the final predicted
-position to the goal (the model's deterministic pose head, integrated) and C_pix the pixel MSE of
-the final rendered frame to the goal image (NWM scores the final predicted state against the goal
-image; LPIPS there, pixel MSE here so no extra network is needed). CEM refits a per-step Gaussian
-N(mu, sigma) to the ``elites`` cheapest candidates after each iteration; the best candidate seen
-over all iterations is the plan.
-
-Code constraints: the rollout's quantisation runs through the context's forbidden masks, so the
-reported pose/action codes are always allowed; the continuous actions are clipped to the allowed
-action codes' envelope (:class:`ActionBox`).
+The model serves as a decoupled world model: the planner proposes actions from outside its
+manifold, the model rolls each out (actions as conditions, poses masked), and every candidate's
+frames are rendered (visual flow head, then the VAE decoder) and compared with the goal image in
+pixel space. That rendering is what makes the NWM loop slow, and it is kept even without a goal
+image because the benchmark measures exactly that loop. Cost, CEM update and code constraints:
+docs/planners.md §3.
 """
 
 from __future__ import annotations

@@ -1,24 +1,13 @@
 """Classifier-Free Guidance path following (Sec. "Path Following via Global Guidance";
 App. "Classifier-Free Guidance for Navigation Trajectory Generation").
 
-The subgoal g of a path is the point the horizon can reach along it (:mod:`.subgoal`: the reach
-is half the arc length of the unconditional prior's rollout, at least 1 m, pulled back so the
-straight line to it stays within 0.3 m of the path), not the path's last waypoint: a path that bends
-around an obstacle then gets a plan that bends with it. A goal position, when given, is the
-subgoal itself. Two variants, both scored by the geometric tracking cost to g (Eq. subgoal),
-plus, given a path, the candidate's mean distance to the curve through its waypoints
-(``CFGConfig.path_weight``, ``path_shape``):
-
-- ``vocabulary`` (App. cfg, the default): Eq. candidates -- the expert default, pure codebook
-  maneuvers and convex mixes toward them -- every one re-quantised and decoded by the
-  deterministic pose head; the argmin of J_track wins. Its actions are the arcs through the
-  winner's poses (:mod:`.kinematics`), its action codes the codes nearest those commands. The executed poses
-  are the very decode that was scored, so selection and execution are identical.
-- ``extrapolation`` (Sec. path following): z~_g = z_0 + omega (z_g - z_0), z_0 the unconditional
-  prior's intent and z_g the intent of a decoder pass whose query carries the reference path as
-  intended future poses; applied to the pose and the action intents (CFG "in kinodynamic space"),
-  re-quantised and decoded deterministically. Cheap, but at large omega z~_g can leave the
-  codebook's manifold (the "manifold deviation" the vocabulary variant avoids).
+The subgoal is the point the horizon can reach along the path (:mod:`.subgoal`), not its last
+waypoint, so a path that bends around an obstacle gets a plan that bends with it. Candidates are
+scored by the tracking cost to that subgoal (Eq. subgoal) plus their distance to the path. The
+``vocabulary`` variant (the default) scores fixed maneuvers re-quantised through the codebooks and
+executes the very decode it scored; ``extrapolation`` pushes the prior's intent toward the path's
+(z~_g = z_0 + omega (z_g - z_0)), cheaper but able to leave the codebook's manifold. Details:
+docs/planners.md §2.
 """
 
 from __future__ import annotations

@@ -1,37 +1,13 @@
 """Discrete Latent Planning (Algorithm 1, App. "Latent Planning Algorithm Details").
 
-Per request: encode the history once; decode the unbiased expert prior (future conditions
-masked) and keep its logits for C_prior; then N iterations over B candidates:
-
-- Iteration 0 is unperturbed, as Alg. 1 ("unperturbed on the first pass"): every candidate is the
-  prior itself, so its decoder output is the prior's (no decoder pass) and Site 2 alone varies it.
-- Site 1 (iterations i >= 1): the continuous intent is a command sequence (v, w) per step,
-  starting at the one that realises the prior's rollout; it is perturbed by
-  sigma_i * std * e~_b, e~ Gaussian noise EMA-smoothed over the horizon (alpha_sm) and rescaled
-  to unit stationary std, std the training data's (v, w) std, sigma_i = sigma_0 decay^(i-1);
-  integrated as a unicycle it becomes the query's intended poses, one batched decoder pass for
-  all B. Perturbing commands keeps every query a drivable path; candidate 0 is unperturbed.
-- Site 2: pose codes by top-K Gumbel-max over the cosine logits, the Gumbel noise EMA-smoothed
-  over time with alpha_gum_i = min(0.4 + 0.15 i, 1) and temperature rho_i = rho_0 0.1^i;
-  candidate 0 decodes greedily. Visual codes are the nearest codes: C_ent and C_vq read the
-  distribution and the error, not a sample.
-- Coupled actions: a candidate's poses are its pose codes' deterministic decode (what C_geo
-  scores); its commands are the arcs through them (:func:`.kinematics.unicycle_actions`) and its
-  action codes the codes nearest those commands, so C_prior scores the pose and action codes of
-  the very motion the robot would execute, not an independent action draw.
-- The image terms (C_img, C_ent, C_vq) read a second decoder pass whose queries are each
-  candidate's own rollout and commands (``safety_from="executed"``): the future being judged is
-  the one of the path C_geo scores and the robot drives, not the Site-1 query's, which Site 2
-  moves away from.
-- Candidates are ranked by Eq. kpc, each term normalised (``KPCWeights.normalize``) on one
-  scale for the whole search: iteration 0's own until a perturbed iteration exists, then that of
-  iterations 0 and 1 together, on which iteration 0 is scored again; the global best wins; the intent moves with momentum toward the best
-  candidate's commands ("momentum update toward P_b*").
-
-The winner is executed as it was scored: its poses and the commands that realise them
-(``execute="scored"``). ``execute="flow"`` flow-decodes the winner's pose codes (NFE 10) as
-Alg. 1's last line does and derives the commands from those poses; the flow head's per-step
-samples then move the executed path away from the scored one.
+Search in the model's discrete latent space: encode the history once, decode the expert prior,
+then N iterations of B candidates, each perturbed at Site 1 (the intended commands) and Site 2
+(Gumbel-max over the pose codes), ranked by Eq. kpc on one normalisation for the whole search.
+A candidate's commands are the arcs through its own decoded poses and its image terms read its
+own rollout, so what is scored is what the robot drives, and the winner is executed as it was
+scored (``execute="scored"``; ``"flow"`` flow-decodes it as Alg. 1's last line). Written as a
+generator of model calls so several robots' plans can share passes (:mod:`.batching`).
+Step by step: docs/planners.md §1.
 """
 
 from __future__ import annotations
@@ -87,7 +63,7 @@ class DLPConfig:
     # Fraction of the way the intent moves toward the best candidate so far each iteration;
     # 1 = the next iteration searches around it (Alg. 1: "queries around c_best").
     momentum: float = 1.0
-    # How the winner is executed (see the module docstring): as scored, or flow-decoded.
+    # How the winner is executed (docs/planners.md §1): as scored, or flow-decoded.
     execute: str = "scored"
     weights: KPCWeights = field(default_factory=KPCWeights)
     # C_geo form (costs.geometric_goal_cost): "final" is the paper's ||p_T - g||, which barely

@@ -1,22 +1,11 @@
 """Imagine: a teacher-forced rollout of commanded actions, streamed frame by frame
-(Sec. "Generative Grounding and Temporal Consistency": teacher forcing with the commanded actions;
-Sec. "Latent Collision Detection", Fig. vq_energy_spike: C_vq and C_ent at each rollout step).
+(Sec. "Generative Grounding and Temporal Consistency"; Sec. "Latent Collision Detection",
+Fig. vq_energy_spike: C_vq and C_ent at each rollout step).
 
-Per chunk of at most H steps: encode the history; decode with the commanded actions as the
-conditions and the poses masked (Eq. hydra_formula with a_{t:t+h-1} given); the deterministic
-pose head gives each step's pose; then one step at a time the visual codes go through the visual
-flow head (50 NFE in the paper) and the VAE decoder, and that frame is yielded at once, with
-the step's
-
-    C_vq^(t)  = mean over slots of the cosine quantisation error of the visual intents;
-    C_ent^(t) = mean over slots of the entropy of the visual code distribution,
-
-the two latent collision signals that rise together before an impending collision.
-
-Past H steps the context slides: the next chunk's history is the last K observations — the
-predicted latents, the predicted poses and the commanded actions that led to them — re-expressed
-in the frame of the newest predicted pose, and re-encoded. Yielded poses stay in the robot frame
-at the request's t.
+It shows what the model expects the camera to see if the robot drives the given commands, with
+the two latent collision signals per step, so a user can watch them rise before an impending
+collision. Each frame is decoded and yielded as soon as it is ready; past H steps the context
+slides onto the predicted observations and is re-encoded. Details: docs/planners.md §5.
 """
 
 from __future__ import annotations

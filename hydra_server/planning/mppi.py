@@ -2,23 +2,10 @@
 (Sec. "Planning: Real-Time Feasibility via Discrete Search", Table global_planning: VertiFormer,
 Continuous (MPPI), 1 iteration x 18 samples x length 12).
 
-Samples a_b = clip(a_nom + eps_b), eps_b ~ N(0, diag(noise_std^2)) per step, around a nominal
-sequence (constant (max_speed / 2, 0)); each is rolled out through the model as forward dynamics
-(actions as the decoder's conditions, poses masked; the deterministic pose head on the pose
-codes, integrated) and scored by
-
-    J_b = C_geo + image_weight * (1/h) sum_t C_img^(t)
-
-C_geo the L2 of the final predicted position to the goal; C_img (off by default) the MSE of the
-deterministic image head's latents to the goal latent, only when the goal is visible. Without a
-discrete manifold VertiFormer cannot use C_prior, C_ent or C_vq, so they are absent here. The new
-nominal is the exponentially weighted average a_nom = sum_b w_b a_b, w = softmax(-J / lambda);
-after the last iteration the averaged sequence is rolled out once more for the plan's poses and
-codes. No pixel decoding anywhere: this is why MPPI is fast (Table global_planning).
-
-Code constraints: the rollouts quantise through the context's forbidden masks, and the samples
-are clipped to the allowed action codes' envelope (:class:`ActionBox`); the weighted average of
-clipped samples stays inside the box.
+Gaussian action samples around a nominal sequence are rolled out through the model as forward
+dynamics and scored by C_geo (plus an optional latent image term); the new nominal is their
+softmax(-J / lambda) average. Without a discrete manifold VertiFormer cannot use C_prior, C_ent
+or C_vq, and nothing is decoded to pixels, which is why it is fast. Details: docs/planners.md §4.
 """
 
 from __future__ import annotations

@@ -1,21 +1,10 @@
 """Who may call: per-robot bearer tokens, TLS / mutual-TLS credentials, and the listen policy.
 
-Tokens file (``--tokens FILE``): one robot per line, ``ROBOT_ID TOKEN``; blank lines and ``#``
-comments are ignored. A token is at least :data:`MIN_TOKEN_CHARS` characters of printable ASCII
-without spaces (``python -c "import secrets; print(secrets.token_urlsafe(32))"`` makes one); robot
-ids and tokens are unique. Clients send ``authorization: Bearer TOKEN`` metadata on every call.
-
-- Checked by :class:`TokenAuthInterceptor` before any handler runs: a missing or unknown token
-  ends the call with UNAUTHENTICATED. The comparison runs :func:`hmac.compare_digest` against
-  every known token (no early exit), so its time does not tell how much of a guess was right.
-- Tokens are never logged: log lines name the robot id a token belongs to, or "unknown token".
-- ``grpc.health.v1.Health`` stays open without a token, so an orchestrator's probes work.
-- A request's ``robot_id`` must be empty or equal to its token's robot id (PERMISSION_DENIED
-  otherwise), so one robot cannot speak, or be counted in metrics, as another.
-
-Listen policy (:func:`check_listen_policy`): a non-loopback address needs TLS or tokens, or an
-explicit ``--insecure``; tokens without TLS cross the network in clear text, which is logged as a
-warning.
+A server that drives robots must not take commands from whoever reaches its port. Each robot
+has a bearer token (``--tokens FILE``), checked before any handler runs in constant time against
+every known token, never logged; a request may act only for its own token's robot id; the gRPC
+health service stays open for orchestrators' probes. A non-loopback listener needs TLS or tokens,
+or an explicit ``--insecure``. The tokens file format and each rule: docs/serving.md §3.
 """
 
 from __future__ import annotations
@@ -73,7 +62,7 @@ class TokenTable:
 
 
 def load_tokens(path: str | os.PathLike[str]) -> TokenTable:
-    """Read a tokens file (module docstring); AuthError names the line of a bad entry (never its token)."""
+    """Read a tokens file (docs/serving.md §3); AuthError names the line of a bad entry (never its token)."""
     p = Path(path)
     try:
         if p.stat().st_size > MAX_TOKENS_FILE_BYTES:

@@ -1,22 +1,12 @@
 """torch.compile for the search loop's fixed-shape pass: the intent decoder.
 
-Every DLP iteration is one decoder pass over B candidate queries of h steps against the same
-memory, so within a request (and across requests with the same options) the pass has one shape.
-:class:`CompiledDecoder` compiles :class:`hydra_server.model.transformer.IntentDecoder`'s forward
-with inductor (``dynamic=False``: one specialised graph per shape) and serves it **only for the
-shapes compiled during :meth:`CompiledDecoder.warm`**, which the server runs at start-up. A
-request with other options (a different B or h, another precision) runs the eager decoder instead
-of stalling for a compile on a robot's clock; ``graphs`` says what was compiled.
-
-On CUDA the mode is ``reduce-overhead`` (CUDA graphs: the loop's kernel launches replayed as one
-graph). A graph's outputs live in memory the next replay overwrites, and a planner keeps the best
-iteration's tokens across iterations, so outputs are cloned there. On CPU the mode is inductor's
-default (fused elementwise kernels around the matmuls; it needs a C++ compiler at run time: when
-compiling fails, the eager decoder is kept and the error logged).
-
-It does not pay on a CPU (benchmarks/results/runtime_options.md), so it is off by default
-(``hydra-server --compile``); the launch-bound GPU case it targets is unmeasured. The eager decoder stays the reference
-(tests/test_compile.py checks the plans agree).
+Every DLP iteration is one decoder pass of the same shape, which is what a compiled graph (CUDA
+graphs on a GPU) can speed up. :class:`CompiledDecoder` serves compiled graphs **only for the
+shapes compiled during :meth:`CompiledDecoder.warm`** at start-up, so a request with other options
+runs the eager decoder instead of stalling for a compile on a robot's clock. It does not pay on a
+CPU (benchmarks/results/runtime_options.md), so it is off by default (``hydra-server
+--compile``); the eager decoder stays the reference (tests/test_compile.py). Modes and the output
+cloning that CUDA graphs need: docs/serving.md §4.
 """
 
 from __future__ import annotations

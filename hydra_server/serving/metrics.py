@@ -1,41 +1,11 @@
 """Prometheus metrics of one server, on its own registry (so a process - or a test - can run
 several servers without duplicate-metric errors).
 
-Names are in base units (``_seconds``, ``_bytes``, ``_total``); label cardinality is bounded: rpc
-(5 values), code (gRPC status names), stage (6), planner (5), term (the cost-term names), kind (3)
-and robot - the client's robot id only when it is in the server's configured ``--robot-ids`` set,
-else ``other``, so a fleet cannot grow the series count by sending new ids.
-
-=========================================  =========  =====================  =============================
-metric                                     type       labels                 meaning
-=========================================  =========  =====================  =============================
-hydra_request_duration_seconds             histogram  rpc, code              whole RPC, receipt to status
-                                                                             (streams: the whole stream)
-hydra_plan_duration_seconds                histogram  rpc, planner, robot    receipt to reply, per plan
-hydra_plan_stage_duration_seconds          histogram  stage                  queue, image_decode, vae,
-                                                                             encode, search, decode
-hydra_latency_budget_violations_total      counter    rpc, robot             plans slower than the budget
-hydra_latency_budget_seconds               gauge                             ``--latency-budget-ms``
-hydra_queue_depth                          gauge                             jobs waiting for the worker
-hydra_queue_capacity                       gauge                             ``--max-queue``
-hydra_requests_in_flight                   gauge      rpc                    RPCs being handled
-hydra_drive_sessions_active                gauge                             open Drive streams
-hydra_observations_received_total          counter                           Drive observations received
-hydra_observations_dropped_total           counter                           superseded before planning
-hydra_plan_iterations_requested_total      counter    planner                search iterations asked for
-hydra_plan_iterations_completed_total      counter    planner                search iterations done
-hydra_plan_anytime_cutoffs_total           counter    planner                plans cut short by deadline
-hydra_candidates_evaluated_total           counter    planner                candidate trajectories scored
-hydra_recording_dropped_total              counter                           plan records dropped (``--record``
-                                                                             queue full)
-hydra_recording_errors_total               counter                           writer failures (each one ends
-                                                                             recording)
-hydra_plan_elite_cost                      gauge      planner, term          the last plan's elite terms
-hydra_model_info                           gauge (1)  preset, device, ...    the loaded model
-hydra_model_parameters                     gauge                             trainable parameters
-hydra_device_memory_bytes                  gauge      kind                   CUDA allocated / reserved /
-                                                                             total (only on a GPU)
-=========================================  =========  =====================  =============================
+Names are in base units (``_seconds``, ``_bytes``, ``_total``) and every label has a bounded set
+of values: the robot label is the client's robot id only when it is in the server's
+``--robot-ids``, else ``other``, so a fleet cannot grow the series count by sending new ids. The
+metric catalogue (name, type, labels, meaning) is deploy/README.md, "Metric catalogue", which
+tests/test_deploy.py checks against this module.
 """
 
 from __future__ import annotations

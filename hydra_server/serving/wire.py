@@ -1,26 +1,11 @@
 """hydra.v1 messages <-> planning tensors: decoding and validating everything that arrives on the
 wire, and packing plans and frames for the way back.
 
-Every check raises :class:`WireError` naming the offending field (``history[2].stamp``,
-``goal.pose.x``, ``path[7]``); the servicer turns it into INVALID_ARGUMENT ``"field: message"``.
-Nothing here touches the model's device: decoding runs on CPU threads, so it never blocks the
-model worker or the event loop.
-
-Conventions (proto/hydra/v1/hydra.proto): SI units; poses (x m, y m, yaw rad); observation poses
-arrive in the robot's odometry frame and are re-expressed in the robot frame at the newest
-observation (origin, +x forward, +y left), which is the frame of every plan.
-
-Images (:func:`decode_image`):
-
-- ``encoded`` must be a complete JPEG or PNG file (recognised by its signature; other formats are
-  refused, so OpenCV's rarer decoders are never reached with untrusted bytes). Its size is read
-  from the file header *before* decoding: a side above :data:`MAX_IMAGE_SIDE` px is refused
-  without allocating the pixels. EXIF orientation is ignored (the pixel grid is what the camera
-  produced, exactly as a raw image would be).
-- ``raw`` is (height, width, 3) uint8 RGB with ``len(rgb) == height * width * 3``.
-- Resize policy: an image whose size differs from the model's square input S x S is resized with
-  area interpolation when its aspect ratio is within 4:3 either way (the mild anisotropic squash a
-  4:3 camera gets); a wider or taller image is refused rather than silently distorted or cropped.
+Everything a robot sends is untrusted, so it is checked here once, before any planning: every
+check raises :class:`WireError` naming the offending field (``history[2].stamp``), which the
+servicer returns as INVALID_ARGUMENT. Decoding runs on CPU threads and never touches the model's
+device, so it blocks neither the model worker nor the event loop. Frame conventions and the image
+policy (JPEG/PNG only, size read before decoding, resize within 4:3): docs/serving.md §1.
 """
 
 from __future__ import annotations
@@ -145,7 +130,7 @@ def _check_size(field: str, w: int, h: int) -> None:
 
 
 def decode_image(msg: hydra_pb2.Image, size: int, field: str) -> torch.Tensor:
-    """An ``Image`` message -> uint8 (3, size, size) RGB in 0..255 (see the module docstring for
+    """An ``Image`` message -> uint8 (3, size, size) RGB in 0..255 (docs/serving.md §1 for the
     accepted formats, the size limit and the resize policy). Raises WireError naming ``field``.
 
     No torch kernel runs here (the result is a view of the decoded array): this runs on the

@@ -2,30 +2,12 @@
 
 Why one thread: a GPU runs one model pass at a time anyway, torch calls block, and a single owner
 means no locking around the model and no contention between requests for device memory. The
-asyncio event loop stays free to accept, decode and answer while the worker computes.
-
-- :meth:`ModelWorker.submit` enqueues ``fn`` and returns an asyncio future for its result. At
-  most ``max_queue`` jobs wait (the running one not counted); one more raises :class:`QueueFull`
-  (the servicer's RESOURCE_EXHAUSTED).
-- A job whose caller went away (its future was cancelled, e.g. the RPC was cancelled) or whose
-  deadline passed while it waited is skipped, never run: its answer could not be delivered.
-- ``fn(job)`` runs on the worker thread with a :class:`Job`: ``job.remaining()`` is the time left
-  (seconds, ``inf`` without a deadline), ``job.cancelled()`` lets long work (Imagine) stop early.
-- The result is a :class:`Done` with the value and the measured queue and run times.
-- Cross-robot batching (``batch_max > 1``): a job submitted with a :class:`Batchable` is run
-  together with the queued jobs of the same key, up to ``batch_max`` of them, waiting at most
-  ``batch_window`` seconds for more to arrive; other jobs keep their FIFO places. Each job in a
-  batch keeps its own deadline and cancellation (checked when the batch starts, and between the
-  batch's passes through ``job.cancelled()``) and gets its own value or exception.
-
-Torch compute belongs on this thread alone. torch's CPU kernels run on OpenMP (libgomp), which
-keeps one thread team per thread that has started a parallel region, for that thread's life. Once
-the teams' threads outnumber the cores, libgomp throttles its spin-wait between regions (100 spins
-instead of 300,000), so every parallel op pays a futex wake-up: on 2 cores a plan beside a
-second team is far slower (``benchmarks/bench_threads.py``; benchmarks/results/
-runtime_options.md). So the server loads its model with
-:func:`run_in_fresh_thread`, the wire layer decodes images to uint8 without running a torch
-kernel, and the planner scales them here.
+asyncio event loop stays free to accept, decode and answer while the worker computes. The queue
+is bounded (:class:`QueueFull`), jobs whose caller left or whose deadline passed are skipped, and
+batchable jobs of one key may run together (cross-robot batching). Torch compute stays on this
+thread alone, since every extra OpenMP team slows a CPU plan (benchmarks/results/
+runtime_options.md): the model is loaded with :func:`run_in_fresh_thread`. Details:
+docs/serving.md §2.
 """
 
 from __future__ import annotations
@@ -50,7 +32,7 @@ def run_in_fresh_thread(fn: Callable[..., Any], *args, **kwargs) -> Any:
 
     For start-up compute (loading, converting, exporting a model) done before the model worker
     exists: the OpenMP team such work creates ends with its thread instead of outliving it beside
-    the worker's (see the module docstring)."""
+    the worker's (docs/serving.md §2)."""
     out: dict[str, Any] = {}
 
     def run() -> None:
