@@ -50,20 +50,18 @@ from __future__ import annotations
 
 import base64
 import json
-import logging
 import math
 import os
-import queue
-import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
 
 from hydra_client._proto import hydra_pb2 as pb
 
-__all__ = ["SessionRecorder", "BoundedWriter", "CHANNELS", "EXTRA", "record_path"]
+from .bounded_writer import BoundedWriter
 
-log = logging.getLogger(__name__)
+__all__ = ["CHANNELS", "EXTRA", "SessionRecorder", "record_path"]
 
 EXTRA = "record"  # pip install 'hydra-nav[record]'
 ODOM, BASE = "odom", "base_link"
@@ -225,97 +223,6 @@ class _Files:
                 self.file.close()
 
 
-class BoundedWriter:
-    """A bounded queue drained by one writer thread: ``submit`` never blocks (a full queue drops
-    the record and counts it), a writer failure disables writing with one logged error, ``close``
-    writes what is queued and finishes. Subclasses give ``_write(record)`` and ``_finish()`` (run
-    once on the writer thread at the end, after a failure too), then call ``_start()``. Shared with
-    the server's ``--record`` (hydra_server.serving.recorder); no dependency beyond the standard
-    library.
-
-    Args:
-        where: what is written to, for the log line (``recording to WHERE disabled: ...``).
-        queue_size: records waiting for the writer.
-        on_drop, on_error: optional callbacks (metrics) for a dropped record and the one failure.
-        logger: where the failure is logged.
-    """
-
-    def __init__(self, where: Any, queue_size: int, *, name: str = "hydra-recorder", on_drop=None, on_error=None,
-                 logger: logging.Logger = log):
-        self._where, self._log = where, logger
-        self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
-        self._on_drop, self._on_error = on_drop, on_error
-        self.dropped = 0
-        self.written = 0
-        self.failed: Optional[str] = None  # the error that disabled writing
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-
-    def _start(self) -> None:
-        self._thread.start()
-
-    @property
-    def enabled(self) -> bool:
-        return self.failed is None and not self._stop.is_set()
-
-    def submit(self, record: Any) -> bool:
-        """Queue one record for writing; False when dropped (queue full) or writing is off."""
-        if not self.enabled:
-            return False
-        try:
-            self._queue.put_nowait(record)
-            return True
-        except queue.Full:
-            self.dropped += 1
-            if self._on_drop is not None:
-                self._on_drop()
-            return False
-
-    def _write(self, record: Any) -> None:
-        raise NotImplementedError
-
-    def _finish(self) -> None:
-        raise NotImplementedError
-
-    def _fail(self, e: BaseException) -> None:
-        self.failed = f"{type(e).__name__}: {e}"
-        self._log.error("recording to %s disabled: %s", self._where, self.failed)
-        if self._on_error is not None:
-            self._on_error()
-        while True:  # free what is queued: nothing more will be written
-            try:
-                self._queue.get_nowait()
-            except queue.Empty:
-                break
-
-    def _run(self) -> None:
-        while True:
-            try:
-                record = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                if self._stop.is_set():
-                    break
-                continue
-            if self.failed is not None:
-                continue
-            try:
-                self._write(record)
-                self.written += 1
-            except Exception as e:  # noqa: BLE001 -- any writer failure ends recording, never its caller
-                self._fail(e)
-        try:
-            self._finish()
-        except Exception as e:  # noqa: BLE001 -- after a failure the file is broken already: logged once
-            if self.failed is None:
-                self._fail(e)
-
-    def close(self, timeout: float = 10.0) -> None:
-        """Write what is queued (for up to ``timeout`` seconds), then finish. Idempotent."""
-        self._stop.set()
-        if self._thread.is_alive() and threading.current_thread() is not self._thread:
-            self._thread.join(timeout)
-
-
 class SessionRecorder(BoundedWriter):
     """The background writer of a DriveSession's recording. Every ``on_*`` method returns at once.
 
@@ -339,7 +246,7 @@ class SessionRecorder(BoundedWriter):
         super().__init__(path, queue_size, name="hydra-client-recorder")
         self.path = path
         self._files = _Files(path, max(1, int(max_mb * 1024 * 1024)), max(1, int(max_files)))
-        self._goal: Optional[tuple] = None  # the last goal record, re-logged at the top of each file
+        self._goal: tuple | None = None  # the last goal record, re-logged at the top of each file
         self._start()
 
     @property
@@ -356,7 +263,7 @@ class SessionRecorder(BoundedWriter):
         """The session's target, a ``DriveRequest`` (goal or path), in odometry where it can be."""
         return self.submit(("goal", time.time_ns(), target))
 
-    def on_plan(self, plan: Any, origin: Optional[Sequence[float]], outcome: str) -> bool:
+    def on_plan(self, plan: Any, origin: Sequence[float] | None, outcome: str) -> bool:
         """A received plan (``Plan``), the odometry pose it was planned from (None = unknown)."""
         return self.submit(("plan", time.time_ns(), plan, origin, outcome))
 
@@ -394,7 +301,7 @@ class SessionRecorder(BoundedWriter):
         self._files.log("/client/goal", t, {"timestamp": _stamp(t), "frame_id": frame,
                                             "poses": [_pose(*r) for r in rows]})
 
-    def _write_plan(self, t: int, plan: Any, origin: Optional[Sequence[float]], outcome: str) -> None:
+    def _write_plan(self, t: int, plan: Any, origin: Sequence[float] | None, outcome: str) -> None:
         poses = [tuple(map(float, p)) for p in plan.poses]
         frame = BASE if origin is None else ODOM
         if origin is not None:
