@@ -33,9 +33,9 @@ def _stream(n: int, size: int, seed: int = 0) -> list[np.ndarray]:
 def _served(directory: str, checkpoint: str, plans: int) -> tuple[int, int]:
     """(image size, K) of ``checkpoint``; its server records ``plans`` sliding-window plans."""
     from hydra_client import HydraClient, observation
-    from hydra_server.benchmarking.faultproxy import ServerThread
     from hydra_server.model.loading import load_model
     from hydra_server.serving.worker import run_in_fresh_thread
+    from hydra_server.benchmarking.faultproxy import ServerThread
 
     loaded = run_in_fresh_thread(load_model, checkpoint, "cpu")
     cfg = loaded.model.config
@@ -54,8 +54,8 @@ def _served(directory: str, checkpoint: str, plans: int) -> tuple[int, int]:
 
 
 def _synthetic(directory: str, size: int, k: int, plans: int) -> None:
-    from hydra_server.serving.plan_input import PlanInput
-    from hydra_server.serving.recorder import PlanRecord, write_mcap
+    from hydra_server.serving.recording.plan_input import PlanInput
+    from hydra_server.serving.recording.recorder import PlanRecord, write_mcap
 
     frames = [np.ascontiguousarray(f.transpose(2, 0, 1)) for f in _stream(plans + k - 1, size)]
     records = []

@@ -6,7 +6,7 @@ last command) and, as the goal, where the demonstration is H steps later (odomet
 Plan request a robot makes, with the server's default DLP settings and no seed.
 
     python benchmarks/record_gnm.py --checkpoint demo --data /path/to/gnm --plans 10 --out recordings/
-    python -m hydra_server.benchmarking.replay recordings/hydra-*.mcap --checkpoint preset:small
+    python -m hydra_server.serving.recording.replay recordings/hydra-*.mcap --checkpoint preset:small
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import sys
 import time
 
 from hydra_client import HydraClient, observation
-from hydra_server.benchmarking.faultproxy import ServerThread
 from hydra_server.model.loading import load_model
 from hydra_server.serving.worker import run_in_fresh_thread
+from hydra_server.benchmarking.faultproxy import ServerThread
 from hydra_server.training.gnm import find_trajectories, load_image, load_trajectory
 
 

@@ -31,7 +31,7 @@ import urllib.request
 import numpy as np
 
 from hydra_client import HydraClient, HydraError, observation
-from hydra_server.benchmarking.timing import percentile
+from hydra_server.timing import percentile
 
 
 def _free_port() -> int:

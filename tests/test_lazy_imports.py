@@ -20,7 +20,7 @@ def test_model_config_needs_no_torch():
 
 
 @pytest.mark.parametrize("module", ["hydra_server.training.cli", "hydra_server.training.data_cli",
-                                    "hydra_server.serving.cli", "hydra_server.benchmarking.replay"])
+                                    "hydra_server.serving.cli", "hydra_server.serving.recording.replay"])
 def test_command_help_needs_no_torch(module):
     _no_torch("import contextlib, io, importlib\n"
               f"cli = importlib.import_module({module!r})\n"

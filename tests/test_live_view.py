@@ -18,13 +18,13 @@ ws_client = pytest.importorskip("websockets.sync.client", reason="the test clien
 import torch  # noqa: E402
 
 from hydra_client import HydraClient, observation  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
 from hydra_server.serving import cli  # noqa: E402
 from hydra_server.serving.auth import AuthError  # noqa: E402
 from hydra_server.serving.config import ServerConfig  # noqa: E402
-from hydra_server.serving.recorder import Recorder  # noqa: E402
+from hydra_server.serving.recording.recorder import Recorder  # noqa: E402
+from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 SCHEMAS = {"/hydra/camera": "foxglove.CompressedImage", "/hydra/robot": "foxglove.SceneUpdate",

@@ -22,13 +22,13 @@ from mcap.reader import make_reader  # noqa: E402
 import torch  # noqa: E402
 
 from hydra_client import HydraClient, observation  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
-from hydra_server.serving import plan_input  # noqa: E402
-from hydra_server.serving import recorder as recorder_mod  # noqa: E402
 from hydra_server.serving.config import ServerConfig  # noqa: E402
-from hydra_server.serving.recorder import CHANNELS, PlanRecord, Recorder  # noqa: E402
+from hydra_server.serving.recording import plan_input  # noqa: E402
+from hydra_server.serving.recording import recorder as recorder_mod  # noqa: E402
+from hydra_server.serving.recording.recorder import CHANNELS, PlanRecord, Recorder  # noqa: E402
+from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 
@@ -191,7 +191,7 @@ def test_docstring_table_lists_every_channel():
 
 def sliding_records(n_plans, k=3, size=16, seed=0):
     """PlanRecords of a Drive-like stream: plan i saw frames i..i+k-1 (newest last)."""
-    from hydra_server.serving.plan_input import PlanInput
+    from hydra_server.serving.recording.plan_input import PlanInput
 
     rng = np.random.default_rng(seed)
     frames = [rng.integers(0, 255, (3, size, size), dtype=np.uint8) for _ in range(n_plans + k - 1)]
@@ -215,7 +215,7 @@ def test_sliding_window_frames_stored_once(tmp_path, monkeypatch, cap):
     """20 plans over a sliding window of 3 frames: 22 frame messages, not 60; past the cap on
     digests (here 8) or on their bytes (here about 5 frames) the writer starts over and writes
     frames again, and the reader, on the same caps, still resolves every plan's frames exactly."""
-    from hydra_server.benchmarking.recording import Recording
+    from hydra_server.serving.recording.reader import Recording
 
     if cap is not None:
         monkeypatch.setattr(plan_input, *cap)
@@ -330,7 +330,7 @@ def test_cli_flags():
 def test_frames_beyond_the_readers_table_are_a_clear_error(tmp_path, monkeypatch):
     """A file that counts on more frames than a reader keeps (a writer with a larger table): the
     plan that needs an evicted frame is an error naming the plan and the digest."""
-    from hydra_server.benchmarking.recording import Recording
+    from hydra_server.serving.recording.reader import Recording
     from hydra_server.serving.wire import WireError
 
     _, records = sliding_records(6)

@@ -23,12 +23,12 @@ from mcap.reader import make_reader  # noqa: E402
 from mcap.writer import Writer  # noqa: E402
 
 from hydra_client import HydraClient, observation  # noqa: E402
-from hydra_server.benchmarking import replay  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 from hydra_server.model.loading import load_model  # noqa: E402
-from hydra_server.serving import plan_input  # noqa: E402
-from hydra_server.serving.recorder import CHANNELS  # noqa: E402
+from hydra_server.serving.recording import replay  # noqa: E402
+from hydra_server.serving.recording import plan_input  # noqa: E402
+from hydra_server.serving.recording.recorder import CHANNELS  # noqa: E402
 from hydra_server.serving.wire import WireError  # noqa: E402
+from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -311,9 +311,9 @@ def test_bad_input_is_a_clear_exit_2(case, expected, recording, tmp_path, capsys
 
 
 def test_console_entry_point(tmp_path):
-    assert 'hydra-replay = "hydra_server.benchmarking.replay:main"' in (ROOT / "pyproject.toml").read_text()
+    assert 'hydra-replay = "hydra_server.serving.recording.replay:main"' in (ROOT / "pyproject.toml").read_text()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.run([sys.executable, "-m", "hydra_server.benchmarking.replay", str(tmp_path / "none.mcap"),
+    p = subprocess.run([sys.executable, "-m", "hydra_server.serving.recording.replay", str(tmp_path / "none.mcap"),
                         "--checkpoint", "demo"], capture_output=True, text=True, env=env, timeout=60)
     assert p.returncode == 2 and "no such file" in p.stderr and "Traceback" not in p.stderr
 

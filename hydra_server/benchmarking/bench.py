@@ -16,7 +16,7 @@ import torch
 from ..model.loading import resolve_device
 from ..planning.registry import PLANNERS, build_planner
 from ..serving.worker import run_in_fresh_thread
-from .timing import percentile, sync
+from ..timing import percentile, sync
 from .workloads import (
     PAPER_CANDIDATES,
     PAPER_HORIZON,

@@ -346,7 +346,7 @@ def measure_bandwidth(device: str = "cpu", mb: int = 256, repeats: int = 5) -> f
 
     import torch
 
-    from .timing import sync
+    from ..timing import sync
 
     dev = torch.device(device)
     n = mb * 2 ** 20 // 4

@@ -41,7 +41,7 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
-from .timing import sync
+from ..timing import sync
 
 __all__ = ["ATTENTION_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
            "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops", "dlp_plan_flops",

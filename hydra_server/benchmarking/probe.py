@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 
 from .flops import counting
-from .timing import sync
+from ..timing import sync
 
 __all__ = ["Call", "ModelProbe", "dlp_stages", "PROBED_METHODS"]
 

@@ -40,7 +40,7 @@ import time
 import numpy as np
 import torch
 
-from .timing import percentile
+from ..timing import percentile
 
 __all__ = ["LoopbackServer", "synthetic_observations", "plan_request", "grpc_overhead", "concurrency",
            "client_cost", "batch_robots", "BATCH_METRIC"]

@@ -46,7 +46,7 @@ class ServerConfig:
     checkpoint_metadata: Mapping[str, str] = field(default_factory=dict)
     device: str | None = None
     # --record: every plan written to MCAP files here (None = off), rotated at record_max_mb,
-    # at most record_max_files kept (.recorder).
+    # at most record_max_files kept (.recording.recorder).
     record_dir: str | os.PathLike | None = None
     record_max_mb: float = 256
     record_max_files: int = 8

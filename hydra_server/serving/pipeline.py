@@ -26,10 +26,10 @@ from . import wire
 from .config import ServerConfig
 from .deadline import ReplyTail, planner_deadline
 from .metrics import ServerMetrics
-from .plan_input import capture as capture_input
 from .plan_job import PlanJob, run_batch
 from .planners import PlannerChoice, PlannerFactory
-from .recorder import plan_record
+from .recording.plan_input import capture as capture_input
+from .recording.recorder import plan_record
 from .status import NonFinitePlan, validation
 from .wire import WireError
 from .worker import Batchable, ModelWorker
@@ -69,7 +69,7 @@ class PlanPipeline:
         metrics: this server's metrics.
         server_config: the precision every model call runs under, compile, and the device.
         decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
-        recorder: a :class:`~.recorder.Recorder` every answered plan is handed to (None = off).
+        recorder: a :class:`~.recording.recorder.Recorder` every answered plan is handed to (None = off).
     """
 
     def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics,

@@ -94,7 +94,7 @@ class HydraServer:
                                   on_batch=self.metrics.observe_batch)
         self.recorder = None
         if config.record_dir is not None or config.foxglove_port is not None:
-            from .recorder import Recorder  # foxglove-sdk only when recording or live view
+            from .recording.recorder import Recorder  # foxglove-sdk only when recording or live view
 
             self.recorder = Recorder(config.record_dir, max_mb=config.record_max_mb,
                                      max_files=config.record_max_files, on_drop=self.metrics.recording_dropped.inc,

@@ -49,7 +49,7 @@ class HydraPlannerService(hydra_pb2_grpc.HydraPlannerServicer):
             bearer tokens (here they tie a request's robot_id to its token), the stream and
             observation-rate limits, the precision every model call runs under, and compile.
         decode_threads: CPU threads for image decoding (OpenCV releases the GIL).
-        recorder: a :class:`~.recorder.Recorder` every answered plan is handed to (None = off).
+        recorder: a :class:`~.recording.recorder.Recorder` every answered plan is handed to (None = off).
     """
 
     def __init__(self, model, worker: ModelWorker, metrics: ServerMetrics,

@@ -118,14 +118,14 @@ class PlanInput:
 
     def overrides(self) -> dict:
         """The registry overrides (``build_planner(name, model, **overrides)``)."""
-        from ..planning.costs import KPCWeights
+        from ...planning.costs import KPCWeights
 
         w = self.options.get("weights")
         return {**{k: self.options.get(k) for k in _OPTIONS}, "weights": None if w is None else KPCWeights(**w)}
 
     def code_constraints(self):
         """The recorded :class:`~hydra_server.planning.motion.CodeConstraints`, or None."""
-        from ..planning.motion import CodeConstraints
+        from ...planning.motion import CodeConstraints
 
         return None if self.constraints is None else CodeConstraints(**self.constraints)
 
@@ -133,7 +133,7 @@ class PlanInput:
         """The history as the wire's decoded observations (``wire.ObservationEntry``)."""
         import torch
 
-        from .wire import ObservationEntry
+        from ..wire import ObservationEntry
 
         return [ObservationEntry(s, None if im is None else torch.from_numpy(im.copy()), p, a)
                 for s, im, p, a in zip(self.stamps, self.images, self.poses, self.actions)]
@@ -142,7 +142,7 @@ class PlanInput:
         """The planning :class:`~hydra_server.planning.types.Goal`."""
         import torch
 
-        from ..planning.types import Goal
+        from ...planning.types import Goal
 
         return Goal(position=None if self.goal_position is None else torch.from_numpy(self.goal_position).float(),
                     path=None if self.goal_path is None else torch.from_numpy(self.goal_path).float(),
@@ -245,7 +245,7 @@ def encode(p: PlanInput) -> tuple[dict, list[tuple[str, np.ndarray]]]:
 # --- decoding (hydra-replay: untrusted input) ------------------------------------------------------
 def field_error(field: str, message: str):
     """A ``wire.WireError`` (imported on use: the wire brings torch)."""
-    from .wire import WireError
+    from ..wire import WireError
 
     return WireError(field, message)
 
@@ -280,7 +280,7 @@ def _int(d: dict, key: str, field: str, lo: int, hi: int, *, nullable: bool = Fa
 
 
 def _vector(v, n: int, field: str, bound: float) -> np.ndarray:
-    from .wire import finite
+    from ..wire import finite
 
     if not isinstance(v, list) or len(v) != n:
         raise _bad(field, f"expected {n} numbers")
@@ -310,7 +310,7 @@ def _png_bytes(b64, field: str) -> bytes:
 def _png_image(data: bytes, size: int, field: str) -> np.ndarray:
     from hydra_client._proto import hydra_pb2
 
-    from .wire import decode_image
+    from ..wire import decode_image
 
     return decode_image(hydra_pb2.Image(encoded=data), size, field).numpy().copy()
 
@@ -375,8 +375,8 @@ def decode_frame(msg) -> tuple[str, bytes]:
 
 
 def _options(d, field: str) -> dict:
-    from ..planning.costs import KPCWeights
-    from .planners import MAX_CANDIDATES, MAX_ITERATIONS, MAX_OMEGA
+    from ...planning.costs import KPCWeights
+    from ..planners import MAX_CANDIDATES, MAX_ITERATIONS, MAX_OMEGA
 
     if not isinstance(d, dict):
         raise _bad(field, f"expected an object, got {type(d).__name__}")
@@ -406,7 +406,7 @@ def _options(d, field: str) -> dict:
 
 
 def _constraints(d, field: str) -> dict | None:
-    from ..planning.motion import CodeConstraints
+    from ...planning.motion import CodeConstraints
 
     if d is None:
         return None
@@ -424,9 +424,9 @@ def decode(msg: dict, frames=None) -> PlanInput:
     """A ``/hydra/plan_input`` message (parsed JSON) -> :class:`PlanInput`; a ``WireError`` names
     the first bad field. ``frames`` maps a digest to its PNG's bytes (:func:`decode_frame`): the
     frames the file holds before the message."""
-    from ..model.precision import PRECISIONS
-    from ..planning.registry import FOLLOWERS, PLANNERS
-    from .wire import MAX_COORDINATE_M, MAX_ODOMETRY, MAX_PATH_POINTS, MAX_SPEED, finite
+    from ...model.precision import PRECISIONS
+    from ...planning.registry import FOLLOWERS, PLANNERS
+    from ..wire import MAX_COORDINATE_M, MAX_ODOMETRY, MAX_PATH_POINTS, MAX_SPEED, finite
 
     if not isinstance(msg, dict):
         raise _bad("plan_input", f"expected a JSON object, got {type(msg).__name__}")

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from ..serving import plan_input as _input
+from . import plan_input as _input
 
 __all__ = ["RecordedPlan", "RecordingError", "Recording", "INPUT_TOPIC", "STATS_TOPIC", "FRAME_TOPIC", "MAX_PLANS"]
 
@@ -223,7 +223,7 @@ class Recording:
     def _plan(name: str, t: int, half: dict) -> RecordedPlan:
         where = f"{name}: plan at log time {t}"
         msg, frames = half["inputs"]
-        from ..serving.wire import WireError as E
+        from ..wire import WireError as E
 
         try:
             inputs = _input.decode(msg, frames)
@@ -244,7 +244,7 @@ class _Frames:
         self.bytes = 0
 
     def add(self, data: bytes, where: str) -> None:
-        from ..serving.wire import WireError as E
+        from ..wire import WireError as E
 
         limit = 2 * _input.MAX_FRAME_PNG_BYTES  # the PNG as base64 and a few fields
         if len(data) > limit:

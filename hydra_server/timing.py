@@ -1,7 +1,8 @@
-"""Timing helpers every benchmark shares: a device barrier and a percentile.
+"""Timing helpers every measurement shares (hydra-bench, benchmarks/, hydra-replay's plan time): a
+device barrier and a percentile.
 
 CUDA runs asynchronously, so a wall-clock interval means something only between two barriers;
-on CPU the barrier is free.
+on CPU the barrier is free. Outside the layers and importing none of them, so any layer may use it.
 """
 
 from __future__ import annotations

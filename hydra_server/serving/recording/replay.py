@@ -1,7 +1,7 @@
 """``hydra-replay FILE.mcap --checkpoint X``: every recorded plan planned again with another
 checkpoint or planner setting, and where the chosen paths diverge.
 
-Each plan of a ``hydra-server --record`` file carries its input (:mod:`hydra_server.serving.plan_input`):
+Each plan of a ``hydra-server --record`` file carries its input (:mod:`.plan_input`):
 the frames as the planner saw them, poses, last actions, the goal, the planner and its options,
 the generator state. Replay rebuilds the planner with the registry (the server's one factory),
 applies the overrides given here, plans on the same history with the same draws, and compares
@@ -43,8 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .recording import MAX_PLANS, RecordedPlan, Recording
-from .timing import percentile, sync
+from ...timing import percentile, sync
+from .reader import MAX_PLANS, RecordedPlan, Recording
 
 __all__ = ["Overrides", "replay_iter", "replay_plans", "summarise", "format_table", "main", "ReplayError"]
 
@@ -70,7 +70,7 @@ class Overrides:
     precision: str | None = None  # None = the recorded one
 
     def __post_init__(self) -> None:
-        from ..planning.registry import FOLLOWERS, PLANNERS
+        from ...planning.registry import FOLLOWERS, PLANNERS
 
         if self.planner is not None and self.planner not in PLANNERS + FOLLOWERS:
             raise ValueError(f"planner={self.planner!r} is invalid: expected one of {', '.join(PLANNERS + FOLLOWERS)}")
@@ -83,7 +83,7 @@ class Overrides:
         if self.seed is not None and not (isinstance(self.seed, int) and 0 <= self.seed < 2**63):
             raise ValueError(f"seed={self.seed!r} is invalid: expected an integer in 0..2^63-1")
         if self.precision is not None:
-            from ..model.precision import PRECISIONS
+            from ...model.precision import PRECISIONS
 
             if self.precision not in PRECISIONS:
                 raise ValueError(f"precision={self.precision!r} is invalid: expected one of {', '.join(PRECISIONS)}")
@@ -91,8 +91,8 @@ class Overrides:
 
 def _planner_for(rec: RecordedPlan, model, motion, o: Overrides):
     """(name, registry overrides, planner) for one recorded plan."""
-    from ..planning.costs import KPCWeights
-    from ..planning.registry import build_planner
+    from ...planning.costs import KPCWeights
+    from ...planning.registry import build_planner
 
     inp = rec.inputs
     name = o.planner or inp.planner
@@ -123,12 +123,12 @@ def replay_iter(recording, model, overrides: Overrides | None = None, *, device=
     replayed plan's ``PlanRecord`` (for ``--out-mcap``; None without ``records``)."""
     import torch
 
-    from ..model.precision import autocast_context, resolve_precision
-    from ..planning.motion import CodeMotionTable
-    from ..serving import wire
-    from ..serving.plan_input import capture
-    from ..serving.planners import PlannerChoice
-    from ..serving.recorder import plan_record
+    from ...model.precision import autocast_context, resolve_precision
+    from ...planning.motion import CodeMotionTable
+    from .. import wire
+    from ..planners import PlannerChoice
+    from .plan_input import capture
+    from .recorder import plan_record
 
     cfg = model.config
     overrides = overrides or Overrides()
@@ -278,7 +278,7 @@ def _shown(spec: str) -> str:
 
 
 def _weights(items: list[str] | None) -> dict | None:
-    from ..planning.costs import KPCWeights
+    from ...planning.costs import KPCWeights
 
     if not items:
         return None
@@ -346,8 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"--out-mcap {args.out_mcap}: the file exists: expected a new file (nothing is overwritten)")
     if args.out_prefix and not args.out_prefix.startswith("/"):
         return _fail(f"--out-prefix {args.out_prefix!r}: expected '' or a topic prefix starting with '/'")
-    from ..model.loading import load_model, resolve_device
-    from ..serving.recorder import write_mcap
+    from ...model.loading import load_model, resolve_device
+    from .recorder import write_mcap
 
     try:
         device = resolve_device(args.device)

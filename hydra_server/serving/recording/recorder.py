@@ -60,7 +60,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hydra_client.recording import BoundedWriter
+from hydra_client.recording.bounded_writer import BoundedWriter
 
 from . import plan_input as _input
 
@@ -346,8 +346,8 @@ def write_mcap(path: str | os.PathLike, records, *, prefix: str = "") -> int:
 
 
 class Recorder(BoundedWriter):
-    """The background writer (a :class:`hydra_client.recording.BoundedWriter`). ``submit`` never
-    blocks; ``close`` flushes and closes the file and stops live view.
+    """The background writer (a :class:`hydra_client.recording.bounded_writer.BoundedWriter`).
+    ``submit`` never blocks; ``close`` flushes and closes the file and stops live view.
 
     Args:
         directory: where the ``.mcap`` files go (created); None = no files (live view only).
