@@ -26,8 +26,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="all", choices=("val", "all"))
     args = ap.parse_args(argv)
 
+    from hydra_server.diagnostics.checkpoint_health import load_health_data
     from hydra_server.model.checkpoint import load_checkpoint
-    from hydra_server.benchmarking.health import load_health_data
     from hydra_server.model.loading import checkpoint_path
 
     model = load_checkpoint(checkpoint_path(args.checkpoint)).eval()

@@ -1,5 +1,5 @@
 """Does a checkpoint's VAE latent hold where walls and obstacles are, as well as an area thumbnail
-with as many values? (:mod:`hydra_server.benchmarking.latent_probe`; benchmarks/results/latent_probe.md)
+with as many values? (:mod:`hydra_server.diagnostics.latent_probe`; benchmarks/results/latent_probe.md)
 
     python benchmarks/bench_latent_probe.py [--checkpoint demo] [--train-frames 1200] [--test-frames 300]
         [--raw] [--json OUT]
@@ -16,7 +16,7 @@ import argparse
 import json
 import sys
 
-from hydra_server.benchmarking.latent_probe import OCCUPIED, TARGETS, latent_probe_report
+from hydra_server.diagnostics.latent_probe import OCCUPIED, TARGETS, latent_probe_report
 from hydra_server.model.checkpoint import load_checkpoint
 from hydra_server.model.loading import checkpoint_path
 

@@ -32,7 +32,7 @@ import time
 import cv2
 import numpy as np
 
-from hydra_server.benchmarking.latent_probe import expert_routes, pick_poses, psnr, render_frames, thumbnail
+from hydra_server.diagnostics.latent_probe import expert_routes, pick_poses, psnr, render_frames, thumbnail
 from hydra_sim.scene import Scenario, Texture
 import hydra_sim.world as world_mod
 from hydra_sim.world import LABEL_MIXED, LABEL_OBSTACLE

@@ -17,7 +17,7 @@ out="$state/milestones/step_$step"
 mkdir -p "$out"
 cp "$ckpt" "$out/checkpoint.safetensors"  # the run goes on writing its own file
 "$quiet" hydra-model-info --health "$out/checkpoint.safetensors" --data "$state/data" --split val --json > "$out/health.json"
-python -c "import json, sys; from hydra_server.benchmarking.model_info import _health_table as t; d = json.load(open(sys.argv[1])); print(t(d, d['release_gate_failures']))" "$out/health.json" > "$out/health.txt"
+python -c "import json, sys; from hydra_server.diagnostics.cli import _health_table as t; d = json.load(open(sys.argv[1])); print(t(d, d['release_gate_failures']))" "$out/health.json" > "$out/health.txt"
 "$quiet" python "$root/benchmarks/eval_table.py" --checkpoint "$out/checkpoint.safetensors" --trials 10 --seed 500 \
     --max-time 60 --charge-latency 0.9 --executor actions --rows dlp:unobstructed dlp:obstructed dlp:corner \
     --out "$out/eval"

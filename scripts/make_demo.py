@@ -7,7 +7,7 @@ nothing: ``hydra-sim record ... && hydra-train ... && python scripts/make_demo.p
 
     python scripts/make_demo.py --checkpoint run.safetensors --data DATA_DIR [--eval eval_results/table.md]
 
-It refuses a checkpoint that misses a release gate (``hydra_server.benchmarking.health.RELEASE_GATES``:
+It refuses a checkpoint that misses a release gate (``hydra_server.diagnostics.checkpoint_health.RELEASE_GATES``:
 a VAE at least as good as an area thumbnail with as many values, in PSNR and in a linear probe of
 where walls and obstacles are; image-code usage and spread, image anchoring, the collision signal
 at obstacles), measured on the validation split of DATA_DIR (or ``--health-data``) and on
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
 
     from hydra_server.model.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 
-    from hydra_server.benchmarking.model_info import health
+    from hydra_server.diagnostics.cli import health
 
     meta = read_checkpoint_metadata(args.checkpoint)
     if meta.get("trained") != "true":

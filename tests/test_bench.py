@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from hydra_server.benchmarking import flops as F  # noqa: E402
-from hydra_server.benchmarking.probe import ModelProbe, dlp_stages  # noqa: E402
+from hydra_server.benchmarking.call_timing import ModelProbe, dlp_stages  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -4,7 +4,7 @@ import re
 
 import pytest
 
-from hydra_server.model import info
+from hydra_server.model import parameter_counts
 from hydra_server.model.config import HydraConfig, VAEConfig, get_preset, parse_overrides, preset_names
 
 
@@ -22,7 +22,7 @@ def test_paper_preset_has_the_table_values():
 
 
 def test_paper_parameter_count_matches_the_paper():
-    d = info.describe(get_preset("paper"))
+    d = parameter_counts.describe(get_preset("paper"))
     assert abs(d["trainable_parameters"] - 143.29e6) / 143.29e6 < 0.02
     assert d["trainable_parameters"] == sum(d["components"].values())
     # The frozen VAE is reported but excluded.
@@ -30,11 +30,11 @@ def test_paper_parameter_count_matches_the_paper():
 
 
 def test_small_preset_is_small():
-    assert info.describe(get_preset("small"))["trainable_parameters"] <= 10e6
+    assert parameter_counts.describe(get_preset("small"))["trainable_parameters"] <= 10e6
 
 
 def test_model_info_cli_json(capsys):
-    from hydra_server.benchmarking.model_info import main
+    from hydra_server.diagnostics.cli import main
 
     assert main(["--preset", "tiny", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

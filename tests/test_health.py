@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from hydra_server.benchmarking.health import (RELEASE_GATES, code_variances, displacement_errors, gate_failures,
+from hydra_server.diagnostics.checkpoint_health import (RELEASE_GATES, code_variances, displacement_errors, gate_failures,
                                               gate_values, mean_pairwise_cosine, thumbnail_psnr, usage_perplexity,
                                               vae_psnr)
 
@@ -104,7 +104,7 @@ def test_the_vae_gates_compare_with_the_thumbnail_measured_beside_it():
 
 
 def test_thumbnail_psnr_is_the_area_thumbnail_upsampled_back():
-    from hydra_server.benchmarking.latent_probe import psnr, thumbnail
+    from hydra_server.diagnostics.latent_probe import psnr, thumbnail
 
     frames = torch.randint(0, 256, (3, 3, 64, 64), generator=torch.Generator().manual_seed(0)).float() / 255
     uint8 = (frames.permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
@@ -128,7 +128,7 @@ def tiny_checkpoint(tmp_path_factory):
 
 
 def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, capsys):
-    from hydra_server.benchmarking.model_info import main
+    from hydra_server.diagnostics.cli import main
 
     path, data = tiny_checkpoint
     assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "6",
@@ -157,7 +157,7 @@ def test_health_cli_reports_every_measure_and_the_missed_gates(tiny_checkpoint, 
 
 def test_health_cli_runs_the_latent_probe_with_the_simulator(tiny_checkpoint, capsys):
     pytest.importorskip("pybullet")
-    from hydra_server.benchmarking.model_info import main
+    from hydra_server.diagnostics.cli import main
 
     path, data = tiny_checkpoint
     assert main(["--health", str(path), "--data", str(data), "--split", "all", "--windows", "2",
@@ -167,13 +167,13 @@ def test_health_cli_runs_the_latent_probe_with_the_simulator(tiny_checkpoint, ca
     assert p["train_frames"] == 24 and p["test_frames"] == 12 and p["gated"] == {"target": "solid", "score": "r2"}
     assert all(math.isfinite(r["solid"]["r2"]) for r in p["rows"])
     assert not any(m.startswith("latent_probe_r2=None") for m in d["release_gate_failures"])
-    from hydra_server.benchmarking.model_info import _health_table
+    from hydra_server.diagnostics.cli import _health_table
 
     assert "cell solid probe R^2 / AUC" in _health_table(d, d["release_gate_failures"])
 
 
 def test_health_cli_errors_name_the_problem(tiny_checkpoint, tmp_path, capsys):
-    from hydra_server.benchmarking.model_info import main
+    from hydra_server.diagnostics.cli import main
 
     path, _ = tiny_checkpoint
     (tmp_path / "empty").mkdir()
@@ -186,7 +186,7 @@ def test_health_cli_errors_name_the_problem(tiny_checkpoint, tmp_path, capsys):
 
 def test_obstacle_probe_on_the_simulator(tiny_model):
     pytest.importorskip("pybullet")
-    from hydra_sim.probes import SPEED, collision_signal, obstacle_approaches, probe_report
+    from hydra_server.diagnostics.obstacle_probes import SPEED, collision_signal, obstacle_approaches, probe_report
 
     (a,) = obstacle_approaches(1, context_length=tiny_model.config.context_length,
                                image_size=tiny_model.config.image_size)
@@ -220,7 +220,7 @@ def test_obstacle_probe_on_the_simulator(tiny_model):
 
 def test_collision_runs_end_in_contact_and_score_every_step(tiny_model):
     pytest.importorskip("pybullet")
-    from hydra_sim.probes import collision_run_report, collision_runs, run_signals
+    from hydra_server.diagnostics.obstacle_probes import collision_run_report, collision_runs, run_signals
 
     (run,) = collision_runs(1, image_size=tiny_model.config.image_size)
     T = len(run.images)
@@ -238,7 +238,7 @@ def test_collision_runs_end_in_contact_and_score_every_step(tiny_model):
     assert r["runs"] == 1 and r["fires"] == 1 and len(r["per_run"][0]["c_vq"]) == T
     # A rise within DLP's normalisation floor above the expert median does not count, however
     # far it is above a noise-level 95th percentile.
-    from hydra_sim.probes import rise_thresholds
+    from hydra_server.diagnostics.obstacle_probes import rise_thresholds
 
     e = {"c_vq_p95": 1e-4, "c_vq_median": 9e-5, "c_ent_p95": 6.23771, "c_ent_median": 6.23770}
     level = rise_thresholds(tiny_model, e)
@@ -268,8 +268,8 @@ def test_make_demo_refuses_a_checkpoint_below_the_gates(tiny_checkpoint, tmp_pat
 def test_batched_prior_measures_match_the_planners_prior(tiny_checkpoint):
     # The report decodes the prior for a batch of windows at once; a planner's PlanningContext
     # decodes it for one history. Both must give the same plan, with real and with grey frames.
+    from hydra_server.diagnostics.checkpoint_health import displacement_errors, health_report, load_health_data
     from hydra_server.model.checkpoint import load_checkpoint
-    from hydra_server.benchmarking.health import displacement_errors, health_report, load_health_data
     from hydra_server.planning import History
     from hydra_server.planning.context import PlanningContext
 
@@ -293,7 +293,7 @@ def test_batched_prior_measures_match_the_planners_prior(tiny_checkpoint):
 
 
 def test_code_agreement_counts_matches_against_chance():
-    from hydra_server.benchmarking.health import code_agreement
+    from hydra_server.diagnostics.checkpoint_health import code_agreement
 
     truth = torch.tensor([0, 1, 2, 3] * 4)
     assert code_agreement(truth, truth, 8) == pytest.approx((1.0, 0.25))
@@ -302,7 +302,7 @@ def test_code_agreement_counts_matches_against_chance():
 
 
 def test_ground_truth_image_codes_of_both_codebook_forms(tiny_config):
-    from hydra_server.benchmarking.health import ground_truth_image_codes
+    from hydra_server.diagnostics.checkpoint_health import ground_truth_image_codes
     from hydra_server.model.hydra import HydraModel
 
     torch.manual_seed(0)

@@ -1,4 +1,4 @@
-"""The latent probe (hydra_server.benchmarking.latent_probe): the ridge probe and its scores on
+"""The latent probe (hydra_server.diagnostics.latent_probe): the ridge probe and its scores on
 cases with a known answer, the occupancy targets and the thumbnail's size, and one small run on
 simulated frames."""
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hydra_server.benchmarking.latent_probe import (balanced_accuracy, cell_occupancy, fit_ridge,
+from hydra_server.diagnostics.latent_probe import (balanced_accuracy, cell_occupancy, fit_ridge,
                                                     r2_score, roc_auc, thumbnail_side, thumbnail_values)
 
 
@@ -78,7 +78,7 @@ def test_cell_occupancy_counts_single_label_pixels():
 
 def test_a_small_probe_on_simulated_frames():
     pytest.importorskip("pybullet")
-    from hydra_server.benchmarking.latent_probe import TARGETS, latent_probe_report
+    from hydra_server.diagnostics.latent_probe import TARGETS, latent_probe_report
     from hydra_server.model.config import get_preset
     from hydra_server.model.hydra import HydraModel
     import torch

@@ -54,8 +54,8 @@ def _log(progress, msg: str) -> None:
 # --- sections ------------------------------------------------------------------------------------
 
 def _stages(model, planner, history, goal, dev, repeats: int, warmup: int, seed: int) -> dict:
-    """Median stage times over ``repeats`` probed plans (see :mod:`.probe`)."""
-    from .probe import ModelProbe, dlp_stages
+    """Median stage times over ``repeats`` probed plans (see :mod:`.call_timing`)."""
+    from .call_timing import ModelProbe, dlp_stages
 
     gen = torch.Generator().manual_seed(seed)
     runs = []
@@ -85,7 +85,7 @@ def _count_plan(model, planner, history, goal, seed: int) -> dict:
     stock FlopCounterMode's total of the same plan (which misses CPU attention)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from .probe import ModelProbe, dlp_stages
+    from .call_timing import ModelProbe, dlp_stages
 
     with ModelProbe(model, count_flops=True) as probe:
         t0 = time.perf_counter()

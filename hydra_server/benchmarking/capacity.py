@@ -262,7 +262,7 @@ def plan_passes(config, *, iterations: int = 3, candidates: int = 18, horizon: i
     roofline) and byte estimates (module docstring). ``vae``: :func:`_vae_trace`'s tuple, to skip
     tracing again. ``flow_decode``: the winner is flow-decoded (DLPConfig ``execute="flow"``; the
     default executes it as scored, and the pass is there with count 0)."""
-    from ..model.info import describe
+    from ..model.parameter_counts import describe
     from .flops import dlp_plan_flops, pointwise_flow_flops
 
     h = min(horizon or config.horizon, config.horizon)

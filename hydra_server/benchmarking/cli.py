@@ -6,7 +6,7 @@ one device, with the planners the server builds (:mod:`.workloads`). Sections:
 1. **planners**: p50/p95 plan time of DLP, CEM (NWM) and MPPI (VertiFormer) at the same N x B x h
    (Table global_planning: 3 x 18 x 12), and DLP's speed-ups over them.
 2. **stages**: DLP's plan split into VAE encode, history encode, prior decode, each search
-   iteration and the winner's flow decode (:mod:`.probe`).
+   iteration and the winner's flow decode (:mod:`.call_timing`).
 3. **sweep**: DLP plan time against B, N and h, one factor at a time, with a line per factor.
 4. **roofline**: one plan's matmul FLOPs, analytic and counted, over the measured matmul rate
    (:mod:`.flops`).

@@ -11,7 +11,7 @@ on would touch it within ``hit_within`` seconds; its last K observations are the
   the obstacle; at every step the model imagines the straight future from the frames so far, and
   the run's signal fires when C_vq or C_ent over the last second before contact exceeds its 95th
   percentile on the expert's own futures
-  (:func:`hydra_server.benchmarking.health.health_report`), by at least what DLP's cost
+  (:func:`.checkpoint_health.health_report`), by at least what DLP's cost
   normalisation can see;
 - vision sensitivity: how far the prior's plan end moves when the frames turn uniform grey, and
   how far the prior turns away (its end's lateral offset) beside the expert's A* route at the same
@@ -59,12 +59,12 @@ def obstacle_approaches(n: int, *, seed: int = 9000, context_length: int = 8, im
     if family not in ("obstructed", "unobstructed"):
         raise ValueError(f"family={family!r} is invalid: expected 'obstructed' or 'unobstructed'")
     free = family == "unobstructed"
-    from hydra_server.model.geometry import to_frame
-    from hydra_server.planning import History
+    from hydra_sim.expert import ExpertParams, plan_path
+    from hydra_sim.scene import ROBOT_RADIUS, generate_scenario
+    from hydra_sim.world import SimWorld
 
-    from .expert import ExpertParams, plan_path
-    from .scene import ROBOT_RADIUS, generate_scenario
-    from .world import SimWorld
+    from ..model.geometry import to_frame
+    from ..planning import History
 
     out: list[ObstacleApproach] = []
     for s in range(seed, seed + max_seeds):
@@ -123,8 +123,8 @@ def collision_signal(model, history, *, mask_images: bool = False) -> dict[str, 
     """Mean C_vq and C_ent over the horizon of the teacher-forced futures straight / left / right;
     ``mask_images``: with every history frame replaced by the image mask embedding (what the signal
     is without the camera)."""
-    from hydra_server.planning.costs import visual_entropy, visual_quantisation_error
-    from hydra_server.planning.types import pixels
+    from ..planning.costs import visual_entropy, visual_quantisation_error
+    from ..planning.types import pixels
 
     H, K = model.config.horizon, model.config.context_length
     lat = model.encode_images(pixels(history.images, "cpu")[None])  # (1, K, C, h, w)
@@ -143,8 +143,8 @@ def collision_signal(model, history, *, mask_images: bool = False) -> dict[str, 
 def probe_report(model, n: int = 10, *, seed: int = 9000, control_seed: int = 9500, vq_ratio: float = 1.2,
                  ent_margin: float = 0.05) -> dict:
     """The probes above over ``n`` scenes: per scene and summarised."""
-    from hydra_server.planning import History
-    from hydra_server.planning.context import PlanningContext
+    from ..planning import History
+    from ..planning.context import PlanningContext
 
     c = model.config
 
@@ -209,8 +209,8 @@ def collision_runs(n: int, *, seed: int = 9100, image_size: int = 64, max_second
     """``n`` recorded runs of obstructed scenes (seeds from ``seed``), driven straight on at SPEED
     from the start pose until the robot touches the obstacle (runs that reach nothing within
     ``max_seconds`` are skipped)."""
-    from .scene import generate_scenario
-    from .world import SimWorld
+    from hydra_sim.scene import generate_scenario
+    from hydra_sim.world import SimWorld
 
     out: list[CollisionRun] = []
     for s in range(seed, seed + max_seeds):
@@ -242,9 +242,9 @@ def collision_runs(n: int, *, seed: int = 9100, image_size: int = 64, max_second
 def run_signals(model, run: CollisionRun) -> dict[str, torch.Tensor]:
     """C_vq and C_ent (T,) at every step t of a run: the horizon mean over the teacher-forced future
     "straight on" imagined from the K frames up to t (earlier steps padded with the first, at rest)."""
-    from hydra_server.model.geometry import to_frame
-    from hydra_server.planning.costs import visual_entropy, visual_quantisation_error
-    from hydra_server.planning.types import pixels
+    from ..model.geometry import to_frame
+    from ..planning.costs import visual_entropy, visual_quantisation_error
+    from ..planning.types import pixels
 
     c = model.config
     K, H = c.context_length, c.horizon
@@ -269,7 +269,7 @@ def rise_thresholds(model, expert: dict[str, float]) -> dict[str, float]:
     """The level a run's C_vq / C_ent must pass: the expert futures' 95th percentile, and at least
     their median plus the smallest spread DLP's normalisation acts on (its floor, per step of the
     discounted horizon sum): a rise below that floor is noise to the planner."""
-    from hydra_server.planning.costs import NORMALISE_FLOORS, KPCWeights, discount
+    from ..planning.costs import NORMALISE_FLOORS, KPCWeights, discount
 
     per_step = float(discount(KPCWeights().gamma, model.config.horizon).sum())
     return {k: max(expert[f"{k}_p95"], expert[f"{k}_median"] + NORMALISE_FLOORS[k.removeprefix("c_")] / per_step)

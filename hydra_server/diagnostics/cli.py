@@ -1,8 +1,9 @@
 """``hydra-model-info``: a preset's architecture and per-component parameter counts, or, with
-``--health CHECKPOINT --data DIR``, a trained checkpoint's health (:mod:`.health`).
+``--health CHECKPOINT --data DIR``, a trained checkpoint's health (:mod:`.checkpoint_health`).
 
-The description is :func:`hydra_server.model.info.describe`; the health report runs planners and
-the training objective, so the command lives here, in the layer that may import them all.
+The description is :func:`hydra_server.model.parameter_counts.describe`; the health report runs
+planners, the training objective and the simulator, so the command lives here, in diagnostics,
+the layer that may import them all.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import sys
 import torch
 
 from ..model.config import get_preset, preset_names
-from ..model.info import _table, describe
+from ..model.parameter_counts import _table, describe
 
 __all__ = ["health", "main"]
 
@@ -74,14 +75,14 @@ def _health_table(d: dict, failures: list[str]) -> str:
 def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int = 64, dlp_windows: int = 8,
            sim_scenes: int = 10, probe_frames: tuple[int, int] = (512, 192), seed: int = 0,
            latent_store: str | None = None) -> dict:
-    """:func:`~.health.health_report` of a checkpoint file (or ``demo``) on the trajectories in
-    ``data``, plus ``sim_scenes`` obstacle probes (:mod:`hydra_sim.probes`) and the latent probe
+    """:func:`~.checkpoint_health.health_report` of a checkpoint file (or ``demo``) on the trajectories in
+    ``data``, plus ``sim_scenes`` obstacle probes (:mod:`.obstacle_probes`) and the latent probe
     on ``probe_frames`` (training, held-out) simulated frames (:mod:`.latent_probe`), when the
     simulator is installed and ``sim_scenes`` > 0, as a JSON-serialisable dict with its
     release-gate failures."""
     from ..model.checkpoint import load_checkpoint
     from ..model.loading import checkpoint_path
-    from .health import gate_failures, gate_values, health_report, load_health_data
+    from .checkpoint_health import gate_failures, gate_values, health_report, load_health_data
 
     path = checkpoint_path(checkpoint)
     model = load_checkpoint(path, device="cpu").eval()
@@ -92,14 +93,13 @@ def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int
          "data_split": split, **report.to_dict()}
     if sim_scenes > 0:
         try:
-            from hydra_sim.probes import probe_report
+            from .obstacle_probes import probe_report
         except ImportError as e:  # the simulator is an optional extra
             d["obstacle_probe"] = d["collision_runs"] = d["latent_probe"] = None
             print(f"hydra-model-info: obstacle probes skipped ({e}); pip install 'hydra-nav[sim]'", file=sys.stderr)
         else:
-            from hydra_sim.probes import collision_run_report
-
             from .latent_probe import latent_probe_report
+            from .obstacle_probes import collision_run_report
 
             d["obstacle_probe"] = probe_report(model, sim_scenes)
             # PSNR off: the gated one is on the held-out demonstrations above

@@ -43,8 +43,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .flops import counting
 from ..timing import sync
+from .flops import counting
 
 __all__ = ["Call", "ModelProbe", "dlp_stages", "PROBED_METHODS"]
 
@@ -153,7 +153,7 @@ def dlp_stages(calls: list[Call], t_start: float, t_end: float, iterations: int)
         raise RuntimeError(f"DLP call pattern changed: expected {iterations} or {2 * iterations} intent_queries "
                            f"calls (prior + one per iteration after the first [+ one per iteration]) and the "
                            f"prior's rollout, got {len(queries)} and {len(rollouts)}; update "
-                           f"hydra_server.benchmarking.probe.dlp_stages")
+                           f"hydra_server.benchmarking.call_timing.dlp_stages")
     queries = [queries[0]] + queries[per_iter::per_iter]  # the prior's, then each iteration's first
     prior_end = rollouts[0].t1
     if flows:

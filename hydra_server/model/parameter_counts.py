@@ -5,7 +5,7 @@ Trainable parameters exclude the frozen VAE and the EMA codebooks (running means
 gradients); both are listed separately.
 
 The command itself also reports a trained checkpoint's health, which runs planners and the
-training objective, so it lives above this layer, in benchmarking (docs/DESIGN.md, Layout).
+training objective, so it lives above this layer, in diagnostics (docs/DESIGN.md, Layout).
 """
 
 from __future__ import annotations

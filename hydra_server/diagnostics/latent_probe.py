@@ -35,7 +35,7 @@ Frames. Two sources, each rendered at the VAE's image size (64 px for ``small``;
 and through JPEG q95, as ``hydra-sim record`` writes demonstrations: the expert's routes of ``training``-family episodes
 (:func:`expert_routes`, the recorder's own seeds and retries) and straight drives at the obstacle
 of ``obstructed`` scenes until contact (:func:`approach_routes`, the protocol of
-:func:`hydra_sim.probes.collision_runs`), the poses where the collision signal must fire. Half the
+:func:`.obstacle_probes.collision_runs`), the poses where the collision signal must fire. Half the
 frames come from each, taken evenly over all poses (:func:`pick_poses`). The probe is fitted on
 frames of training scenes (:data:`TRAIN_SEEDS`: the demo's own demonstrations, seed 1000) and
 scored on frames of other scenes (:data:`TEST_SEEDS`: the health report's held-out
@@ -56,7 +56,7 @@ credits position (walls above the horizon, floor below: the cell prior alone sco
 near 0.9 on ``solid``), which both representations get for free.
 
 ``benchmarks/bench_latent_probe.py`` prints the table; the health report runs a small one for its
-release gates (:mod:`.health`).
+release gates (:mod:`.checkpoint_health`).
 """
 
 from __future__ import annotations
@@ -134,9 +134,9 @@ def expert_routes(episodes: int, seed: int, family: str = "training", max_attemp
 def approach_routes(runs: int, seed: int, *, max_seconds: float = 15.0, max_seeds: int = 200):
     """[(scenario, world poses (T, 3))] of ``runs`` obstructed scenes (seeds from ``seed``) driven
     straight on at the probes' SPEED from the start pose until the robot touches something, as
-    :func:`hydra_sim.probes.collision_runs` drives them (scenes reaching nothing within
+    :func:`.obstacle_probes.collision_runs` drives them (scenes reaching nothing within
     ``max_seconds`` are skipped), without rendering."""
-    from hydra_sim.probes import SPEED
+    from .obstacle_probes import SPEED
     from hydra_sim.scene import generate_scenario
     from hydra_sim.world import SimWorld
 

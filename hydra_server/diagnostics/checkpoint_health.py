@@ -20,13 +20,13 @@ runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pas
 - image intent offset: |E z|^2 / E|z|^2 of the raw image intents (near 1: one shared direction,
   so unit codes collapse onto it unless the quantiser centres them).
 
-With the simulator, ``hydra-model-info --health`` adds the obstacle probes (:mod:`hydra_sim.probes`)
+With the simulator, ``hydra-model-info --health`` adds the obstacle probes (:mod:`.obstacle_probes`)
 and the latent probe (:mod:`.latent_probe`: how well a linear read-out of the latent, and of that
 thumbnail, gives each latent cell's occupancy by walls and obstacles on held-out scenes).
 
-It runs planners and the training objective, so it sits in ``benchmarking``, the layer that may
+It runs planners and the training objective, so it sits in ``diagnostics``, the layer that may
 import ``model``, ``planning`` and ``training`` (docs/DESIGN.md, Layout); ``hydra-model-info
---health`` (:mod:`.model_info`) prints it.
+--health`` (:mod:`.cli`) prints it.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ __all__ = ["HealthReport", "RELEASE_GATES", "vae_psnr", "thumbnail_psnr", "groun
 # the same budget gives without learning. Then at least 64 of the 512 image codes in real use and
 # entries that point in different directions (a cosine near 1 means one code in 512 disguises);
 # image anchoring that explains at least half the latent variance, so imagined futures differ from
-# the mean frame; and a collision signal (hydra_sim.probes) that fires on most simulated obstacle
+# the mean frame; and a collision signal (.obstacle_probes) that fires on most simulated obstacle
 # approaches, the paper's claim that C_vq and C_ent are what keep DLP off obstacles, both on the
 # probes and on recorded runs driven into obstacles (rising above the expert's own 95th percentile
 # before contact).
