@@ -23,10 +23,10 @@ import time
 import numpy as np
 
 from hydra_client import HydraClient
-from hydra_server.benchmarking.faultproxy import ServerThread
 from hydra_server.benchmarking.serving import synthetic_observations
 from hydra_server.model.loading import load_model
 from hydra_server.serving.worker import run_in_fresh_thread
+from hydra_server.testing.server_thread import ServerThread
 
 
 def _stats(xs: list[float]) -> dict:

@@ -35,7 +35,7 @@ def _served(directory: str, checkpoint: str, plans: int) -> tuple[int, int]:
     from hydra_client import HydraClient, observation
     from hydra_server.model.loading import load_model
     from hydra_server.serving.worker import run_in_fresh_thread
-    from hydra_server.benchmarking.faultproxy import ServerThread
+    from hydra_server.testing.server_thread import ServerThread
 
     loaded = run_in_fresh_thread(load_model, checkpoint, "cpu")
     cfg = loaded.model.config

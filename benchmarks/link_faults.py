@@ -2,7 +2,7 @@
 
     python benchmarks/link_faults.py [--preset tiny] [--threads 1] [--json FILE]
 
-Each fault runs once, in a fresh session (hydra_server/benchmarking/faultproxy.py: TCP proxy, Drive reorder proxy,
+Each fault runs once, in a fresh session (hydra_server/testing/: TCP proxy, Drive reorder proxy,
 simulated robot at 40 Hz with observations at 4 Hz, deadman 1 m/s^2, 2 rad/s^2, link timeout
 0.5 s): drive until plans flow, inject the fault, hold it until the command is zero (or a fixed
 time for faults that should not stop the robot), clear it, wait for the robot to move again.
@@ -29,10 +29,11 @@ import numpy as np
 import torch
 
 from hydra_client import Deadman, HydraClient  # noqa: E402
-from hydra_server.benchmarking.faultproxy import (  # noqa: E402
-    FaultProxy, ReorderProxy, ReplyTap, Robot, ServerThread, wait_until)
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
+from hydra_server.testing.fault_proxy import FaultProxy, ReorderProxy  # noqa: E402
+from hydra_server.testing.robot_loop import ReplyTap, Robot, wait_until  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 LINK_TIMEOUT = 0.5
 KEEPALIVE = [("grpc.keepalive_time_ms", 1000), ("grpc.http2.ping_timeout_ms", 1000)]

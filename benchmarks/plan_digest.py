@@ -14,8 +14,8 @@ import torch
 
 from hydra_client import HydraClient, observation
 from hydra_client.planners import FOLLOW_MODES, PLANNERS
-from hydra_server.benchmarking.faultproxy import ServerThread
 from hydra_server.model.loading import load_model
+from hydra_server.testing.server_thread import ServerThread
 
 
 def digest(*arrays) -> str:

@@ -18,7 +18,7 @@ import time
 from hydra_client import HydraClient, observation
 from hydra_server.model.loading import load_model
 from hydra_server.serving.worker import run_in_fresh_thread
-from hydra_server.benchmarking.faultproxy import ServerThread
+from hydra_server.testing.server_thread import ServerThread
 from hydra_server.training.gnm import find_trajectories, load_image, load_trajectory
 
 

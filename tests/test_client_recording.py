@@ -25,7 +25,7 @@ from hydra_client.recording import session_recorder as recording_mod  # noqa: E4
 from hydra_client.recording import CHANNELS  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 RATE = 50.0  # control loop, Hz

@@ -23,7 +23,7 @@ from hydra_client import Deadman, HydraClient, HydraError, ensemble, observation
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
 # A real server on its own event loop thread.
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0  # generous deadlines: CI CPUs are slow, the tiny model is not the point here
 

@@ -15,10 +15,10 @@ from bagfactory import write_bag  # noqa: E402
 from safetensors import safe_open  # noqa: E402
 
 from hydra_client import HydraClient, observation  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
-from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.checkpoint import read_checkpoint_metadata  # noqa: E402
+from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.loading import load_model  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 from hydra_server.training import cli as train_cli, data_cli  # noqa: E402
 from hydra_server.training.bags import convert_bags  # noqa: E402
 from hydra_server.training.gnm import load_trajectories  # noqa: E402

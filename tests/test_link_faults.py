@@ -1,8 +1,8 @@
 """Link faults between a real DriveSession and a real hydra-server (tiny model), on loopback.
 
-The faults are injected by hydra_server/benchmarking/faultproxy.py: a TCP proxy (stall, drop, delay, refuse) and a
-gRPC-level Drive proxy that swaps reply pairs (reorder). A simulated robot (faultproxy.Robot)
-drives at 40 Hz with observations at 4 Hz; faultproxy.ReplyTap records each reply's arrival and
+The faults are injected by hydra_server/testing/fault_proxy.py: a TCP proxy (stall, drop, delay, refuse) and a
+gRPC-level Drive proxy that swaps reply pairs (reorder). A simulated robot (robot_loop.Robot)
+drives at 40 Hz with observations at 4 Hz; robot_loop.ReplyTap records each reply's arrival and
 what the session did with it, and the robot records every chunk the blender held at a command, so
 "never executed" is checked directly: a plan that is never in the blender never moves the robot.
 
@@ -22,10 +22,11 @@ pytest.importorskip("hydra_server.serving.server", reason="hydra_server.serving.
 import torch  # noqa: E402
 
 from hydra_client import Deadman, HydraClient  # noqa: E402
-from hydra_server.benchmarking.faultproxy import (  # noqa: E402
-    FaultProxy, ReorderProxy, ReplyTap, Robot, ServerThread, wait_until)
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
+from hydra_server.testing.fault_proxy import FaultProxy, ReorderProxy  # noqa: E402
+from hydra_server.testing.robot_loop import ReplyTap, Robot, wait_until  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 WAIT = 15.0      # upper bound of any wait for something that must happen (slow CI), seconds
 LINK_TIMEOUT = 0.5

@@ -24,7 +24,7 @@ from hydra_server.serving import cli  # noqa: E402
 from hydra_server.serving.auth import AuthError  # noqa: E402
 from hydra_server.serving.config import ServerConfig  # noqa: E402
 from hydra_server.serving.recording.recorder import Recorder  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 SCHEMAS = {"/hydra/camera": "foxglove.CompressedImage", "/hydra/robot": "foxglove.SceneUpdate",

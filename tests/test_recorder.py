@@ -28,7 +28,7 @@ from hydra_server.serving.config import ServerConfig  # noqa: E402
 from hydra_server.serving.recording import plan_input  # noqa: E402
 from hydra_server.serving.recording import recorder as recorder_mod  # noqa: E402
 from hydra_server.serving.recording.recorder import CHANNELS, PlanRecord, Recorder  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 

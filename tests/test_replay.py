@@ -28,7 +28,7 @@ from hydra_server.serving.recording import replay  # noqa: E402
 from hydra_server.serving.recording import plan_input  # noqa: E402
 from hydra_server.serving.recording.recorder import CHANNELS  # noqa: E402
 from hydra_server.serving.wire import WireError  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 TIMEOUT = 20.0
 ROOT = Path(__file__).resolve().parents[1]

@@ -21,9 +21,9 @@ pytest.importorskip("torch", reason="the server needs torch (the [server] extra)
 import torch  # noqa: E402
 
 from hydra_client import HydraClient, observation  # noqa: E402
-from hydra_server.benchmarking.faultproxy import ServerThread  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
+from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = tuple(str(ROOT / p) + "/" for p in ("hydra_server", "hydra_client"))

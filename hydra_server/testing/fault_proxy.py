@@ -18,9 +18,6 @@ with a generic handler for the Drive RPC only (bytes in, bytes out: identity ser
 forwards each stream to the real server and, while ``reorder`` is True, holds every response until
 the next one has arrived and releases the two swapped, so the client sees replies pairwise out of
 order (1 0 3 2 ...). Other RPCs are UNIMPLEMENTED through it.
-
-:class:`ServerThread` -- a real hydra-server on its own event loop thread (as in production), for
-tests and benchmarks that need one (torch and hydra_server are imported only when it is used).
 """
 from __future__ import annotations
 
@@ -29,13 +26,11 @@ import contextlib
 import socket
 import struct
 import threading
-import time
 from concurrent import futures
-from typing import Optional
 
 import grpc
 
-__all__ = ["FaultProxy", "ReorderProxy", "ServerThread", "Robot", "ReplyTap", "wait_until", "DRIVE_METHOD"]
+__all__ = ["DRIVE_METHOD", "FaultProxy", "ReorderProxy"]
 
 DRIVE_METHOD = "/hydra.v1.HydraPlanner/Drive"
 _CHUNK = 64 * 1024
@@ -211,7 +206,7 @@ class FaultProxy:
         if not self._thread.is_alive():
             self._loop.close()
 
-    def __enter__(self) -> "FaultProxy":
+    def __enter__(self) -> FaultProxy:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -250,7 +245,7 @@ class ReorderProxy:
         md = [(k, v) for k, v in context.invocation_metadata() if not k.startswith((":", "grpc-")) and k != "user-agent"]
         call = self._drive(request_iterator, metadata=md)
         context.add_callback(call.cancel)  # client gone -> upstream stream cancelled
-        held: Optional[bytes] = None
+        held: bytes | None = None
         try:
             for resp in call:
                 if held is None and self.reorder:
@@ -276,150 +271,8 @@ class ReorderProxy:
         self._server.stop(0).wait(5)
         self._channel.close()
 
-    def __enter__(self) -> "ReorderProxy":
+    def __enter__(self) -> ReorderProxy:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-class ServerThread:
-    """A real hydra-server (``create_server``) on its own event loop thread. ``stop()`` kills it
-    mid-call like a crash would (grace 0); ``port`` binds a given port (e.g. to restart on it)."""
-
-    def __init__(self, model, port: int = 0, **kwargs):
-        from hydra_server.serving.server import create_server
-
-        self.loop = asyncio.new_event_loop()
-        self.thread = threading.Thread(target=self.loop.run_forever, name="hydra-server", daemon=True)
-        self.thread.start()
-        kwargs.setdefault("reflection", False)
-        self.server, self.port = self._call(create_server(model, port=port, **kwargs))
-        self.stopped = False
-
-    def _call(self, coro, timeout: float = 60.0):
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
-
-    @property
-    def address(self) -> str:
-        return f"127.0.0.1:{self.port}"
-
-    def stop(self, grace: float = 0.0) -> None:
-        if self.stopped:
-            return
-        self.stopped = True
-        with contextlib.suppress(Exception):
-            self._call(self.server.stop(grace=grace))
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self.thread.join(10)
-
-
-def wait_until(pred, timeout: float, poll: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(poll)
-    return bool(pred())
-
-
-# --- a simulated robot and a reply tap, shared by tests/test_link_faults.py and benchmarks ----------
-class Robot:
-    """A robot control loop in a thread: ``command()`` at ``rate`` Hz, an observation every
-    ``send_every`` ticks (40 Hz / 10 = the model's 4 Hz), all on ``time.monotonic`` (the session's
-    clock). Records the commands, the stamps sent and the stamps of every chunk the blender held
-    at a command (a plan that never shows up there was never executed)."""
-
-    def __init__(self, session, size: int = 16, rate: float = 40.0, send_every: int = 10, seed: int = 1):
-        import numpy as np
-
-        self._np = np
-        self.session, self.size, self.period, self.send_every = session, size, 1.0 / rate, send_every
-        self.trace: list = []          # (t, v, w, stopping): stopping = the deadman, not a plan, gave it
-        self.sent: list = []           # observation stamps, in order
-        self.executed: set = set()     # stamps of chunks held by the blender at some command
-        self.rng = np.random.default_rng(seed)
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self.thread = threading.Thread(target=self._loop, name="robot", daemon=True)
-        self.thread.start()
-
-    def _loop(self) -> None:
-        from hydra_client import observation
-
-        i, x, cmd = 0, 0.0, (0.0, 0.0)
-        nxt = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if i % self.send_every == 0:
-                img = self.rng.integers(0, 255, (self.size, self.size, 3), dtype=self._np.uint8)
-                self.session.send_observation(observation(now, img, (x, 0.0, 0.0), cmd))
-                with self._lock:
-                    self.sent.append(now)
-            cmd = self.session.command(now)
-            stopping = self.session.deadman.stopping  # only this thread calls command()
-            held = {c.stamp for c in self.session.chunks}
-            x += cmd[0] * self.period
-            with self._lock:
-                self.trace.append((now, cmd[0], cmd[1], stopping))
-                self.executed |= held
-            i += 1
-            nxt += self.period
-            time.sleep(max(0.0, nxt - time.monotonic()))
-
-    def since(self, t: float) -> list:
-        with self._lock:
-            return [r for r in self.trace if r[0] >= t]
-
-    def first_zero_after(self, t: float) -> Optional[float]:
-        """Time of the first command at or after ``t`` from which the command stays exactly zero
-        (up to the newest record), or None."""
-        rows = self.since(t)
-        t0 = None
-        for r in rows:
-            if r[1] == 0.0 and r[2] == 0.0:
-                t0 = r[0] if t0 is None else t0
-            else:
-                t0 = None
-        return t0
-
-    def first_moving_after(self, t: float) -> Optional[float]:
-        for r in self.since(t):
-            if r[1] != 0.0 or r[2] != 0.0:
-                return r[0]
-        return None
-
-    def stop(self) -> None:
-        self._stop.set()
-        self.thread.join(5)
-
-
-class ReplyTap:
-    """Records every Drive reply a DriveSession handles: (arrival, observation_stamp, valid_until,
-    outcome), outcome one of accepted / stale / late / invalid (from the session's counters).
-    Install on a session created with ``start=False``, then call ``session.start()``."""
-
-    OUTCOMES = (("plans_accepted", "accepted"), ("plans_ignored_stale", "stale"),
-                ("plans_ignored_late", "late"), ("plans_invalid", "invalid"))
-
-    def __init__(self, session):
-        self.replies: list = []
-        self._lock = threading.Lock()
-        orig = session._on_response  # called only from the session's stream thread
-
-        def tapped(resp, conn):
-            before = session.stats()
-            out = orig(resp, conn)
-            t = session._clock()  # just after the session read its clock: late means t >= valid_until
-            after = session.stats()
-            kind = next((name for field, name in self.OUTCOMES
-                         if getattr(after, field) > getattr(before, field)), "other")
-            with self._lock:
-                self.replies.append((t, resp.plan.observation_stamp, resp.plan.valid_until, kind))
-            return out
-
-        session._on_response = tapped
-
-    def of(self, kind: str, since: float = float("-inf")) -> list:
-        with self._lock:
-            return [r for r in self.replies if r[3] == kind and r[0] >= since]
