@@ -580,7 +580,7 @@ def test_dockerfile_user_healthcheck_signal_ports():
     (health,) = df["HEALTHCHECK"]
     cmd = _exec_form(health.split("CMD", 1)[1].strip())
     module = cmd[cmd.index("-m") + 1]
-    assert module == "hydra_server.healthcheck"
+    assert module == "hydra_server.grpc_health_probe"
     path = ROOT / Path(*module.split("."))
     assert path.with_suffix(".py").is_file() or (path / "__main__.py").is_file(), f"{module} does not exist"
     assert "127.0.0.1:50051" in cmd

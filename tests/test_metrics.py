@@ -1,4 +1,4 @@
-"""Server and client metrics: what each series counts, bounded labels, and the healthcheck probe.
+"""Server and client metrics: what each series counts, bounded labels, and the gRPC health probe.
 
 Real server (tiny model) and real client; the exposition is read back as Prometheus would parse it.
 """
@@ -17,7 +17,7 @@ from prometheus_client import generate_latest  # noqa: E402
 from prometheus_client.parser import text_string_to_metric_families  # noqa: E402
 
 from hydra_client import ChunkBlender, ClientMetrics, Deadman, HydraClient, observation  # noqa: E402
-from hydra_server import healthcheck  # noqa: E402
+from hydra_server import grpc_health_probe  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.hydra import HydraModel  # noqa: E402
 from hydra_server.serving import cli  # noqa: E402
@@ -120,9 +120,9 @@ def test_robot_ids_are_validated():
 
 
 def test_healthcheck_probe(served):
-    assert healthcheck.check(f"127.0.0.1:{served.port}") == 0
-    assert healthcheck.check(f"127.0.0.1:{served.port}", service="no.such.Service") == 1
-    assert healthcheck.check("127.0.0.1:1", timeout=0.5) == 2
+    assert grpc_health_probe.check(f"127.0.0.1:{served.port}") == 0
+    assert grpc_health_probe.check(f"127.0.0.1:{served.port}", service="no.such.Service") == 1
+    assert grpc_health_probe.check("127.0.0.1:1", timeout=0.5) == 2
 
 
 # --- client ------------------------------------------------------------------------------------

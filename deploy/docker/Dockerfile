@@ -31,7 +31,7 @@ EXPOSE 50051 9100
 # The server reports SERVING only after its warm-up plan; model load can take a while, hence
 # the long start period.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \
-    CMD ["python", "-m", "hydra_server.healthcheck", "--address", "127.0.0.1:50051"]
+    CMD ["python", "-m", "hydra_server.grpc_health_probe", "--address", "127.0.0.1:50051"]
 
 # SIGTERM starts the drain (health NOT_SERVING, calls in flight get --grace seconds).
 STOPSIGNAL SIGTERM

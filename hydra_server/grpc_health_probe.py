@@ -1,5 +1,6 @@
-"""``python -m hydra_server.healthcheck``: exit 0 when a hydra-server answers SERVING on
-``grpc.health.v1`` (for Docker's HEALTHCHECK and other probes without grpc_health_probe).
+"""``python -m hydra_server.grpc_health_probe``: exit 0 when a hydra-server answers SERVING on
+``grpc.health.v1`` (Docker's HEALTHCHECK, and other probes where the grpc_health_probe binary is
+not installed).
 
 Imports only grpc and the health stubs (no torch), so a probe costs milliseconds, not seconds.
 Exit codes: 0 SERVING, 1 NOT_SERVING or unknown service, 2 unreachable or timed out.
@@ -29,7 +30,7 @@ def check(address: str, service: str = "", timeout: float = 3.0) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hydra_server.healthcheck", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m hydra_server.grpc_health_probe", description=__doc__.splitlines()[0])
     ap.add_argument("--address", default="127.0.0.1:50051", help="HOST:PORT of the server")
     ap.add_argument("--service", default="", help="service name to check ('' = the whole server)")
     ap.add_argument("--timeout", type=float, default=3.0, help="seconds")
