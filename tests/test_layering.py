@@ -1,7 +1,9 @@
 """Imports point down only (docs/DESIGN.md, Layout), inside functions too: model -> planning ->
-training / serving -> benchmarking. The simulator (hydra_sim) runs the model, so only
-benchmarking may import it. And no two modules of hydra_server, hydra_client and hydra_sim import
-each other, directly or around a circle."""
+training / serving -> diagnostics -> benchmarking, and testing (the harness) above serving. The
+simulator (hydra_sim) is driven by the model, so only diagnostics and benchmarking may import it,
+and it imports no torch. The modules at hydra_server's top (timing, the gRPC health probe) import
+no layer. And no two modules of hydra_server, hydra_client and hydra_sim import each other,
+directly or around a circle."""
 
 import ast
 from itertools import pairwise
@@ -11,10 +13,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "hydra_server"
 PACKAGES = ("hydra_server", "hydra_client", "hydra_sim")
-LAYERS = ("model", "planning", "training", "serving", "benchmarking")
+LAYERS = ("model", "planning", "training", "serving", "diagnostics", "benchmarking", "testing")
 # What each layer may import besides itself.
 ALLOWED = {"model": set(), "planning": {"model"}, "training": {"model", "planning"},
-           "serving": {"model", "planning"}, "benchmarking": {*LAYERS, "hydra_sim"}}
+           "serving": {"model", "planning"}, "diagnostics": {"model", "planning", "training", "hydra_sim"},
+           "benchmarking": {"model", "planning", "training", "serving", "diagnostics", "hydra_sim"},
+           "testing": {"model", "planning", "serving"}}
 
 
 def module_parts(path: Path, top: Path) -> list[str]:
@@ -63,11 +67,27 @@ def test_imports_point_down_only(package):
     assert not bad, "\n".join(bad)
 
 
+def test_top_level_modules_import_no_layer():
+    tops = sorted(p for p in ROOT.glob("*.py") if p.name != "__init__.py")
+    assert {p.stem for p in tops} >= {"timing", "grpc_health_probe"}
+    bad = [f"{path.relative_to(ROOT.parent)}:{line} imports {layer}"
+           for path in tops for layer, line in imported_layers(path, path.stem).items()]
+    assert not bad, "\n".join(bad)
+
+
+def test_simulator_imports_no_torch():
+    bad = [f"{path.relative_to(ROOT.parent)}:{line} imports {module}"
+           for path in sorted((ROOT.parent / "hydra_sim").rglob("*.py"))
+           for line, module, _ in imports(path, module_parts(path, ROOT.parent))
+           if module.split(".")[0] == "torch"]
+    assert not bad, "\n".join(bad)
+
+
 def test_the_check_sees_lazy_and_relative_imports(tmp_path):
     (tmp_path / "model").mkdir()
     (tmp_path / "model" / "x.py").write_text(
         "from .config import C\n\ndef f():\n    from ..training.gnm import GNMDataset\n"
-        "    from hydra_server import serving\n    import hydra_sim.probes\n")
+        "    from hydra_server import serving\n    import hydra_sim.world\n")
     (tmp_path / "model" / "__init__.py").write_text("from ..planning import History\n")
     assert imported_layers(tmp_path / "model" / "x.py", "model", tmp_path) == {
         "model": 1, "training": 4, "serving": 5, "hydra_sim": 6}
