@@ -15,34 +15,35 @@ import dataclasses
 import json
 import logging
 import os
-import re
 import uuid
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Mapping
+from typing import TYPE_CHECKING
 
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from .config import HydraConfig, VAEConfig
+from .redaction import ABSOLUTE_PATH, redact_paths
 from .vae import VAEAdapter
 
 if TYPE_CHECKING:
     from .hydra import HydraModel
 
 __all__ = [
-    "CheckpointError",
+    "ABSOLUTE_PATH",
     "FORMAT",
     "FORMAT_VERSION",
     "VAE_PREFIX",
-    "save_checkpoint",
+    "CheckpointError",
     "atomic_save_safetensors",
-    "load_checkpoint",
-    "read_checkpoint_metadata",
     "check_state_compatible",
+    "load_checkpoint",
     "looks_like_torch_save",
+    "read_checkpoint_metadata",
     "redact_paths",
-    "ABSOLUTE_PATH",
+    "save_checkpoint",
 ]
 
 log = logging.getLogger(__name__)
@@ -69,22 +70,6 @@ _SAFETENSORS_DTYPES: dict[str, torch.dtype] = {
 }
 
 
-# An absolute filesystem path of two or more components (POSIX /a/b, ~/a, Windows C:\\a\\b), not
-# preceded by a word character (so units such as m/s and ratios such as 1/2 are left alone).
-ABSOLUTE_PATH = re.compile(r"(?<![\w.~/\\])(?:~|[A-Za-z]:)?[/\\](?:[\w.\-]+[/\\])+[\w.\-]*")
-
-
-def redact_paths(text: str) -> str:
-    """``text`` with every absolute path replaced by its last component: checkpoint metadata
-    travels to every client (GetModelInfo) and must not tell them the training machine's folders
-    or user names; the file names that remain still say which run it was."""
-    def last(m: re.Match) -> str:
-        parts = [p for p in re.split(r"[/\\]", m.group(0)) if p]
-        return parts[-1] if parts else m.group(0)
-
-    return ABSOLUTE_PATH.sub(last, text)
-
-
 class CheckpointError(ValueError):
     """A checkpoint file is missing, unsafe, corrupt, or does not fit the model it describes."""
 
@@ -96,7 +81,7 @@ def _convert_hint(path: Path) -> str:
 
 # --- saving ---------------------------------------------------------------------------------
 def save_checkpoint(
-    model: "HydraModel",
+    model: HydraModel,
     path: str | os.PathLike[str],
     extra_metadata: Mapping[str, str] | None = None,
     *,
@@ -291,7 +276,7 @@ def check_state_compatible(
 
 def load_checkpoint(
     path: str | os.PathLike[str], device: str | torch.device = "cpu", strict: bool = True
-) -> "HydraModel":
+) -> HydraModel:
     """Rebuild the model a checkpoint describes and load its weights; returned in eval mode.
 
     Args:
