@@ -36,6 +36,13 @@ def record_command(dataset_json: dict) -> str:
     return shlex.join(args)
 
 
+def _placeholders(text: str, path: str, name: str) -> str:
+    """``text`` with ``path`` (absolute, as typed, or as the trainer names it: DATA/<name>,
+    RUNS/<name>) replaced by the placeholder ``name``."""
+    rooted = f"{'DATA' if name == 'DATA' else 'RUNS'}/{Path(path).resolve().name}"
+    return text.replace(rooted, name).replace(str(Path(path).resolve()), name).replace(path, name)
+
+
 def scrub_metadata(meta: dict[str, str], placeholders: dict[str, str]) -> dict[str, str]:
     """``meta`` with the given paths (absolute or as typed) replaced by their placeholders and any
     other absolute path by its last component: the demo's metadata reaches every client."""
@@ -81,18 +88,21 @@ def main(argv=None) -> int:
                          + "; ".join(report["release_gate_failures"]))
     dataset = json.loads((Path(args.data) / "dataset.json").read_text())
     record = record_command(dataset)
-    train = meta["reproduce"].replace(str(Path(args.data).resolve()), "DATA").replace(args.data, "DATA")
-    train = train.replace(str(Path(args.checkpoint).resolve()), "OUT").replace(args.checkpoint, "OUT")
+    train = _placeholders(meta["reproduce"], args.data, "DATA")
+    train = _placeholders(train, args.checkpoint, "OUT")
     # A VAE taken from another checkpoint (--vae FILE): rebuild that one first.
     vae_source = json.loads(meta.get("vae", "{}")).get("source", "")
-    if vae_source.startswith("checkpoint "):
-        vae_path = vae_source[len("checkpoint "):]
+    vae_ref = vae_source[len("checkpoint "):] if vae_source.startswith("checkpoint ") else ""
+    if vae_ref:
+        # RUNS/<name>: the trainer's name for a checkpoint it read; the demo's lie side by side.
+        vae_path = (str(Path(args.checkpoint).parent / vae_ref[len("RUNS/"):]) if vae_ref.startswith("RUNS/")
+                    else vae_ref)
         vae_meta = read_checkpoint_metadata(vae_path)
         fit = vae_meta.get("vae_fit_reproduce") or vae_meta.get("reproduce")
         if fit:
-            fit = fit.replace(str(Path(args.data).resolve()), "DATA").replace(args.data, "DATA")
+            fit = _placeholders(fit, args.data, "DATA")
             fit = re.sub(r"--out \S+", "--out VAE.safetensors", fit)
-            train = f"{fit} && {train.replace(vae_path, 'VAE.safetensors')}"
+            train = f"{fit} && {train.replace(vae_ref, 'VAE.safetensors')}"
     extra = {k: v for k, v in meta.items()
              if k not in ("format", "format_version", "model_config", "vae_config", "vae_source")}
     extra.update({
@@ -103,7 +113,7 @@ def main(argv=None) -> int:
     })
     if args.eval:
         extra["closed_loop_eval"] = Path(args.eval).read_text()
-    extra = scrub_metadata(extra, {args.data: "DATA", args.checkpoint: "OUT", vae_source[len("checkpoint "):] if vae_source.startswith("checkpoint ") else "": "VAE.safetensors"})
+    extra = scrub_metadata(extra, {args.data: "DATA", args.checkpoint: "OUT", vae_ref: "VAE.safetensors"})
     model = load_checkpoint(args.checkpoint)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     out = save_checkpoint(model, args.out, extra, dtype=torch.float16)

@@ -22,6 +22,7 @@ from hydra_server.testing.server_thread import ServerThread  # noqa: E402
 from hydra_server.training import cli as train_cli, data_cli  # noqa: E402
 from hydra_server.training.bags import convert_bags  # noqa: E402
 from hydra_server.training.gnm import load_trajectories  # noqa: E402
+from hydra_server.training.provenance import digest_of  # noqa: E402
 from hydra_server.training.synthetic import write_synthetic_gnm  # noqa: E402
 from hydra_server.training.trainer import train  # noqa: E402
 
@@ -57,11 +58,13 @@ def test_a_converted_bag_fine_tunes_a_base_checkpoint_that_then_serves(tmp_path)
     loaded = load_model(str(robot), "cpu")
     meta = loaded.metadata
     assert loaded.trained and meta["preset"] == "tiny" and meta["steps"] == "3"  # a fresh step count
-    raw = read_checkpoint_metadata(robot)  # unredacted, as the trainer wrote it
-    assert raw["init_from"] == str(base.resolve())
-    assert json.loads(raw["data"])["dirs"] == [str((tmp_path / "data").resolve())]
-    assert raw["command"].startswith("hydra-train --data ")
-    assert "--init" in raw["reproduce"] and str((tmp_path / "sim").resolve()) in raw["reproduce"]
+    raw = read_checkpoint_metadata(robot)  # unredacted, as the trainer wrote it: no path of this machine
+    assert str(tmp_path) not in "".join(raw.values())
+    assert json.loads(raw["init_from"]) == {"name": "base.safetensors", "digest": digest_of(base)}
+    (data_ref,) = json.loads(raw["data"])["dirs"]
+    assert data_ref["name"] == "data" and data_ref["trajectories"] == 1
+    assert raw["command"].startswith("hydra-train --data DATA/data ")
+    assert "--init RUNS/base.safetensors" in raw["reproduce"] and "--data DATA/sim " in raw["reproduce"]
     # Started from the base: its VAE as is (a fresh run fits its own); the model's weights moved.
     w_base, w_robot = _weights(base), _weights(robot)
     assert w_base.keys() == w_robot.keys() and any(k.startswith("vae.") for k in w_base)

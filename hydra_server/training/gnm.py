@@ -14,6 +14,7 @@ import logging
 import math
 import os
 import pickle
+import stat
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -179,8 +180,10 @@ def _read_limited(path: Path, limit: int, what: str) -> bytes:
 def load_traj_data(path: str | os.PathLike[str], max_bytes: int = MAX_PKL_BYTES) -> dict[str, Any]:
     """Read a ``traj_data.pkl`` with :class:`RestrictedUnpickler` (no code execution), without
     validating its fields (:func:`load_trajectory` does). Raises GNMError naming the file."""
-    path = Path(path)
-    data = _read_limited(path, max_bytes, "traj_data.pkl")
+    return _parse_traj_data(Path(path), _read_limited(Path(path), max_bytes, "traj_data.pkl"))
+
+
+def _parse_traj_data(path: Path, data: bytes) -> dict[str, Any]:
     try:
         obj = RestrictedUnpickler(io.BytesIO(data), source=str(path)).load()
     except UnsafePickleError as e:
@@ -239,6 +242,9 @@ class Trajectory:
     actions_source: str  # "actions.npy" or "derived"
     images: list[Path]  # N frame files
     perturbed: np.ndarray | None = None  # (N,) bool: a_t was a perturbation (perturbed.npy), or None
+    # sha256 hex of the folder as read (traj_data.pkl, actions.npy, perturbed.npy, every frame's
+    # size): names the data in a checkpoint without naming where it lay.
+    digest: str = ""
 
     @property
     def key(self) -> str:
@@ -262,7 +268,9 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
     pkl = folder / "traj_data.pkl"
     if not pkl.is_file():
         raise GNMError(f"{folder}: no traj_data.pkl (not a GNM trajectory folder)")
-    data = load_traj_data(pkl, max_pkl_bytes)
+    raw_pkl = _read_limited(pkl, max_pkl_bytes, "traj_data.pkl")
+    data = _parse_traj_data(pkl, raw_pkl)
+    digest = hashlib.sha256(raw_pkl)
     for key in ("position", "yaw"):
         if key not in data:
             raise GNMError(f"{pkl}: field {key!r} is missing (found: {', '.join(map(repr, data)) or 'nothing'})")
@@ -281,7 +289,8 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
         raise GNMError(f"{pkl}: field 'position': a trajectory needs at least 2 poses, got {n}")
 
     images = [folder / f"{i}.jpg" for i in range(n)]
-    missing = [p for p in images if not p.is_file()]
+    sizes = [_file_size(p) for p in images]
+    missing = [p for p, size in zip(images, sizes) if size < 0]
     if missing:
         raise GNMError(f"{missing[0]}: frame missing ({len(missing)} of the {n} frames 0.jpg..{n - 1}.jpg that "
                        f"traj_data.pkl's {n} poses need are absent)")
@@ -300,6 +309,9 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
                            f"got {given.shape}")
 
     perturbed = _load_perturbed(folder / "perturbed.npy", n)
+    for extra in (given, perturbed):
+        digest.update(b"-" if extra is None else extra.tobytes())
+    digest.update(np.asarray(sizes, np.int64).tobytes())
 
     k = frame_step
     if k > 1:
@@ -316,7 +328,16 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
     else:
         actions, source = derive_actions(pos, yaw, dt), "derived"
     return Trajectory(folder=folder, name=folder.name, positions=pos, yaw=yaw, actions=actions,
-                      actions_source=source, images=images, perturbed=perturbed)
+                      actions_source=source, images=images, perturbed=perturbed, digest=digest.hexdigest())
+
+
+def _file_size(path: Path) -> int:
+    """A regular file's size, or -1 when there is none (what ``is_file`` tells, with the size)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return -1
+    return st.st_size if stat.S_ISREG(st.st_mode) else -1
 
 
 def _load_perturbed(path: Path, n: int) -> np.ndarray | None:

@@ -26,6 +26,7 @@ import torch
 from ..model.checkpoint import (
     load_checkpoint,
     read_checkpoint_metadata,
+    redact_paths,
     save_checkpoint,
 )
 from ..model.config import PRESETS, HydraConfig
@@ -46,6 +47,15 @@ from .gnm import (
 )
 from .objective import build_optimizer, compute_losses, optimizer_step
 from .optimizer_state import load_optimizer_state, optimizer_path, save_optimizer_state
+from .provenance import (
+    DATA_ROOT,
+    RUNS_ROOT,
+    dataset_refs,
+    digest_of,
+    file_ref,
+    in_root,
+    portable_command,
+)
 from .vae_fit import VAEFitReport, fit_vae
 
 __all__ = [
@@ -153,14 +163,14 @@ def _given_vae(vae: Any, config: HydraConfig, device: torch.device) -> tuple[VAE
             adapter = VAEAdapter.from_folder(path, config_fallback=config.vae, image_size=config.image_size)
         except ValueError as e:
             raise TrainError(f"--vae {str(path)!r}: {e}") from None
-        return adapter, {"source": f"diffusers folder {path.resolve()}"}
+        return adapter, {"source": f"diffusers folder {in_root(path, RUNS_ROOT)}", "digest": digest_of(path)}
     if not path.exists():
         raise TrainError(f"--vae {str(path)!r}: no such file or directory")
     try:
         adapter = load_checkpoint(path).vae
     except ValueError as e:
         raise TrainError(f"--vae {str(path)!r}: {e}") from None
-    return adapter, {"source": f"checkpoint {path.resolve()}"}
+    return adapter, {"source": f"checkpoint {in_root(path, RUNS_ROOT)}", "digest": digest_of(path)}
 
 
 def _check_vae_fits(vae: VAEAdapter, config: HydraConfig, where: str) -> None:
@@ -308,6 +318,8 @@ class _Origin:
     model: HydraModel | None = None
     resumed: dict[str, str] = field(default_factory=dict)  # the resumed checkpoint's metadata
     init: dict[str, str] = field(default_factory=dict)  # the init checkpoint's metadata
+    # The resumed or init checkpoint as {"name", "digest"}, taken before this run can overwrite it.
+    ref: dict[str, str] = field(default_factory=dict)
 
     @property
     def parent(self) -> dict[str, str]:
@@ -379,8 +391,10 @@ def _load_origin(cfg: TrainConfig) -> _Origin:
     origin = _Origin(config=cfg.model_config)
     if cfg.resume is not None:
         origin.model, origin.resumed, origin.config = _start_from(cfg.resume, "--resume", origin.config)
+        origin.ref = file_ref(cfg.resume)
     if cfg.init is not None:
         origin.model, origin.init, origin.config = _start_from(cfg.init, "--init", origin.config)
+        origin.ref = file_ref(cfg.init)
     return origin
 
 
@@ -395,7 +409,7 @@ def _load_data(cfg: TrainConfig, config: HydraConfig, emit: Callable[[str], None
                          f"K + H = {config.context_length + config.horizon} frames of forward motion "
                          f"({train_set.summary()})")
     summary = {
-        "dirs": [str(d.resolve()) for d in cfg.data_dirs], "frame_step": cfg.frame_step,
+        "dirs": dataset_refs(cfg.data_dirs, trajectories), "frame_step": cfg.frame_step,
         "val_fraction": cfg.val_fraction, "split_seed": cfg.split_seed,
         "trajectories": len(trajectories), "frames": train_set.num_frames + val_set.num_frames,
         "windows": len(train_set) + len(val_set),
@@ -411,17 +425,35 @@ def _load_data(cfg: TrainConfig, config: HydraConfig, emit: Callable[[str], None
     return _Data(trajectories, train_trajs, val_trajs, train_set, val_set, summary)
 
 
+def _check_resumed_data(origin: _Origin, data: _Data, emit: Callable[[str], None]) -> None:
+    """Warn when a resumed run reads other data than its parent did: the batches it draws then
+    differ from the uninterrupted run's. Resuming reads the data named on the command line, never
+    the checkpoint's record of it (which, before digests, held paths: nothing to compare)."""
+    try:
+        parent = json.loads(origin.resumed.get("data") or "{}").get("dirs")
+    except (ValueError, AttributeError, RecursionError):
+        return
+    if not isinstance(parent, list) or not all(isinstance(d, dict) and "digest" in d for d in parent):
+        return
+    ours = data.summary["dirs"]
+    if [d["digest"] for d in parent] != [d["digest"] for d in ours]:
+        emit(f"warning: the data differs from the resumed checkpoint's ({', '.join(d.get('name', '?') for d in parent)}"
+             f" then, {', '.join(d['name'] for d in ours)} now, by digest); the run continues on the data given, "
+             f"with other batches than an uninterrupted run would draw")
+
+
 def _load_vae(cfg: TrainConfig, config: HydraConfig, origin: _Origin, data: _Data, dev: torch.device,
               emit: Callable[[str], None], progress: bool) -> _VAE:
     """The frozen VAE: the starting checkpoint's, the given one, or one fitted on the training frames."""
     torch.manual_seed(cfg.seed)
     if origin.model is not None:
-        info: dict[str, Any] = {"source": f"resumed checkpoint {cfg.resume.resolve()}" if cfg.resume is not None
-                                else f"init checkpoint {cfg.init.resolve()}"}
+        info: dict[str, Any] = {"source": f"resumed checkpoint {in_root(cfg.resume, RUNS_ROOT)}"
+                                if cfg.resume is not None else f"init checkpoint {in_root(cfg.init, RUNS_ROOT)}",
+                                "digest": origin.ref["digest"]}
         if origin.parent.get("vae"):
-            try:
-                info["parent"] = json.loads(origin.parent["vae"])
-            except json.JSONDecodeError:
+            try:  # a parent whose metadata holds absolute paths passes none on
+                info["parent"] = json.loads(redact_paths(origin.parent["vae"]))
+            except (json.JSONDecodeError, RecursionError):
                 pass
         return _VAE(origin.model.vae, info)
     if cfg.vae is not None:
@@ -643,11 +675,12 @@ def _run_metadata(run: _Run, interrupted: bool) -> dict[str, str]:
     this = _reproduce_command(cfg, run.config, run.step - run.start_step, run.batch_size, run.device, run.vae.report,
                               plan.precision, plan.schedule_epochs)
     parent = origin.resumed.get("reproduce") if cfg.resume is not None else origin.init.get("reproduce")
+    parent = portable_command(parent) if parent else parent
     prev_wall = float(origin.resumed.get("wall_time_s", "0") or 0) if cfg.resume is not None else 0.0
     train_windows = len(run.data.train_set)
     meta = {
         "trained": "true", "preset": run.config.name,
-        "command": cfg.command or f"(python API) {this}",
+        "command": portable_command(cfg.command) if cfg.command else f"(python API) {this}",
         "reproduce": f"{parent} && {this}" if parent else this,
         "seed": str(cfg.seed), "data": json.dumps(run.data.summary, sort_keys=True),
         "val_losses": json.dumps(run.val_losses, sort_keys=True),
@@ -665,9 +698,9 @@ def _run_metadata(run: _Run, interrupted: bool) -> dict[str, str]:
         "device": run.device.type, "torch": torch.__version__,
     }
     if cfg.resume is not None:
-        meta["resumed_from"] = str(cfg.resume.resolve())
+        meta["resumed_from"] = json.dumps(origin.ref, sort_keys=True)
     if cfg.init is not None:
-        meta["init_from"] = str(cfg.init.resolve())
+        meta["init_from"] = json.dumps(origin.ref, sort_keys=True)
     if run.recentred is not None:
         meta["recentred_image_codes"] = json.dumps(run.recentred, sort_keys=True)
     if interrupted:
@@ -710,6 +743,8 @@ def train(config: TrainConfig | HydraConfig | str | None, data_dirs: Any = None,
     dev = resolve_device(cfg.device)
     origin = _load_origin(cfg)
     data = _load_data(cfg, origin.config, emit)
+    if cfg.resume is not None:
+        _check_resumed_data(origin, data, emit)
     vae = _load_vae(cfg, origin.config, origin, data, dev, emit, progress)
     model_config = origin.config.replace(vae=vae.adapter.vae_config)
     batch_size = cfg.batch_size or model_config.batch_size
@@ -742,8 +777,8 @@ def _reproduce_command(cfg: TrainConfig, config: HydraConfig, steps: int, B: int
                        vae_report: VAEFitReport | None, precision: str, schedule_epochs: float | None) -> str:
     """The hydra-train command that rebuilds this run's checkpoint: its settings with ``--steps``
     the steps actually run and, for a fitted VAE, ``--vae-steps`` the steps actually fitted."""
-    parts = ["hydra-train", "--data", *[str(d.resolve()) for d in cfg.data_dirs], "--preset", config.name,
-             "--out", str(cfg.out.resolve()), "--steps", str(steps), "--seed", str(cfg.seed), "--batch-size", str(B),
+    parts = ["hydra-train", "--data", *[in_root(d, DATA_ROOT) for d in cfg.data_dirs], "--preset", config.name,
+             "--out", in_root(cfg.out, RUNS_ROOT), "--steps", str(steps), "--seed", str(cfg.seed), "--batch-size", str(B),
              "--frame-step", str(cfg.frame_step), "--device", device.type, "--lr-schedule", cfg.schedule,
              "--warmup-steps", str(cfg.warmup_steps), "--precision", precision]
     if schedule_epochs is not None:
@@ -755,15 +790,15 @@ def _reproduce_command(cfg: TrainConfig, config: HydraConfig, steps: int, B: int
     if cfg.split_seed != 0:
         parts += ["--split-seed", str(cfg.split_seed)]
     if cfg.resume is not None:
-        parts += ["--resume", str(cfg.resume.resolve())]
+        parts += ["--resume", in_root(cfg.resume, RUNS_ROOT)]
     elif cfg.init is not None:
-        parts += ["--init", str(cfg.init.resolve())]
+        parts += ["--init", in_root(cfg.init, RUNS_ROOT)]
         if cfg.recentre_image_codes:
             parts += ["--recentre-image-codes"]
     elif vae_report is not None:
         parts += ["--vae-steps", str(vae_report.steps), "--vae-batch-size", str(vae_report.batch_size)]
     elif isinstance(cfg.vae, (str, os.PathLike)):
-        parts += ["--vae", str(Path(cfg.vae).resolve())]
+        parts += ["--vae", in_root(cfg.vae, RUNS_ROOT)]
     preset = PRESETS.get(config.name)
     started = cfg.resume is not None or cfg.init is not None  # the checkpoint's config: its parent's reproduce made it
     if preset is not None and not started:
