@@ -13,7 +13,13 @@ pytest.importorskip("rosbags")
 from bagfactory import drive_cmd, write_bag  # noqa: E402
 
 from hydra_server.training import data_cli  # noqa: E402
-from hydra_server.training.bags import BagConfig, convert_bag, convert_bags  # noqa: E402
+from hydra_server.training.bags import (  # noqa: E402
+    MAX_METADATA_BYTES,
+    BagConfig,
+    BagError,
+    convert_bag,
+    convert_bags,
+)
 
 
 def _load(out):
@@ -72,7 +78,7 @@ def test_no_usable_segment_writes_nothing(tmp_path, capsys):
     assert data_cli.main(["convert-bag", str(tmp_path / "short"), "--out", str(out)]) == 0
     assert "no usable segment" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["dataset.json"]
-    assert json.loads((out / "dataset.json").read_text())["bags_without_segments"] == [str(tmp_path / "short")]
+    assert json.loads((out / "dataset.json").read_text())["bags_without_segments"] == ["short"]
 
 
 def test_missing_topic_names_it(tmp_path, capsys):
@@ -112,3 +118,81 @@ def test_the_trainer_reads_a_converted_bag(tmp_path):
     train("tiny", [tmp_path / "data"], tmp_path / "ckpt.safetensors", steps=2, vae_steps=2, progress=False,
           log=lambda m: None)
     assert (tmp_path / "ckpt.safetensors").stat().st_size > 0
+
+
+# --- hostile and careless input: one line naming the file, nothing left behind --------------------
+def _cli(capsys, *args):
+    code = data_cli.main(["convert-bag", *map(str, args)])
+    err = capsys.readouterr().err
+    return code, err
+
+
+def test_a_corrupt_metadata_yaml_is_one_line_naming_the_file_and_the_place(tmp_path, capsys):
+    write_bag(tmp_path / "b", duration=2.0)
+    (tmp_path / "b" / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  version: [5\n  x: : :\n")
+    code, err = _cli(capsys, tmp_path / "b", "--out", tmp_path / "out")
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"{tmp_path / 'b' / 'metadata.yaml'}: not valid YAML: " in err and "at line 3, column 4" in err
+    (tmp_path / "b" / "metadata.yaml").write_text("- just\n- a list\n")
+    with pytest.raises(BagError, match=r"metadata.yaml: field 'rosbag2_bagfile_information': missing"):
+        convert_bags([tmp_path / "b"], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_metadata_yaml_is_capped_before_it_is_read(tmp_path):
+    write_bag(tmp_path / "b", duration=2.0)
+    meta = tmp_path / "b" / "metadata.yaml"
+    text = meta.read_text()
+    pad = MAX_METADATA_BYTES - len(text.encode()) - 1
+    meta.write_text(text + "#" + " " * (pad - 1) + "\n")  # at the limit: read (a 2 s bag keeps no segment)
+    assert meta.stat().st_size == MAX_METADATA_BYTES
+    assert convert_bag(tmp_path / "b", tmp_path / "out")["trajectories"] == []
+    meta.write_text(text + "#" + " " * pad + "\n")
+    with pytest.raises(BagError, match=rf"metadata.yaml: {MAX_METADATA_BYTES + 1} bytes, over the "
+                                       rf"{MAX_METADATA_BYTES}-byte limit"):
+        convert_bag(tmp_path / "b", tmp_path / "out")
+
+
+def test_an_empty_bag_folder_names_its_missing_metadata(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    code, err = _cli(capsys, tmp_path / "empty", "--out", tmp_path / "out")
+    assert code == 2 and err.count("\n") == 1
+    assert f"{tmp_path / 'empty' / 'metadata.yaml'}: missing" in err
+    code, err = _cli(capsys, tmp_path / "nothing", "--out", tmp_path / "out")
+    assert code == 2 and f"{tmp_path / 'nothing'}: no such bag" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_failed_conversion_leaves_nothing_behind(tmp_path, capsys):
+    write_bag(tmp_path / "good", duration=8.0)
+    write_bag(tmp_path / "bad", duration=8.0, topics={"odom": "/wheel_odom"})
+    out = tmp_path / "new" / "out"
+    code, err = _cli(capsys, tmp_path / "good", tmp_path / "bad", "--out", out)
+    assert code == 2 and "'/odom' is missing" in err
+    assert not (tmp_path / "new").exists()  # the good bag's trajectory, out and its new parent: gone
+    # an --out that was there keeps what it held
+    out.mkdir(parents=True)
+    (out / "notes.txt").write_text("mine")
+    assert _cli(capsys, tmp_path / "good", tmp_path / "bad", "--out", out)[0] == 2
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+def test_out_on_an_existing_file_names_out(tmp_path, capsys):
+    write_bag(tmp_path / "good", duration=8.0)
+    (tmp_path / "taken").write_text("x")
+    code, err = _cli(capsys, tmp_path / "good", "--out", tmp_path / "taken")
+    assert code == 2 and err.count("\n") == 1
+    assert f"--out {tmp_path / 'taken'}: exists and is not a directory" in err
+    with pytest.raises(BagError, match=r"out '.*taken' exists and is not a directory"):
+        convert_bags([tmp_path / "good"], tmp_path / "taken")
+    assert (tmp_path / "taken").read_text() == "x"
+
+
+def test_dataset_json_names_bags_by_name_and_digest(tmp_path):
+    from hydra_server.training.provenance import digest_of
+
+    write_bag(tmp_path / "robot", "mcap", duration=8.0)
+    convert_bags([tmp_path / "robot"], tmp_path / "out")
+    text = (tmp_path / "out" / "dataset.json").read_text()
+    assert str(tmp_path) not in text
+    assert json.loads(text)["bags"][0]["bag"] == {"name": "robot", "digest": digest_of(tmp_path / "robot")}

@@ -19,7 +19,8 @@ from hydra_server.model.checkpoint import read_checkpoint_metadata  # noqa: E402
 from hydra_server.model.config import get_preset  # noqa: E402
 from hydra_server.model.loading import load_model  # noqa: E402
 from hydra_server.testing.server_thread import ServerThread  # noqa: E402
-from hydra_server.training import cli as train_cli, data_cli  # noqa: E402
+from hydra_server.training import cli as train_cli  # noqa: E402
+from hydra_server.training import data_cli
 from hydra_server.training.bags import convert_bags  # noqa: E402
 from hydra_server.training.gnm import load_trajectories  # noqa: E402
 from hydra_server.training.provenance import digest_of  # noqa: E402

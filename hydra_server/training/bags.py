@@ -20,26 +20,32 @@ yield at least one window.
 
 Images keep their native resolution (the GNM loader crops and resizes) and are written as JPEG.
 Only the images on kept ticks are decoded, in a second pass over the bag, so memory stays at the
-size of the stamps. Problems with a bag (unreadable, a topic missing or of the wrong type, an
-undecodable image) raise ValueError naming the bag and the topic.
+size of the stamps. Problems with a bag (missing, unreadable, a malformed ``metadata.yaml``, a
+topic missing or of the wrong type, an undecodable image) raise BagError, one line naming the
+file and the field or topic; a failed conversion leaves nothing behind. ``dataset.json`` names each
+bag by name and digest (training.provenance), never by its path.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 
 from .gnm_writer import write_frame, write_poses
+from .provenance import file_ref
 
-__all__ = ["BagConfig", "IMAGE_TYPES", "ODOM_TYPES", "CMD_TYPES", "convert_bag", "convert_bags"]
+__all__ = ["CMD_TYPES", "IMAGE_TYPES", "MAX_METADATA_BYTES", "ODOM_TYPES", "BagConfig", "BagError", "check_bag",
+           "convert_bag", "convert_bags"]
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ODOM_TYPES = ("nav_msgs/msg/Odometry",)
@@ -47,6 +53,21 @@ CMD_TYPES = ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
 # Raw encodings -> (channels, cv2 conversion to BGR or None when already BGR / grey).
 _ENCODINGS = {"rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "mono8": (1, None),
               "rgba8": (4, cv2.COLOR_RGBA2BGR), "bgra8": (4, cv2.COLOR_BGRA2BGR)}
+
+
+# A ROS 2 metadata.yaml lists a bag's topics and files: kilobytes for a robot's recording. A
+# bigger one is no bag's, and is refused before it is read.
+MAX_METADATA_BYTES = 4 * 1024 * 1024
+_NEEDS_ROSBAGS = "reading bags needs the rosbags library: pip install 'hydra-nav[data]'"
+
+
+class BagError(ValueError):
+    """A bag is missing, unreadable or malformed, or lacks what a conversion needs (the message
+    names the file and the field or topic)."""
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split()) or type(error).__name__
 
 
 @dataclass(frozen=True)
@@ -107,16 +128,16 @@ def _decode(msg: Any, msgtype: str, where: str) -> np.ndarray:
     if msgtype.endswith("CompressedImage"):
         img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
         if img is None:
-            raise ValueError(f"{where}: cannot decode CompressedImage (format {msg.format!r})")
+            raise BagError(f"{where}: cannot decode CompressedImage (format {msg.format!r})")
         return img
     if msg.encoding not in _ENCODINGS:
-        raise ValueError(f"{where}: image encoding {msg.encoding!r} is not supported "
+        raise BagError(f"{where}: image encoding {msg.encoding!r} is not supported "
                          f"(expected one of {', '.join(_ENCODINGS)})")
     channels, conversion = _ENCODINGS[msg.encoding]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     data = np.frombuffer(bytes(msg.data), np.uint8)
     if step < w * channels or len(data) < h * step:
-        raise ValueError(f"{where}: image data is {len(data)} bytes, too short for {h}x{w} {msg.encoding} "
+        raise BagError(f"{where}: image data is {len(data)} bytes, too short for {h}x{w} {msg.encoding} "
                          f"with step {step}")
     # Rows may be padded to ``step`` bytes.
     img = data[:h * step].reshape(h, step)[:, :w * channels].reshape(h, w, channels)
@@ -125,17 +146,50 @@ def _decode(msg: Any, msgtype: str, where: str) -> np.ndarray:
     return np.ascontiguousarray(img if channels > 1 else img[:, :, 0])
 
 
+def check_bag(bag: str | os.PathLike[str]) -> None:
+    """Raise BagError, naming the file, when ``bag`` is no bag a reader could open: missing, or a
+    ROS 2 folder whose ``metadata.yaml`` is missing, oversized, not YAML or not a bag's."""
+    bag = Path(bag)
+    if not bag.exists():
+        raise BagError(f"{bag}: no such bag (expected a ROS 1 .bag file or a ROS 2 bag folder)")
+    if not bag.is_dir():
+        return
+    meta = bag / "metadata.yaml"
+    if not meta.is_file():
+        raise BagError(f"{meta}: missing (a ROS 2 bag folder holds metadata.yaml and its .db3 or .mcap files)")
+    size = meta.stat().st_size
+    if size > MAX_METADATA_BYTES:
+        raise BagError(f"{meta}: {size} bytes, over the {MAX_METADATA_BYTES}-byte limit for a bag's metadata")
+    try:
+        from ruamel.yaml import YAML
+        from ruamel.yaml.error import MarkedYAMLError, YAMLError
+    except ImportError:
+        raise BagError(_NEEDS_ROSBAGS) from None
+    try:
+        doc = YAML(typ="safe", pure=True).load(meta.read_bytes()[:MAX_METADATA_BYTES].decode("utf-8"))
+    except MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise BagError(f"{meta}: not valid YAML: {_one_line(e.problem or e.context or e)}{where}") from None
+    except (YAMLError, RecursionError, UnicodeDecodeError, ValueError, TypeError) as e:
+        raise BagError(f"{meta}: not valid YAML: {_one_line(e)}") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("rosbag2_bagfile_information"), dict):
+        raise BagError(f"{meta}: field 'rosbag2_bagfile_information': missing or not a mapping "
+                       f"(not a ROS 2 bag's metadata)")
+
+
 def _open(bag: Path):
+    check_bag(bag)
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
     except ImportError:
-        raise ValueError("reading bags needs the rosbags library: pip install 'hydra-nav[data]'") from None
+        raise BagError(_NEEDS_ROSBAGS) from None
     try:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as e:  # rosbags raises several reader-specific errors for unreadable files
-        raise ValueError(f"{bag}: cannot read bag: {e}") from None
+        raise BagError(f"{bag}: cannot read bag: {_one_line(e)}") from None
     return reader
 
 
@@ -143,11 +197,11 @@ def _connections(reader: Any, bag: Path, topic: str, types: Sequence[str], role:
     conns = [c for c in reader.connections if c.topic == topic]
     if not conns:
         have = ", ".join(sorted({c.topic for c in reader.connections})) or "none"
-        raise ValueError(f"{bag}: {role} topic {topic!r} is missing (expected {' or '.join(types)}; "
+        raise BagError(f"{bag}: {role} topic {topic!r} is missing (expected {' or '.join(types)}; "
                          f"topics in the bag: {have})")
     msgtype = conns[0].msgtype
     if msgtype not in types or any(c.msgtype != msgtype for c in conns):
-        raise ValueError(f"{bag}: {role} topic {topic!r} has type {msgtype}, expected {' or '.join(types)}")
+        raise BagError(f"{bag}: {role} topic {topic!r} has type {msgtype}, expected {' or '.join(types)}")
     return conns, msgtype
 
 
@@ -167,13 +221,13 @@ def _read_streams(reader: Any, bag: Path, cfg: BagConfig):
             else:
                 twist = msg.twist if hasattr(msg, "twist") else msg
                 cmd.append((_stamp(msg, ns), twist.linear.x, twist.angular.z))
-    except ValueError:
+    except BagError:
         raise
     except Exception as e:
-        raise ValueError(f"{bag}: cannot read messages: {type(e).__name__}: {e}") from None
+        raise BagError(f"{bag}: cannot read messages: {type(e).__name__}: {_one_line(e)}") from None
     for role, topic, rows in (("image", cfg.image_topic, img_t), ("odometry", cfg.odom_topic, odom)):
         if not rows:
-            raise ValueError(f"{bag}: {role} topic {topic!r} has no messages")
+            raise BagError(f"{bag}: {role} topic {topic!r} has no messages")
     img_t = np.asarray(img_t)
     odom = np.asarray(odom).reshape(-1, 4)
     cmd = np.asarray(cmd, np.float64).reshape(-1, 3)
@@ -282,25 +336,51 @@ def convert_bag(bag: str | os.PathLike[str], out: str | os.PathLike[str], config
             raise
     finally:
         reader.close()
-    return {"bag": str(bag), "trajectories": [f.name for f in folders], "frames": sum(len(s) for s in segments),
+    return {"bag": file_ref(bag), "trajectories": [f.name for f in folders], "frames": sum(len(s) for s in segments),
             "segment_frames": [len(s) for s in segments],
             "duration_s": float(ticks[-1] - ticks[0]) if len(ticks) else 0.0, "dropped": reasons}
 
 
+def _make_out(out: Path) -> list[Path]:
+    """Create ``out`` (and its missing parents); returns the folders created, deepest first."""
+    if out.exists() and not out.is_dir():
+        raise BagError(f"out {str(out)!r} exists and is not a directory (expected the dataset directory to write)")
+    created = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise BagError(f"out {str(out)!r}: cannot create the directory: {e.strerror or e}") from None
+    return created
+
+
 def convert_bags(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str],
                  config: BagConfig | None = None) -> dict[str, Any]:
-    """Convert every bag into ``out`` and write ``out/dataset.json`` summarising the run."""
+    """Convert every bag into ``out`` and write ``out/dataset.json`` summarising the run. Every bag
+    is checked before anything is written; when one fails, what this call wrote (trajectory
+    folders, ``out`` itself when it created it) is removed again."""
     cfg = config or BagConfig()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     stems = [Path(b).stem for b in bags]
     dup = sorted({s for s in stems if stems.count(s) > 1})
     if dup:
-        raise ValueError(f"bags {', '.join(dup)} share a name: their trajectory folders would collide")
-    per_bag = [convert_bag(b, out, cfg) for b in bags]
-    summary = {"config": asdict(cfg), "bags": per_bag,
-               "segments": sum(len(b["trajectories"]) for b in per_bag),
-               "frames": sum(b["frames"] for b in per_bag),
-               "bags_without_segments": [b["bag"] for b in per_bag if not b["trajectories"]]}
-    (out / "dataset.json").write_text(json.dumps(summary, indent=2) + "\n")
+        raise BagError(f"bags {', '.join(dup)} share a name: their trajectory folders would collide")
+    for b in bags:
+        check_bag(b)
+    created = _make_out(out)
+    per_bag: list[dict[str, Any]] = []
+    try:
+        for b in bags:
+            per_bag.append(convert_bag(b, out, cfg))
+        summary = {"config": asdict(cfg), "bags": per_bag,
+                   "segments": sum(len(b["trajectories"]) for b in per_bag),
+                   "frames": sum(b["frames"] for b in per_bag),
+                   "bags_without_segments": [b["bag"]["name"] for b in per_bag if not b["trajectories"]]}
+        (out / "dataset.json").write_text(json.dumps(summary, indent=2) + "\n")
+    except BaseException:
+        for name in (t for b in per_bag for t in b["trajectories"]):
+            shutil.rmtree(out / name, ignore_errors=True)
+        for folder in created:  # deepest first; only if nothing else was put there meanwhile
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     return summary

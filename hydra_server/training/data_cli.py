@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Sequence
+from collections.abc import Sequence
+from pathlib import Path
 
 from .cli import _Parser, _positive_float, _positive_int
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,6 +52,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .bags import BagConfig, convert_bags
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"hydra-data: error: --out {args.out}: exists and is not a directory (expected the dataset "
+              f"directory to write)", file=sys.stderr)
+        return 2
     try:
         cfg = BagConfig(image_topic=args.image_topic, odom_topic=args.odom_topic, cmd_topic=args.cmd_topic,
                         rate=args.rate, image_tolerance=args.image_tolerance, gap=args.gap, backward=args.backward,
@@ -59,11 +65,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         print(f"hydra-data: error: {e}", file=sys.stderr)
         return 2
-    for b in summary["bags"]:
+    for path, b in zip(args.bags, summary["bags"]):
         if b["trajectories"]:
-            print(f"{b['bag']}: {len(b['trajectories'])} trajectories, {b['frames']} frames")
+            print(f"{path}: {len(b['trajectories'])} trajectories, {b['frames']} frames")
         else:
-            print(f"{b['bag']}: no usable segment (dropped: {b['dropped']}); nothing written", file=sys.stderr)
+            print(f"{path}: no usable segment (dropped: {b['dropped']}); nothing written", file=sys.stderr)
     print(f"{args.out}: {summary['segments']} trajectories, {summary['frames']} frames (dataset.json)")
     return 0
 
