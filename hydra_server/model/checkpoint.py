@@ -11,6 +11,7 @@ a message naming what is wrong, never as a half-loaded model; ``.pt`` files are 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -35,6 +36,8 @@ __all__ = [
     "ABSOLUTE_PATH",
     "FORMAT",
     "FORMAT_VERSION",
+    "MAX_DERIVED_BYTES",
+    "MAX_HEADER_BYTES",
     "VAE_PREFIX",
     "CheckpointError",
     "atomic_save_safetensors",
@@ -57,6 +60,18 @@ _RESERVED_METADATA = ("format", "format_version", "model_config", "vae_config", 
 PICKLE_SUFFIXES = (".pt", ".pth", ".tar", ".ckpt", ".bin")
 # How many key names an error lists before it says "and N more".
 _MAX_LISTED = 20
+# The JSON header (tensor table and metadata) is read whole before anything is checked, so its
+# declared length is refused above this: the demo's is 53 kB, a tensor entry ~100 bytes, so 8 MiB
+# holds a hundred times the paper preset's table and its training metadata.
+MAX_HEADER_BYTES = 8 * 1024 * 1024
+# Memory a config may add beyond the tensors its file holds (buffers not saved, such as position
+# tables): the presets add well under 1 MiB. More would let a small file allocate without bound.
+MAX_DERIVED_BYTES = 64 * 1024 * 1024
+# Config fields that count modules: each module holds tensors, so a config with more than its file
+# has tensors cannot describe it, and is refused before anything is built (building a million
+# layers, even without memory for their weights, would take unbounded time).
+_MODULE_COUNTS = ("encoder_layers", "decoder_layers", "pose_flow_depth", "action_flow_depth",
+                  "visual_flow_depth")
 
 _SAFETENSORS_DTYPES: dict[str, torch.dtype] = {
     name: getattr(torch, attr)
@@ -213,11 +228,29 @@ def _open(path: str | os.PathLike[str]):
     if looks_like_torch_save(path):
         raise CheckpointError(f"checkpoint {str(path)!r} is a torch.save/pickle file despite its name; "
                               f"hydra-nav never unpickles checkpoints: {_convert_hint(path)}")
+    _check_header_length(path)
     try:
         return safe_open(str(path), framework="pt", device="cpu")
     except (SafetensorError, OSError) as e:
         raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt (not a readable safetensors "
                               f"file: {e})") from None
+
+
+def _check_header_length(path: Path) -> None:
+    """Refuse a header longer than MAX_HEADER_BYTES (or than the file) before it is read."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if len(head) < 8:
+        raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt: {size} bytes, shorter than the "
+                              f"8-byte header length")
+    n = int.from_bytes(head, "little")
+    if n > MAX_HEADER_BYTES:
+        raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt: header length {n} bytes, over the "
+                              f"{MAX_HEADER_BYTES}-byte limit for a checkpoint's header")
+    if 8 + n > size:
+        raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt: header length {n} bytes, the file "
+                              f"holds {size - 8} after the length")
 
 
 def read_checkpoint_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
@@ -291,23 +324,33 @@ def load_checkpoint(
     from .hydra import HydraModel  # deferred: hydra.py may itself use this module
 
     path = Path(path)
+    where = f"checkpoint {str(path)!r}"
     with _open(path) as f:
         metadata = f.metadata() or {}
         config = _config_from_metadata(metadata, path)
-        vae_source = metadata.get("vae_source", EMBEDDED)
-        if vae_source == EMBEDDED:
-            model = HydraModel(config)
-        else:
-            model = HydraModel(config, vae=_vae_from_source(vae_source, path, config))
-
-        state = model.state_dict()
-        expected = {k: (tuple(v.shape), v.dtype) for k, v in state.items()
-                    if vae_source == EMBEDDED or not k.startswith(VAE_PREFIX)}
         found = {}
-        for key in f.keys():
+        for key in f.keys():  # noqa: SIM118 (a safe_open handle, not a dict)
             view = f.get_slice(key)
             found[key] = (tuple(view.get_shape()), _SAFETENSORS_DTYPES.get(view.get_dtype()))
-        check_state_compatible(expected, found, f"checkpoint {str(path)!r}", strict=strict)
+        for name in _MODULE_COUNTS:
+            if getattr(config, name) > len(found):
+                raise CheckpointError(f"checkpoint model_config: {name}={getattr(config, name)} modules, the file holds "
+                                      f"{len(found)} tensors (in {str(path)!r})")
+        vae_source = metadata.get("vae_source", EMBEDDED)
+        vae = None if vae_source == EMBEDDED else _vae_from_source(vae_source, path, config)
+        # The header is checked against a model without memory (the meta device) first: a file
+        # cannot make this allocate more than the tensors it holds and MAX_DERIVED_BYTES.
+        probe = _build(HydraModel, config, vae, "meta", path)
+        state = probe.state_dict()
+        expected = {k: (tuple(v.shape), v.dtype) for k, v in state.items()
+                    if vae_source == EMBEDDED or not k.startswith(VAE_PREFIX)}
+        check_state_compatible(expected, found, where, strict=strict)
+        derived = _nbytes([*probe.parameters(), *probe.buffers()]) - _nbytes(state.values())
+        if derived > MAX_DERIVED_BYTES:
+            raise CheckpointError(f"{where}: model_config needs {derived} bytes beyond the file's tensors, over the "
+                                  f"{MAX_DERIVED_BYTES}-byte limit")
+        del probe, state
+        model = _build(HydraModel, config, vae, None, path)
 
         try:
             tensors = {k: f.get_tensor(k) for k in found if k in expected}
@@ -315,6 +358,21 @@ def load_checkpoint(
             raise CheckpointError(f"checkpoint {str(path)!r} is truncated or corrupt: {e}") from None
     model.load_state_dict(tensors, strict=False)  # completeness was checked above, with names
     return model.to(device).eval()
+
+
+def _nbytes(tensors) -> int:
+    return sum(t.numel() * t.element_size() for t in tensors)
+
+
+def _build(cls, config: HydraConfig, vae: VAEAdapter | None, device: str | None, path: Path) -> HydraModel:
+    """``cls(config, vae)`` (on ``device``), or CheckpointError when a config that passed its
+    checks still does not build a model."""
+    try:
+        with torch.device(device) if device is not None else contextlib.nullcontext():
+            return cls(config) if vae is None else cls(config, vae=vae)
+    except Exception as e:  # noqa: BLE001 (whatever the layers raise for sizes they cannot take)
+        raise CheckpointError(f"checkpoint model_config does not build a model: {type(e).__name__}: "
+                              f"{' '.join(str(e).split())[:300]} (in {str(path)!r})") from None
 
 
 def _config_from_metadata(metadata: Mapping[str, str], path: Path) -> HydraConfig:
@@ -330,12 +388,16 @@ def _config_from_metadata(metadata: Mapping[str, str], path: Path) -> HydraConfi
         raise CheckpointError(f"{where}: metadata has no model_config")
     try:
         config = HydraConfig.from_json(metadata["model_config"])
+    except RecursionError:
+        raise CheckpointError(f"checkpoint model_config: nested too deeply to be a config (in {str(path)!r})") from None
     except (ValueError, TypeError) as e:
         raise CheckpointError(f"checkpoint model_config: {e} (in {str(path)!r})") from None
     if "vae_config" in metadata:
         # Redundant with model_config.vae; a disagreement means the file was edited or mis-made.
         try:
             vae_config = VAEConfig(**json.loads(metadata["vae_config"]))
+        except RecursionError:
+            raise CheckpointError(f"checkpoint vae_config: nested too deeply to be a config (in {str(path)!r})") from None
         except (ValueError, TypeError) as e:
             raise CheckpointError(f"checkpoint vae_config: {e} (in {str(path)!r})") from None
         if vae_config != config.vae:
@@ -351,6 +413,8 @@ def _vae_from_source(source: str, path: Path, config: HydraConfig) -> VAEAdapter
         vae = VAEAdapter.from_folder(folder, config_fallback=config.vae, image_size=config.image_size)
     except ValueError as e:
         raise CheckpointError(f"checkpoint {str(path)!r}: vae_source: {e}") from None
+    except OSError as e:  # a name no filesystem takes, a folder that cannot be read
+        raise CheckpointError(f"checkpoint {str(path)!r}: vae_source {source[:200]!r}: {e.strerror or e}") from None
     if vae.vae_config != config.vae:
         raise CheckpointError(f"checkpoint {str(path)!r}: the VAE in {str(folder)!r} is {vae.vae_config}, "
                               f"model_config.vae is {config.vae}")

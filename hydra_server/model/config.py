@@ -12,15 +12,22 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Iterable, get_type_hints
 
 __all__ = ["VAEConfig", "HydraConfig", "PRESETS", "get_preset", "preset_names", "parse_overrides"]
 
 
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def _check(cond: bool, name: str, value: Any, expected: str) -> None:
     if not cond:
-        raise ValueError(f"{name}={value!r} is invalid: expected {expected}")
+        shown = repr(value)
+        shown = shown if len(shown) <= 200 else f"{shown[:200]}... ({len(shown)} characters)"  # a file's value
+        raise ValueError(f"{name}={shown} is invalid: expected {expected}")
 
 
 @dataclass(frozen=True)
@@ -45,17 +52,24 @@ class VAEConfig:
     mid_block_add_attention: bool = True
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "block_out_channels", tuple(int(c) for c in self.block_out_channels))
+        # Types first: a config read from a file may hold anything where a number belongs.
+        channels = self.block_out_channels
+        _check(isinstance(channels, (tuple, list)) and all(_is_int(c) for c in channels), "vae.block_out_channels",
+               channels, "a list of integers")
+        object.__setattr__(self, "block_out_channels", tuple(int(c) for c in channels))
+        for name in ("layers_per_block", "latent_channels", "norm_num_groups"):
+            value = getattr(self, name)
+            _check(_is_int(value) and value >= 1, f"vae.{name}", value, "an integer >= 1")
         _check(len(self.block_out_channels) >= 1, "vae.block_out_channels", self.block_out_channels,
                "at least one block")
         for c in self.block_out_channels:
             _check(c > 0 and c % self.norm_num_groups == 0, "vae.block_out_channels", self.block_out_channels,
                    f"positive widths divisible by vae.norm_num_groups={self.norm_num_groups}")
-        _check(self.layers_per_block >= 1, "vae.layers_per_block", self.layers_per_block, "an integer >= 1")
-        _check(self.latent_channels >= 1, "vae.latent_channels", self.latent_channels, "an integer >= 1")
-        _check(self.norm_num_groups >= 1, "vae.norm_num_groups", self.norm_num_groups, "an integer >= 1")
-        _check(self.scaling_factor > 0 and math.isfinite(self.scaling_factor), "vae.scaling_factor",
+        _check(isinstance(self.scaling_factor, (int, float)) and not isinstance(self.scaling_factor, bool)
+               and self.scaling_factor > 0 and math.isfinite(self.scaling_factor), "vae.scaling_factor",
                self.scaling_factor, "a positive finite float")
+        _check(isinstance(self.mid_block_add_attention, bool), "vae.mid_block_add_attention",
+               self.mid_block_add_attention, "true or false")
 
     @property
     def downsample(self) -> int:

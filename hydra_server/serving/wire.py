@@ -11,7 +11,6 @@ policy (JPEG/PNG only, size read before decoding, resize within 4:3): docs/servi
 from __future__ import annotations
 
 import math
-import struct
 import time
 from dataclasses import dataclass
 
@@ -22,7 +21,11 @@ import torch
 from hydra_client._proto import hydra_pb2
 
 from ..model.geometry import to_frame
+from ..model.images import JPEG_SOI as _JPEG_SOI
 from ..model.images import MAX_ASPECT, to_model_size, within_aspect
+from ..model.images import PNG_SIGNATURE as _PNG_SIGNATURE
+from ..model.images import jpeg_size as _jpeg_size
+from ..model.images import png_size as _png_size
 from ..planning.types import Goal, History, Plan
 
 __all__ = [
@@ -48,11 +51,6 @@ MAX_ODOMETRY = 1e6
 # Speeds: 50 m/s and 50 rad/s are beyond any ground robot. Bounding them (not only finiteness)
 # keeps the float32 model inputs far from overflow, where a "finite" 1e25 made NaN plans.
 MAX_SPEED = 50.0
-
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_JPEG_SOI = b"\xff\xd8\xff"
-# Start-of-frame markers carrying the image size (all SOFn except DHT C4, JPG C8 and DAC CC).
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
 class WireError(ValueError):
@@ -84,41 +82,6 @@ def check_enum(field: str, value: int, enum) -> int:
 
 
 # --- images ---------------------------------------------------------------------------------
-def _png_size(data: bytes) -> tuple[int, int] | None:
-    # IHDR is always the first chunk: length(4) "IHDR" width(4) height(4), big-endian.
-    if len(data) < 24 or data[12:16] != b"IHDR":
-        return None
-    w, h = struct.unpack(">II", data[16:24])
-    return w, h
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from the first start-of-frame segment, walking the segment headers only."""
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0x01,) or 0xD0 <= marker <= 0xD7:  # standalone markers, no length
-            i += 2
-            continue
-        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
-            return None
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
-        if length < 2:
-            return None
-        if marker in _JPEG_SOF:
-            if i + 9 > n:
-                return None
-            h, w = struct.unpack(">HH", data[i + 5:i + 9])
-            return w, h
-        i += 2 + length
-    return None
-
-
 def _check_size(field: str, w: int, h: int) -> None:
     if w < 1 or h < 1:
         raise WireError(field, f"image size {w}x{h} is empty")

@@ -41,10 +41,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..model.images import encoded_size
 from .gnm_writer import write_frame, write_poses
 from .provenance import file_ref
 
-__all__ = ["CMD_TYPES", "IMAGE_TYPES", "MAX_METADATA_BYTES", "ODOM_TYPES", "BagConfig", "BagError", "check_bag",
+__all__ = ["CMD_TYPES", "IMAGE_TYPES", "MAX_FRAME_PIXELS", "MAX_METADATA_BYTES", "ODOM_TYPES", "BagConfig", "BagError", "check_bag",
            "convert_bag", "convert_bags"]
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -58,6 +59,10 @@ _ENCODINGS = {"rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "mono8": (1, No
 # A ROS 2 metadata.yaml lists a bag's topics and files: kilobytes for a robot's recording. A
 # bigger one is no bag's, and is refused before it is read.
 MAX_METADATA_BYTES = 4 * 1024 * 1024
+# Frames keep their native size; a camera's is a few megapixels. A JPEG header may declare
+# 65535 x 65535 in a few bytes, so the size is read from it and refused above this before decoding
+# (64 Mpx: 8192 x 8192, 192 MiB of BGR).
+MAX_FRAME_PIXELS = 8192 * 8192
 _NEEDS_ROSBAGS = "reading bags needs the rosbags library: pip install 'hydra-nav[data]'"
 
 
@@ -126,7 +131,12 @@ def _yaw(q: Any) -> float:
 def _decode(msg: Any, msgtype: str, where: str) -> np.ndarray:
     """uint8 BGR (or grey) image of an Image / CompressedImage message."""
     if msgtype.endswith("CompressedImage"):
-        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        data = bytes(msg.data)
+        wh = encoded_size(data)
+        if wh is None:
+            raise BagError(f"{where}: CompressedImage data (format {msg.format!r}) is no JPEG or PNG with a size")
+        _check_pixels(*wh, where)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise BagError(f"{where}: cannot decode CompressedImage (format {msg.format!r})")
         return img
@@ -135,6 +145,7 @@ def _decode(msg: Any, msgtype: str, where: str) -> np.ndarray:
                          f"(expected one of {', '.join(_ENCODINGS)})")
     channels, conversion = _ENCODINGS[msg.encoding]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    _check_pixels(w, h, where)
     data = np.frombuffer(bytes(msg.data), np.uint8)
     if step < w * channels or len(data) < h * step:
         raise BagError(f"{where}: image data is {len(data)} bytes, too short for {h}x{w} {msg.encoding} "
@@ -176,6 +187,11 @@ def check_bag(bag: str | os.PathLike[str]) -> None:
     if not isinstance(doc, dict) or not isinstance(doc.get("rosbag2_bagfile_information"), dict):
         raise BagError(f"{meta}: field 'rosbag2_bagfile_information': missing or not a mapping "
                        f"(not a ROS 2 bag's metadata)")
+
+
+def _check_pixels(w: int, h: int, where: str) -> None:
+    if w < 1 or h < 1 or w * h > MAX_FRAME_PIXELS:
+        raise BagError(f"{where}: image size {w}x{h} is empty or over the {MAX_FRAME_PIXELS}-pixel limit")
 
 
 def _open(bag: Path):
@@ -294,6 +310,24 @@ def _segments(poses: np.ndarray, usable: np.ndarray, cfg: BagConfig, reasons: di
     return kept
 
 
+def _write_frames(reader: Any, bag: Path, cfg: BagConfig, img_type: str,
+                  wanted: dict[int, list[tuple[Path, int]]]) -> None:
+    """The second pass: decode each image a kept tick uses and write it to its folders."""
+    img_conns = [c for c in reader.connections if c.topic == cfg.image_topic]
+    where = f"{bag}: image topic {cfg.image_topic!r}"
+    try:
+        for i, (conn, _, raw) in enumerate(reader.messages(connections=img_conns)):
+            targets = wanted.get(i)
+            if targets:
+                img = _decode(reader.deserialize(raw, conn.msgtype), img_type, f"{where} message {i}")
+                for folder, t in targets:
+                    write_frame(folder, t, img, cfg.jpeg_quality)
+    except (BagError, OSError):
+        raise
+    except Exception as e:  # noqa: BLE001 (rosbags' readers and deserialisers raise many types)
+        raise BagError(f"{where}: cannot read messages: {type(e).__name__}: {_one_line(e)}") from None
+
+
 def convert_bag(bag: str | os.PathLike[str], out: str | os.PathLike[str], config: BagConfig | None = None
                 ) -> dict[str, Any]:
     """Convert one bag into ``out/<bagstem>_<k>`` trajectory folders; returns its summary (the
@@ -322,14 +356,7 @@ def convert_bag(bag: str | os.PathLike[str], out: str | os.PathLike[str], config
                 written.append(folder)
                 write_poses(folder, poses[seg.start:seg.stop], actions[seg.start:seg.stop])
             if wanted:
-                img_conns = [c for c in reader.connections if c.topic == cfg.image_topic]
-                for i, (conn, ns, raw) in enumerate(reader.messages(connections=img_conns)):
-                    targets = wanted.get(i)
-                    if targets:
-                        img = _decode(reader.deserialize(raw, conn.msgtype), img_type,
-                                      f"{bag}: image topic {cfg.image_topic!r} message {i}")
-                        for folder, t in targets:
-                            write_frame(folder, t, img, cfg.jpeg_quality)
+                _write_frames(reader, bag, cfg, img_type, wanted)
         except BaseException:
             for folder in written:  # no half-written trajectories
                 shutil.rmtree(folder, ignore_errors=True)

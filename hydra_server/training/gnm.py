@@ -15,6 +15,7 @@ import math
 import os
 import pickle
 import stat
+import tokenize
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -170,8 +171,11 @@ def _read_limited(path: Path, limit: int, what: str) -> bytes:
         raise GNMError(f"{path}: cannot read {what}: {e.strerror or e}") from None
     if size > limit:
         raise GNMError(f"{path}: {what} is {size} bytes, over the {limit}-byte limit for one trajectory")
-    with open(path, "rb") as f:
-        data = f.read(limit + 1)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as e:  # a folder in the file's place, a dangling link, a read error
+        raise GNMError(f"{path}: cannot read {what}: {e.strerror or e}") from None
     if len(data) > limit:
         raise GNMError(f"{path}: {what} is over the {limit}-byte limit for one trajectory")
     return data
@@ -288,22 +292,20 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
     if n < 2:
         raise GNMError(f"{pkl}: field 'position': a trajectory needs at least 2 poses, got {n}")
 
+    # Frames are looked up in one listing: a pickle declaring a million poses costs no million paths.
+    present = _frame_sizes(folder)
+    sizes = [present.get(f"{i}.jpg", -1) for i in range(n)]
+    if -1 in sizes:
+        first = sizes.index(-1)
+        raise GNMError(f"{folder / f'{first}.jpg'}: frame missing ({sizes.count(-1)} of the {n} frames "
+                       f"0.jpg..{n - 1}.jpg that traj_data.pkl's {n} poses need are absent)")
     images = [folder / f"{i}.jpg" for i in range(n)]
-    sizes = [_file_size(p) for p in images]
-    missing = [p for p, size in zip(images, sizes) if size < 0]
-    if missing:
-        raise GNMError(f"{missing[0]}: frame missing ({len(missing)} of the {n} frames 0.jpg..{n - 1}.jpg that "
-                       f"traj_data.pkl's {n} poses need are absent)")
 
     actions_file = folder / "actions.npy"
     given = None
     if actions_file.exists():
         raw = _read_limited(actions_file, MAX_ACTIONS_BYTES, "actions.npy")
-        try:
-            arr = np.load(io.BytesIO(raw), allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
-            raise GNMError(f"{actions_file}: not a readable .npy array without pickle ({e})") from None
-        given = _as_float_array(arr, actions_file, "actions")
+        given = _as_float_array(_load_npy(raw, actions_file, "actions"), actions_file, "actions")
         if given.shape != (n, 2):
             raise GNMError(f"{actions_file}: field 'actions': expected shape ({n}, 2) (one (v, w) per frame), "
                            f"got {given.shape}")
@@ -331,24 +333,57 @@ def load_trajectory(folder: str | os.PathLike[str], dt: float = 0.25, frame_step
                       actions_source=source, images=images, perturbed=perturbed, digest=digest.hexdigest())
 
 
-def _file_size(path: Path) -> int:
-    """A regular file's size, or -1 when there is none (what ``is_file`` tells, with the size)."""
+def _frame_sizes(folder: Path) -> dict[str, int]:
+    """Size of every regular file (links followed, as ``is_file`` does) named ``*.jpg`` in ``folder``."""
+    out = {}
     try:
-        st = path.stat()
-    except OSError:
-        return -1
-    return st.st_size if stat.S_ISREG(st.st_mode) else -1
+        entries = list(os.scandir(folder))
+    except OSError as e:
+        raise GNMError(f"{folder}: cannot list the frames: {e.strerror or e}") from None
+    for entry in entries:
+        if entry.name.endswith(".jpg"):
+            try:
+                st = entry.stat()
+            except OSError:  # a dangling link: no frame
+                continue
+            if stat.S_ISREG(st.st_mode):
+                out[entry.name] = st.st_size
+    return out
+
+
+def _load_npy(raw: bytes, path: Path, field: str) -> np.ndarray:
+    """A .npy file's array, never unpickled, its header parsed and its declared size checked
+    against the bytes the file holds before anything is allocated."""
+    from numpy.lib import format as npy
+
+    f = io.BytesIO(raw)
+    try:
+        version = npy.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"format version {version} is not supported (1.0 and 2.0 are)")
+        read_header = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+        shape, _, dtype = read_header(f)
+    except (ValueError, TypeError, SyntaxError, OverflowError, RecursionError, MemoryError, EOFError,
+            UnicodeDecodeError, tokenize.TokenError) as e:
+        raise GNMError(f"{path}: not a readable .npy array without pickle ({type(e).__name__}: "
+                       f"{' '.join(str(e).split())[:200]})") from None
+    if dtype.hasobject:
+        raise GNMError(f"{path}: not a readable .npy array without pickle (field {field!r}: dtype {dtype} holds "
+                       f"Python objects)")
+    need, have = math.prod(shape) * dtype.itemsize, len(raw) - f.tell()
+    if need > have:
+        raise GNMError(f"{path}: field {field!r}: shape {shape} of {dtype} needs {need} bytes, the file holds {have}")
+    try:
+        return np.load(io.BytesIO(raw), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise GNMError(f"{path}: not a readable .npy array without pickle ({e})") from None
 
 
 def _load_perturbed(path: Path, n: int) -> np.ndarray | None:
     """``perturbed.npy`` of a trajectory of ``n`` frames: (n,) bool, or None when absent."""
     if not path.exists():
         return None
-    raw = _read_limited(path, MAX_PERTURBED_BYTES, "perturbed.npy")
-    try:
-        arr = np.load(io.BytesIO(raw), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise GNMError(f"{path}: not a readable .npy array without pickle ({e})") from None
+    arr = _load_npy(_read_limited(path, MAX_PERTURBED_BYTES, "perturbed.npy"), path, "perturbed")
     if not isinstance(arr, np.ndarray) or arr.dtype != np.bool_:
         raise GNMError(f"{path}: field 'perturbed': expected a bool array, got dtype "
                        f"{getattr(arr, 'dtype', type(arr).__name__)}")
