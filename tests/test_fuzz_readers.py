@@ -378,9 +378,12 @@ def _bag_case(seeds):
             else:
                 shutil.copy(src, dst)
                 data_file = dst
-            label, data = byte_mutation(data_file.read_bytes(), rng)
-            data_file.write_bytes(data)
-            return f"{fmt} {data_file.name}:{label}"
+            data = data_file.read_bytes()
+            # Headers, schemas, indexes and footers sit at the ends: half the mutations go there.
+            lo, hi = rng.choice(((0, len(data)), (0, 4096), (max(0, len(data) - 4096), len(data))))
+            label, part = byte_mutation(data[lo:hi], rng)
+            data_file.write_bytes(data[:lo] + part + data[hi:])
+            return f"{fmt} {data_file.name}[{lo}:{hi}]:{label}"
         return fmt, edit
     return make
 

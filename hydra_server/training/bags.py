@@ -71,8 +71,18 @@ class BagError(ValueError):
     names the file and the field or topic)."""
 
 
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split()) or type(error).__name__
+def _one_line(error: object) -> str:
+    """An error's text on one line, at most 300 characters (a reader may quote a whole record)."""
+    text = " ".join(str(error).split())
+    return text if len(text) <= 300 else text[:300] + "..."
+
+
+def _why(error: BaseException) -> str:
+    """``Type: text`` of a reader's exception; a MemoryError is a size field no file can hold."""
+    if isinstance(error, MemoryError):
+        return "a record declares a size no bag holds (corrupt)"
+    text = _one_line(error)
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 @dataclass(frozen=True)
@@ -205,7 +215,7 @@ def _open(bag: Path):
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as e:  # rosbags raises several reader-specific errors for unreadable files
-        raise BagError(f"{bag}: cannot read bag: {_one_line(e)}") from None
+        raise BagError(f"{bag}: cannot read bag: {_why(e)}") from None
     return reader
 
 
@@ -240,7 +250,7 @@ def _read_streams(reader: Any, bag: Path, cfg: BagConfig):
     except BagError:
         raise
     except Exception as e:
-        raise BagError(f"{bag}: cannot read messages: {type(e).__name__}: {_one_line(e)}") from None
+        raise BagError(f"{bag}: cannot read messages: {_why(e)}") from None
     for role, topic, rows in (("image", cfg.image_topic, img_t), ("odometry", cfg.odom_topic, odom)):
         if not rows:
             raise BagError(f"{bag}: {role} topic {topic!r} has no messages")
@@ -325,7 +335,7 @@ def _write_frames(reader: Any, bag: Path, cfg: BagConfig, img_type: str,
     except (BagError, OSError):
         raise
     except Exception as e:  # noqa: BLE001 (rosbags' readers and deserialisers raise many types)
-        raise BagError(f"{where}: cannot read messages: {type(e).__name__}: {_one_line(e)}") from None
+        raise BagError(f"{where}: cannot read messages: {_why(e)}") from None
 
 
 def convert_bag(bag: str | os.PathLike[str], out: str | os.PathLike[str], config: BagConfig | None = None
