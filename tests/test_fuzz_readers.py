@@ -127,7 +127,11 @@ def _checkpoint_case(seed: bytes):
 
 
 def _fuzz_checkpoints(seed: bytes, root: Path, cases: int) -> None:
-    from hydra_server.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
+    from hydra_server.model.checkpoint import (
+        CheckpointError,
+        load_checkpoint,
+        read_checkpoint_metadata,
+    )
 
     report = Report("checkpoints")
     path = root / "case.safetensors"
@@ -317,7 +321,7 @@ def _fuzz_datasets(seed_dir: Path, root: Path, cases: int) -> None:
         data = root / f"case{i}"
         shutil.copytree(seed_dir, data, symlinks=True)
         label = edit(data)
-        report.check(i, label, data, GNMError, lambda: load_trajectories([data], dt=0.25))
+        report.check(i, label, data, GNMError, lambda data=data: load_trajectories([data], dt=0.25))
         shutil.rmtree(data)
     report.finish(cases)
 
@@ -397,7 +401,7 @@ def _fuzz_bags(seeds: dict, root: Path, cases: int) -> None:
         bag = root / (f"case{i}.bag" if fmt == "ros1" else f"case{i}")
         out = root / f"out{i}"
         label = edit(bag)
-        report.check(i, label, bag, BagError, lambda: convert_bags([bag], out))
+        report.check(i, label, bag, BagError, lambda bag=bag, out=out: convert_bags([bag], out))
         if out.exists() and not (out / "dataset.json").exists():
             left_behind.append(f"#{i} {label}: {sorted(p.name for p in out.iterdir())}")
         shutil.rmtree(out, ignore_errors=True)
@@ -420,3 +424,14 @@ def test_the_corpus_is_the_same_every_run():
     assert one == [(i, label) for i, label, _ in corpus(_pickle_case, 20, seed=26)]
     assert one[:10] == [(i, label) for i, label, _ in corpus(_pickle_case, 10, seed=26)]
     assert len({label for _, label in one}) > 10
+
+
+# --- what the fuzz found (each a case of its own; the caps' boundaries: tests/test_reader_limits.py) ----------
+def test_a_pickle_error_spread_over_lines_is_one_line(trajectory_folder):
+    from hydra_server.training.gnm import GNMError, load_traj_data
+
+    pkl = trajectory_folder / "traj_data.pkl"
+    pkl.write_bytes(b"\x80\x04P0\n.")  # a persistent id: pickle's message has a newline in it
+    with pytest.raises(GNMError, match="persistent id instruction was encountered, but no") as err:
+        load_traj_data(pkl)
+    assert "\n" not in str(err.value) and str(pkl) in str(err.value)

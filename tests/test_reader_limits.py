@@ -14,7 +14,12 @@ import numpy as np
 import pytest
 
 from hydra_server.model import checkpoint as ckpt_mod
-from hydra_server.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata, save_checkpoint
+from hydra_server.model.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    read_checkpoint_metadata,
+    save_checkpoint,
+)
 from hydra_server.training import gnm
 from hydra_server.training.gnm import GNMError, load_trajectory
 
@@ -204,10 +209,33 @@ def test_a_pickle_declaring_a_million_frames_costs_no_million_paths(tmp_path):
     assert peak_rss_mib() - before < 120
 
 
+def test_a_frame_declaring_more_pixels_than_the_limit_is_refused_undecoded(tmp_path):
+    from hydra_server.model.images import MAX_FRAME_PIXELS
+    from hydra_server.training.gnm import load_image
+
+    good = tmp_path / "0.jpg"
+    assert cv2.imwrite(str(good), np.full((24, 32, 3), 90, np.uint8))
+    assert load_image(good, 16).shape == (16, 16, 3)
+    jpeg = bytearray(good.read_bytes())
+    sof = next(i for i in range(2, len(jpeg) - 1) if jpeg[i] == 0xFF and jpeg[i + 1] == 0xC0)
+    jpeg[sof + 5:sof + 9] = struct.pack(">HH", 40000, 40000)
+    (tmp_path / "1.jpg").write_bytes(bytes(jpeg))
+    with pytest.raises(GNMError, match=rf"1.jpg: frame size 40000x40000 is empty or over the {MAX_FRAME_PIXELS}"):
+        load_image(tmp_path / "1.jpg", 16)
+    # decoded as cv2.imread decodes it
+    ref = cv2.cvtColor(cv2.resize(cv2.imread(str(good)), (16, 16), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(load_image(good, 16), ref)
+
+
 # --- bags ------------------------------------------------------------------------------------------------------
 def test_frame_pixels_at_the_limit_pass_over_it_are_refused():
     pytest.importorskip("rosbags")
-    from hydra_server.training.bags import MAX_FRAME_PIXELS, BagError, _check_pixels, _decode
+    from hydra_server.training.bags import (
+        MAX_FRAME_PIXELS,
+        BagError,
+        _check_pixels,
+        _decode,
+    )
 
     side = int(MAX_FRAME_PIXELS ** 0.5)
     _check_pixels(side, side, "bag")

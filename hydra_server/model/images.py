@@ -15,11 +15,15 @@ import struct
 import cv2
 import numpy as np
 
-__all__ = ["JPEG_SOI", "MAX_ASPECT", "PNG_SIGNATURE", "centre_crop", "encoded_size", "jpeg_size", "png_size",
+__all__ = ["JPEG_SOI", "MAX_ASPECT", "MAX_FRAME_PIXELS", "PNG_SIGNATURE", "centre_crop", "encoded_size", "jpeg_size", "png_size",
            "to_model_size", "within_aspect"]
 
 # Aspect ratios within 4:3 either way are resized to the model's square input.
 MAX_ASPECT = 4.0 / 3.0
+# The largest frame a reader of files decodes (bag images, dataset frames): a camera's is a few
+# megapixels, and a JPEG header may declare 65535 x 65535 in a few bytes. 64 Mpx = 8192 x 8192,
+# 192 MiB of BGR.
+MAX_FRAME_PIXELS = 8192 * 8192
 # How an encoded frame starts, and the JPEG markers that carry its size: a reader can check the
 # size a file declares before a decoder allocates it.
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -41,7 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..model.images import encoded_size
+from ..model.images import MAX_FRAME_PIXELS, encoded_size
 from .gnm_writer import write_frame, write_poses
 from .provenance import file_ref
 
@@ -59,10 +59,6 @@ _ENCODINGS = {"rgb8": (3, cv2.COLOR_RGB2BGR), "bgr8": (3, None), "mono8": (1, No
 # A ROS 2 metadata.yaml lists a bag's topics and files: kilobytes for a robot's recording. A
 # bigger one is no bag's, and is refused before it is read.
 MAX_METADATA_BYTES = 4 * 1024 * 1024
-# Frames keep their native size; a camera's is a few megapixels. A JPEG header may declare
-# 65535 x 65535 in a few bytes, so the size is read from it and refused above this before decoding
-# (64 Mpx: 8192 x 8192, 192 MiB of BGR).
-MAX_FRAME_PIXELS = 8192 * 8192
 _NEEDS_ROSBAGS = "reading bags needs the rosbags library: pip install 'hydra-nav[data]'"
 
 

@@ -27,7 +27,13 @@ import numpy as np
 import torch
 
 from ..model.geometry import to_frame
-from ..model.images import MAX_ASPECT, centre_crop, to_model_size
+from ..model.images import (
+    MAX_ASPECT,
+    MAX_FRAME_PIXELS,
+    centre_crop,
+    encoded_size,
+    to_model_size,
+)
 
 if TYPE_CHECKING:
     from ..model.config import HydraConfig
@@ -49,6 +55,8 @@ MAX_PKL_BYTES = 16 * 1024 * 1024
 MAX_ACTIONS_BYTES = 16 * 1024 * 1024
 # perturbed.npy: 1 byte a frame; the same frame bound.
 MAX_PERTURBED_BYTES = 1024 * 1024
+# One frame file: GNM's JPEGs are tens of kB; a bigger file is no camera frame.
+MAX_FRAME_BYTES = 64 * 1024 * 1024
 # GNM's filter: a window is dropped when any future step moves backwards by more than 5 cm.
 BACKWARD_THRESHOLD_M = 0.05
 # Largest |yaw change| per step used in the arc correction (beyond it the factor is capped).
@@ -164,20 +172,20 @@ class RestrictedUnpickler(pickle.Unpickler):
         return target
 
 
-def _read_limited(path: Path, limit: int, what: str) -> bytes:
+def _read_limited(path: Path, limit: int, what: str, per: str = "one trajectory") -> bytes:
     try:
         size = path.stat().st_size
     except OSError as e:
         raise GNMError(f"{path}: cannot read {what}: {e.strerror or e}") from None
     if size > limit:
-        raise GNMError(f"{path}: {what} is {size} bytes, over the {limit}-byte limit for one trajectory")
+        raise GNMError(f"{path}: {what} is {size} bytes, over the {limit}-byte limit for {per}")
     try:
         with open(path, "rb") as f:
             data = f.read(limit + 1)
     except OSError as e:  # a folder in the file's place, a dangling link, a read error
         raise GNMError(f"{path}: cannot read {what}: {e.strerror or e}") from None
     if len(data) > limit:
-        raise GNMError(f"{path}: {what} is over the {limit}-byte limit for one trajectory")
+        raise GNMError(f"{path}: {what} is over the {limit}-byte limit for {per}")
     return data
 
 
@@ -191,13 +199,14 @@ def _parse_traj_data(path: Path, data: bytes) -> dict[str, Any]:
     try:
         obj = RestrictedUnpickler(io.BytesIO(data), source=str(path)).load()
     except UnsafePickleError as e:
-        msg = str(e)
+        msg = " ".join(str(e).split())
         if not msg.startswith(str(path)):
             msg = f"{path}: refusing to load: {msg}"
         raise GNMError(msg) from None
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, KeyError, AttributeError, MemoryError,
             OverflowError, UnicodeDecodeError, RecursionError) as e:
-        raise GNMError(f"{path}: truncated or corrupt pickle ({type(e).__name__}: {e})") from None
+        raise GNMError(f"{path}: truncated or corrupt pickle ({type(e).__name__}: "
+                       f"{' '.join(str(e).split())[:300]})") from None
     if not isinstance(obj, dict):
         raise GNMError(f"{path}: expected a dict with 'position' and 'yaw', got {type(obj).__name__}")
     return obj
@@ -449,8 +458,13 @@ def split_trajectories(trajectories: Sequence[Trajectory], val_fraction: float =
 
 # --- images --------------------------------------------------------------------------------------
 def load_image(path: str | os.PathLike[str], size: int) -> np.ndarray:
-    """A frame file -> uint8 (size, size, 3) RGB: centre-cropped to at most 4:3, INTER_AREA resize."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    """A frame file -> uint8 (size, size, 3) RGB: centre-cropped to at most 4:3, INTER_AREA resize.
+    The size its header declares is checked before it is decoded (MAX_FRAME_PIXELS)."""
+    data = _read_limited(Path(path), MAX_FRAME_BYTES, "the frame", "one frame")
+    wh = encoded_size(data)
+    if wh is not None and not (0 < wh[0] * wh[1] <= MAX_FRAME_PIXELS):
+        raise GNMError(f"{path}: frame size {wh[0]}x{wh[1]} is empty or over the {MAX_FRAME_PIXELS}-pixel limit")
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
         raise GNMError(f"{path}: not a readable image (corrupt, truncated or not a JPEG)")
     bgr = to_model_size(centre_crop(bgr), size)
