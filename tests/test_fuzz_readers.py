@@ -19,6 +19,7 @@ import pickle
 import random
 import shutil
 import struct
+import time
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,7 @@ class Report:
 
     def __init__(self, name: str):
         self.name, self.counts, self.bugs = name, collections.Counter(), []
-        self.rss_start = peak_rss_mib()
+        self.rss_start, self.t_start = peak_rss_mib(), time.monotonic()
 
     def check(self, i: int, label: str, path: Path, allowed: type, call) -> None:
         try:
@@ -56,8 +57,9 @@ class Report:
 
     def finish(self, cases: int) -> None:
         growth = peak_rss_mib() - self.rss_start
-        print(f"\nfuzz {self.name}: {cases} cases, {dict(sorted(self.counts.items()))}, peak RSS "
-              f"{peak_rss_mib():.0f} MiB (+{growth:.0f} MiB over the harness), {len(self.bugs)} bugs")
+        print(f"\nfuzz {self.name}: {cases} cases in {time.monotonic() - self.t_start:.0f} s, "
+              f"{dict(sorted(self.counts.items()))}, peak RSS {peak_rss_mib():.0f} MiB (+{growth:.0f} MiB over the "
+              f"harness), {len(self.bugs)} bugs")
         assert sum(self.counts.values()) == cases
         assert not self.bugs, "\n".join(self.bugs[:40])
         assert growth <= RSS_BOUND_MIB, f"peak RSS grew by {growth:.0f} MiB"
