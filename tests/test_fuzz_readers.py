@@ -28,6 +28,7 @@ from fuzz_files import byte_mutation, corpus, json_mutation, peak_rss_mib, text_
 
 FAST_CASES = 40
 SLOW_CASES = int(os.environ.get("HYDRA_FUZZ_FILES", "1000"))
+SIZES = [pytest.param(FAST_CASES, id="short"), pytest.param(SLOW_CASES, id="long", marks=pytest.mark.slow)]
 # Peak RSS growth allowed over one harness: the readers cap what they allocate (header, metadata,
 # pickle and .npy sizes), so what remains is the model a checkpoint builds and Python's heap.
 RSS_BOUND_MIB = 400
@@ -143,13 +144,9 @@ def _fuzz_checkpoints(seed: bytes, root: Path, cases: int) -> None:
     report.finish(cases)
 
 
-def test_fuzz_checkpoints(checkpoint_seed, tmp_path):
-    _fuzz_checkpoints(checkpoint_seed, tmp_path, FAST_CASES)
-
-
-@pytest.mark.slow
-def test_fuzz_checkpoints_long(checkpoint_seed, tmp_path):
-    _fuzz_checkpoints(checkpoint_seed, tmp_path, SLOW_CASES)
+@pytest.mark.parametrize("cases", SIZES)
+def test_fuzz_checkpoints(checkpoint_seed, tmp_path, cases):
+    _fuzz_checkpoints(checkpoint_seed, tmp_path, cases)
 
 
 # --- GNM trajectory pickles ----------------------------------------------------------------------------
@@ -229,13 +226,9 @@ def _fuzz_pickles(folder: Path, cases: int) -> None:
     report.finish(cases)
 
 
-def test_fuzz_trajectory_pickles(trajectory_folder):
-    _fuzz_pickles(trajectory_folder, FAST_CASES)
-
-
-@pytest.mark.slow
-def test_fuzz_trajectory_pickles_long(trajectory_folder):
-    _fuzz_pickles(trajectory_folder, SLOW_CASES)
+@pytest.mark.parametrize("cases", SIZES)
+def test_fuzz_trajectory_pickles(trajectory_folder, cases):
+    _fuzz_pickles(trajectory_folder, cases)
 
 
 # --- dataset folders --------------------------------------------------------------------------------------
@@ -339,13 +332,9 @@ def dataset_seed(tmp_path_factory):
     return root
 
 
-def test_fuzz_dataset_folders(dataset_seed, tmp_path):
-    _fuzz_datasets(dataset_seed, tmp_path, FAST_CASES)
-
-
-@pytest.mark.slow
-def test_fuzz_dataset_folders_long(dataset_seed, tmp_path):
-    _fuzz_datasets(dataset_seed, tmp_path, SLOW_CASES)
+@pytest.mark.parametrize("cases", SIZES)
+def test_fuzz_dataset_folders(dataset_seed, tmp_path, cases):
+    _fuzz_datasets(dataset_seed, tmp_path, cases)
 
 
 # --- bags ---------------------------------------------------------------------------------------------------
@@ -412,13 +401,9 @@ def _fuzz_bags(seeds: dict, root: Path, cases: int) -> None:
     report.finish(cases)
 
 
-def test_fuzz_bags(bag_seeds, tmp_path):
-    _fuzz_bags(bag_seeds, tmp_path, FAST_CASES)
-
-
-@pytest.mark.slow
-def test_fuzz_bags_long(bag_seeds, tmp_path):
-    _fuzz_bags(bag_seeds, tmp_path, SLOW_CASES)
+@pytest.mark.parametrize("cases", SIZES)
+def test_fuzz_bags(bag_seeds, tmp_path, cases):
+    _fuzz_bags(bag_seeds, tmp_path, cases)
 
 
 def test_the_corpus_is_the_same_every_run():
