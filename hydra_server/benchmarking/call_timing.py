@@ -1,39 +1,12 @@
 """Time (and count the FLOPs of) the model calls a planner makes, from outside the planner.
 
-The planners are not instrumented: :class:`ModelProbe` shadows a few :class:`HydraModel` methods
-*on the instance* with wrappers that record ``(name, start, end, FLOPs, batch)`` per call and then
-removes them again (``del model.<name>`` brings back the class's method). The planners and
-:class:`~hydra_server.planning.context.PlanningContext` call these methods through the model, so
-every call is seen; nested calls (a wrapped method calling another) are recorded once, at the
-outermost. On CUDA each wrapper synchronises before and after the call, so a call's time is its
-own kernels' and the work queued between calls lands in the gap before the next one (this costs a
-little overlap; the plain plan times of ``hydra-bench`` are measured without the probe).
-
-:func:`dlp_stages` turns one DLP plan's calls into its stages. What DLP (``planning/dlp.py``)
-and ``PlanningContext`` call, in order:
-
-==================  ===============================================================================
-stage               model calls
-==================  ===============================================================================
-vae_encode          ``encode_images`` of the K history frames (only when the history holds images)
-history_encode      ``encode_history`` then ``memory_kv`` (decoder K/V of the context, once per plan)
-prior_decode        ``intent_queries`` (masked, batch 1), ``decode_intents``, ``decode_deterministic``
-                    (the unbiased prior and its rollout)
-search[0]           ``decode_deterministic`` only: the unperturbed first pass reuses the prior's
-                    decoder output (Site 2 on its logits, rollouts, the KPC cost: all *scoring*)
-search[i >= 1]      ``intent_queries`` (B pose-carrying queries), ``decode_intents`` (one batched
-                    decoder pass + VQ logits: *decoder*), ``decode_deterministic`` (rollout, and the
-                    image head when a visible goal view is scored); everything that is not
-                    ``decode_intents`` -- Gumbel top-k, rollouts, the KPC cost -- is *scoring*
-flow_decode         ``flow_decode_pose`` of the winner, only with ``DLPConfig.execute="flow"``
-setup / finish      what runs before the first model call / after the last one (code masks,
-                    device moves; the last iteration's cost and the winner's result)
-==================  ===============================================================================
-
-Boundaries are the start times of the ``intent_queries`` calls (one for the prior, one per
-iteration after the first), the end of the prior's rollout, and the flow decode (else the end of
-the last model call): a change to that call pattern raises, rather than silently mislabelling
-stages.
+The planners are not instrumented, so what is timed is what the server runs: :class:`ModelProbe`
+shadows a few :class:`HydraModel` methods *on the instance* with recording wrappers and removes
+them again (``del model.<name>`` brings back the class's method); nested calls are recorded once,
+at the outermost, and on CUDA each wrapper synchronises around its call. :func:`dlp_stages` turns
+one DLP plan's calls into its stages (VAE encode, history encode, prior decode, each search
+iteration, flow decode) and raises when the call pattern changes, rather than mislabel a stage.
+Each stage's model calls and boundaries: docs/benchmarking.md §2.
 """
 
 from __future__ import annotations

@@ -1,75 +1,13 @@
 """Capacity model: predicted plans per second and p95 plan latency of one hydra-server against the
 number of robots R, for a device given by its matmul rate and memory bandwidth.
 
-A prediction, not a measurement: it is checked against the fleet rows ``hydra-bench`` measures
-(``hydra-bench --capacity --measure --compare bench.json``) on the machine at hand, and it is what
-``deploy/README.md`` ("Sizing") uses for GPUs nobody measured.
-
-Inputs
-------
-- the plan's model passes (:func:`plan_passes`): per pass its matmul FLOPs per robot F (the
-  analytic counts of :mod:`.flops`; the VAE's counted on the meta device), the bytes of weights it
-  reads W and the activation bytes per robot A (estimates, below), how many times a plan runs it
-  n, and how many kernels it launches k;
-- the device (:class:`Device`): peak matmul rate C (FLOP/s) and memory bandwidth M (B/s), the
-  efficiencies eta_c and eta_m reached on them, the launch cost per kernel tau; presets for an
-  NVIDIA RTX A5000, L4 and H100 SXM from their datasheets (:data:`DEVICES`);
-- per plan: work on the model worker that does not batch f (scoring, setup, reply), and the time
-  off the worker o (RPC, JPEG decode on the CPU pool) that adds to latency only.
-
-Equations
----------
-(E1) one pass over a batch of b robots (the weights are read once per batch, FLOPs and
-     activations grow with b):
-
-         t_p(b) = max( b F_p / (eta_c C),  (W_p + b A_p) / (eta_m M) ) / kappa_p  +  k_p tau
-
-     kappa_p = 1 for a device preset; calibrated on a measured machine (:func:`calibrate`) so that
-     t_p(1) equals the measured stage time (kappa_p = the stage's fraction of roofline).
-(E2) one batch of b plans:   T(b) = sum_p n_p t_p(b) + b f.   Unbatched: every plan is a batch of 1.
-(E3) closed loop, R robots calling Plan back to back (what ``hydra-bench``'s concurrency rows
-     measure), batch b = min(B_max, ceil(R / 2)) (b = 1 when B_max = 1): the robots fall into two
-     cohorts, each queueing in full while the other's batch runs, since a robot can only ask
-     again once its reply is back (measured mean batch 2.00 at R = 4 and 4.00 at R = 8,
-     benchmarks/results/fleet.md):
-
-         X = min( b / T(b),  R / (T(b) + o) )      latency = R / X   (Little's law)
-
-     The model worker serves the robots round robin, deterministically: every plan waits for the
-     other R - 1 (or R / b - 1 batches), so p50 = p95 = R / X.
-(E4) open loop, R robots each planning at lambda = 4 Hz (a robot asks at its control rate, not
-     when the server is ready; Drive keeps the newest observation). Batch size is the fixed point
-     of the robots that arrive while a batch is collected and runs:
-
-         b = min( B_max, R, 1 + lambda (R - 1) (w + T(b)) )     (b = 1 when B_max = 1)
-
-     with w the batch window (0 when unbatched). Capacity X_max = b* / T(b*), b* = min(B_max, R).
-     Offered load lambda R >= X_max (equivalently rho >= 1 below): saturated, the queue grows
-     without bound and latency is reported as infinite.
-(E5) p95 latency under (E4): the batches form a GI/D/1 queue with arrival rate lambda R / b and
-     deterministic service T(b), utilisation rho = lambda R T(b) / b. Kingman's approximation with
-     the plans' squared coefficient of variation of interarrival times 1 - 1/R (one periodic
-     robot: 0, so it never waits; many robots with independent phases tend to Poisson, 1 — the
-     M/D/1 limit, whose mean wait rho T / (2 (1 - rho)) this reproduces exactly), and that of the
-     batches, each b consecutive plans, c_a^2 = (1 - 1/R) / b:
-
-         E[Wq]   = rho / (1 - rho) * c_a^2 / 2 * T(b)
-         P(Wq > t) = rho exp(-rho t / E[Wq])                     (wait 0 w.p. 1 - rho, else exponential)
-         Wq95    = E[Wq] / rho * ln(rho / 0.05)   if rho > 0.05, else 0
-         L95     = w + T(b) + o + Wq95
-
-     Why GI/D/1 rather than a deterministic round robin: robots are not synchronised (their 4 Hz
-     phases are independent), so plans arrive in bursts the server did not schedule; a round robin
-     with evenly spread phases would predict no waiting at all below saturation, which no fleet
-     gets. Why not plain M/D/1: with few robots the arrivals are far smoother than Poisson (one
-     robot: exactly periodic), and M/D/1 would charge a lone robot a queue.
-
-Estimates behind W and A: weights at the precision's bytes per parameter; activations written
-once and read once per matmul (2 accesses), per token per layer 7 d + ff values in an encoder
-layer, 10 d + ff in a decoder layer (the cross-attention's query, output and projection added),
-attention scores never materialised (fused SDPA); the VAE's from the outputs of its layers on the
-meta device. These bytes matter only where a pass is bandwidth-bound (a small batch of a large
-model); the paper preset's passes at B = 18 candidates are compute-bound on every preset device.
+A prediction, not a measurement: ``deploy/README.md`` ("Sizing") uses it for GPUs nobody measured,
+and ``hydra-bench --capacity --measure --compare bench.json`` checks it against the fleet rows
+measured on the machine at hand. A model pass takes its roofline time plus its kernel launches
+(E1, :func:`pass_time`); robots calling back to back follow Little's law (E3, :func:`closed_loop`);
+robots planning at 4 Hz form a GI/D/1 queue under Kingman's approximation (E4, E5,
+:func:`open_loop`), because their phases are independent, yet few robots arrive far more smoothly
+than Poisson. The inputs, the equations E1-E5 and the byte estimates: docs/benchmarking.md §5.
 """
 
 from __future__ import annotations
@@ -259,7 +197,7 @@ def plan_passes(config, *, iterations: int = 3, candidates: int = 18, horizon: i
                 vae: tuple | None = None) -> list[Pass]:
     """The passes of one DLP plan (N iterations x B candidates x h steps) of ``config``, in the
     order the planner runs them, with FLOPs from :mod:`.flops` (the same counts as hydra-bench's
-    roofline) and byte estimates (module docstring). ``vae``: :func:`_vae_trace`'s tuple, to skip
+    roofline) and byte estimates (docs/benchmarking.md §5). ``vae``: :func:`_vae_trace`'s tuple, to skip
     tracing again. ``flow_decode``: the winner is flow-decoded (DLPConfig ``execute="flow"``; the
     default executes it as scored, and the pass is there with count 0)."""
     from ..model.parameter_counts import describe

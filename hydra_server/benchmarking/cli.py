@@ -1,27 +1,13 @@
 """``hydra-bench``: where a plan's time goes, measured against the paper and the hardware limit.
 
 One run, on one random-weight model (plan time depends on the architecture, not the weights) and
-one device, with the planners the server builds (:mod:`.workloads`). Sections:
-
-1. **planners**: p50/p95 plan time of DLP, CEM (NWM) and MPPI (VertiFormer) at the same N x B x h
-   (Table global_planning: 3 x 18 x 12), and DLP's speed-ups over them.
-2. **stages**: DLP's plan split into VAE encode, history encode, prior decode, each search
-   iteration and the winner's flow decode (:mod:`.call_timing`).
-3. **sweep**: DLP plan time against B, N and h, one factor at a time, with a line per factor.
-4. **roofline**: one plan's matmul FLOPs, analytic and counted, over the measured matmul rate
-   (:mod:`.flops`).
-5. **grpc**: the same request in-process and over loopback gRPC, interleaved (:mod:`.serving`).
-6. **concurrency**: R robots calling Plan back to back on one server; with ``--batch-max-robots
-   1,8`` the rows are measured once per setting (a server each: cross-robot batching off, then up
-   to 8 plans per model pass), with the mean batch size where the server reports it.
-7. **client**: the robot-side cost of an observation and of a PlanRequest.
+one device, with the planners the server builds (:mod:`.workloads`), so it measures what the
+server runs. Sections: planners, stages (:mod:`.call_timing`), sweep, roofline (:mod:`.flops`),
+grpc and concurrency (:mod:`.serving`), client; ``--sections`` runs a subset. ``--capacity`` runs
+the capacity model (:mod:`.capacity`, its own flags) instead. Each section and example commands:
+docs/benchmarking.md §1.
 
     hydra-bench --preset small --repeats 5 --json bench.json
-    hydra-bench --quick                      # smoke run: 1 repeat, small sweep, R in 1, 2
-    hydra-bench --preset small --sections concurrency --planners dlp --robots 1,2,4,8 --batch-max-robots 1,8
-    hydra-bench --capacity --device-preset h100 --preset paper   # predicted fleet size (.capacity)
-
-``--sections`` runs a subset; all but planners and client need DLP among ``--planners``.
 """
 
 from __future__ import annotations

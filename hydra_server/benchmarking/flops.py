@@ -1,36 +1,11 @@
 """FLOPs of one Discrete Latent Planning request, counted two ways, and the hardware's matmul rate.
 
-Analytic count (:func:`dlp_plan_flops`): matrix-multiply FLOPs only (2*m*n*k per product, the
-convention of ``torch.utils.flop_counter``; bias adds, norms, softmax and elementwise work are
-not counted), from the shapes in :mod:`hydra_server.model` (K history steps, H the model's
-horizon, h <= H the plan's, P tokens per frame, d model width, D code width, ff feed-forward
-width, F Fourier bands, V_* codebook sizes):
-
-- ``encode_history``: patch embedding of K*P latent patches, pose/action Fourier embeddings of
-  the K steps, then every encoder layer over L = (K+H)*P tokens (the encoder always carries all
-  H*P prediction tokens, whatever h the plan uses): QKV 2L*d*3d, scores and weighted sum
-  2*2*L*L*d (over all heads), output 2L*d*d, feed-forward 2*2L*d*ff; then ``memory_kv``: the
-  cross-attention K/V projection of the H*P context tokens per decoder layer (once per request).
-- each decoder pass (the prior: 1 query; each search iteration: B candidate queries of h steps):
-  the pose-query embedding, per decoder layer self-attention over h*P query tokens, cross-attention
-  of the h*P query tokens to the H*P context tokens, feed-forward; then the three projections to
-  code space and the cosine logits against each codebook (image per slot, pose/action per step).
-- the deterministic heads of every rollout (pose/action per step; the image head per slot when a
-  visible goal view makes C_img score predicted latents).
-- the winner's pose and action flow heads: NFE Euler steps of the pointwise AdaLN MLP over h rows.
-- the VAE encode of the K history frames: convolutions, taken from ``FlopCounterMode`` on the
-  model's VAE (the brief allows it; an analytic conv count would only restate diffusers' layers).
-
-Counted (:func:`counting` / :func:`count_flops`): ``torch.utils.flop_counter.FlopCounterMode``
-with one addition. On CPU, ``F.scaled_dot_product_attention`` reaches the counter as
-``aten.scaled_dot_product_attention`` (under inference mode) or as
-``aten._scaled_dot_product_flash_attention_for_cpu``, neither of which torch's registry knows:
-the stock counter reports **zero** attention FLOPs on CPU. :data:`ATTENTION_FORMULAS` maps both to
-torch's own SDPA formula, so the count is complete on CPU as it already is on CUDA.
-
-Roofline (:func:`matmul_gflops`): the best-of-N rate of one large square float32 ``torch.mm`` on
-the same device in the same run; ``flops / rate`` is the time the plan would take if every FLOP
-ran at that rate (convolutions included), a lower bound that says how far the plan is from it.
+:func:`dlp_plan_flops` counts matrix-multiply FLOPs analytically from the model's shapes (2*m*n*k
+per product, ``torch.utils.flop_counter``'s convention); :func:`count_flops` cross-checks it with
+``FlopCounterMode``, to which :data:`ATTENTION_FORMULAS` adds the CPU attention kernels torch's
+registry does not know (the stock counter reports zero attention FLOPs on CPU). :func:`matmul_gflops`
+measures the device's matmul rate, so ``flops / rate`` is the plan's roofline time, a lower bound
+that says how far the plan is from it. What each term counts: docs/benchmarking.md §3.
 """
 
 from __future__ import annotations

@@ -1,33 +1,13 @@
 """The serving side of ``hydra-bench``: Plan over loopback gRPC against the same plan in-process,
 R concurrent robots against one server, and what a robot pays to build a request.
 
-Everything runs in this one process: :class:`LoopbackServer` starts
-:func:`hydra_server.serving.server.create_server` on 127.0.0.1, port 0, in a background
-event-loop thread, and the clients are ordinary
-:class:`hydra_client.HydraClient` s in the calling thread or in R threads. Client, server event
-loop and model worker therefore share the CPU cores and the GIL, as a robot simulator and a
-server on one host would; on a machine with few cores read the concurrency rows as a lower bound
-on what a dedicated server does.
-
-- :func:`grpc_overhead`: the same request (K JPEG observations, a goal, the same N x B x h and
-  seed) planned in-process and over gRPC, interleaved in pairs (alternating which goes first) so
-  machine-load drift hits both alike. The in-process plan runs on the server's model worker thread
-  and is timed there (so both sides run under the same OpenMP team); it is the server's own
-  request handling without the wire:
-  ``wire.decode_history`` (JPEG decode, validation), ``wire.goal_spec``, ``wire.build_history``,
-  then ``planner.plan``. So ``grpc - in_process`` (reported as the median over back-to-back pairs)
-  is serialisation, HTTP/2 on loopback, the hand-off to the model worker and the reply's packing
-  and parsing; the server's own ``timing.total_ms`` splits it into server-side handling and the
-  transport (``transport_ms_p50`` = round trip - server total).
-- :func:`concurrency`: R client threads (one channel each), released together, each calling Plan
-  back to back; throughput (plans/s over the wall time) and per-plan latency. The server has one
-  model worker, so plans are serialised on it: throughput should stay flat in R while latency
-  grows with the queue (``queue_ms``, reported by the server). With cross-robot batching on the
-  server (``LoopbackServer(batch_max_robots=M)``, ServerConfig's field) up to M queued plans share
-  each model pass; each row then says how large the batches were (:func:`batch_robots`, read from
-  the server's ``hydra_batch_robots`` histogram; None when the server has no such metric).
-- :func:`client_cost`: building one observation (``hydra_client.observation``: JPEG encode of an
-  S x S frame) and building + serialising a PlanRequest of K observations.
+Everything runs in this one process (:class:`LoopbackServer`, a real server on 127.0.0.1 in a
+background event-loop thread, and ordinary :class:`hydra_client.HydraClient` s), so client, server
+and model worker share the cores and the GIL: on a machine with few cores read the concurrency
+rows as a lower bound on what a dedicated server does. :func:`grpc_overhead` interleaves
+in-process and gRPC plans in pairs so that machine-load drift hits both alike; :func:`concurrency`
+runs R robots calling Plan back to back, batched or not; :func:`client_cost` times building a
+request. What each row measures: docs/benchmarking.md §4.
 """
 
 from __future__ import annotations

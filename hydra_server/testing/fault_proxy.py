@@ -1,23 +1,13 @@
-"""Link-fault injection between a hydra client and a hydra-server, on loopback (for the link-fault
-tests and benchmarks/link_faults.py).
+"""Link faults between a hydra client and a hydra-server on loopback, for the link-fault tests and
+benchmarks/link_faults.py; both proxies run in background threads, controlled from the test's.
 
-Two proxies, both run in background threads and are controlled from the test's thread:
-
-:class:`FaultProxy` -- a TCP proxy (asyncio on its own thread) listening on 127.0.0.1:<free port>
-and forwarding every accepted connection to ``upstream``. Faults, switchable at runtime:
-
-- ``delay(seconds)``: every forwarded chunk leaves ``seconds`` after it arrived, in both directions
-  (a latency, not a throughput limit: chunks are pipelined, so the delay does not accumulate).
-- ``drop()``: reset (RST) every open connection at once; new connections are still accepted.
-- ``stall()`` / ``unstall()``: stop forwarding bytes in both directions without closing anything
-  (a half-open link: no FIN, no RST, the kernel buffers fill and the peers just wait).
-- ``refuse(True/False)``: accept new connections and reset them at once (existing ones live on).
-
-:class:`ReorderProxy` -- TCP never reorders, so reordering is done one level up: a gRPC server
-with a generic handler for the Drive RPC only (bytes in, bytes out: identity serializers) that
-forwards each stream to the real server and, while ``reorder`` is True, holds every response until
-the next one has arrived and releases the two swapped, so the client sees replies pairwise out of
-order (1 0 3 2 ...). Other RPCs are UNIMPLEMENTED through it.
+:class:`FaultProxy` is a TCP proxy with faults switchable at run time: ``delay`` (a latency on
+every chunk, pipelined so it does not accumulate), ``drop`` (RST every open connection),
+``stall`` / ``unstall`` (a half-open link: no FIN, no RST, the peers just wait) and ``refuse``
+(reset new connections at once). TCP never reorders, so :class:`ReorderProxy` does it one level
+up: a gRPC proxy for the Drive RPC only (raw bytes) that, while ``reorder`` is True, releases
+responses pairwise swapped (1 0 3 2 ...); other RPCs are UNIMPLEMENTED through it. Each fault in
+detail: docs/benchmarking.md §6.
 """
 from __future__ import annotations
 
