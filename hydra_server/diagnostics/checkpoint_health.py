@@ -1,32 +1,12 @@
 """A checkpoint's health on demonstrations it did not train on: can it see, and does it know?
 
-Each measure is a pure function of the model and a batch of held-out windows; :func:`health_report`
-runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must pass:
-
-- VAE PSNR = 10 log10(1 / MSE) of decode(encode(I)) against I, pixels in [0, 1], and the same
-  for the area thumbnail with at most as many values as the latent (4 x 8 x 8 = 256: 9 x 9 RGB),
-  upsampled back (:func:`.latent_probe.thumbnail`), on the same frames: what the latent must beat;
-- per codebook: usage perplexity exp(H(p)) of the codes the unconditional prior picks (p their
-  histogram) and the mean pairwise cosine of the (unit) codebook entries;
-- image codes: between-slot variance (mean over samples of sum_d Var_slot e) and between-sample
-  variance (sum_d Var_sample e, per slot and step, averaged): zero for either when every slot,
-  or every scene, gets the same code;
-- det_image MSE / Var(latent patches) on the validation windows (1 = it predicts the mean frame);
-- offline ADE / FDE (Table offline_eval) of the prior and of goal-conditioned DLP plans against
-  the expert's future poses;
-- vision sensitivity: how far the prior's and DLP's plan end points move when the history's
-  frames are replaced by uniform grey (0 = the plan ignores the camera), and how much the
-  encoder's memory changes then, |ctx - ctx_grey|^2 / Var(ctx);
-- image intent offset: |E z|^2 / E|z|^2 of the raw image intents (near 1: one shared direction,
-  so unit codes collapse onto it unless the quantiser centres them).
-
-With the simulator, ``hydra-model-info --health`` adds the obstacle probes (:mod:`.obstacle_probes`)
-and the latent probe (:mod:`.latent_probe`: how well a linear read-out of the latent, and of that
-thumbnail, gives each latent cell's occupancy by walls and obstacles on held-out scenes).
-
-It runs planners and the training objective, so it sits in ``diagnostics``, the layer that may
-import ``model``, ``planning`` and ``training`` (docs/DESIGN.md, Layout); ``hydra-model-info
---health`` (:mod:`.cli`) prints it.
+Training losses do not say whether a checkpoint reads its camera or uses its codebooks, so each
+measure is a pure function of the model and a batch of held-out windows: VAE PSNR beside a
+thumbnail of at most as many values, codebook usage and spread, image-code variances, det_image error,
+offline ADE / FDE, vision sensitivity to grey frames and the image intent offset.
+:func:`health_report` runs them all and :data:`RELEASE_GATES` says which a shipped checkpoint must
+pass; with the simulator ``hydra-model-info --health`` (:mod:`.cli`) adds :mod:`.obstacle_probes`
+and :mod:`.latent_probe`. Each measure's definition: docs/diagnostics.md §1.
 """
 
 from __future__ import annotations

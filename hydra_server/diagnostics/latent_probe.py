@@ -1,62 +1,15 @@
 """Does a frame's representation hold where the obstacles are? A linear probe per latent cell.
 
-Target. For each cell of the VAE latent's h x w grid (8 x 8 cells of 8 x 8 pixels for 64 px
-frames) the occupancy y = n_class / n_solid: the share of the cell's pixels that pybullet's
-segmentation mask (:meth:`hydra_sim.world.SimWorld.render_labels_at`) labels with the class,
-among its pixels that show one thing (edge pixels, ``LABEL_MIXED``, where the supersampled pixels
-behind one pixel disagree, are left out of both counts; ~2 % of the pixels). Two classes:
-
-- ``obstacle``: the obstacles only;
-- ``solid``: obstacle or wall, anything the robot can touch. SimWorld stops the robot on contact
-  with either, so the collision signal (C_vq / C_ent before contact) needs both: this is the
-  target the release gate reads (:data:`GATED_TARGET`). ``obstacle`` is reported beside it, the
-  part of the scene a room's layout does not give away.
-
-A cell counts as occupied when y >= :data:`OCCUPIED` (25 %).
-
-Representations (each frame one row x):
-
-- ``latent``: the VAE latent, all C * h * w values (256 for the ``small`` preset), so the probe may
-  use context across cells;
-- ``thumbnail``: the frame resized to n x n by area averaging (cv2 INTER_AREA), RGB, with n the
-  largest side whose 3 n^2 values do not exceed the latent's (9 x 9 x 3 = 243 <= 256): the
-  cheapest fixed encoder with as many values, the reference the latent must match;
-- ``raw`` (optional): all 3 S^2 pixels, an upper reference for a linear read-out;
-- ``cell prior``: no frame at all, each cell's mean training occupancy (what position alone gives).
-
-Probe. Ridge regression in closed form, one per target over all cells at once: features
-standardised with the training mean and std, Y centred by its training mean, and with the thin
-SVD X = U diag(s) V^T, W(lambda) = V diag(s / (s^2 + lambda)) U^T Y. lambda = alpha n (n the
-training rows; alpha on a log grid, :data:`ALPHAS`) is chosen per representation and target by
-the pooled squared error on a validation split by scene (every :data:`VAL_EVERY`-th training
-scene), then the probe is refitted on all training frames.
-
-Frames. Two sources, each rendered at the VAE's image size (64 px for ``small``; supersample 2)
-and through JPEG q95, as ``hydra-sim record`` writes demonstrations: the expert's routes of ``training``-family episodes
-(:func:`expert_routes`, the recorder's own seeds and retries) and straight drives at the obstacle
-of ``obstructed`` scenes until contact (:func:`approach_routes`, the protocol of
-:func:`.obstacle_probes.collision_runs`), the poses where the collision signal must fire. Half the
-frames come from each, taken evenly over all poses (:func:`pick_poses`). The probe is fitted on
-frames of training scenes (:data:`TRAIN_SEEDS`: the demo's own demonstrations, seed 1000) and
-scored on frames of other scenes (:data:`TEST_SEEDS`: the health report's held-out
-demonstrations, seed 7000, and the collision runs' scenes, seed 9100).
-
-Scores, on the held-out frames, pooled over frames and cells (and per source):
-
-- R^2 = 1 - sum (y - y_hat)^2 / sum (y - mean_cell y)^2, the means per cell over the held-out
-  frames (sklearn's variance-weighted R^2): 0 is a per-cell constant, about the cell prior's level;
-- ROC AUC of y_hat for "occupied" (the Mann-Whitney U statistic / (n_pos n_neg), ties counted
-  half) and balanced accuracy (TPR + TNR) / 2 of y_hat >= 25 %;
-- PSNR (dB, [0, 1] pixels, MSE over all pixels of all frames, as the health report's VAE PSNR) of
-  the VAE's reconstruction and of the thumbnail upsampled back to S px bicubically.
-
-The gate reads R^2 (:data:`GATED_SCORE`): it is measured against each cell's own mean, so it
-credits only what the frame tells beyond where occupied cells usually are. The pooled AUC also
-credits position (walls above the horizon, floor below: the cell prior alone scores an AUC
-near 0.9 on ``solid``), which both representations get for free.
-
-``benchmarks/bench_latent_probe.py`` prints the table; the health report runs a small one for its
-release gates (:mod:`.checkpoint_health`).
+The collision signal (C_vq / C_ent before contact) can only fire if the VAE latent encodes what
+the robot can touch, so this measures it: each latent cell's share of pixels that pybullet's
+segmentation labels obstacle (``obstacle``), or obstacle or wall (``solid``, what the release gate
+reads), predicted by a closed-form ridge regression from the latent, from a thumbnail with as many
+values (the reference the latent must match), optionally from the raw pixels, and from no frame
+at all (the cell prior). Fitted on frames of training scenes, scored on other scenes; the gate
+reads R^2 against each cell's own mean, which credits only what the frame tells beyond where
+occupied cells usually are. Targets, frames, probe and scores: docs/diagnostics.md §3;
+``benchmarks/bench_latent_probe.py`` prints the table, the health report (:mod:`.checkpoint_health`)
+runs a small one for its release gates.
 """
 
 from __future__ import annotations

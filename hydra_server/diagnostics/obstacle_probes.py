@@ -1,21 +1,13 @@
 """Vision probes on the simulator: does the model see an obstacle it is driving at?
 
 For scenes of the ``obstructed`` family the robot drives straight at the obstacle until straight
-on would touch it within ``hit_within`` seconds; its last K observations are the history. Then:
-
-- collision signal (Sec. "Latent Collision Detection", Fig. vq_energy_spike): C_vq and C_ent of
-  the teacher-forced futures "straight on" and "hard left/right" (Imagine's decode, no pixels);
-  the signal fires when straight on's C_vq exceeds both turns' by ``vq_ratio`` or its C_ent by
-  ``ent_margin`` nats;
-- collision runs (the figure's own protocol): the robot is driven straight on until it touches
-  the obstacle; at every step the model imagines the straight future from the frames so far, and
-  the run's signal fires when C_vq or C_ent over the last second before contact exceeds its 95th
-  percentile on the expert's own futures
-  (:func:`.checkpoint_health.health_report`), by at least what DLP's cost
-  normalisation can see;
-- vision sensitivity: how far the prior's plan end moves when the frames turn uniform grey, and
-  how far the prior turns away (its end's lateral offset) beside the expert's A* route at the same
-  arc length.
+on would touch it within ``hit_within`` seconds; its last K observations are the history. The
+probes: the collision signal (C_vq and C_ent of the imagined futures "straight on" against "hard
+left/right", Sec. "Latent Collision Detection"), collision runs (the figure's own protocol: the
+straight future imagined at every step until contact, the signal read over the last second
+against its 95th percentile on the expert's own futures) and vision sensitivity (how far the
+prior's plan moves when the frames turn grey, and how far it turns away beside the expert's
+route). When each fires and what it is compared with: docs/diagnostics.md §2.
 """
 
 from __future__ import annotations
