@@ -11,6 +11,7 @@ import os
 import threading
 import time
 from collections import Counter
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -184,9 +185,10 @@ def assert_frames_before_use(path):
     return written
 
 
-def test_docstring_table_lists_every_channel():
+def test_docs_table_lists_every_channel():
+    table = (Path(__file__).resolve().parents[1] / "docs" / "recording.md").read_text()
     for c in CHANNELS:
-        assert f"\n{c} " in recorder_mod.__doc__
+        assert f"\n| `{c}` |" in table
 
 
 def sliding_records(n_plans, k=3, size=16, seed=0):

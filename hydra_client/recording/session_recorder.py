@@ -1,50 +1,14 @@
 """``client.drive(..., record="run.mcap")``: the robot's side of a drive session as MCAP Foxglove opens.
 
-What the robot saw, asked for and did, on one timeline (log time = the robot's wall clock,
-``time.time_ns()``, when the session saw it; the same clock the server's ``--record`` files use,
-so both open together in Foxglove):
-
-===================  ========================  =================================================
-channel              schema                    what
-===================  ========================  =================================================
-/client/camera       foxglove.CompressedImage  every observation frame handed to send_observation
-                                               (superseded ones included), JPEG/PNG as sent; raw
-                                               frames JPEG-encoded by the writer
-/client/odom         foxglove.PoseInFrame      the observation's pose, frame ``odom``
-/client/observation  hydra.ClientObservation   robot-clock stamp, pose, last action: plottable
-/client/goal         foxglove.PosesInFrame     the goal position or the reference path (``odom``;
-                                               ``base_link`` for a robot-frame goal set before any
-                                               pose was known); re-logged at the top of each file
-/client/plan         foxglove.PosesInFrame     every plan received, its poses lifted into ``odom``
-                                               with the pose of the observation planned from
-                                               (``base_link`` of that observation when unknown)
-/client/plan_info    hydra.ClientPlan          observation stamp, valid_until, dt, actions (v, w),
-                                               what the session did with it (accepted, stale,
-                                               late, invalid), planner, request id
-/client/command      hydra.ClientCommand       every ``command()`` result: v, w, source ("plan",
-                                               "path" = the pose tracker, "deadman" = the stop
-                                               ramp or zero), link_ok, the robot-clock ``now``
-/client/events       hydra.ClientEvent         link events: connected, stream_ended, reconnect,
-                                               deadman_stop (with its reason), deadman_recovered
-===================  ========================  =================================================
-
-Why the ``mcap`` package with JSON schemas, not foxglove-sdk (which the server's recorder uses): the
-robot install stays thin. ``mcap`` is pure Python (~300 kB; written here uncompressed, so neither
-lz4 nor zstandard is loaded and the robot's CPU spends nothing on compression, the JPEGs being
-compressed already), while foxglove-sdk is a ~50 MB native wheel. Foxglove reads JSON-encoded
-``foxglove.*`` schemas as it reads protobuf ones (bytes fields are base64 strings); the hydra.*
-channels are plain JSON, plottable. It is an optional extra: ``pip install 'hydra-nav[record]'``;
-without it ``record=`` raises an ImportError naming the extra.
-
-Never stalls the control loop: ``send_observation``, ``command`` and the stream thread only put a
-small tuple (references, no copies: the protobuf messages are not modified later) into a bounded
-queue; base64/JSON encoding and writing happen on the recorder's own thread. A full queue drops the
-record and counts it (``dropped``). A writer failure (full disk, unwritable path) disables
-recording with one logged error (``failed``); the drive carries on. Files rotate past ``max_mb``:
-``run.mcap``, then ``run-1.mcap``, ``run-2.mcap``, ... (each file stands alone: its own schemas,
-channels and the current goal; the cap counts the summary each file ends with, so a file stays
-within it give or take one record); at most ``max_files`` are kept, the oldest deleted, so the disk
-used stays bounded. Closed and flushed by ``DriveSession.close()``.
+What the robot saw, asked for and did (camera, odometry, goal, every plan received and what the
+session did with it, every ``command()`` result, link events), on the robot's wall clock, which
+the server's ``--record`` files use too, so both open together. Written with the pure-Python
+``mcap`` package and JSON schemas rather than foxglove-sdk, so the robot install stays thin (the
+optional ``[record]`` extra). It never stalls the control loop: callers only enqueue references
+into a bounded queue, the recorder's own thread encodes and writes, a full queue drops the record
+(``dropped``), a writer failure disables recording (``failed``) and the drive carries on. Files
+rotate past ``max_mb`` (``run.mcap``, ``run-1.mcap``, ...), at most ``max_files`` kept. Channels
+and schemas: docs/recording.md §5.
 """
 from __future__ import annotations
 

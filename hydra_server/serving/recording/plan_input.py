@@ -1,31 +1,13 @@
 """What one plan was computed from, recorded (``/hydra/plan_input``) so ``hydra-replay`` can plan it again.
 
-Per plan, as JSON (schema ``hydra.PlanInput``):
-
-- ``history``: the decoded observations exactly as the planner got them (1..K, oldest first):
-  ``stamp``, ``frame`` (the digest of the S x S uint8 RGB frame the planner used; null = none),
-  ``pose`` (odometry frame) and ``action`` (a_{t-1}); a missing reading is null.
-- ``goal``: the planning Goal in the robot frame at the newest observation (``frame`` =
-  ``base_link``): ``position`` or ``path``, the goal image's digest (``image_frame``) and ``visible``.
-- ``planner`` (the registry name) and ``options`` (the registry overrides the request set; null =
-  the planner's default), ``constraints``, the request's ``seed`` (0 = none), ``budget_ms``, and
-  ``generator_state``: the random generator's state when the plan started (base64), so the same
-  checkpoint draws the same noise again and replays the recorded plan.
-- ``precision``, and the model's ``image_size``, ``context_length`` and ``horizon``.
-
-Frames are stored once per file: each distinct frame is a ``/hydra/frame`` message (schema
-``hydra.Frame``: ``digest``, ``image`` = PNG then base64, lossless, and ``shape`` [3, S, S]),
-written before the first plan that references it (consecutive Drive plans share K-1 of their K
-frames). The digest (:func:`frame_digest`) is blake2b, 16 bytes, hex, over the frame's shape and
-raw uint8 bytes. Recordings from before this (the PNG inline as ``image``, ``goal.image``) are
-still read.
-
-Planning side: :func:`capture` copies arrays only (K frames of S*S*3 bytes and a few small ones).
-:func:`encode`, :func:`frame_digest` and :func:`encode_frame` (PNG, base64) run on the recorder
-thread. :func:`decode` and :func:`decode_frame` read records back from a file that may come from
-anywhere: JSON only, every field checked and bounded (counts, sizes, finite numbers within the
-wire's limits, digests 32 hex digits), images through the wire's own PNG checks, and a frame's
-pixels must hash to the digest the plan references; an error names the field.
+Per plan, as JSON (``hydra.PlanInput``): the observations exactly as the planner got them (frames
+by digest), the goal in the robot frame, the planner, its options, seed and budget, and the
+generator's state when the plan started, so the same checkpoint draws the same noise again; each
+distinct frame is one ``/hydra/frame`` message (PNG, lossless), named by :func:`frame_digest`.
+:func:`capture` runs on the planning side and copies arrays only; encoding runs on the recorder
+thread. :func:`decode` and :func:`decode_frame` read files that may come from anywhere: JSON only,
+every field checked and bounded, a frame's pixels must hash to its digest, and an error names the
+field. The fields one by one: docs/recording.md §2.
 """
 
 from __future__ import annotations

@@ -1,21 +1,12 @@
 """A ``hydra-server --record`` file read back: each plan's input (``/hydra/plan_input``) paired
 with what the server answered (``/hydra/plan_stats``), for ``hydra-replay``.
 
-Read with the ``mcap`` package's reader (not the writer's library). The two messages of one plan
-share its log time, so they pair on it; a plan missing either half is skipped and counted. A
-file the server never finished (no footer: it stopped mid-file) is read front to back up to
-where it ends; every plan before that was flushed whole. Plans are read as they are replayed,
-one in memory at a time. Everything read is checked (:func:`.plan_input.decode` for the inputs,
-here for the answers) and bounded: message sizes, the number of plans; JSON only.
-
-Frames are stored once per file (``/hydra/frame``, each before the first plan input that
-references it by digest). Reading a file front to back keeps a table digest -> PNG of the last
-:data:`.plan_input.MAX_FRAMES` (1024) frames written or used, least recently used out first
-(~150 MB of PNG at 224 px on noise; at most :data:`.plan_input.MAX_FRAME_BYTES`, 256 MiB, and a
-frame at most 16 MiB): the recorder never counts on more (it writes a frame again past it). The
-table starts empty with each file, as each file was written to stand alone. A plan input whose
-frame is not in the table (a file cut or edited) is an error naming the plan and the digest.
-Recordings from before (each plan's frames inline) read as they did.
+The file may come from anywhere and may be cut short: a plan's two messages pair on their shared
+log time (a plan missing either half is skipped and counted), a file without a footer is read up
+to where it ends, plans are read one at a time as they are replayed, and everything read is
+checked and bounded (JSON only). Frames (``/hydra/frame``) resolve from a bounded table of the
+last :data:`.plan_input.MAX_FRAMES` frames, more than the recorder ever counts on; a frame missing
+from it is an error naming the plan and the digest. Details: docs/recording.md §3.
 """
 
 from __future__ import annotations

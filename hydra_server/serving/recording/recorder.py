@@ -1,50 +1,15 @@
 """``hydra-server --record DIR``: every plan the server answers, written to MCAP files Foxglove opens.
 
-One record per plan (Plan, FollowPath, Drive), all on one timeline (log time = the server's wall
-clock when the reply was packed):
-
-==================  ========================  ==========================================
-channel             schema                    what
-==================  ========================  ==========================================
-/hydra/camera       foxglove.CompressedImage  the newest observation frame (JPEG)
-/hydra/robot        foxglove.SceneUpdate      pose history and goal, frame ``base_link``
-/hydra/candidates   foxglove.SceneUpdate      candidates coloured by cost rank (green
-                                              low, red high); the winner thick and blue
-/hydra/plan_stats   hydra.PlanStats (JSON)    actions, the winner's poses, cost terms,
-                                              timing: plottable
-/hydra/frame        hydra.Frame (JSON)        a frame a plan input references, once per
-                                              file: its digest, PNG (lossless) and shape
-/hydra/plan_input   hydra.PlanInput (JSON)    what the plan was computed from: the K
-                                              frames as the planner saw them (by
-                                              digest), poses, last actions, stamps,
-                                              goal, planner, options, seed and generator
-                                              state (:mod:`.plan_input`; ``hydra-replay``)
-==================  ========================  ==========================================
-
-Frames are stored once per file: consecutive Drive plans share K-1 of their K frames, so a plan
-writes as ``/hydra/frame`` (before its ``/hydra/plan_input``, at the same log time) only the
-frames not yet in the current file. The recorder thread keeps the digests written to the current
-file; a new file starts with none (every file stands alone: a rotated file writes again the
-frames its plans need), and past :data:`.plan_input.MAX_FRAMES` digests (or
-:data:`.plan_input.MAX_FRAME_BYTES`) the set starts over: frames are written again, so a file
-never counts on more than a reader keeps. Live view gets the same messages (a viewer that joins
-late has only the frames written since).
-
-The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
-frames and a few small ones; frame digests, JPEG and PNG encoding and writing happen on the
-recorder's own thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x
-147 kB = 75 MB at 224 px). A full queue drops the record (counted), so a slow disk never stalls
-a plan. Files rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in
-the directory, earlier runs' included (oldest deleted), so the disk used stays bounded across
-restarts. A writer error disables recording with one logged error; replies never notice.
-
-So that a plan can be replayed draw for draw, an unseeded request is planned, while recording,
-with a fresh randomly seeded CPU generator instead of torch's global one (what a seeded request
-gets anyway); the generator's state at the start of each plan is recorded.
-
-``--foxglove-port N``: the same channels, in the same context, also go to a Foxglove WebSocket
-server (live view) started with the recorder; with no directory nothing is written to disk. The
-WebSocket has no authentication of its own: it binds loopback unless told otherwise.
+One record per plan (Plan, FollowPath, Drive) on :data:`CHANNELS`: the newest frame, the robot's
+poses and goal, the candidates, the plan's stats and its input (:mod:`.plan_input`), so that
+``hydra-replay`` can plan it again draw for draw; each frame is written once per file, and every
+file stands alone. Recording never delays or fails a reply: the planning side only copies arrays
+into a bounded queue (:meth:`Recorder.submit`; a full queue drops the record, counted), encoding
+and writing happen on the recorder's own thread, and a writer error disables recording with one
+logged error. Files rotate and are capped in number, so the disk used stays bounded.
+``--foxglove-port N`` sends the same channels to a Foxglove WebSocket (live view, no
+authentication of its own, so loopback unless told otherwise). Channels, schemas and the frame
+rules: docs/recording.md §1.
 """
 
 from __future__ import annotations

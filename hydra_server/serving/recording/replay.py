@@ -1,34 +1,13 @@
-"""``hydra-replay FILE.mcap --checkpoint X``: every recorded plan planned again with another
-checkpoint or planner setting, and where the chosen paths diverge.
+"""``hydra-replay FILE.mcap --checkpoint X``: recorded plans planned again, and where they diverge.
 
-Each plan of a ``hydra-server --record`` file carries its input (:mod:`.plan_input`):
-the frames as the planner saw them, poses, last actions, the goal, the planner and its options,
-the generator state. Replay rebuilds the planner with the registry (the server's one factory),
-applies the overrides given here, plans on the same history with the same draws, and compares
-with what the server answered:
-
-- end-point distance between the recorded and the replayed winner (m; each path's own last pose
-  when ``--horizon`` changes it), their mean pose distance over the common steps, and the first
-  action's |dv| and |dw| (what the robot would have done);
-- every cost term, recorded against replayed (each search normalises its terms on its own
-  candidates, so across checkpoints a term compares rankings more than units);
-- plan time: the recorded worker time (``timing_ms.model``: history build and plan) against the
-  same span here, on this machine.
-
-With the recording's checkpoint and settings the replay reproduces the recorded plans (to
-floating-point rounding, on the same kind of device and precision; a plan the server batched
-with other robots' is replayed alone, which agrees to rounding too). A plan a deadline cut short
-is replayed to the iterations it finished, unless ``--iterations`` says otherwise; replay itself
-has no deadline. The checkpoint must take the recording's image size (frames are not resized
-again); a different context length K keeps the newest K observations, as the server does.
-
-    hydra-replay recordings/hydra-*.mcap --checkpoint preset:small --json replay.json
-    hydra-replay run.mcap --checkpoint demo --planner dlp --iterations 5 --out-mcap replayed.mcap
-
-Output: a markdown table (summary; ``--per-plan`` adds a row per plan), ``--json FILE``, and
-``--out-mcap FILE``: the replayed plans as a recording (the recorder's own writer), each at its
-recorded log time, on channels under ``--out-prefix`` (``/replay``) so Foxglove shows both files
-side by side. Bad input exits 2 with a message saying what was expected.
+Each plan of a ``hydra-server --record`` file carries its input (:mod:`.plan_input`). Replay
+rebuilds the planner with the registry (the server's one factory), applies the overrides given
+here, plans on the same history with the same draws, and compares with what the server answered:
+end points, poses, the first action, every cost term and the plan time. With the recording's
+checkpoint and settings it reproduces the recorded plans to floating-point rounding, so what
+differs is the checkpoint's or the setting's doing. Output: a markdown table, ``--json FILE`` and
+``--out-mcap FILE`` (the replayed plans as a recording to open beside the original). Bad input
+exits 2 with a message saying what was expected. Measures and examples: docs/recording.md §4.
 """
 
 from __future__ import annotations
