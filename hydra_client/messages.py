@@ -1,18 +1,15 @@
-"""numpy <-> hydra.v1 protobuf conversion for the robot side.
+"""numpy <-> hydra.v1 protobuf conversion for the robot side: numpy, OpenCV and protobuf only, never torch.
 
 Conventions (proto/hydra/v1/hydra.proto, docs/DESIGN.md §2):
 
 - Units are SI: metres, radians, seconds, m/s, rad/s; angles counter-clockwise positive.
-- Images on the robot side are ``uint8`` arrays of shape (H, W, 3) in **RGB** order. OpenCV works
-  in BGR, so :func:`encode_image` / :func:`decode_image` swap channels at the boundary and nowhere
-  else.
+- Images are ``uint8`` (H, W, 3) arrays in **RGB** order. OpenCV works in BGR, so
+  :func:`encode_image` / :func:`decode_image` swap channels at the boundary and nowhere else.
 - Observation poses are (x, y, yaw) in the robot's **odometry** frame; plan poses come back in
   the **robot frame** of the newest observation of the request (+x forward, +y left).
 - Stamps are seconds on the **robot's** clock. The server only copies them into replies.
 - Arrays travel as packed little-endian float32 with an explicit shape (``FloatArray``). Nothing
   is ever unpickled.
-
-Only numpy, OpenCV and protobuf are used here: this module never imports torch.
 """
 from __future__ import annotations
 

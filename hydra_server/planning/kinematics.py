@@ -5,14 +5,8 @@ robot must execute the path the planner scored, so every planner derives its act
 its executed poses with :func:`unicycle_actions` (Eq. arc): the command of step k is the constant
 (v, w) arc that starts at the pose the previous commands reach and ends on waypoint k. Integrated
 with :func:`integrate_unicycle`, the chunk passes through every waypoint (up to the arc's
-reachability), so position errors never accumulate along the horizon.
-
-Why not the model's own action head: its inverse-kinodynamics decode of a winner's poses (and
-DLP's independently sampled action codes) turned less than the poses it was given, so the
-executed end point landed a fifth of the path or more from the scored one at the 90th percentile
-(``benchmarks/bench_execution.py``; numbers in benchmarks/results/closed_loop.md). The exact
-inverse exists for a unicycle, so the learned head is not needed to realise a path; the action codes nearest the executed commands
-still enter C_prior (``PlanningContext.action_codes_for``).
+reachability), so position errors never accumulate along the horizon. Why the model's own action
+head is not used for this: docs/planners.md §1.
 """
 
 from __future__ import annotations

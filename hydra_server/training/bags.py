@@ -1,27 +1,12 @@
 """Robot bags (ROS 1 ``.bag``, ROS 2 sqlite3 / MCAP) to GNM trajectory folders for ``hydra-train``.
 
-Bags are read with the pure-Python ``rosbags`` library (the ``data`` extra), so no ROS install is
-needed. Three streams are used: camera images (``sensor_msgs/msg/Image`` or ``CompressedImage``),
-odometry (``nav_msgs/msg/Odometry``) and the velocity command (``geometry_msgs/msg/Twist`` or
-``TwistStamped``). Stamps are the header stamps where a message has a nonzero one, else the bag's
-receive time (a plain Twist has no header).
-
-The streams are resampled onto ticks ``rate`` Hz apart (GNM's 4 Hz by default) from the later of
-the first image and first odometry message: each tick takes the newest image at or before it (none
-if older than ``image_tolerance``), odometry interpolated linearly between the two messages around
-it (yaw unwrapped first), and the last command at or before it (zero before the first command: the
-robot has not been told to move). A tick is unusable when its image is missing or stale, when the
-odometry messages around it are more than ``gap`` apart, or when the last command is more than
-``gap`` old; trajectories are split at unusable ticks and, as GNM's own processing does, where the
-robot moves backwards (forward displacement in the robot frame below ``-backward``) between two
-ticks. Segments shorter than ``min_frames`` are dropped: a training window needs context_length +
-horizon + 1 frames (8 + 12 + 1 for the presets), so the default of 21 keeps every segment that can
-yield at least one window.
-
-Images keep their native resolution (the GNM loader crops and resizes) and are written as JPEG.
-Only the images on kept ticks are decoded, in a second pass over the bag, so memory stays at the
-size of the stamps. Problems with a bag (unreadable, a topic missing or of the wrong type, an
-undecodable image) raise ValueError naming the bag and the topic.
+Read with the pure-Python ``rosbags`` library (the ``data`` extra), so no ROS install is needed.
+Images, odometry and velocity commands are resampled onto ticks ``rate`` Hz apart (GNM's 4 Hz);
+trajectories are split where a tick is unusable (a missing or stale image, an odometry gap, an
+old command) and, as GNM's own processing does, where the robot moves backwards; segments too
+short for a training window are dropped. Only the kept ticks' images are decoded, in a second
+pass, so memory stays at the size of the stamps. Problems with a bag raise ValueError naming the
+bag and the topic. Each rule in detail: docs/training.md §1, "Robot bags".
 """
 
 from __future__ import annotations

@@ -1,21 +1,10 @@
 """Training objective: flow losses + VQ commitment + deterministic anchoring MSE, with the
 paper's infilling curriculum (App. "Infilling Curriculum Strategy") and variable target horizon.
 
-Batch layout (all float32 unless noted; frames of the robot at time t, see docs/DESIGN.md §2):
-
-==================  ==================  ================================================
-key                 shape               meaning
-==================  ==================  ================================================
-hist_latents        (B, K, C, h, w)     scaled VAE latents of I_{t-K+1..t}  (or ``hist_images``
-                                        (B, K, 3, S, S) in [0, 1], encoded by the frozen VAE)
-hist_poses          (B, K, 3)           p_{t-K+1..t} in the robot frame at t (last = 0)
-hist_actions        (B, K, 2)           a_{t-K..t-1} (v m/s, w rad/s)
-fut_latents         (B, H', C, h, w)    latents of I_{t+1..t+H'}  (or ``fut_images``), H' >= h
-fut_poses           (B, H', 3)          p_{t+1..t+H'} in the robot frame at t
-fut_actions         (B, H', 2)          a_{t..t+H'-1}
-hist_*_valid        (B, K) bool         optional; False = missing telemetry at that step
-target_horizon      int                 optional; else sampled in min_target_horizon..H
-==================  ==================  ================================================
+A batch is a dict of what a GNM window holds (``hist_latents`` or ``hist_images``,
+``hist_poses``, ``hist_actions``, their ``fut_*`` counterparts, optional ``hist_*_valid`` and
+``target_horizon``), poses in the robot frame at t (docs/DESIGN.md §2); each key's shape and
+meaning: docs/training.md §1, "The batch".
 """
 
 from __future__ import annotations

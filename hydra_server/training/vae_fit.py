@@ -1,28 +1,12 @@
 """Fit a small ``diffusers.AutoencoderKL`` on a dataset's own frames (presets without a pretrained VAE).
 
-The paper uses the frozen Stable Diffusion VAE at 224²; the small presets (64², 8x downsampling)
-need a VAE of their own, trained once on the same images and then frozen inside the model like
-SD's (docs/DESIGN.md §3). The recipe is SD's autoencoder objective without the perceptual and GAN
-terms, which a CPU budget cannot afford:
-
-    loss = L1(x̂, x) + MSE(x̂, x) + kl_weight * KL(q(z|x) || N(0, I))
-
-with x in [-1, 1] (diffusers' convention), x̂ decoded from a *sample* of the posterior, the L1/MSE
-terms averaged over pixels and the KL summed over latent elements and averaged over the batch (the
-diffusers training scripts' convention; kl_weight 1e-6 as in SD), AdamW (lr 1e-3 with a short
-linear warmup, no weight decay: the model is small and the data plentiful).
-
-Augmentation: random translations by up to ``max_shift`` pixels (reflect padding). No horizontal
-flips: a mirrored frame swaps left and right, and navigation data attaches left/right meaning to
-the image (the obstacle is on the left, so turn right).
-
-Latent scale: after fitting, ``scaling_factor`` is set from the data as SD did, 1 / std of the
-posterior means over (up to ``scale_frames``) training frames, so the latents the model sees have
-about unit variance. It is stored in the returned adapter's ``VAEConfig`` (and therefore in every
-checkpoint's ``model_config``) and in ``autoencoder.config``.
-
-Quality is reported as reconstruction PSNR (dB, images in [0, 1], posterior mean decoded — what
-the model's VAE does) on validation frames.
+The small presets (64², 8x downsampling) cannot use the paper's frozen Stable Diffusion VAE at
+224², so they get one of their own, fitted once on the same images and then frozen inside the
+model like SD's (docs/DESIGN.md §3). The recipe is SD's autoencoder objective (L1 + MSE + a small
+KL) without the perceptual and GAN terms, which a CPU budget cannot afford; translations but no
+horizontal flips (navigation data attaches left/right meaning to the image); and
+``scaling_factor`` set from the data as SD did, so the latents the model sees have about unit
+variance. The loss, augmentation, latent scale and quality report: docs/training.md §5.
 """
 
 from __future__ import annotations
