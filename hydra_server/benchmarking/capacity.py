@@ -341,7 +341,7 @@ def format_table(rows, measured=None) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="hydra-bench --capacity",
                                  description="Predicted plans/s and p95 latency against robots R "
-                                             "(hydra_server.benchmarking.capacity has the equations).")
+                                             "(docs/benchmarking.md, section 5, has the equations).")
     ap.add_argument("--preset", default="paper", choices=["tiny", "small", "paper"])
     ap.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
     ap.add_argument("--iterations", type=int, default=3)
