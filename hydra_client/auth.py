@@ -10,20 +10,23 @@ their reconnects included. It is never logged or shown in a repr.
 from __future__ import annotations
 
 import collections
-from pathlib import Path
-from typing import Optional
 
 import grpc
 
-__all__ = ["tls_credentials", "BearerTokenInterceptor", "read_pem"]
+__all__ = ["MAX_PEM_BYTES", "BearerTokenInterceptor", "read_pem", "tls_credentials"]
+
+MAX_PEM_BYTES = 4 << 20  # a certificate chain is a few kB, a system's whole CA bundle under 1 MB
 
 
 def read_pem(path, what: str) -> bytes:
-    """A PEM file's bytes; ValueError naming ``what`` when unreadable or not PEM."""
+    """A PEM file's bytes; ValueError naming ``what`` when unreadable, too large or not PEM."""
     try:
-        data = Path(path).read_bytes()
+        with open(path, "rb") as f:
+            data = f.read(MAX_PEM_BYTES + 1)  # at most that, whatever the path is (/dev/zero)
     except OSError as e:
         raise ValueError(f"{what}: cannot read {str(path)!r}: {e.strerror or e}") from None
+    if len(data) > MAX_PEM_BYTES:
+        raise ValueError(f"{what} {str(path)!r} is larger than {MAX_PEM_BYTES} bytes: expected a PEM file")
     if b"-----BEGIN" not in data:
         raise ValueError(f"{what}: {str(path)!r} is not a PEM file")
     return data
@@ -79,6 +82,6 @@ class BearerTokenInterceptor(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamC
         return continuation(self._details(client_call_details), request_iterator)
 
 
-def with_token(channel: grpc.Channel, token: Optional[str]) -> grpc.Channel:
+def with_token(channel: grpc.Channel, token: str | None) -> grpc.Channel:
     """``channel`` with the bearer-token interceptor (unchanged when ``token`` is None)."""
     return channel if token is None else grpc.intercept_channel(channel, BearerTokenInterceptor(token))

@@ -13,6 +13,8 @@ import hmac
 import ipaddress
 import logging
 import os
+import re
+import ssl
 import stat
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +23,10 @@ import grpc
 
 from hydra_client.auth import read_pem
 
-__all__ = ["TokenTable", "TokenAuthInterceptor", "AuthError", "load_tokens", "server_credentials",
-           "check_listen_policy", "is_loopback", "MIN_TOKEN_CHARS", "OPEN_METHOD_PREFIXES",
-           "authenticated_robot"]
+from .pem import PemError, pem_blocks
+
+__all__ = ["MIN_TOKEN_CHARS", "OPEN_METHOD_PREFIXES", "AuthError", "TokenAuthInterceptor", "TokenTable",
+           "authenticated_robot", "check_listen_policy", "is_loopback", "load_tokens", "server_credentials"]
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +34,7 @@ MIN_TOKEN_CHARS = 16  # ~96 bits from token_urlsafe: guessing is hopeless, typin
 MAX_TOKENS_FILE_BYTES = 1 << 20  # a fleet's tokens fit in far less
 # Reachable without a token: health probes come from the orchestrator, not a robot.
 OPEN_METHOD_PREFIXES = ("/grpc.health.v1.Health/",)
+_FIELDS = re.compile(r"[ \t]+")
 _METADATA_KEY = "authorization"
 _SCHEME = "bearer "
 
@@ -67,7 +71,7 @@ def load_tokens(path: str | os.PathLike[str]) -> TokenTable:
     try:
         if p.stat().st_size > MAX_TOKENS_FILE_BYTES:
             raise AuthError(f"tokens file {str(p)!r} is larger than {MAX_TOKENS_FILE_BYTES} bytes")
-        text = p.read_text(encoding="utf-8")
+        text = p.read_bytes().decode("utf-8")  # no newline translation: \r is no line break of its own
         mode = p.stat().st_mode
     except OSError as e:
         raise AuthError(f"tokens file {str(p)!r}: {e.strerror or e}") from None
@@ -78,17 +82,21 @@ def load_tokens(path: str | os.PathLike[str]) -> TokenTable:
     entries: list[tuple[bytes, str]] = []
     robots: set[str] = set()
     tokens: set[bytes] = set()
-    for n, raw in enumerate(text.splitlines(), start=1):
+    # Lines as an editor counts them (str.splitlines also splits at \v, \f, \x1c..., which would
+    # make the line numbers in errors wrong); fields split at spaces and tabs only.
+    for n, raw in enumerate(text.split("\n"), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
-        parts = line.split()
+        parts = _FIELDS.split(line)
         where = f"tokens file {str(p)!r} line {n}"
         if len(parts) != 2:
             raise AuthError(f"{where}: expected 'ROBOT_ID TOKEN' (two fields), got {len(parts)} fields")
         robot, token = parts
         if len(robot) > 64:
             raise AuthError(f"{where}: robot id is longer than 64 characters")
+        if not robot.isprintable():  # it goes into logs and metric labels
+            raise AuthError(f"{where}: robot id must be printable (no control characters)")
         if len(token) < MIN_TOKEN_CHARS or not token.isascii() or not token.isprintable():
             raise AuthError(f"{where} (robot {robot!r}): token must be at least {MIN_TOKEN_CHARS} printable "
                             f"ASCII characters")
@@ -137,7 +145,7 @@ def _deny(handler: grpc.RpcMethodHandler, code: grpc.StatusCode, message: str) -
         await context.abort(code, message)
         yield  # pragma: no cover -- makes this an async generator; abort raises first
 
-    kw = dict(request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer)
+    kw = {"request_deserializer": handler.request_deserializer, "response_serializer": handler.response_serializer}
     if handler.unary_unary:
         return grpc.unary_unary_rpc_method_handler(unary, **kw)
     if handler.unary_stream:
@@ -182,12 +190,71 @@ def _read(path: str | os.PathLike[str], what: str) -> bytes:
         raise AuthError(str(e)) from None
 
 
+_CERTIFICATE_LABELS = ("CERTIFICATE", "X509 CERTIFICATE", "TRUSTED CERTIFICATE")
+
+
+def _blocks(data: bytes, path, what: str, wanted) -> list[tuple[str, bytes]]:
+    """The PEM blocks of ``data`` whose label ``wanted`` accepts; AuthError naming ``what``, the
+    file and the line when it is not well formed or holds none."""
+    try:
+        blocks = [(label, der) for label, der in pem_blocks(data) if wanted(label)]
+    except PemError as e:
+        raise AuthError(f"{what} {str(path)!r} {e}") from None
+    if not blocks:
+        raise AuthError(f"{what} {str(path)!r}: no PEM block of the kind expected in it")
+    return blocks
+
+
+def _certificates(data: bytes, path, what: str) -> None:
+    """AuthError naming ``what`` unless ``data`` holds PEM certificates, each of them whole and
+    parsed by OpenSSL."""
+    blocks = _blocks(data, path, what, lambda label: label in _CERTIFICATE_LABELS)
+    for i, (label, der) in enumerate(blocks, start=1):
+        if label == "TRUSTED CERTIFICATE":  # OpenSSL's own variant (a certificate and more): left to it
+            continue
+        try:
+            ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_verify_locations(cadata=der)
+        except (ssl.SSLError, ValueError) as e:
+            raise AuthError(f"{what} {str(path)!r}: certificate {i} of {len(blocks)} is damaged "
+                            f"({_reason(e)})") from None
+
+
+def _reason(e: Exception) -> str:
+    """OpenSSL's reason, without the ``(_ssl.c:NNNN)`` of where CPython saw it."""
+    return re.sub(r"\s*\(_ssl\.c:\d+\)", "", str(e)) or type(e).__name__
+
+
+def _check_pair(cert, key) -> None:
+    """AuthError naming --tls-key unless ``key`` is an unencrypted private key for ``cert``'s
+    certificate. Checked here, at start: gRPC finds out only when it binds, and says less."""
+    def encrypted():  # OpenSSL would otherwise prompt on the terminal
+        raise AuthError(f"--tls-key {str(key)!r}: the key is encrypted; gRPC needs an unencrypted key "
+                        f"(readable by this user only)")
+
+    try:
+        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(cert, key, password=encrypted)
+    except ssl.SSLError as e:
+        if e.reason == "KEY_VALUES_MISMATCH":
+            raise AuthError(f"--tls-key {str(key)!r} does not match --tls-cert {str(cert)!r} (the private key of "
+                            f"another certificate)") from None
+        raise AuthError(f"--tls-key {str(key)!r}: OpenSSL cannot load it as the private key of --tls-cert "
+                        f"{str(cert)!r} ({_reason(e)})") from None
+    except OSError as e:  # the file went away between the two reads
+        raise AuthError(f"--tls-key {str(key)!r}: {e.strerror or e}") from None
+
+
 def server_credentials(cert: str | os.PathLike[str], key: str | os.PathLike[str],
                        client_ca: str | os.PathLike[str] | None = None) -> grpc.ServerCredentials:
     """TLS credentials from PEM files; with ``client_ca``, mutual TLS: a client must present a
-    certificate signed by that CA or the handshake fails."""
+    certificate signed by that CA or the handshake fails. Each file is parsed here and the key
+    checked against the certificate, so a bad one is an AuthError naming its flag."""
     chain, private = _read(cert, "--tls-cert"), _read(key, "--tls-key")
     ca = _read(client_ca, "--tls-client-ca") if client_ca is not None else None
+    _certificates(chain, cert, "--tls-cert")
+    _blocks(private, key, "--tls-key", lambda label: label.endswith("PRIVATE KEY"))
+    _check_pair(cert, key)
+    if ca is not None:
+        _certificates(ca, client_ca, "--tls-client-ca")
     return grpc.ssl_server_credentials([(private, chain)], root_certificates=ca, require_client_auth=ca is not None)
 
 
