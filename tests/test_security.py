@@ -2,8 +2,6 @@
 TLS, the listen policy, per-client stream and observation-rate limits, request ids on errors,
 and device out-of-memory as a per-request failure."""
 
-import datetime
-import ipaddress
 import logging
 import threading
 import time
@@ -16,16 +14,13 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from hydra_client import HydraClient, HydraError, observation, tls_credentials
 from hydra_client._proto import hydra_pb2 as pb
-from hydra_client._proto import hydra_pb2_grpc as pbg
 from hydra_server.serving import cli
 from hydra_server.serving.auth import AuthError, check_listen_policy, load_tokens, server_credentials
 from hydra_server.serving.limits import RateLimiter, ServingLimits
 from test_server import FAST, TIMEOUT, ServerThread, goal, history, obs, patched, tiny_model
 
-x509 = pytest.importorskip("cryptography.x509")
-from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
-from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
-from cryptography.x509.oid import NameOID  # noqa: E402
+pytest.importorskip("cryptography.x509")
+from pki import make_pki
 
 TOKEN_A = "tok-alpha-0123456789abcdef"
 TOKEN_B = "tok-bravo-fedcba9876543210"
@@ -142,49 +137,9 @@ def test_token_table_never_shows_its_tokens(tokens_file):
 
 
 # --- TLS and mutual TLS --------------------------------------------------------------------------------
-def _key():
-    return ec.generate_private_key(ec.SECP256R1())
-
-
-def _cert(subject, key, issuer, issuer_key, *, ca=False, san=None):
-    now = datetime.datetime.now(datetime.timezone.utc)
-    b = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject)]))
-         .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer)]))
-         .public_key(key.public_key()).serial_number(x509.random_serial_number())
-         .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=1))
-         .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
-    if san:
-        b = b.add_extension(x509.SubjectAlternativeName(san), critical=False)
-    return b.sign(issuer_key, hashes.SHA256())
-
-
-def _write(path, cert=None, key=None):
-    if cert is not None:
-        path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    else:
-        path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                           serialization.NoEncryption()))
-    return path
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory):
-    d = tmp_path_factory.mktemp("pki")
-    ca_key = _key()
-    ca = _cert("hydra-test-ca", ca_key, "hydra-test-ca", ca_key, ca=True)
-    srv_key, robot_key, rogue_key = _key(), _key(), _key()
-    san = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
-    rogue_ca = _cert("rogue-ca", rogue_key, "rogue-ca", rogue_key, ca=True)
-    return {
-        "ca": _write(d / "ca.pem", ca),
-        "server_cert": _write(d / "server.pem", _cert("localhost", srv_key, "hydra-test-ca", ca_key, san=san)),
-        "server_key": _write(d / "server.key", key=srv_key),
-        "robot_cert": _write(d / "robot.pem", _cert("robot-1", robot_key, "hydra-test-ca", ca_key)),
-        "robot_key": _write(d / "robot.key", key=robot_key),
-        "rogue_cert": _write(d / "rogue.pem", _cert("rogue", rogue_key, "rogue-ca", rogue_key)),
-        "rogue_key": _write(d / "rogue.key", key=rogue_key),
-        "rogue_ca": _write(d / "rogue_ca.pem", rogue_ca),
-    }
+    return make_pki(tmp_path_factory.mktemp("pki"))
 
 
 def _info(target, creds, timeout=5.0):
@@ -248,7 +203,7 @@ def test_non_loopback_needs_tls_tokens_or_insecure(caplog):
     assert "clear text" in text and "--insecure" in text
 
 
-def test_cli_refuses_before_loading_the_model(caplog, tmp_path):
+def test_cli_refuses_before_loading_the_model(caplog, capsys, tmp_path):
     with caplog.at_level(logging.ERROR):
         assert cli.main(["--checkpoint", str(tmp_path / "never-read.safetensors"), "--host", "0.0.0.0"]) == 2
     assert "refusing to listen on '0.0.0.0'" in caplog.text and "never-read" not in caplog.text
@@ -256,10 +211,16 @@ def test_cli_refuses_before_loading_the_model(caplog, tmp_path):
     with caplog.at_level(logging.ERROR):
         assert cli.main(["--checkpoint", "preset:tiny", "--tls-cert", "a.pem"]) == 2
     assert "--tls-cert and --tls-key go together" in caplog.text
-    caplog.clear()
-    with caplog.at_level(logging.ERROR):
-        assert cli.main(["--checkpoint", "preset:tiny", "--max-observation-hz", "0"]) == 2
-    assert "max_observation_hz=0.0 is invalid" in caplog.text
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--checkpoint", "preset:tiny", "--max-observation-hz", "0"])
+    assert e.value.code == 2
+    assert "argument --max-observation-hz: expected a finite number > 0, got '0'" in capsys.readouterr().err
+
+
+def test_tls_key_and_certificate_must_belong_together(pki, tmp_path):
+    with pytest.raises(AuthError, match="--tls-key .* does not match --tls-cert"):
+        server_credentials(pki["server_cert"], pki["robot_key"])
+    assert server_credentials(pki["server_cert"], pki["server_key"], client_ca=pki["ca"]) is not None
 
 
 # --- limits ---------------------------------------------------------------------------------------------

@@ -24,16 +24,23 @@ import logging
 import signal
 import sys
 
+from hydra_client.command import (CommandParser, finite_float, int_in, port, positive_float, positive_int,
+                                  run_command)
+
 from ..model.loading import LoadedModel, ModelLoadError, load_model
 from .worker import run_in_fresh_thread
 
-__all__ = ["main"]
+__all__ = ["cli", "main"]
 
 log = logging.getLogger("hydra_server")
 
+MAX_GRACE_S = 3600  # a drain longer than an hour is a typo; inf or nan would break the shutdown itself
+# gRPC keeps message sizes in a C int: 2 GiB - 1 bytes.
+MAX_MESSAGE_MB = 2047
+
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hydra-server", description="Serve a Hydra navigation model over gRPC.")
+    ap = CommandParser(prog="hydra-server", description="Serve a Hydra navigation model over gRPC.")
     ap.add_argument("--checkpoint", required=True, metavar="FILE|preset:NAME|demo",
                     help="a .safetensors checkpoint, preset:NAME (random weights), or demo")
     ap.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
@@ -52,22 +59,24 @@ def _parser() -> argparse.ArgumentParser:
                     help="keep glibc malloc's defaults (by default freed activations stay mapped between plans, "
                          "which saves the page faults of re-touching them; see hydra_server.serving.malloc)")
     ap.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1; 0.0.0.0 for all)")
-    ap.add_argument("--port", type=int, default=50051, help="gRPC port (default 50051; 0 = any free port)")
-    ap.add_argument("--metrics-port", type=int, default=9100,
+    ap.add_argument("--port", type=port, default=50051, help="gRPC port (default 50051; 0 = any free port)")
+    ap.add_argument("--metrics-port", type=port, default=9100,
                     help="Prometheus /metrics port (default 9100; 0 = off)")
     ap.add_argument("--metrics-host", default=None, help="metrics listen address (default: --host)")
-    ap.add_argument("--max-queue", type=int, default=8, help="requests waiting for the model (default 8)")
-    ap.add_argument("--batch-max-robots", type=int, default=1, metavar="N",
+    ap.add_argument("--max-queue", type=positive_int, default=8, help="requests waiting for the model (default 8)")
+    ap.add_argument("--batch-max-robots", type=int_in(1, 64), default=1, metavar="N",
                     help="queued DLP plans of up to N robots share each model pass (default 1 = off: "
                          "measure it on your device first, benchmarks/results/fleet.md)")
-    ap.add_argument("--batch-window-ms", type=float, default=2.0, metavar="MS",
+    ap.add_argument("--batch-window-ms", type=finite_float(0, 1000), default=2.0, metavar="MS",
                     help="how long a batch waits for more robots after the first (default 2)")
-    ap.add_argument("--max-message-mb", type=float, default=16, help="largest message in MiB (default 16)")
-    ap.add_argument("--latency-budget-ms", type=float, default=1000,
+    ap.add_argument("--max-message-mb", type=finite_float(0, MAX_MESSAGE_MB, lo_open=True), default=16,
+                    help="largest message in MiB (default 16)")
+    ap.add_argument("--latency-budget-ms", type=positive_float, default=1000,
                     help="plans slower than this count as budget violations (default 1000)")
     ap.add_argument("--robot-ids", default="", metavar="ID[,ID...]",
                     help="robot ids allowed as the 'robot' metric label (others: 'other'; default none)")
-    ap.add_argument("--grace", type=float, default=5.0, help="seconds calls in flight get on shutdown (default 5)")
+    ap.add_argument("--grace", type=finite_float(0, MAX_GRACE_S), default=5.0,
+                    help="seconds calls in flight get on shutdown (default 5)")
     ap.add_argument("--no-reflection", action="store_true", help="do not serve grpc.reflection")
     sec = ap.add_argument_group("security")
     sec.add_argument("--tls-cert", metavar="PEM", help="server certificate chain (enables TLS)")
@@ -79,19 +88,19 @@ def _parser() -> argparse.ArgumentParser:
     sec.add_argument("--insecure", action="store_true",
                      help="allow a non-loopback --host with neither TLS nor tokens (a network you trust)")
     lim = ap.add_argument_group("limits")
-    lim.add_argument("--max-streams-per-client", type=int, default=8,
+    lim.add_argument("--max-streams-per-client", type=positive_int, default=8,
                      help="open Imagine/Drive streams per robot token or client address (default 8)")
-    lim.add_argument("--max-streams", type=int, default=64, help="open streams over all clients (default 64)")
-    lim.add_argument("--max-observation-hz", type=float, default=20.0,
+    lim.add_argument("--max-streams", type=positive_int, default=64, help="open streams over all clients (default 64)")
+    lim.add_argument("--max-observation-hz", type=positive_float, default=20.0,
                      help="Drive observations per second per session (default 20)")
     rec = ap.add_argument_group("recording (Foxglove MCAP)")
     rec.add_argument("--record", default=None, metavar="DIR",
                      help="write every plan (frame, poses, goal, candidates, stats) to MCAP files in DIR")
-    rec.add_argument("--record-max-mb", type=float, default=256,
+    rec.add_argument("--record-max-mb", type=positive_float, default=256,
                      help="start a new file past this size in MiB (default 256)")
-    rec.add_argument("--record-max-files", type=int, default=8,
+    rec.add_argument("--record-max-files", type=positive_int, default=8,
                      help="files kept in DIR, the oldest deleted past it (default 8)")
-    rec.add_argument("--foxglove-port", type=int, default=None, metavar="N",
+    rec.add_argument("--foxglove-port", type=port, default=None, metavar="N",
                      help="serve the same channels live over Foxglove's WebSocket protocol on port N (0 = any "
                           "free port); works with or without --record. The WebSocket has NO authentication: "
                           "anyone who reaches it sees the camera and plans")
@@ -131,7 +140,10 @@ def _config(args):
         raise AuthError("--tls-client-ca needs --tls-cert/--tls-key (mutual TLS is TLS first)")
     credentials = (server_credentials(args.tls_cert, args.tls_key, args.tls_client_ca)
                    if args.tls_cert is not None else None)
-    tokens = load_tokens(args.tokens) if args.tokens is not None else None
+    try:
+        tokens = load_tokens(args.tokens) if args.tokens is not None else None
+    except AuthError as e:
+        raise AuthError(f"--tokens: {e}") from None
     check_listen_policy(args.host, tls=credentials is not None, tokens=tokens is not None, insecure=args.insecure)
     if args.foxglove_port is not None and not is_loopback(args.foxglove_host) and not args.insecure:
         covered = " (--tokens/TLS protect the gRPC port only)" if credentials is not None or tokens is not None else ""
@@ -151,19 +163,34 @@ def _config(args):
                         batch_window_ms=args.batch_window_ms)
 
 
+def _check_start(config) -> None:
+    """What the server will write to and listen on, usable now (OSError naming the flag)."""
+    from .start_checks import check_port_free, check_record_dir
+
+    if config.record_dir is not None:
+        check_record_dir("--record", config.record_dir, config.record_max_mb)
+    taken: dict[int, str] = {}
+    for flag, host, number in (("--port", config.host, config.port),
+                               ("--metrics-port", config.metrics_listen_host, config.metrics_port),
+                               ("--foxglove-port", config.foxglove_host, config.foxglove_port)):
+        if number and number in taken:  # one listener each: the second would fail after the model loaded
+            raise ValueError(f"{flag} {number}: the same port as {taken[number]}")
+        check_port_free(flag, host, number)
+        if number:
+            taken[number] = flag
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(stream=sys.stderr, level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.grace < 0:
-        log.error("--grace=%s is invalid: expected >= 0", args.grace)
-        return 2
     if args.compile and args.runtime == "onnxruntime":
         log.error("--compile applies to the torch runtime; --runtime onnxruntime runs exported graphs")
         return 2
-    try:  # every server option, validated before the model loads (which can take a while)
+    try:  # every server option, file and port, checked before the model loads (which can take a while)
         config = _config(args)
-    except ValueError as e:  # AuthError is a ValueError
+        _check_start(config)
+    except (ValueError, OSError) as e:  # AuthError is a ValueError
         log.error("%s", e)
         return 2
 
@@ -194,12 +221,17 @@ def main(argv: list[str] | None = None) -> int:
         asyncio.run(_serve(config, loaded, args.grace))
     except (ModelLoadError, OSError, ValueError) as e:  # ValueError: e.g. --precision bf16 on a GPU without it
         log.error("%s", e)
-        return 1
+        return 2
     except KeyboardInterrupt:  # Ctrl-C before the server (and its signal handlers) started
         log.info("interrupted before serving")
         return 130
     return 0
 
 
+def cli() -> int:
+    """The ``hydra-server`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-server")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

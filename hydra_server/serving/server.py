@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import math
 import time
 
 import grpc
@@ -146,7 +147,12 @@ class HydraServer:
         await server.start()
         self._server, self.port = server, port
         if cfg.metrics_port is not None:
-            self.metrics_port = self.metrics.start_http(cfg.metrics_port, cfg.metrics_listen_host)
+            try:
+                self.metrics_port = self.metrics.start_http(cfg.metrics_port, cfg.metrics_listen_host)
+            except OSError as e:  # a bare "[Errno 98] Address already in use" says neither port nor what for
+                await self.stop(grace=0)
+                raise OSError(f"metrics port {cfg.metrics_port} on {cfg.metrics_listen_host}: "
+                              f"{e.strerror or e}") from e
         log.info("listening on %s:%d (%s%s)%s", cfg.host, port, "TLS" if cfg.credentials is not None else "plaintext",
                  f", {len(cfg.tokens)} robot tokens" if cfg.tokens is not None else "",
                  f", metrics on http://{cfg.metrics_listen_host}:{self.metrics_port}/metrics" if self.metrics_port
@@ -174,6 +180,8 @@ class HydraServer:
     async def stop(self, grace: float | None = 5.0) -> None:
         """Drain: :meth:`begin_drain`, wait up to ``grace`` seconds for calls in flight (then
         cancel them), stop the model worker and the metrics endpoint. Idempotent."""
+        if grace is not None and not (math.isfinite(grace) and grace >= 0):
+            raise ValueError(f"grace={grace!r} is invalid: expected finite seconds >= 0 (or None)")
         if self._stopped:
             return
         self._stopped = True

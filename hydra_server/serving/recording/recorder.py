@@ -176,6 +176,33 @@ def _create(path: Path):
     return open(path, "xb")
 
 
+class _KeepsWriteError:
+    """The file the MCAP writer writes through, keeping the OSError of a failed write: the writer
+    reports only "I/O error", and a user needs to read "No space left on device"."""
+
+    def __init__(self, file):
+        self._file, self.error = file, None
+
+    def _kept(self, method, *args):
+        try:
+            return method(*args)
+        except OSError as e:
+            self.error = e
+            raise
+
+    def write(self, data):
+        return self._kept(self._file.write, data)
+
+    def flush(self):
+        return self._kept(self._file.flush)
+
+    def seek(self, *args):
+        return self._kept(self._file.seek, *args)
+
+    def __getattr__(self, name):
+        return getattr(self._file, name)
+
+
 class _McapFiles:
     """The channels of one recording and its rotating files: ``hydra-<start>-<k>.mcap`` in
     ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept; or, with ``path``,
@@ -226,7 +253,7 @@ class _McapFiles:
         options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
                                    compression_threads=0)
         # The writer gets a file object of ours: its tell() is the size on disk, for rotation.
-        self.file = _create(self.path)
+        self.file = _KeepsWriteError(_create(self.path))
         try:
             self.writer = foxglove.open_mcap(self.file, context=self.context, writer_options=options)
         except BaseException:
@@ -242,8 +269,16 @@ class _McapFiles:
             writer, self.writer = self.writer, None
             try:
                 writer.close()
+            except RuntimeError as e:
+                self._raise_write_error(e)
             finally:
                 self.file.close()
+
+    def _raise_write_error(self, e: RuntimeError):
+        """The writer's error, as the OSError behind it where the file kept one."""
+        if self.file.error is None:
+            raise e
+        raise self.file.error from e
 
     def write(self, r: PlanRecord) -> None:
         from foxglove.messages import (ArrowPrimitive, CompressedImage, LinePrimitive, LinePrimitiveLineType,
@@ -310,7 +345,10 @@ class _McapFiles:
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
         # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
         if self.writer is not None:
-            self.writer.flush()
+            try:
+                self.writer.flush()
+            except RuntimeError as e:
+                self._raise_write_error(e)
             if self.file.tell() >= self.max_bytes:
                 self.close()  # the next record opens the next file
 
