@@ -8,6 +8,7 @@ Exit codes: 0 SERVING, 1 NOT_SERVING or unknown service, 2 unreachable or timed 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 import grpc
@@ -35,8 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--service", default="", help="service name to check ('' = the whole server)")
     ap.add_argument("--timeout", type=float, default=3.0, help="seconds")
     args = ap.parse_args(argv)
-    if not args.timeout > 0:
-        ap.error(f"--timeout={args.timeout} is invalid: expected seconds > 0")
+    if not (math.isfinite(args.timeout) and 0 < args.timeout <= 3600):  # inf would never end the probe
+        ap.error(f"--timeout={args.timeout} is invalid: expected finite seconds in (0, 3600]")
     return check(args.address, args.service, args.timeout)
 
 

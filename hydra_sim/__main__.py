@@ -1,5 +1,5 @@
 import sys
 
-from hydra_sim.cli import main
+from hydra_sim.cli import cli
 
-sys.exit(main())
+sys.exit(cli())

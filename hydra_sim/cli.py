@@ -16,11 +16,19 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 
+from hydra_client.command import (CommandParser, finite_float, int_in, non_negative_float, positive_float, positive_int,
+                                  run_command, seed)
 from hydra_client.planners import PLANNERS
 from hydra_sim.evaluate import FOLLOW_MODES
 from hydra_sim.scene import ALL_FAMILIES, FAMILIES, FOLLOW_FAMILIES
+
+MAX_IMAGE_SIZE = 1024  # pixels a side: the paper's model sees 224
+MAX_WORKERS = 256  # worker processes: more than any machine's cores
+MAX_SIM_SECONDS = 86400.0  # simulated seconds a trial (or wall seconds a Plan call) may take: a day
 
 
 def _families(values) -> list[str]:
@@ -47,20 +55,20 @@ def charge_latency(text: str) -> float | None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hydra-sim", description=__doc__.split("\n\n")[0])
+    ap = CommandParser(prog="hydra-sim", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
     rec = sub.add_parser("record", help="record expert demonstrations in the GNM layout")
     rec.add_argument("--out", required=True, help="output folder (one sub-folder per trajectory)")
-    rec.add_argument("--episodes", type=int, required=True, help="number of trajectories to record")
-    rec.add_argument("--seed", type=int, default=0, help="base seed (the output is a function of it)")
+    rec.add_argument("--episodes", type=positive_int, required=True, help="number of trajectories to record")
+    rec.add_argument("--seed", type=seed, default=0, help="base seed (the output is a function of it)")
     rec.add_argument("--families", nargs="+", default=["training"],
                      help=f"scenario families, round-robin over episodes ({', '.join(ALL_FAMILIES)}); "
                           "default: training (a mix of all layouts plus free roaming)")
-    rec.add_argument("--image-size", type=int, default=64, help="square image side in pixels")
-    rec.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    rec.add_argument("--max-attempts", type=int, default=5,
+    rec.add_argument("--image-size", type=int_in(8, MAX_IMAGE_SIZE), default=64, help="square image side in pixels")
+    rec.add_argument("--workers", type=int_in(1, MAX_WORKERS), default=1, help="parallel worker processes")
+    rec.add_argument("--max-attempts", type=positive_int, default=5,
                      help="attempts per episode before giving it up (failed attempts are discarded)")
-    rec.add_argument("--supersample", type=int, default=2, help="render at k x size and downsample")
+    rec.add_argument("--supersample", type=int_in(1, 8), default=2, help="render at k x size and downsample")
     rec.add_argument("--overwrite", action="store_true", help="allow a non-empty output folder")
     rec.add_argument("--quiet", action="store_true")
     pg = rec.add_argument_group(
@@ -69,15 +77,16 @@ def _parser() -> argparse.ArgumentParser:
         "rate-limited, bounded and governed; the expert re-plans and recovers after each burst and a "
         "collision still discards the attempt. Writes perturbed.npy ((T+1,) bool) per trajectory; the GNM "
         "loader drops the training windows whose future actions include a perturbed one.")
+    # --perturb-rate is checked after parsing, with the flags it switches on (_perturbation).
     pg.add_argument("--perturb-rate", type=float, default=0.0, metavar="R",
                     help="bursts per second of unperturbed driving (Poisson); 0 = off (default); suggested 0.1")
-    pg.add_argument("--perturb-duration", type=float, nargs=2, metavar=("LO", "HI"),
+    pg.add_argument("--perturb-duration", type=positive_float, nargs=2, metavar=("LO", "HI"),
                     help="burst duration in seconds, uniform in [LO, HI] (default 1 2)")
-    pg.add_argument("--perturb-yaw-rate", type=float, metavar="W",
+    pg.add_argument("--perturb-yaw-rate", type=non_negative_float, metavar="W",
                     help="peak yaw-rate offset in rad/s; each burst draws 0.5-1 x W (default 1.2)")
-    pg.add_argument("--perturb-speed", type=float, metavar="V",
+    pg.add_argument("--perturb-speed", type=non_negative_float, metavar="V",
                     help="peak speed offset in m/s, each burst uniform in +-V (default 0: yaw only)")
-    pg.add_argument("--perturb-toward", type=float, metavar="P",
+    pg.add_argument("--perturb-toward", type=finite_float(0, 1), metavar="P",
                     help="probability that a burst turns toward the nearer obstacle (default 1; 0.5 = random side)")
     pg.add_argument("--perturb-recovery", choices=("replan", "pursuit"),
                     help="after a burst: re-plan A* from the current pose (default) or pursue the old path")
@@ -89,15 +98,17 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--follow", choices=FOLLOW_MODES,
                     help="follow the expert's A* route (waypoints ahead, odometry frame) with FollowPath's cfg "
                          "or sampling mode, or with DLP to the next waypoint, instead of planning to the goal")
-    ev.add_argument("--waypoint-spacing", type=float, default=2.0, metavar="M",
+    ev.add_argument("--waypoint-spacing", type=positive_float, default=2.0, metavar="M",
                     help="metres between the route's waypoints (with --follow)")
     ev.add_argument("--via", default="unary", choices=("unary", "drive"),
                     help="with --follow cfg|sampling: unary FollowPath calls, or one Drive session (PathUpdates)")
-    ev.add_argument("--trials", type=int, default=10)
-    ev.add_argument("--seed", type=int, default=0, help="first scene seed (5 headings per scene)")
+    ev.add_argument("--trials", type=positive_int, default=10)
+    ev.add_argument("--seed", type=seed, default=0, help="first scene seed (5 headings per scene)")
     ev.add_argument("--ablate", choices=("prior", "vq", "ent", "img"), help="zero one KPC weight")
-    ev.add_argument("--max-time", type=float, default=180.0, help="simulated seconds per trial")
-    ev.add_argument("--timeout", type=float, default=300.0, help="deadline of each Plan call, seconds")
+    ev.add_argument("--max-time", type=finite_float(0, MAX_SIM_SECONDS, lo_open=True), default=180.0,
+                    help="simulated seconds per trial")
+    ev.add_argument("--timeout", type=finite_float(0, MAX_SIM_SECONDS, lo_open=True), default=300.0,
+                    help="deadline of each Plan call, seconds")
     ev.add_argument("--executor", default="actions", choices=("actions", "track"),
                     help="how the robot executes plans: their action chunks (ACT blending) or their pose "
                          "paths (PathTracker, odometry feedback)")
@@ -120,11 +131,9 @@ def _eval(args) -> int:
 
     from hydra_sim.evaluate import REFERENCES
 
-    if args.trials < 1 or args.max_time <= 0 or not args.waypoint_spacing > 0:
-        raise SystemExit("hydra-sim eval: --trials must be >= 1, --max-time and --waypoint-spacing > 0")
     reference = args.planner in REFERENCES
     if not reference and not args.server:
-        raise SystemExit(f"hydra-sim eval: --planner {args.planner} needs --server HOST:PORT")
+        raise SystemExit(f"hydra-sim: error: eval: --planner {args.planner} needs --server HOST:PORT")
     if args.plot:
         Path(args.plot).mkdir(parents=True, exist_ok=True)
 
@@ -147,7 +156,7 @@ def _eval(args) -> int:
                            charge_latency=args.charge_latency, plot_dir=args.plot, follow=args.follow,
                            waypoint_spacing=args.waypoint_spacing, via=args.via)
     except HydraError as e:
-        raise SystemExit(f"hydra-sim eval: {e}")
+        raise SystemExit(f"hydra-sim: error: eval: {e}")
     finally:
         if client is not None:
             client.close()
@@ -171,11 +180,11 @@ _PERTURB_FLAGS = {"perturb_duration": "duration", "perturb_yaw_rate": "yaw_rate"
 def _perturbation(args):
     """The record subcommand's PerturbParams, or None when --perturb-rate is 0 (the default)."""
     given = [f"--{k.replace('_', '-')}" for k in (*_PERTURB_FLAGS, "perturb_recovery") if getattr(args, k) is not None]
-    if not args.perturb_rate >= 0:
-        raise SystemExit(f"hydra-sim record: --perturb-rate must be >= 0 bursts/s, got {args.perturb_rate}")
+    if not (math.isfinite(args.perturb_rate) and args.perturb_rate >= 0):
+        raise SystemExit(f"hydra-sim: error: record: --perturb-rate must be >= 0 bursts/s, got {args.perturb_rate}")
     if args.perturb_rate == 0:
         if given:
-            raise SystemExit(f"hydra-sim record: {' '.join(given)} needs --perturb-rate > 0 (perturbation is off)")
+            raise SystemExit(f"hydra-sim: error: record: {' '.join(given)} needs --perturb-rate > 0 (perturbation is off)")
         return None
     from hydra_sim.expert import PerturbParams
 
@@ -187,7 +196,7 @@ def _perturbation(args):
     try:
         return PerturbParams(rate=args.perturb_rate, **kw)
     except ValueError as e:
-        raise SystemExit(f"hydra-sim record: {e}")
+        raise SystemExit(f"hydra-sim: error: record: {e}")
 
 
 def main(argv=None) -> int:
@@ -197,10 +206,9 @@ def main(argv=None) -> int:
     try:
         families = _families(args.families)
     except argparse.ArgumentTypeError as e:
-        raise SystemExit(f"hydra-sim record: {e}")
-    if args.episodes < 1 or args.image_size < 8 or args.workers < 1 or args.max_attempts < 1:
-        raise SystemExit("hydra-sim record: --episodes, --workers, --max-attempts must be >= 1 and "
-                         "--image-size >= 8")
+        raise SystemExit(f"hydra-sim: error: record: {e}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise SystemExit(f"hydra-sim: error: record: --out {args.out}: exists and is not a folder")
     perturb = _perturbation(args)
     from hydra_sim.record import record_dataset
 
@@ -214,7 +222,7 @@ def main(argv=None) -> int:
         s = record_dataset(args.out, args.episodes, args.seed, families, args.image_size, args.workers,
                            args.max_attempts, args.supersample, args.overwrite, progress, perturb=perturb)
     except (FileExistsError, ValueError) as e:
-        raise SystemExit(f"hydra-sim record: {e}")
+        raise SystemExit(f"hydra-sim: error: record: {e}")
     print(f"recorded into {s['out']}: kept {s['kept']}/{s['episodes_requested']} episodes, "
           f"discarded {s['discarded']} attempts, {s['frames']} frames in {s['seconds']:.1f}s "
           f"({s['frames_per_second']:.0f} frames/s, {args.workers} worker(s))")
@@ -229,5 +237,10 @@ def main(argv=None) -> int:
     return 0 if s["kept"] == s["episodes_requested"] else 1
 
 
+def cli() -> int:
+    """The ``hydra-sim`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-sim")
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(cli())

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import sys
 import threading
 
@@ -20,11 +21,12 @@ import cv2
 import numpy as np
 
 from hydra_client import HydraClient
+from hydra_client.command import CommandParser, finite_float, non_negative_int, run_command, seed
 from hydra_client.planners import PLANNERS
 from hydra_sim.evaluate import run_trial
 from hydra_sim.scene import PAPER_START_YAW_OFFSETS
 
-__all__ = ["main", "render_panels"]
+__all__ = ["build_parser", "cli", "main", "render_panels"]
 
 GREEN, PURPLE, BLUE, RED, GREY = (60, 170, 60), (150, 40, 160), (40, 90, 220), (220, 50, 50), (90, 90, 90)
 
@@ -120,16 +122,32 @@ def render_panels(scenario, path, tree, real_frames, imagined_frames, size: int 
     return _label(out, title, height=28, scale=0.55) if title else out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydra-demo", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    ap = CommandParser(prog="hydra-demo", description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="demo", help="FILE, preset:NAME or demo (the shipped checkpoint)")
     ap.add_argument("--planner", default="dlp", choices=PLANNERS)
-    ap.add_argument("--seed", type=int, default=7, help="obstructed scene seed")
+    ap.add_argument("--seed", type=seed, default=7, help="obstructed scene seed")
     ap.add_argument("--out", default="hydra-demo.png")
     ap.add_argument("--device", default="auto")
-    ap.add_argument("--tree-plan", type=int, default=2, help="which plan's branch tree and imagination to draw")
-    ap.add_argument("--max-time", type=float, default=180.0, help="simulated seconds (paper: 3 minutes)")
-    args = ap.parse_args(argv)
+    ap.add_argument("--tree-plan", type=non_negative_int, default=2,
+                    help="which plan's branch tree and imagination to draw")
+    ap.add_argument("--max-time", type=finite_float(0, 3600, lo_open=True), default=180.0,
+                    help="simulated seconds, at most an hour (paper: 3 minutes)")
+    return ap
+
+
+def _check_out(path: str) -> None:
+    """--out names an image file cv2 can write, in a folder that exists: checked before the drive."""
+    folder = os.path.dirname(path) or "."
+    if not os.path.isdir(folder):
+        raise ValueError(f"--out {path}: no folder {folder!r} to write it in")
+    if os.path.isdir(path) or not cv2.haveImageWriter(path):
+        raise ValueError(f"--out {path}: expected an image file name (.png)")
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    _check_out(args.out)
 
     try:
         from hydra_server.model.loading import ModelLoadError, load_model
@@ -139,7 +157,7 @@ def main(argv=None) -> int:
     try:
         loaded = load_model(args.checkpoint, args.device)
     except ModelLoadError as e:
-        raise SystemExit(f"hydra-demo: {e}")
+        raise SystemExit(f"hydra-demo: error: {e}")
     loop = asyncio.new_event_loop()
     threading.Thread(target=loop.run_forever, daemon=True).start()
     server, port = asyncio.run_coroutine_threadsafe(
@@ -186,7 +204,8 @@ def main(argv=None) -> int:
              f"{'' if info.trained else ', UNTRAINED'}): {res.outcome} in {res.time_s:.1f} s, closest "
              f"{res.closest_approach_m:.2f} m, {res.plans} plans")
     png = render_panels(scenario, res.driven, tree, real, imagined, title=title, scored=scored)
-    cv2.imwrite(args.out, cv2.cvtColor(png, cv2.COLOR_RGB2BGR))
+    if not cv2.imwrite(args.out, cv2.cvtColor(png, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"--out {args.out}: cannot write the image")
     print(f"hydra-demo: wrote {args.out}")
     return 0
 
@@ -197,5 +216,10 @@ def _scenario(seed):
     return generate_scenario("obstructed", seed, start_yaw_offset=PAPER_START_YAW_OFFSETS[1])
 
 
+def cli() -> int:
+    """The ``hydra-demo`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-demo")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

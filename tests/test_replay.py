@@ -311,7 +311,7 @@ def test_bad_input_is_a_clear_exit_2(case, expected, recording, tmp_path, capsys
 
 
 def test_console_entry_point(tmp_path):
-    assert 'hydra-replay = "hydra_server.serving.recording.replay:main"' in (ROOT / "pyproject.toml").read_text()
+    assert 'hydra-replay = "hydra_server.serving.recording.replay:cli"' in (ROOT / "pyproject.toml").read_text()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     p = subprocess.run([sys.executable, "-m", "hydra_server.serving.recording.replay", str(tmp_path / "none.mcap"),
                         "--checkpoint", "demo"], capture_output=True, text=True, env=env, timeout=60)

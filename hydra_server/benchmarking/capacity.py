@@ -80,8 +80,10 @@ import math
 import sys
 from dataclasses import dataclass, replace
 
+from hydra_client.command import CommandParser, finite_float, non_negative_float, positive_float, positive_int, run_command
+
 __all__ = ["Pass", "Device", "DEVICES", "pass_time", "batch_time", "closed_loop", "open_loop", "batch_fixed_point",
-           "kingman_p95_wait", "plan_passes", "calibrate", "predict_table", "max_robots", "main"]
+           "kingman_p95_wait", "plan_passes", "calibrate", "predict_table", "max_robots", "build_parser", "main"]
 
 RATE_HZ = 4.0  # the control and model rate (docs/DESIGN.md §2)
 P95_TAIL = 0.05
@@ -400,45 +402,69 @@ def format_table(rows, measured=None) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="hydra-bench --capacity",
+_COMPARED = {"robots", "plans_per_s", "latency_ms_p50", "latency_ms_p95"}  # what format_table shows of a row
+
+
+def _read_report(flag: str, path: str, keys) -> dict:
+    """A hydra-bench --json report with ``keys``; ValueError naming ``flag`` and the file."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            report = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: {e.strerror or e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, bad UTF-8, nesting
+        raise ValueError(f"{flag} {path}: not JSON ({type(e).__name__}: {e})") from None
+    missing = [k for k in keys if not isinstance(report, dict) or k not in report]
+    if missing:
+        raise ValueError(f"{flag} {path}: not a hydra-bench --json report with {', '.join(keys)} "
+                         f"(no {', '.join(missing)})")
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = CommandParser(prog="hydra-bench --capacity",
                                  description="Predicted plans/s and p95 latency against robots R "
                                              "(hydra_server.benchmarking.capacity has the equations).")
     ap.add_argument("--preset", default="paper", choices=["tiny", "small", "paper"])
     ap.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
-    ap.add_argument("--iterations", type=int, default=3)
-    ap.add_argument("--candidates", type=int, default=18)
-    ap.add_argument("--horizon", type=int, default=None, help="plan horizon h (default the preset's H)")
+    ap.add_argument("--iterations", type=positive_int, default=3)
+    ap.add_argument("--candidates", type=positive_int, default=18)
+    ap.add_argument("--horizon", type=positive_int, default=None, help="plan horizon h (default the preset's H)")
     ap.add_argument("--execute", default="scored", choices=["scored", "flow"],
                     help="DLPConfig.execute: flow adds the winner's flow decode pass (default scored)")
     ap.add_argument("--device-preset", choices=sorted(DEVICES), default=None,
                     help="a GPU's datasheet rate and bandwidth (bf16 dense tensor or fp32, by --precision)")
-    ap.add_argument("--device-tflops", type=float, default=None, help="peak matmul TFLOP/s (over the preset's)")
-    ap.add_argument("--device-gbps", type=float, default=None, help="memory bandwidth GB/s (over the preset's)")
-    ap.add_argument("--efficiency", type=float, default=None, help="fraction of the peak matmul rate reached "
+    ap.add_argument("--device-tflops", type=positive_float, default=None, help="peak matmul TFLOP/s (over the preset's)")
+    ap.add_argument("--device-gbps", type=positive_float, default=None, help="memory bandwidth GB/s (over the preset's)")
+    ap.add_argument("--efficiency", type=finite_float(0, 1, lo_open=True), default=None, help="fraction of the peak matmul rate reached "
                                                                     "(default 0.5)")
-    ap.add_argument("--launch-us", type=float, default=None, help="launch cost per kernel, us (default 10)")
+    ap.add_argument("--launch-us", type=non_negative_float, default=None, help="launch cost per kernel, us (default 10)")
     ap.add_argument("--measure", action="store_true",
                     help="measure this machine instead (hydra-bench stages + roofline on --measure-device, "
                          "copy bandwidth) and calibrate every pass to its measured time")
     ap.add_argument("--measure-device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--measured", metavar="FILE", help="a hydra-bench --json report with stages and roofline "
                                                        "(instead of measuring now)")
-    ap.add_argument("--measured-gbps", type=float, default=None, help="with --measured: this machine's bandwidth")
+    ap.add_argument("--measured-gbps", type=positive_float, default=None, help="with --measured: this machine's bandwidth")
     ap.add_argument("--compare", metavar="FILE", help="a hydra-bench --json report with concurrency rows: "
                                                       "printed beside the prediction")
     ap.add_argument("--robots", default="1,2,4,8")
     ap.add_argument("--batch-max-robots", default="1,8")
-    ap.add_argument("--batch-window-ms", type=float, default=2.0)
-    ap.add_argument("--fixed-ms", type=float, default=None,
+    ap.add_argument("--batch-window-ms", type=finite_float(0, 1000), default=2.0)
+    ap.add_argument("--fixed-ms", type=non_negative_float, default=None,
                     help="per-plan work on the model worker that does not batch (default 5 on a device preset; "
                          "measured with --measure)")
-    ap.add_argument("--overhead-ms", type=float, default=5.0,
+    ap.add_argument("--overhead-ms", type=non_negative_float, default=5.0,
                     help="per-plan time off the model worker: RPC, JPEG decode (default 5)")
-    ap.add_argument("--rate-hz", type=float, default=RATE_HZ)
-    ap.add_argument("--p95-budget-ms", type=float, default=250.0,
+    ap.add_argument("--rate-hz", type=positive_float, default=RATE_HZ)
+    ap.add_argument("--p95-budget-ms", type=positive_float, default=250.0,
                     help="a robot is served when its p95 plan latency is within this (default 250 = one 4 Hz period)")
     ap.add_argument("--json", metavar="FILE")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     from .cli_common import int_list, write_json
 
@@ -454,8 +480,7 @@ def main(argv: list[str] | None = None) -> int:
                          precision=args.precision, flow_decode=args.execute == "flow")
     if args.measure or args.measured:
         if args.measured:
-            with open(args.measured) as f:
-                bench = json.load(f)
+            bench = _read_report("--measured", args.measured, ("preset", "device", "stages", "roofline"))
             gbps = args.measured_gbps or bench.get("bandwidth_gbps") or measure_bandwidth(bench.get("device", "cpu"))
         else:
             from .bench import run_bench
@@ -466,13 +491,19 @@ def main(argv: list[str] | None = None) -> int:
             gbps = measure_bandwidth(args.measure_device)
         if bench.get("preset") != args.preset:
             ap.error(f"--measured: a {bench.get('preset')} report, not {args.preset}")
-        dev = _measured_device(bench, gbps)
-        passes, fixed_s = calibrate(passes, dev, bench["stages"])
+        try:
+            dev = _measured_device(bench, gbps)
+            passes, fixed_s = calibrate(passes, dev, bench["stages"])
+            rep["measured"] = {"stages_ms": {k: v["ms"] for k, v in bench["stages"].items() if isinstance(v, dict)
+                                             and "ms" in v}, "matmul_gflops": bench["roofline"]["matmul_gflops"],
+                               "bandwidth_gbps": gbps, "loadavg_1m": bench.get("loadavg_1m")}
+        except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+            if not args.measured:  # this run's own measurement: a bug, reported as one
+                raise
+            raise ValueError(f"--measured {args.measured}: the report lacks what calibration needs "
+                             f"({type(e).__name__}: {e}); expected hydra-bench --json with stages and roofline") from None
         if args.fixed_ms is not None:
             fixed_s = args.fixed_ms / 1e3
-        rep["measured"] = {"stages_ms": {k: v["ms"] for k, v in bench["stages"].items() if isinstance(v, dict)
-                                         and "ms" in v}, "matmul_gflops": bench["roofline"]["matmul_gflops"],
-                           "bandwidth_gbps": gbps, "loadavg_1m": bench.get("loadavg_1m")}
     else:
         if args.device_preset is None and (args.device_tflops is None or args.device_gbps is None):
             ap.error("give --device-preset, or both --device-tflops and --device-gbps, or --measure/--measured")
@@ -490,8 +521,10 @@ def main(argv: list[str] | None = None) -> int:
              for bm in batches}
     measured_rows = None
     if args.compare:
-        with open(args.compare) as f:
-            measured_rows = json.load(f).get("concurrency") or []
+        measured_rows = _read_report("--compare", args.compare, ("concurrency",))["concurrency"] or []
+        if not (isinstance(measured_rows, list) and all(isinstance(r, dict) and _COMPARED <= r.keys()
+                                                         for r in measured_rows)):
+            raise ValueError(f"--compare {args.compare}: its concurrency rows lack {', '.join(sorted(_COMPARED))}")
     plan_s = batch_time(passes, dev, 1, fixed_s)
     rep.update({"device": {"name": dev.name, "tflops": dev.tflops, "gbps": dev.gbps,
                            "compute_efficiency": dev.compute_efficiency,
@@ -524,4 +557,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main, prog="hydra-bench --capacity"))

@@ -31,12 +31,16 @@ import sys
 
 import torch
 
+from hydra_client.command import CommandParser, finite_float, int_in, non_negative_int, positive_int, run_command, seed
+
 from ..model.loading import ModelLoadError, resolve_device
 from ..planning.registry import PLANNERS
 from .bench import SECTIONS, STAGES, run_bench
 from .cli_common import int_list, write_json
 
-__all__ = ["SECTIONS", "format_report", "main", "run_bench"]
+__all__ = ["SECTIONS", "build_parser", "cli", "format_report", "main", "run_bench"]
+
+MAX_THREADS = 1024  # torch intra-op threads: more than any machine has cores
 
 # --- report --------------------------------------------------------------------------------------
 
@@ -166,38 +170,33 @@ def format_report(rep: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--capacity" in argv:  # the capacity model has its own flags (.capacity)
-        from .capacity import main as capacity_main
-
-        return capacity_main([a for a in argv if a != "--capacity"])
-    ap = argparse.ArgumentParser(prog="hydra-bench", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    ap = CommandParser(prog="hydra-bench", description=__doc__.splitlines()[0])
     ap.add_argument("--capacity", action="store_true",
                     help="predict plans/s and p95 latency against the number of robots for a device instead "
                          "(its own flags: hydra-bench --capacity --help)")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"],
                     help="model preset (random weights); paper needs a GPU to finish in reasonable time")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    ap.add_argument("--repeats", type=int, default=None, help="timed plans per planner and point (default 5; "
+    ap.add_argument("--repeats", type=positive_int, default=None, help="timed plans per planner and point (default 5; "
                                                                   "1 with --quick)")
-    ap.add_argument("--warmup", type=int, default=None, help="untimed plans first (default 1)")
+    ap.add_argument("--warmup", type=non_negative_int, default=None, help="untimed plans first (default 1)")
     ap.add_argument("--planners", default=",".join(PLANNERS),
                     help="comma-separated subset of dlp,cem,mppi (default all)")
     ap.add_argument("--sections", default=",".join(SECTIONS),
                     help=f"comma-separated subset of {','.join(SECTIONS)} (default all)")
     ap.add_argument("--quick", action="store_true",
                     help="reduced run for smoke tests: 1 repeat, 2x2x2 sweep, R in 1,2, few plans")
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    ap.add_argument("--grpc-repeats", type=int, default=None, help="interleaved gRPC/in-process pairs (default 20)")
+    ap.add_argument("--threads", type=int_in(1, MAX_THREADS), default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--grpc-repeats", type=positive_int, default=None, help="interleaved gRPC/in-process pairs (default 20)")
     ap.add_argument("--robots", default=None, help="comma-separated R values for the concurrency rows "
                                                    "(default 1,2,4,8)")
-    ap.add_argument("--concurrency-plans", type=int, default=None, help="plans per R level (default 32)")
+    ap.add_argument("--concurrency-plans", type=positive_int, default=None, help="plans per R level (default 32)")
     ap.add_argument("--batch-max-robots", default="1",
                     help="comma-separated hydra-server --batch-max-robots settings: the concurrency rows once per "
                          "setting, each on its own server; R = a server per R with that many (default 1 = no "
                          "cross-robot batching)")
-    ap.add_argument("--batch-window-ms", type=float, default=2.0,
+    ap.add_argument("--batch-window-ms", type=finite_float(0, 1000), default=2.0,
                     help="hydra-server --batch-window-ms for the batched settings (default 2)")
     ap.add_argument("--precision", default="fp32", choices=("auto", "fp32", "bf16"),
                     help="model arithmetic for every section, as hydra-server --precision (default fp32, "
@@ -206,9 +205,19 @@ def main(argv: list[str] | None = None) -> int:
                     help="torch.compile the intent decoder first (warmed on the DLP plan), as hydra-server --compile")
     ap.add_argument("--no-tune-malloc", action="store_true",
                     help="keep glibc malloc's defaults instead of hydra-server's tuning (serving.malloc)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=seed, default=0)
     ap.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE")
     ap.add_argument("--progress", action="store_true", help="say on stderr which section runs")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--capacity" in argv:  # the capacity model has its own flags (.capacity)
+        from .capacity import main as capacity_main
+
+        return capacity_main([a for a in argv if a != "--capacity"])
+    ap = build_parser()
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.planners.split(",") if n.strip()]
     bad = [n for n in names if n not in PLANNERS]
@@ -222,14 +231,6 @@ def main(argv: list[str] | None = None) -> int:
                  f"expected some of {', '.join(SECTIONS)}")
     repeats = args.repeats if args.repeats is not None else (1 if args.quick else 5)
     warmup = args.warmup if args.warmup is not None else 1
-    if repeats < 1:
-        ap.error("--repeats: expected an integer >= 1")
-    if warmup < 0:
-        ap.error("--warmup: expected an integer >= 0")
-    for flag, v in (("--threads", args.threads), ("--grpc-repeats", args.grpc_repeats),
-                    ("--concurrency-plans", args.concurrency_plans)):
-        if v is not None and v < 1:
-            ap.error(f"{flag}: expected an integer >= 1")
     robots = None
     if args.robots is not None:
         robots = int_list(args.robots)
@@ -273,5 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``hydra-bench`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-bench")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

@@ -14,10 +14,12 @@ import sys
 
 import torch
 
+from hydra_client.command import CommandParser, non_negative_int, positive_int, run_command
+
 from ..model.config import get_preset, preset_names
 from ..model.parameter_counts import _table, describe
 
-__all__ = ["health", "main"]
+__all__ = ["build_parser", "cli", "health", "main"]
 
 
 def _health_table(d: dict, failures: list[str]) -> str:
@@ -110,34 +112,36 @@ def health(checkpoint: str, data: list[str], *, split: str = "val", windows: int
     return d
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="hydra-model-info", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    ap = CommandParser(prog="hydra-model-info", description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper", choices=preset_names())
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     ap.add_argument("--health", metavar="CHECKPOINT", help="report a trained checkpoint's health (file or demo)")
     ap.add_argument("--data", nargs="+", metavar="DIR", help="--health: GNM-format demonstrations")
     ap.add_argument("--split", default="val", choices=("val", "all"),
                     help="--health: the trainer's validation split of DIR (default) or every trajectory")
-    ap.add_argument("--windows", type=int, default=64, help="--health: held-out windows to score")
-    ap.add_argument("--dlp-windows", type=int, default=8, help="--health: of those, how many DLP plans (~1 s each)")
-    ap.add_argument("--sim-scenes", type=int, default=10,
+    ap.add_argument("--windows", type=positive_int, default=64, help="--health: held-out windows to score")
+    ap.add_argument("--dlp-windows", type=non_negative_int, default=8, help="--health: of those, how many DLP plans (~1 s each)")
+    ap.add_argument("--sim-scenes", type=non_negative_int, default=10,
                     help="--health: simulated obstacle approaches to probe (0: none; needs hydra-nav[sim])")
-    ap.add_argument("--probe-frames", type=int, nargs=2, default=(512, 192), metavar=("TRAIN", "HELD_OUT"),
+    ap.add_argument("--probe-frames", type=positive_int, nargs=2, default=(512, 192), metavar=("TRAIN", "HELD_OUT"),
                     help="--health: simulated frames the latent probe is fitted / scored on (with --sim-scenes > 0)")
     ap.add_argument("--latent-cache", metavar="DIR", help="--health: reuse (and keep) the frames' latents in DIR")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     if args.health:
         if not args.data:
             ap.error("--health needs --data DIR (held-out demonstrations)")
-        if args.windows < 1 or args.dlp_windows < 0 or args.sim_scenes < 0:
-            ap.error(f"--windows {args.windows} / --dlp-windows {args.dlp_windows} / --sim-scenes "
-                     f"{args.sim_scenes}: expected >= 1 / >= 0 / >= 0")
         try:
             d = health(args.health, args.data, split=args.split, windows=args.windows, dlp_windows=args.dlp_windows,
                        sim_scenes=args.sim_scenes, probe_frames=tuple(args.probe_frames),
                        latent_store=args.latent_cache)
         except (ValueError, OSError) as e:
-            print(f"hydra-model-info: {e}", file=sys.stderr)
+            print(f"hydra-model-info: error: {e}", file=sys.stderr)
             return 2
         print(json.dumps(d, indent=2) if args.json else _health_table(d, d["release_gate_failures"]))
         return 0
@@ -146,5 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``hydra-model-info`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-model-info")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

@@ -11,7 +11,6 @@ and shapes are checked against the model the config describes before any real mo
 
 from __future__ import annotations
 
-import argparse
 import pickle
 import sys
 from pathlib import Path
@@ -21,12 +20,14 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+from hydra_client.command import CommandParser, run_command
+
 from .checkpoint import VAE_PREFIX, CheckpointError, check_state_compatible, looks_like_torch_save, save_checkpoint
 from .config import HydraConfig, get_preset, preset_names
 from .hydra import HydraModel
 from .vae import VAEAdapter
 
-__all__ = ["convert", "main"]
+__all__ = ["cli", "convert", "main"]
 
 # DataParallel / DistributedDataParallel wrap the model and prefix every key with this.
 _WRAPPER_PREFIX = "module."
@@ -117,7 +118,7 @@ def _one_line(error: BaseException) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="hydra-convert",
         description="Convert a plain PyTorch state dict (.pt/.pth) into a hydra-nav .safetensors checkpoint.",
     )
@@ -145,5 +146,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``hydra-convert`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-convert")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

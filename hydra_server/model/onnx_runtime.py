@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["export_onnx", "use_onnxruntime", "OnnxModelError", "main"]
+__all__ = ["OnnxModelError", "build_parser", "cli", "export_onnx", "main", "use_onnxruntime"]
 
 _FILES = ("encoder.onnx", "decoder.onnx", "heads.onnx")
 _MAX_BATCH = 4096  # the export's symbolic batch bound (requests are limited far below it)
@@ -194,23 +194,42 @@ def use_onnxruntime(model, onnx_dir: str | os.PathLike[str] | None = None, threa
     return model
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-    import sys
+def build_parser():
+    from hydra_client.command import CommandParser, int_in
 
-    ap = argparse.ArgumentParser(prog="hydra-export-onnx", description="Export a Hydra checkpoint's encoder, "
-                                 "decoder and deterministic heads to ONNX (dynamic batch).")
+    ap = CommandParser(prog="hydra-export-onnx", description="Export a Hydra checkpoint's encoder, "
+                       "decoder and deterministic heads to ONNX (dynamic batch).")
     ap.add_argument("--checkpoint", required=True, metavar="FILE|demo|preset:NAME")
     ap.add_argument("--out", required=True, metavar="DIR")
-    ap.add_argument("--opset", type=int, default=None)
+    ap.add_argument("--opset", type=int_in(7, 99), default=None, help="ONNX opset (default: the exporter's)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    ap = build_parser()
     args = ap.parse_args(argv)
+    from onnx.defs import onnx_opset_version
+
+    if args.opset is not None and args.opset > onnx_opset_version():
+        ap.error(f"argument --opset: this onnx knows opsets up to {onnx_opset_version()}, got {args.opset}")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        ap.error(f"argument --out: {args.out} exists and is not a directory")
     from .loading import ModelLoadError, load_model
 
     try:
         loaded = load_model(args.checkpoint, "cpu")
         out = export_onnx(loaded.model, args.out, args.opset)
     except (ModelLoadError, OnnxModelError) as e:
-        print(f"hydra-export-onnx: {e}", file=sys.stderr)
+        print(f"hydra-export-onnx: error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {', '.join(_FILES)} and manifest.json to {out}")
     return 0
+
+
+def cli() -> int:
+    """The ``hydra-export-onnx`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    from hydra_client.command import run_command
+
+    return run_command(main, prog="hydra-export-onnx")

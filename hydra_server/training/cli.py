@@ -20,58 +20,20 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from hydra_client.command import (CommandParser, fraction, non_negative_int, positive_float, positive_int,
+                                  run_command, seed)
+
 from ..model.config import get_preset, parse_overrides, preset_names
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "cli", "main"]
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
-    return value
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text}")
-    return value
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit status 2 (argparse's own status)
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+# The names hydra-data (.data_cli) imports its parser and flag types by.
+_Parser, _positive_int, _positive_float = CommandParser, positive_int, positive_float
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="hydra-train", description="Train a Hydra navigation World Action Model on GNM-format data "
+    p = CommandParser(prog="hydra-train", description="Train a Hydra navigation World Action Model on GNM-format data "
                                                "(one folder per trajectory: 0.jpg..T.jpg + traj_data.pkl).")
     p.add_argument("--data", nargs="+", required=True, metavar="DIR", help="GNM dataset directories")
     p.add_argument("--preset", choices=preset_names(), default=None,
@@ -81,8 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "flow_loss_reduction=mean: for ablations (not with --resume or --init, which keep their "
                         "checkpoint's config)")
     p.add_argument("--out", required=True, metavar="FILE.safetensors", help="checkpoint to write")
-    p.add_argument("--minutes", type=_positive_float, help="wall-time budget of this run (VAE fit included)")
-    p.add_argument("--steps", type=_non_negative_int, help="optimizer steps of this run")
+    p.add_argument("--minutes", type=positive_float, help="wall-time budget of this run (VAE fit included)")
+    p.add_argument("--steps", type=non_negative_int, help="optimizer steps of this run")
     p.add_argument("--resume", metavar="FILE", help="continue from this checkpoint (and FILE.optim.safetensors)")
     p.add_argument("--init", metavar="FILE|demo",
                    help="start from this checkpoint's weights (model and VAE), with a fresh optimizer and step count "
@@ -93,28 +55,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="auto (default): bf16 autocast on CUDA with bf16, else fp32 (on a CPU, even with AMX, "
                         "bf16 autocast trained slower)")
-    p.add_argument("--schedule-epochs", type=_positive_float, metavar="E",
+    p.add_argument("--schedule-epochs", type=positive_float, metavar="E",
                    help="epochs the infilling curriculum is laid out over (its warm-up takes the config's 10/60 "
                         "share); default: this run's end with --steps, else the config's epochs")
     p.add_argument("--vae", metavar="FILE|DIR",
                    help="take the VAE from this hydra-nav checkpoint (or a local diffusers folder) "
                         "instead of fitting one")
-    p.add_argument("--vae-steps", type=_positive_int, help="VAE fit steps (default 2000, capped at 20%% of --minutes)")
-    p.add_argument("--vae-minutes", type=_positive_float, help="VAE fit wall-time budget")
-    p.add_argument("--vae-batch-size", type=_positive_int, default=32, help="VAE fit batch size (default 32)")
-    p.add_argument("--batch-size", type=_positive_int, help="training batch size (default: the preset's)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--vae-steps", type=positive_int, help="VAE fit steps (default 2000, capped at 20%% of --minutes)")
+    p.add_argument("--vae-minutes", type=positive_float, help="VAE fit wall-time budget")
+    p.add_argument("--vae-batch-size", type=positive_int, default=32, help="VAE fit batch size (default 32)")
+    p.add_argument("--batch-size", type=positive_int, help="training batch size (default: the preset's)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto (CUDA if present)")
-    p.add_argument("--frame-step", type=_positive_int, default=1,
+    p.add_argument("--frame-step", type=positive_int, default=1,
                    help="keep every k-th frame of a dataset recorded at k x 4 Hz (default 1)")
-    p.add_argument("--lr", type=_positive_float, help="peak learning rate (default: the preset's)")
+    p.add_argument("--lr", type=positive_float, help="peak learning rate (default: the preset's)")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
                    help="after warmup: constant (default) or cosine to 10%% at the last step (needs --steps)")
-    p.add_argument("--warmup-steps", type=_non_negative_int, default=100, help="linear lr warmup (default 100)")
-    p.add_argument("--val-every", type=_positive_int, default=200, help="validation period in steps (default 200)")
-    p.add_argument("--val-fraction", type=_fraction, default=0.1, help="held-out trajectory fraction (default 0.1)")
-    p.add_argument("--split-seed", type=_non_negative_int, default=0, help="seed of the train/val split hash")
-    p.add_argument("--checkpoint-minutes", type=_positive_float, default=10.0,
+    p.add_argument("--warmup-steps", type=non_negative_int, default=100, help="linear lr warmup (default 100)")
+    p.add_argument("--val-every", type=positive_int, default=200, help="validation period in steps (default 200)")
+    p.add_argument("--val-fraction", type=fraction, default=0.1, help="held-out trajectory fraction (default 0.1)")
+    p.add_argument("--split-seed", type=seed, default=0, help="seed of the train/val split hash")
+    p.add_argument("--checkpoint-minutes", type=positive_float, default=10.0,
                    help="save a checkpoint this often (default 10)")
     p.add_argument("--latent-cache", metavar="DIR",
                    help="keep each trajectory's VAE latents in DIR and reuse them in later runs with the same VAE "
@@ -200,5 +162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 130 if result.interrupted else 0
 
 
+def cli() -> int:
+    """The ``hydra-train`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    return run_command(main, prog="hydra-train")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

@@ -68,5 +68,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``hydra-data`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    from hydra_client.command import run_command
+
+    return run_command(main, prog="hydra-data")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

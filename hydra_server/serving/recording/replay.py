@@ -397,5 +397,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> int:
+    """The ``hydra-replay`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
+    from hydra_client.command import run_command
+
+    return run_command(main, prog="hydra-replay")
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(cli())
