@@ -59,6 +59,7 @@ from typing import Any
 
 from hydra_client._proto import hydra_pb2 as pb
 
+from ..bounded_json import dumps as _json_text
 from .bounded_writer import BoundedWriter
 
 __all__ = ["CHANNELS", "EXTRA", "SessionRecorder", "record_path"]
@@ -210,7 +211,7 @@ class _Files:
             self.kept.pop(0).unlink(missing_ok=True)
 
     def log(self, topic: str, t_ns: int, message: dict) -> None:
-        data = json.dumps(message, separators=(",", ":")).encode()
+        data = _json_text(message, separators=(",", ":")).encode()  # a NaN reading is null: Foxglove reads it
         self.writer.add_message(self.channels[topic], log_time=t_ns, publish_time=t_ns, data=data)
         self._grew(len(data) + 31)  # 31: the message record's header
 

@@ -24,8 +24,10 @@ Planning side: :func:`capture` copies arrays only (K frames of S*S*3 bytes and a
 :func:`encode`, :func:`frame_digest` and :func:`encode_frame` (PNG, base64) run on the recorder
 thread. :func:`decode` and :func:`decode_frame` read records back from a file that may come from
 anywhere: JSON only, every field checked and bounded (counts, sizes, finite numbers within the
-wire's limits, digests 32 hex digits), images through the wire's own PNG checks, and a frame's
-pixels must hash to the digest the plan references; an error names the field.
+wire's limits, digests 32 hex digits), images through the wire's own PNG checks at the size the
+frame declares (its ``shape``) and the plan's ``image_size``, never resized, at most
+:data:`MAX_DECODED_BYTES` of pixels a plan, and a frame's pixels must hash to the digest the plan
+references; an error names the field.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ import numpy as np
 
 __all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "frame_digest", "encode_frame", "decode_frame",
            "frame_refs", "SCHEMA", "FRAME_SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES", "MAX_FRAMES",
-           "MAX_FRAME_BYTES", "MAX_FRAME_PNG_BYTES"]
+           "MAX_FRAME_BYTES", "MAX_FRAME_PNG_BYTES", "MAX_DECODED_BYTES"]
 
 FRAME = "base_link"
 # A history longer than this is no model's context (the paper's K is 8).
@@ -60,6 +62,9 @@ MAX_FRAMES = 1024
 MAX_FRAME_BYTES = 256 << 20
 # One frame's PNG at most (a 2048 x 2048 noise frame is 12.6 MB; presets are 224 px at most).
 MAX_FRAME_PNG_BYTES = 16 << 20
+# The pixels one plan's frames decode to (K + 1 frames of 3 x S x S bytes): checked before any is
+# decoded. The paper's K = 8 at 224 px is 1.4 MB; K = 64 at 512 px is 51 MB.
+MAX_DECODED_BYTES = 64 << 20
 _DIGEST_BYTES = 16
 _DIGEST = re.compile(r"[0-9a-f]{%d}" % (2 * _DIGEST_BYTES))
 # torch's CPU generator (mt19937) state: exactly this many bytes.
@@ -308,10 +313,15 @@ def _png_bytes(b64, field: str) -> bytes:
 
 
 def _png_image(data: bytes, size: int, field: str) -> np.ndarray:
+    """The PNG ``data`` decoded: it must be ``size`` x ``size`` (recorded frames are the planner's,
+    never resized on the way back)."""
     from hydra_client._proto import hydra_pb2
 
-    from ..wire import decode_image
+    from ..wire import _png_size, decode_image
 
+    wh = _png_size(data)
+    if wh is not None and wh != (size, size):
+        raise _bad(field, f"the PNG is {wh[0]}x{wh[1]} px but the plan's image_size is {size}: expected {size}x{size}")
     return decode_image(hydra_pb2.Image(encoded=data), size, field).numpy().copy()
 
 
@@ -371,6 +381,12 @@ def decode_frame(msg) -> tuple[str, bytes]:
     png = _png_bytes(_get(msg, "image", "", str), "image")
     if len(png) > MAX_FRAME_PNG_BYTES:
         raise _bad("image", f"{len(png)} bytes exceeds the limit of {MAX_FRAME_PNG_BYTES}")
+    from ..wire import _png_size
+
+    wh = _png_size(png)
+    if wh != (shape[2], shape[1]):
+        shown = "an unreadable header" if wh is None else f"{wh[0]}x{wh[1]} px"
+        raise _bad("shape", f"{shape} but the PNG has {shown}: expected the PNG's own size")
     return digest, png
 
 
@@ -420,6 +436,15 @@ def _constraints(d, field: str) -> dict | None:
     return dict(d)
 
 
+def _check_pixels(history: list, goal: dict, size: int) -> None:
+    """The frames a plan references decode to at most :data:`MAX_DECODED_BYTES`."""
+    n = sum(isinstance(h, dict) and (h.get("frame") is not None or h.get("image") is not None) for h in history)
+    n += goal.get("image_frame") is not None or goal.get("image") is not None
+    if n * 3 * size * size > MAX_DECODED_BYTES:
+        raise _bad("image_size", f"{n} frames of 3 x {size} x {size} decode to {n * 3 * size * size} bytes, over "
+                                 f"the limit of {MAX_DECODED_BYTES} (MAX_DECODED_BYTES)")
+
+
 def decode(msg: dict, frames=None) -> PlanInput:
     """A ``/hydra/plan_input`` message (parsed JSON) -> :class:`PlanInput`; a ``WireError`` names
     the first bad field. ``frames`` maps a digest to its PNG's bytes (:func:`decode_frame`): the
@@ -447,9 +472,12 @@ def decode(msg: dict, frames=None) -> PlanInput:
             raise _bad("generator_state", f"expected {_GENERATOR_STATE_BYTES} bytes (a CPU generator's state), "
                                           f"got {len(state)}")
     budget = _get(msg, "budget_ms", "", (int, float), nullable=True)
+    if budget is not None and not (math.isfinite(budget) and budget > 0):
+        raise _bad("budget_ms", f"expected null or a finite time > 0 ms, got {budget}")
     history = _get(msg, "history", "", list)
     if not 1 <= len(history) <= MAX_HISTORY:
         raise _bad("history", f"expected 1..{MAX_HISTORY} observations, got {len(history)}")
+    _check_pixels(history, _get(msg, "goal", "", dict), size)
     stamps, images, poses, actions = [], [], [], []
     for i, h in enumerate(history):
         f = f"history[{i}]"

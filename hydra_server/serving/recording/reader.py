@@ -1,12 +1,15 @@
 """A ``hydra-server --record`` file read back: each plan's input (``/hydra/plan_input``) paired
 with what the server answered (``/hydra/plan_stats``), for ``hydra-replay``.
 
-Read with the ``mcap`` package's reader (not the writer's library). The two messages of one plan
-share its log time, so they pair on it; a plan missing either half is skipped and counted. A
-file the server never finished (no footer: it stopped mid-file) is read front to back up to
-where it ends; every plan before that was flushed whole. Plans are read as they are replayed,
+Read with :mod:`.mcap_records` (bounded: a record, a chunk decompressed and a whole file have
+their limits). The two messages of one plan share its log time, so they pair on it; a plan
+missing either half is skipped and counted. A file the server never finished (no footer: it
+stopped mid-file, or its end was cut) is read front to back up to where it ends and named in
+``cut_short``; every plan before that was flushed whole. Plans are read as they are replayed,
 one in memory at a time. Everything read is checked (:func:`.plan_input.decode` for the inputs,
-here for the answers) and bounded: message sizes, the number of plans; JSON only.
+here for the answers) and bounded: message sizes, JSON depth and elements
+(:mod:`hydra_client.bounded_json`), the halves waiting for their other half (:data:`MAX_PENDING`
+of them, :data:`MAX_PENDING_BYTES`), the number of plans. The limits: docs/recording.md.
 
 Frames are stored once per file (``/hydra/frame``, each before the first plan input that
 references it by digest). Reading a file front to back keeps a table digest -> PNG of the last
@@ -20,25 +23,34 @@ Recordings from before (each plan's frames inline) read as they did.
 
 from __future__ import annotations
 
-import json
 import math
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+
+from hydra_client import bounded_json
 
 from . import plan_input as _input
+from .mcap_records import CutShort, McapFile, McapFormatError
 
-__all__ = ["RecordedPlan", "RecordingError", "Recording", "INPUT_TOPIC", "STATS_TOPIC", "FRAME_TOPIC", "MAX_PLANS"]
+__all__ = ["RecordedPlan", "RecordingError", "Recording", "INPUT_TOPIC", "STATS_TOPIC", "FRAME_TOPIC", "MAX_PLANS",
+           "MAX_PENDING", "MAX_PENDING_BYTES", "MAX_STATS_BYTES", "MAX_FRAME_MESSAGE_BYTES"]
 
 INPUT_TOPIC, STATS_TOPIC, FRAME_TOPIC = "/hydra/plan_input", "/hydra/plan_stats", "/hydra/frame"
 # Plans one replay reads at most: a day of one robot's Drive at 4 Hz is ~350 k; a replay of that
 # many is a batch job, not this tool. Past it the rest of the file is left unread.
 MAX_PLANS = 100_000
-# Halves waiting for their other half, per file, before the oldest counts as skipped.
-_MAX_PENDING = 8
+# Halves waiting for their other half, per file, before the oldest counts as skipped: a plan's
+# two messages are written one after the other (its stats, then its frames and input).
+MAX_PENDING = 8
+# ... and the bytes they may hold (their messages, the frames a waiting input references), beside
+# the newest: one plan input at its largest.
+MAX_PENDING_BYTES = _input.MAX_INPUT_BYTES
 # A plan_stats message is h actions and poses and a few numbers: kilobytes.
-_MAX_STATS_BYTES = 1 << 20
+MAX_STATS_BYTES = 1 << 20
+# A /hydra/frame message: the PNG as base64 (4/3 of it) and a few fields.
+MAX_FRAME_MESSAGE_BYTES = 2 * _input.MAX_FRAME_PNG_BYTES
 # Channels may carry a prefix (hydra-replay --out-mcap writes /replay/hydra/...).
 _SUFFIX = "/hydra/plan_input"
 
@@ -72,19 +84,28 @@ def _numbers(d: dict, key: str, field: str) -> list[float]:
 
 
 def _mapping(d: dict, key: str, field: str) -> dict[str, float]:
+    """An object of numbers; null (what the writers make of a non-finite number) leaves the entry out."""
     v = d.get(key)
-    if not isinstance(v, dict) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values()):
+    if not isinstance(v, dict) or not all(x is None or isinstance(x, (int, float)) and not isinstance(x, bool)
+                                          for x in v.values()):
         raise _input.field_error(f"{field}.{key}", "expected an object of numbers")
-    return {str(k)[:64]: float(x) for k, x in list(v.items())[:64]}
+    return {str(k)[:64]: float(x) for k, x in list(v.items())[:64] if x is not None}
+
+
+def _json(data: bytes, field: str, limit: int):
+    """A message's JSON, within ``limit`` bytes and bounded_json's depth and element bounds."""
+    if len(data) > limit:
+        raise _input.field_error(field, f"{len(data)} bytes exceeds the limit of {limit}")
+    try:
+        return bounded_json.loads(data, max_bytes=limit)
+    except bounded_json.JSONLimitError as e:
+        raise _input.field_error(field, str(e)) from None
+    except ValueError as e:
+        raise _input.field_error(field, f"not JSON: {e}") from None
 
 
 def _stats(data: bytes, field: str) -> dict:
-    if len(data) > _MAX_STATS_BYTES:
-        raise _input.field_error(field, f"{len(data)} bytes exceeds the limit of {_MAX_STATS_BYTES}")
-    try:
-        d = json.loads(data)
-    except (ValueError, UnicodeDecodeError) as e:
-        raise _input.field_error(field, f"not JSON: {e}") from None
+    d = _json(data, field, MAX_STATS_BYTES)
     if not isinstance(d, dict):
         raise _input.field_error(field, "expected a JSON object")
     x, y, yaw = (_numbers(d, k, field) for k in ("x", "y", "yaw"))
@@ -99,29 +120,11 @@ def _stats(data: bytes, field: str) -> dict:
             "iterations_done": its[0], "iterations_requested": its[1], "robot_id": str(d.get("robot_id", ""))[:128]}
 
 
-def _reader(f):
-    """(a reader of the open MCAP file ``f``, whether it is whole). A file without its summary and
-    footer (the server stopped mid-file: each plan is flushed as written, so the plans before are
-    intact) is read front to back, up to where it ends."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader, SeekingReader
-
-    try:
-        reader = SeekingReader(f)
-        reader.get_summary()  # reads the footer: a file cut short fails here
-        return reader, True
-    except (McapError, ValueError, OSError):
-        f.seek(0)
-        return NonSeekingReader(f), False
-
-
-def _topics(reader, whole: bool, path: Path) -> tuple[str, str, str]:
+def _topics(topics: set[str] | None, path: Path) -> tuple[str, str, str]:
     """The plan-input topic of the file (``/hydra/plan_input``, or one with a prefix), its stats
-    topic and its frame topic."""
-    summary = reader.get_summary() if whole else None
-    if summary is None or not summary.channels:
+    topic and its frame topic, from the ``topics`` its summary lists."""
+    if not topics:
         return INPUT_TOPIC, STATS_TOPIC, FRAME_TOPIC  # no summary (cut short): look for the plain names
-    topics = {c.topic for c in summary.channels.values()}
     inputs = sorted(t for t in topics if t.endswith(_SUFFIX))
     if INPUT_TOPIC in topics:
         inputs = [INPUT_TOPIC]
@@ -147,76 +150,74 @@ class Recording:
             raise ValueError(f"limit={limit!r} is invalid: expected 1..{MAX_PLANS}")
         self.paths, self.limit, self.skipped = [Path(p) for p in paths], limit, 0
         self.cut_short: list[str] = []
+        self.cut_at: dict[str, str] = {}  # file name -> where it ends (the record cut), of those cut short
         if not self.paths:
             raise RecordingError("no recording given: expected one or more .mcap files")
-        self.topics = [self._check(p) for p in self.paths]
+        self._files = [self._check(p) for p in self.paths]  # (topics, whole)
+        self.topics = [topics for topics, _ in self._files]
 
     @staticmethod
-    def _check(p: Path) -> tuple[str, str, str]:
-        from mcap.exceptions import McapError
-
+    def _check(p: Path) -> tuple[tuple[str, str, str], bool]:
+        """(the file's plan-input, stats and frame topics, whether it ends in a footer and summary)."""
         if not p.is_file():
             raise RecordingError(f"{p}: no such file: expected an .mcap recording (hydra-server --record DIR)")
-        with open(p, "rb") as f:
-            if f.read(8) != b"\x89MCAP0\r\n":
-                raise RecordingError(f"{p.name}: not an MCAP file (no MCAP magic): expected a recording by "
-                                     f"hydra-server --record")
-            f.seek(0)
-            try:
-                return _topics(*_reader(f), p)
-            except McapError as e:
-                raise RecordingError(f"{p.name}: unreadable MCAP ({type(e).__name__}: {e})") from None
+        try:
+            with open(p, "rb") as f:
+                m = McapFile(f)
+                try:
+                    topics = m.summary_topics()
+                except McapFormatError:  # its end is damaged: read front to back, as a file cut short
+                    return _topics(None, p), False
+                return _topics(topics, p), m.whole
+        except CutShort as e:
+            raise RecordingError(f"{p.name}: cut short: {e}") from None
+        except McapFormatError as e:
+            raise RecordingError(f"{p.name}: {e}: expected a recording by hydra-server --record") from None
+        except OSError as e:
+            raise RecordingError(f"{p.name}: cannot read it ({e.strerror or e})") from None
 
     def __iter__(self) -> Iterator[RecordedPlan]:
-        from mcap.exceptions import EndOfFile, McapError
-
         n = 0
-        for p, (input_topic, stats_topic, frame_topic) in zip(self.paths, self.topics):
-            # A plan's two messages share a log time and are read one after the other; a few
-            # waiting halves at most (the rest of a plan cut short).
-            pending: dict[int, dict] = {}
+        for p, ((input_topic, stats_topic, frame_topic), whole) in zip(self.paths, self._files):
+            pending = _Pending()
             frames = _Frames()  # each file stands alone
-            with open(p, "rb") as f:
-                reader, whole = _reader(f)
-                try:
+            try:
+                with open(p, "rb") as f:
+                    m = McapFile(f)
+                    m.whole = whole
                     # File order: the order the plans were written in, one after the other; a
                     # plan's new frames before its input.
-                    for _, channel, msg in reader.iter_messages(topics=[input_topic, stats_topic, frame_topic],
-                                                                log_time_order=False):
+                    for msg in m.messages({input_topic, stats_topic, frame_topic}):
                         t = msg.log_time
-                        if channel.topic == frame_topic:
+                        if msg.topic == frame_topic:
                             frames.add(msg.data, f"{p.name}: frame at log time {t}: {frame_topic}")
                             continue
-                        half = pending.setdefault(t, {})
-                        if channel.topic == input_topic:
-                            half["inputs"] = self._inputs(p.name, t, msg.data, frames)
+                        if msg.topic == input_topic:
+                            inputs = self._inputs(p.name, t, msg.data, frames)
+                            half = pending.add(t, "inputs", inputs, len(msg.data) + sum(map(len, inputs[1].values())))
                         else:
-                            half["stats"] = msg.data
-                        if len(half) == 2:
-                            del pending[t]
+                            half = pending.add(t, "stats", msg.data, len(msg.data))
+                        if half is not None:
                             yield self._plan(p.name, t, half)
                             n += 1
                             if n >= self.limit:
                                 return
-                        while len(pending) > _MAX_PENDING:
-                            del pending[next(iter(pending))]
-                            self.skipped += 1
-                except (EndOfFile, McapError) as e:
-                    if whole:
-                        raise RecordingError(f"{p.name}: unreadable MCAP ({type(e).__name__}: {e})") from None
-                    self.cut_short.append(p.name)  # the plans before the cut are replayed
-            self.skipped += len(pending)
+            except CutShort as e:
+                if whole:
+                    raise RecordingError(f"{p.name}: unreadable MCAP: {e}") from None
+                self.cut_at[p.name] = str(e)
+            except McapFormatError as e:
+                raise RecordingError(f"{p.name}: unreadable MCAP: {e}") from None
+            except OSError as e:
+                raise RecordingError(f"{p.name}: cannot read it ({e.strerror or e})") from None
+            if not whole:
+                self.cut_short.append(p.name)  # the plans before the cut are replayed
+            self.skipped += pending.dropped + len(pending.halves)
 
     @staticmethod
-    def _inputs(name: str, t: int, data: bytes, frames: "_Frames") -> tuple[dict, dict[str, bytes]]:
+    def _inputs(name: str, t: int, data: bytes, frames: _Frames) -> tuple[dict, dict[str, bytes]]:
         """A plan input's JSON and the frames it references that the file held before it."""
-        where = f"{name}: plan at log time {t}: {INPUT_TOPIC}"
-        if len(data) > _input.MAX_INPUT_BYTES:
-            raise _input.field_error(where, f"{len(data)} bytes exceeds the limit of {_input.MAX_INPUT_BYTES}")
-        try:
-            msg = json.loads(data)
-        except (ValueError, UnicodeDecodeError) as e:
-            raise _input.field_error(where, f"not JSON: {e}") from None
+        msg = _json(data, f"{name}: plan at log time {t}: {INPUT_TOPIC}", _input.MAX_INPUT_BYTES)
         return msg, frames.used(_input.frame_refs(msg))
 
     @staticmethod
@@ -235,6 +236,35 @@ class Recording:
                             iterations_done=s["iterations_done"], iterations_requested=s["iterations_requested"])
 
 
+class _Pending:
+    """Plans' halves waiting for their other half: at most :data:`MAX_PENDING` of them and
+    :data:`MAX_PENDING_BYTES` beside the newest; past either the oldest is dropped (counted)."""
+
+    def __init__(self):
+        self.halves: dict[int, dict] = {}  # log time -> {"inputs" | "stats": value}, oldest first
+        self.sizes: dict[int, int] = {}
+        self.bytes = 0
+        self.dropped = 0
+
+    def add(self, t: int, key: str, value, size: int) -> dict | None:
+        """The plan of log time ``t`` once both its halves are in (then no longer waiting)."""
+        half = self.halves.setdefault(t, {})
+        half[key] = value
+        self.sizes[t] = self.sizes.get(t, 0) + size
+        self.bytes += size
+        if len(half) == 2:
+            self._drop(t)
+            return half
+        while len(self.halves) > 1 and (len(self.halves) > MAX_PENDING or self.bytes > MAX_PENDING_BYTES):
+            self._drop(next(iter(self.halves)))
+            self.dropped += 1
+        return None
+
+    def _drop(self, t: int) -> None:
+        del self.halves[t]
+        self.bytes -= self.sizes.pop(t)
+
+
 class _Frames:
     """The frames of one file read so far: digest -> PNG bytes, the last ``MAX_FRAMES`` added or
     used (``MAX_FRAME_BYTES`` at most)."""
@@ -246,15 +276,11 @@ class _Frames:
     def add(self, data: bytes, where: str) -> None:
         from ..wire import WireError as E
 
-        limit = 2 * _input.MAX_FRAME_PNG_BYTES  # the PNG as base64 and a few fields
-        if len(data) > limit:
-            raise _input.field_error(where, f"{len(data)} bytes exceeds the limit of {limit}")
+        msg = _json(data, where, MAX_FRAME_MESSAGE_BYTES)
         try:
-            digest, png = _input.decode_frame(json.loads(data))
-        except (ValueError, UnicodeDecodeError) as e:
-            if isinstance(e, E):
-                raise E(f"{where}: {e.field}", e.message) from None
-            raise _input.field_error(where, f"not JSON: {e}") from None
+            digest, png = _input.decode_frame(msg)
+        except E as e:
+            raise E(f"{where}: {e.field}", e.message) from None
         self.bytes += len(png) - len(self.table.get(digest, b""))
         self.table[digest] = png
         self.table.move_to_end(digest)

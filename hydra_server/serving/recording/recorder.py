@@ -60,6 +60,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hydra_client.bounded_json import dumps as _json_text
 from hydra_client.recording.bounded_writer import BoundedWriter
 
 from . import plan_input as _input
@@ -297,14 +298,15 @@ class _McapFiles:
         self.candidates.log(SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id=FRAME, id="candidates",
                                                               lines=cand + [winner])]), log_time=t)
         v, w = [float(a[0]) for a in r.actions], [float(a[1]) for a in r.actions]
-        self.stats.log({"rpc": r.rpc, "planner": r.planner, "robot_id": r.robot_id, "request_id": r.request_id,
-                        "iterations_done": r.iterations_done, "iterations_requested": r.iterations_requested,
-                        "v": v, "w": w, "v0": v[0] if v else 0.0, "w0": w[0] if w else 0.0,
-                        "x": [float(p[0]) for p in r.poses], "y": [float(p[1]) for p in r.poses],
-                        "yaw": [float(p[2]) for p in r.poses],
-                        "cost": {k: float(x) for k, x in r.cost_terms.items()},
-                        "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
-                        "candidates": int(len(costs))}, log_time=t)
+        self._log_json(self.stats, t, {
+            "rpc": r.rpc, "planner": r.planner, "robot_id": r.robot_id, "request_id": r.request_id,
+            "iterations_done": r.iterations_done, "iterations_requested": r.iterations_requested,
+            "v": v, "w": w, "v0": v[0] if v else 0.0, "w0": w[0] if w else 0.0,
+            "x": [float(p[0]) for p in r.poses], "y": [float(p[1]) for p in r.poses],
+            "yaw": [float(p[2]) for p in r.poses],
+            "cost": {k: float(x) for k, x in r.cost_terms.items()},
+            "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
+            "candidates": int(len(costs))})
         if r.inputs is not None:
             self._log_inputs(r.inputs, t)
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
@@ -325,9 +327,14 @@ class _McapFiles:
             seen.clear()
             new = {d: new.get(d) or _input.encode_frame(d, im) for d, im in frames}
         for digest, m in new.items():
-            self.frames.log(m, log_time=t)
+            self._log_json(self.frames, t, m)
             seen[digest] = len(m["image"])
-        self.inputs.log(msg, log_time=t)
+        self._log_json(self.inputs, t, msg)
+
+    @staticmethod
+    def _log_json(channel, t: int, message: dict) -> None:
+        """Standard JSON (a non-finite cost term is null, never NaN), as the channel would write it."""
+        channel.log(_json_text(message).encode(), log_time=t)
 
 
 def write_mcap(path: str | os.PathLike, records, *, prefix: str = "") -> int:

@@ -28,7 +28,10 @@ again); a different context length K keeps the newest K observations, as the ser
 Output: a markdown table (summary; ``--per-plan`` adds a row per plan), ``--json FILE``, and
 ``--out-mcap FILE``: the replayed plans as a recording (the recorder's own writer), each at its
 recorded log time, on channels under ``--out-prefix`` (``/replay``) so Foxglove shows both files
-side by side. Bad input exits 2 with a message saying what was expected.
+side by side. Every failure is one line on stderr naming the file, the record (its log time, or
+its byte offset) and the field, and exits 2 (:func:`hydra_client.command.run_command`); a file
+cut short replays up to the cut and is named in the title. What a recording may hold: the
+limits in docs/recording.md.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from hydra_client.command import run_command
 
 from ...timing import percentile, sync
 from .reader import MAX_PLANS, RecordedPlan, Recording
@@ -332,6 +337,18 @@ def _fail(message: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """hydra-replay: 0, or 2 with one line on stderr (argparse's usage errors too)."""
+    return run_command(_main, argv, prog="hydra-replay")
+
+
+def _no_plans(recording: Recording) -> ReplayError:
+    names = ", ".join(p.name for p in recording.paths)
+    cut = "; ".join(f"{name} is cut short" + (f" at {recording.cut_at[name]}" if name in recording.cut_at else
+                                               " (it ends without its footer)") for name in recording.cut_short)
+    return ReplayError(f"no complete plans (input and answer) in {names}" + (f": {cut}" if cut else ""))
+
+
+def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     # Every error here is a ValueError (ReplayError, RecordingError, the wire's WireError,
     # ModelLoadError) or an OSError; the files are checked before the model loads.
@@ -370,10 +387,12 @@ def main(argv: list[str] | None = None) -> int:
             for _ in replayed():
                 pass
         if not rows:
-            raise ReplayError("no complete plans (input and answer) in the recording")
+            raise _no_plans(recording)
     except (ValueError, OSError) as e:
         if args.out_mcap is not None:  # no half-written comparison file left behind
             Path(args.out_mcap).unlink(missing_ok=True)
+        if isinstance(e, OSError) and args.out_mcap is not None:  # reading the recording raises RecordingError
+            return _fail(f"--out-mcap {args.out_mcap}: {e}")
         return _fail(str(e))
     summary = summarise(rows)
     settings = {k: v for k, v in dataclasses.asdict(overrides).items() if v is not None}
