@@ -297,3 +297,19 @@ def test_server_loss_logs_link_events(model, tmp_path):
     events = [e["event"] for e in by_topic(msgs, "/client/events")]
     assert events[0] == "connected" and {"deadman_stop", "stream_ended", "reconnect"} <= set(events)
     assert by_topic(msgs, "/client/command")[-1]["source"] == "deadman"
+
+
+def test_a_non_finite_reading_is_written_as_standard_json(tmp_path):
+    """A NaN or infinite number (a robot's reading, a command) is null in the file: Foxglove and
+    every strict JSON reader refuse the NaN and Infinity literals."""
+    rec = recording_mod.SessionRecorder(tmp_path / "nan.mcap")
+    rec.on_command(float("nan"), (float("inf"), 0.5), "policy", True)
+    rec.on_event("note", "finite")
+    rec.close()
+
+    def refuse(constant):
+        raise AssertionError(f"non-standard JSON {constant}")
+
+    msgs = {ch.topic: json.loads(m.data, parse_constant=refuse) for _, ch, m in read(tmp_path / "nan.mcap")}
+    assert msgs["/client/command"] == {"now": None, "v": None, "w": 0.5, "source": "policy", "link_ok": True}
+    assert msgs["/client/events"] == {"event": "note", "detail": "finite"}

@@ -343,3 +343,22 @@ def test_frames_beyond_the_readers_table_are_a_clear_error(tmp_path, monkeypatch
                              if ch.topic == "/hydra/frame"))["digest"]
     assert e.value.field == f"s.mcap: plan at log time {records[0].log_time_ns}: /hydra/plan_input: history[0].frame"
     assert f"frame {digest} is missing" in e.value.message and "2 frames" in e.value.message
+
+
+def test_a_non_finite_cost_term_is_written_as_null_and_read_back_without_it(tmp_path):
+    """Standard JSON only (never NaN or Infinity, which Foxglove refuses): a cost term a planner
+    left non-finite is null in the file, and the reader leaves it out."""
+    from hydra_server.serving.recording.reader import Recording
+
+    _, records = sliding_records(1)
+    records[0].cost_terms = {"total": float("nan"), "geo": 1.5, "prior": float("inf")}
+    path = tmp_path / "nan.mcap"
+    recorder_mod.write_mcap(path, records)
+
+    def refuse(constant):
+        raise AssertionError(f"non-standard JSON {constant}")
+
+    (stats,) = [json.loads(m.data, parse_constant=refuse) for _, ch, m in read(path) if ch.topic == "/hydra/plan_stats"]
+    assert stats["cost"] == {"total": None, "geo": 1.5, "prior": None}
+    (plan,) = Recording([path])
+    assert plan.cost == {"geo": 1.5}

@@ -5,6 +5,7 @@ naming the file, the record and the field, exit 2; or, for a file cut short, as 
 the cut that says so.
 """
 
+import dataclasses
 import json
 import math
 import tracemalloc
@@ -43,7 +44,7 @@ def edited(good, path, topic, edit):
     """A copy of ``good`` whose first ``topic`` message is ``edit(data)``."""
     messages = fr.read_messages(good)
     i = next(i for i, m in enumerate(messages) if m.topic == topic)
-    messages[i] = fr._replace(messages[i], edit(messages[i].data))
+    messages[i] = dataclasses.replace(messages[i], data=edit(messages[i].data))
     path.write_bytes(fr.write_messages(messages))
     return path, messages[i].log_time
 

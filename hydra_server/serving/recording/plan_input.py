@@ -380,7 +380,7 @@ def decode_frame(msg) -> tuple[str, bytes]:
         raise _bad("shape", f"expected [3, S, S] with S in 1..4096, got {str(shape)[:40]}")
     png = _png_bytes(_get(msg, "image", "", str), "image")
     if len(png) > MAX_FRAME_PNG_BYTES:
-        raise _bad("image", f"{len(png)} bytes exceeds the limit of {MAX_FRAME_PNG_BYTES}")
+        raise _bad("image", f"{len(png)} bytes exceeds the limit of {MAX_FRAME_PNG_BYTES} (MAX_FRAME_PNG_BYTES)")
     from ..wire import _png_size
 
     wh = _png_size(png)

@@ -92,10 +92,11 @@ def _mapping(d: dict, key: str, field: str) -> dict[str, float]:
     return {str(k)[:64]: float(x) for k, x in list(v.items())[:64] if x is not None}
 
 
-def _json(data: bytes, field: str, limit: int):
-    """A message's JSON, within ``limit`` bytes and bounded_json's depth and element bounds."""
+def _json(data: bytes, field: str, limit: int, name: str):
+    """A message's JSON, within ``limit`` bytes (the constant ``name``) and bounded_json's depth
+    and element bounds."""
     if len(data) > limit:
-        raise _input.field_error(field, f"{len(data)} bytes exceeds the limit of {limit}")
+        raise _input.field_error(field, f"{len(data)} bytes exceeds the limit of {limit} ({name})")
     try:
         return bounded_json.loads(data, max_bytes=limit)
     except bounded_json.JSONLimitError as e:
@@ -105,7 +106,7 @@ def _json(data: bytes, field: str, limit: int):
 
 
 def _stats(data: bytes, field: str) -> dict:
-    d = _json(data, field, MAX_STATS_BYTES)
+    d = _json(data, field, MAX_STATS_BYTES, "MAX_STATS_BYTES")
     if not isinstance(d, dict):
         raise _input.field_error(field, "expected a JSON object")
     x, y, yaw = (_numbers(d, k, field) for k in ("x", "y", "yaw"))
@@ -147,7 +148,7 @@ class Recording:
 
     def __init__(self, paths, *, limit: int = MAX_PLANS):
         if not (isinstance(limit, int) and 1 <= limit <= MAX_PLANS):
-            raise ValueError(f"limit={limit!r} is invalid: expected 1..{MAX_PLANS}")
+            raise ValueError(f"limit={limit!r} is invalid: expected 1..{MAX_PLANS} (MAX_PLANS)")
         self.paths, self.limit, self.skipped = [Path(p) for p in paths], limit, 0
         self.cut_short: list[str] = []
         self.cut_at: dict[str, str] = {}  # file name -> where it ends (the record cut), of those cut short
@@ -217,7 +218,7 @@ class Recording:
     @staticmethod
     def _inputs(name: str, t: int, data: bytes, frames: _Frames) -> tuple[dict, dict[str, bytes]]:
         """A plan input's JSON and the frames it references that the file held before it."""
-        msg = _json(data, f"{name}: plan at log time {t}: {INPUT_TOPIC}", _input.MAX_INPUT_BYTES)
+        msg = _json(data, f"{name}: plan at log time {t}: {INPUT_TOPIC}", _input.MAX_INPUT_BYTES, "MAX_INPUT_BYTES")
         return msg, frames.used(_input.frame_refs(msg))
 
     @staticmethod
@@ -276,7 +277,7 @@ class _Frames:
     def add(self, data: bytes, where: str) -> None:
         from ..wire import WireError as E
 
-        msg = _json(data, where, MAX_FRAME_MESSAGE_BYTES)
+        msg = _json(data, where, MAX_FRAME_MESSAGE_BYTES, "MAX_FRAME_MESSAGE_BYTES")
         try:
             digest, png = _input.decode_frame(msg)
         except E as e:
