@@ -4,6 +4,16 @@ import pytest
 # install (no torch) too.
 
 
+@pytest.fixture(scope="session")
+def small_recording(tmp_path_factory):
+    """A small real ``hydra-server --record`` file (hydra_server.testing.fuzz_recordings.record_session),
+    shared by the tests of hostile recordings: read it, never write it."""
+    pytest.importorskip("foxglove", reason="recording needs foxglove-sdk (the [server] extra)")
+    from hydra_server.testing.fuzz_recordings import record_session
+
+    return record_session(tmp_path_factory.mktemp("small_recording"))
+
+
 @pytest.fixture
 def tiny_config():
     from hydra_server.model.config import get_preset

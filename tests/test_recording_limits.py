@@ -10,26 +10,26 @@ import pytest
 
 pytest.importorskip("foxglove", reason="recording needs foxglove-sdk (the [server] extra)")
 
-from hydra_client import bounded_json  # noqa: E402
-from hydra_server.serving.recording import mcap_records, plan_input, reader  # noqa: E402
-from hydra_server.serving.recording.reader import Recording  # noqa: E402
-from hydra_server.serving.wire import WireError  # noqa: E402
-from hydra_server.testing import fuzz_recordings as fr  # noqa: E402
+from hydra_client import bounded_json
+from hydra_server.serving.recording import mcap_records, plan_input, reader
+from hydra_server.serving.recording.reader import Recording
+from hydra_server.serving.wire import WireError
+from hydra_server.testing import fuzz_recordings as fr
+
+
+@pytest.fixture
+def good(small_recording):
+    return small_recording
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory):
-    return fr.record_session(tmp_path_factory.mktemp("rec"))
-
-
-@pytest.fixture(scope="module")
-def first_plan(good):
+def first_plan(small_recording):
     """The messages of the recording's first plan: its stats, its frames, its input."""
-    messages = fr.read_messages(good)
+    messages = fr.read_messages(small_recording)
     t = next(m.log_time for m in messages if m.topic == fr.TOPICS[0])
     mine = [m for m in messages if m.log_time == t and m.topic in fr.TOPICS]
-    return ([m for m in mine if m.topic == fr.TOPICS[1]][0], [m for m in mine if m.topic == fr.TOPICS[2]],
-            [m for m in mine if m.topic == fr.TOPICS[0]][0])
+    return (next(m for m in mine if m.topic == fr.TOPICS[1]), [m for m in mine if m.topic == fr.TOPICS[2]],
+            next(m for m in mine if m.topic == fr.TOPICS[0]))
 
 
 def plans(tmp_path, messages) -> list:

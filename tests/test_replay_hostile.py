@@ -23,9 +23,9 @@ from hydra_server.testing.fuzz import nested_json
 PLANS = 5  # what fr.record_session records
 
 
-@pytest.fixture(scope="module")
-def good(tmp_path_factory):
-    return fr.record_session(tmp_path_factory.mktemp("rec"))
+@pytest.fixture
+def good(small_recording):
+    return small_recording
 
 
 def run(*argv) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import resource
 import struct
 import sys
@@ -24,7 +25,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
-__all__ = ["FuzzReport", "Mutant", "bit_flips", "byte_mutants", "deletions", "insertions", "json_mutants",
+__all__ = ["FuzzReport", "Mutant", "bit_flips", "byte_mutants", "deletions", "insertions", "json_mutants", "kind",
            "nested_json", "overwrites", "peak_rss_bytes", "run", "truncations"]
 
 # Values a corrupted length or count field takes in practice, little-endian as MCAP, safetensors
@@ -90,9 +91,10 @@ def overwrites(data: bytes, rng: random.Random, n: int) -> Iterator[Mutant]:
         yield Mutant(f"overwrite@{at}={value.hex()}", data[:at] + value + data[at + len(value):])
 
 
-def byte_mutants(data: bytes, rng: random.Random, n: int) -> Iterator[Mutant]:
-    """Every truncation of :func:`truncations`, then ``n`` of the other byte mutators, interleaved."""
-    yield from truncations(data)
+def byte_mutants(data: bytes, rng: random.Random, n: int, *, edge: int = 120) -> Iterator[Mutant]:
+    """Every truncation of :func:`truncations` (``edge``), then ``n`` of the other byte mutators,
+    interleaved."""
+    yield from truncations(data, edge=edge)
     kinds = (lambda: bit_flips(data, rng, 1, bits=rng.choice((1, 1, 2, 8))),
              lambda: insertions(data, rng, 1), lambda: deletions(data, rng, 1), lambda: overwrites(data, rng, 1))
     for i in range(n):
@@ -212,8 +214,9 @@ class FuzzReport:
         self.messages.update(other.messages)
 
 
-def _kind(name: str) -> str:
-    return name.split("@", 1)[0].rstrip("0123456789")
+def kind(name: str) -> str:
+    """A mutant's mutator, from its name: what comes before ``@``, without numbers."""
+    return re.sub(r"\[\d+\]|\d+$", "", name.split("@", 1)[0])
 
 
 def run(mutants: Iterable[Mutant], target: Callable[[Mutant], object], *,
@@ -233,5 +236,5 @@ def run(mutants: Iterable[Mutant], target: Callable[[Mutant], object], *,
             tail = "".join(traceback.format_exception(e)[-3:])
             report.crashes.append((m.name, f"{type(e).__name__}: {str(e)[:200]}", tail))
         report.counts[outcome] += 1
-        report.kinds[(_kind(m.name), outcome)] += 1
+        report.kinds[(kind(m.name), outcome)] += 1
     return report

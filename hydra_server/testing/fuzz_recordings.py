@@ -11,7 +11,9 @@ in this process.
   ``large=True`` the records at the limits' size too (the memory bound's worst cases).
 - :func:`read_recording` and :func:`replay_command`: the targets. The reader may only end or
   raise ValueError; the command may only exit 0 or 2, with no traceback, no internal error, and a
-  failure as one ``hydra-replay: error:`` line.
+  failure as one ``hydra-replay: error:`` line that names the file.
+- :func:`run_corpus`: both over a corpus, with the process's peak resident memory against
+  :func:`replay_memory_bound`.
 """
 from __future__ import annotations
 
@@ -26,11 +28,19 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from .fuzz import Mutant, byte_mutants, json_mutants, nested_json
+from .fuzz import (
+    FuzzReport,
+    Mutant,
+    byte_mutants,
+    json_mutants,
+    nested_json,
+    peak_rss_bytes,
+    run,
+)
 
-__all__ = ["TOPICS", "CommandFailure", "channel_record", "chunk_record", "corpus", "in_temp_file", "mcap_file",
-           "message_record", "read_messages", "read_recording", "record", "record_session", "replay_command",
-           "specials", "write_messages"]
+__all__ = ["TOPICS", "CommandFailure", "CorpusRun", "channel_record", "chunk_record", "corpus", "in_temp_file",
+           "mcap_file", "message_record", "read_messages", "read_recording", "record", "record_session",
+           "replay_command", "replay_memory_bound", "run_corpus", "specials", "write_messages"]
 
 TOPICS = ("/hydra/plan_input", "/hydra/plan_stats", "/hydra/frame")
 _MAGIC = b"\x89MCAP0\r\n"
@@ -153,17 +163,31 @@ def mcap_file(*records: bytes, footer: bool = True) -> bytes:
     return body + (record(0x02, b"\0" * 20) + _MAGIC if footer else b"")
 
 
-def _zstd_stream(byte: bytes, size: int) -> bytes:
-    """``size`` bytes of ``byte``, zstd-compressed as a stream (no content size in its header)."""
+def _repeat(unit: bytes, count: int) -> Iterator[bytes]:
+    """``unit * count`` in pieces of about 1 MiB: a large payload never held whole."""
+    block = max(1, (1 << 20) // len(unit))
+    for start in range(0, count, block):
+        yield unit * min(block, count - start)
+
+
+def _streamed_chunk(pieces) -> bytes:
+    """A zstd Chunk record of the records ``pieces`` (an iterable of bytes) make, compressed as a
+    stream (no content size in its frame), its size and CRC counted on the way."""
     import zstandard
 
-    out = io.BytesIO()
+    out, size, crc = io.BytesIO(), 0, 0
     with zstandard.ZstdCompressor().stream_writer(out, closefd=False) as w:
-        block = byte * (1 << 20)
-        for _ in range(size >> 20):
-            w.write(block)
-        w.write(byte * (size & ((1 << 20) - 1)))
-    return out.getvalue()
+        for piece in pieces:
+            w.write(piece)
+            size, crc = size + len(piece), zlib.crc32(piece, crc)
+    stored = out.getvalue()
+    return record(0x06, struct.pack("<QQQI", 0, 0, size, crc) + _string("zstd") + struct.pack("<Q", len(stored))
+                  + stored)
+
+
+def _message_head(cid: int, t: int, length: int) -> bytes:
+    """A Message record's header, for ``length`` bytes of data that follow."""
+    return struct.pack("<BQ", 0x05, 22 + length) + struct.pack("<HIQQ", cid, 0, t, t)
 
 
 def specials(*, large: bool = False) -> Iterator[Mutant]:
@@ -173,9 +197,10 @@ def specials(*, large: bool = False) -> Iterator[Mutant]:
         deep = chunk_record(channel_record(cid, topic) + message_record(cid, 5, nested_json(100_000)), compression="zstd")
         yield Mutant(f"special:deep_json@{topic}", mcap_file(deep))
     yield Mutant("special:declares_1TiB", mcap_file(chunk_record(inputs, declared=1 << 40, stored=b"\0" * 64)))
-    lying = _zstd_stream(b"\0", (256 if large else 16) << 20)
-    yield Mutant("special:zstd_lies_about_size", mcap_file(chunk_record(inputs, compression="zstd", declared=1 << 20,
-                                                                  stored=lying)))
+    lying = _streamed_chunk(_repeat(b"\0", (256 if large else 16) << 20))
+    declared = struct.pack("<Q", 1 << 20)
+    yield Mutant("special:zstd_lies_about_size",  # the chunk's declared size (its 3rd field) made 1 MiB
+                 mcap_file(lying[:25] + declared + lying[33:]))
     yield Mutant("special:lz4_lies_about_size", mcap_file(chunk_record(inputs * 4096, compression="lz4", declared=100)))
     yield Mutant("special:bad_zstd", mcap_file(chunk_record(inputs, compression="zstd", stored=b"garbage" * 8)))
     yield Mutant("special:unknown_compression", mcap_file(chunk_record(inputs, compression="brotli")))
@@ -189,34 +214,41 @@ def specials(*, large: bool = False) -> Iterator[Mutant]:
     yield Mutant("special:magic_only", _MAGIC)
     yield Mutant("special:half_magic", _MAGIC[:5])
     yield Mutant("special:footer_only", _MAGIC + record(0x02, b"\0" * 20) + _MAGIC)
-    # Halves that never pair: plan inputs without stats, each at its own log time.
+    # Halves that never pair: plan inputs without stats, each in a chunk of its own at its own log time.
     n, size = 9, (57 if large else 4) << 20
-    for what, text in (("string", b'{"pad": "' + b"A" * size + b'"}'), ("list", b"[" + b"0," * (size // 2) + b"0]")):
-        halves = [chunk_record(message_record(1, 10 + i, text), compression="zstd") for i in range(n)]  # a chunk each
+    for what, head, unit, count, tail in (("string", b'{"pad": "', b"A", size, b'"}'),
+                                          ("list", b"[", b"0,", size // 2, b"0]")):
+        length = len(head) + len(unit) * count + len(tail)
+        halves = [_streamed_chunk([_message_head(1, 10 + i, length), head, *_repeat(unit, count), tail])
+                  for i in range(n)]
         yield Mutant(f"special:unpaired_{what}_inputs", mcap_file(chunk_record(inputs), *halves))
     if large:
-        # One plan input at the record limit, in one chunk (the largest record a file may hold).
         from ..serving.recording.mcap_records import MAX_RECORD_BYTES
         from ..serving.recording.plan_input import MAX_INPUT_BYTES
 
-        pad = b'{"request_id": "' + b"A" * (MAX_INPUT_BYTES - 64) + b'"}'
-        yield Mutant("special:largest_input", mcap_file(chunk_record(inputs + message_record(1, 5, pad), compression="zstd")))
-        filler = record(0x80, b"\0" * (MAX_RECORD_BYTES - 32))  # an unknown record: skipped
-        chunk = chunk_record(filler, compression="zstd")
-        yield Mutant("special:file_decompression_bomb", mcap_file(*([chunk] * 64)))
+        # One plan input at its size limit: the largest message a file may hold.
+        head, tail = b'{"request_id": "', b'"}'
+        pad = MAX_INPUT_BYTES - len(head) - len(tail)
+        yield Mutant("special:largest_input", mcap_file(_streamed_chunk(
+            [inputs, _message_head(1, 5, MAX_INPUT_BYTES), head, *_repeat(b"A", pad), tail])))
+        # Chunks of an unknown record (skipped) at the record limit, past the file's limit in all.
+        filler = _streamed_chunk([struct.pack("<BQ", 0x80, MAX_RECORD_BYTES - 32),
+                                  *_repeat(b"\0", MAX_RECORD_BYTES - 32)])
+        yield Mutant("special:file_decompression_bomb", mcap_file(*([filler] * 64)))
 
 
-def corpus(good: Path, *, seed: int = 0, byte_cases: int = 200, json_cases: int = 100,
+def corpus(good: Path, *, seed: int = 0, byte_cases: int = 200, json_cases: int = 100, edge: int = 120,
            large: bool = False) -> Iterator[Mutant]:
     """Mutants of the recording ``good``: byte mutants of it as written and rewritten
-    uncompressed (``byte_cases`` each, beside every truncation near the ends), ``json_cases`` JSON
-    mutants spread over its plan-input, stats and frame messages, and :func:`specials`."""
+    uncompressed (``byte_cases`` each, beside every cut in the first and last ``edge`` bytes),
+    ``json_cases`` JSON mutants spread over its plan-input, stats and frame messages, and
+    :func:`specials`."""
     rng = random.Random(seed)
     data = good.read_bytes()
     messages = read_messages(good)
     plain = write_messages(messages, compression="")
-    yield from (Mutant("zstd:" + m.name, m.data) for m in byte_mutants(data, rng, byte_cases))
-    yield from (Mutant("plain:" + m.name, m.data) for m in byte_mutants(plain, rng, byte_cases))
+    yield from (Mutant("zstd:" + m.name, m.data) for m in byte_mutants(data, rng, byte_cases, edge=edge))
+    yield from (Mutant("plain:" + m.name, m.data) for m in byte_mutants(plain, rng, byte_cases, edge=edge))
     targets = [i for i, m in enumerate(messages) if m.topic in TOPICS]
     per = max(1, json_cases // len(targets))
     made = 0
@@ -265,6 +297,8 @@ def replay_command(path: Path, *args: str, checkpoint: str = "preset:tiny") -> t
         raise CommandFailure(f"exit {rc}: {text.strip()[-600:]}")
     if rc == 2 and (len(errors) != 1 or not errors[0].startswith("hydra-replay: error: ")):
         raise CommandFailure(f"exit 2 without exactly one error line: {text.strip()[-600:]}")
+    if rc == 2 and path.name not in errors[0]:
+        raise CommandFailure(f"an error that does not name the file: {errors[0]}")
     if rc == 0 and errors:
         raise CommandFailure(f"exit 0 with an error line: {errors[0]}")
     return rc, text
@@ -283,3 +317,52 @@ def in_temp_file(target, directory: Path | None = None):
         finally:
             path.unlink(missing_ok=True)
     return run
+
+
+def replay_memory_bound() -> int:
+    """What hydra-replay may hold beyond its baseline (the interpreter, torch, the model) on any
+    file, from the limits alone, never the compression ratio: the frame table
+    (``MAX_FRAME_BYTES``), the halves waiting for their other half (``MAX_PENDING_BYTES``), and
+    8 x ``MAX_RECORD_BYTES`` for the record in hand (its decompressed chunk, the message copied
+    out, its text and parse, its frames' PNG and pixels with the decoder's copies). 12 x
+    ``MAX_RECORD_BYTES`` (960 MiB) at the shipped limits."""
+    from ..serving.recording.mcap_records import MAX_RECORD_BYTES
+    from ..serving.recording.plan_input import MAX_FRAME_BYTES
+    from ..serving.recording.reader import MAX_PENDING_BYTES
+
+    return MAX_FRAME_BYTES + MAX_PENDING_BYTES + 8 * MAX_RECORD_BYTES
+
+
+@dataclass
+class CorpusRun:
+    """One corpus through the reader and the command: what each found, the process's resident
+    memory before (after a warm-up replay of the good file) and at its peak, and the time taken."""
+
+    reader: FuzzReport
+    command: FuzzReport
+    baseline_rss: int
+    peak_rss: int
+    seconds: float
+
+    @property
+    def cases(self) -> int:
+        return self.reader.cases
+
+
+def run_corpus(good: Path, mutants, *, every: int = 1, checkpoint: str = "preset:tiny") -> CorpusRun:
+    """Every mutant through :func:`read_recording`, and every ``every``-th one (every special)
+    through :func:`replay_command`; resident memory measured around it."""
+    import time
+
+    replay_command(good, checkpoint=checkpoint)  # torch, the model, the planner: the baseline
+    baseline, t0 = peak_rss_bytes(), time.perf_counter()
+    reader, command = FuzzReport(), FuzzReport()
+    folder = Path(tempfile.mkdtemp(prefix="hydra-fuzz-"))
+    read = in_temp_file(read_recording, folder)
+    replay = in_temp_file(lambda p: replay_command(p, checkpoint=checkpoint), folder)
+    for i, m in enumerate(mutants):
+        reader.merge(run([m], read))
+        if i % every == 0 or m.name.startswith("special:"):
+            command.merge(run([m], replay, rejects=()))
+    folder.rmdir()
+    return CorpusRun(reader, command, baseline, peak_rss_bytes(), time.perf_counter() - t0)
