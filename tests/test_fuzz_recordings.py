@@ -28,7 +28,7 @@ def test_the_mutators_are_deterministic_and_do_what_they_name():
     assert a == [m.name for m in fuzz.byte_mutants(data, random.Random(3), 40, edge=4)]
     assert {fuzz.kind(n) for n in a} == {"truncate", "flip", "insert", "delete", "overwrite"}
     (flip,) = fuzz.bit_flips(data, random.Random(0), 1)
-    assert sum(bin(x ^ y).count("1") for x, y in zip(data, flip.data)) == 1
+    assert sum((x ^ y).bit_count() for x, y in zip(data, flip.data)) == 1
     doc = {"a": [1, 2], "b": {"c": "x"}}
     for m in fuzz.json_mutants(doc, random.Random(1), 60, deep=5000, big=100):
         assert m.name.startswith("json:") and isinstance(m.data, bytes)

@@ -193,3 +193,47 @@ def test_an_internal_error_is_one_line_with_the_version(good, monkeypatch, capsy
     assert run(good, "--checkpoint", "preset:tiny") == 2
     err = capsys.readouterr().err
     assert "hydra-replay: internal error (ZeroDivisionError: a bug) in hydra-nav " in err and "Traceback" not in err
+
+
+def _png_edit(how):
+    """An edit of a /hydra/frame message that corrupts its PNG: a byte of the image data flipped
+    (``crc``: the chunk's CRC left as it was; ``zlib``: the CRC made right again), or a row filter
+    made unknown in a well-formed stream (``filter``)."""
+    import base64
+    import struct
+    import zlib
+
+    def edit(data):
+        d = json.loads(data)
+        png = bytearray(base64.b64decode(d["image"]))
+        at = png.index(b"IDAT") - 4
+        n = struct.unpack_from(">I", png, at)[0]
+        body = bytes(png[at + 8:at + 8 + n])
+        if how == "filter":
+            raw = bytearray(zlib.decompress(body))
+            raw[0] = 7
+            body = zlib.compress(bytes(raw))
+        else:
+            body = body[:n // 2] + bytes([body[n // 2] ^ 0x40]) + body[n // 2 + 1:]
+        crc = zlib.crc32(b"IDAT" + body) if how != "crc" else struct.unpack_from(">I", png, at + 8 + n)[0]
+        png[at:at + 12 + n] = struct.pack(">I", len(body)) + b"IDAT" + body + struct.pack(">I", crc)
+        d["image"] = base64.b64encode(bytes(png)).decode()
+        return json.dumps(d).encode()
+    return edit
+
+
+@pytest.mark.parametrize("how, message", [
+    ("crc", "PNG chunk b'IDAT' at byte 33: its CRC does not match"),
+    ("zlib", "its image data does not decompress"),
+    ("filter", "a row has an unknown filter type"),
+])
+def test_a_corrupt_png_is_one_line_and_nothing_from_libpng(good, tmp_path, how, message, capfd):
+    """Found by the fuzzer (plain:flip@...): libpng printed "libpng error: IDAT: incorrect data
+    check" on stderr beside the error line. The PNG is now checked whole before it is decoded."""
+    path, _ = edited(good, tmp_path / "png.mcap", fr.TOPICS[2], _png_edit(how))
+    assert run(path, "--checkpoint", "preset:tiny") == 2
+    err = capfd.readouterr().err
+    assert "libpng" not in err, err
+    lines = [x for x in err.splitlines() if x.startswith("hydra-replay")]
+    assert len(lines) == 1 and "png.mcap: plan at log time " in lines[0] and "/hydra/plan_input: history[" in lines[0]
+    assert message in lines[0], lines[0]

@@ -10,8 +10,9 @@ in this process.
   about their size, decompression bombs, halves that never pair, channel tricks; with
   ``large=True`` the records at the limits' size too (the memory bound's worst cases).
 - :func:`read_recording` and :func:`replay_command`: the targets. The reader may only end or
-  raise ValueError; the command may only exit 0 or 2, with no traceback, no internal error, and a
-  failure as one ``hydra-replay: error:`` line that names the file.
+  raise ValueError; the command may only exit 0 or 2, with no traceback, no internal error, a
+  failure as one ``hydra-replay: error:`` line that names the file, and nothing else on stderr
+  (native code's writes to it included) but the preset model's warning.
 - :func:`run_corpus`: both over a corpus, with the process's peak resident memory against
   :func:`replay_memory_bound`.
 """
@@ -22,6 +23,7 @@ import io
 import json
 import random
 import struct
+import sys
 import tempfile
 import zlib
 from collections.abc import Iterator
@@ -39,7 +41,7 @@ from .fuzz import (
 )
 
 __all__ = ["TOPICS", "CommandFailure", "CorpusRun", "channel_record", "chunk_record", "corpus", "in_temp_file",
-           "mcap_file", "message_record", "read_messages", "read_recording", "record", "record_session",
+           "mcap_file", "message_record", "plain_file", "read_messages", "read_recording", "record", "record_session",
            "replay_command", "replay_memory_bound", "run_corpus", "specials", "write_messages"]
 
 TOPICS = ("/hydra/plan_input", "/hydra/plan_stats", "/hydra/frame")
@@ -237,30 +239,46 @@ def specials(*, large: bool = False) -> Iterator[Mutant]:
         yield Mutant("special:file_decompression_bomb", mcap_file(*([filler] * 64)))
 
 
+def plain_file(messages: list[_Message], *, chunk_bytes: int = 1 << 16) -> bytes:
+    """``messages`` as an MCAP file of uncompressed chunks without CRCs (no summary), so that a
+    flipped byte reaches the message it lands in."""
+    ids: dict[str, int] = {}
+    chunks, records = [], b""
+    for m in messages:
+        if m.topic not in ids:
+            ids[m.topic] = len(ids) + 1
+            records += channel_record(ids[m.topic], m.topic)
+        records += message_record(ids[m.topic], m.log_time, m.data)
+        if len(records) >= chunk_bytes:
+            chunks.append(chunk_record(records, crc=0))
+            records = b""
+    return mcap_file(*chunks, chunk_record(records, crc=0))
+
+
 def corpus(good: Path, *, seed: int = 0, byte_cases: int = 200, json_cases: int = 100, edge: int = 120,
            large: bool = False) -> Iterator[Mutant]:
-    """Mutants of the recording ``good``: byte mutants of it as written and rewritten
-    uncompressed (``byte_cases`` each, beside every cut in the first and last ``edge`` bytes),
-    ``json_cases`` JSON mutants spread over its plan-input, stats and frame messages, and
-    :func:`specials`."""
+    """Mutants of the recording ``good``: byte mutants of it as written and rewritten uncompressed
+    without CRCs (``byte_cases`` each, beside every cut in the first and last ``edge`` bytes),
+    ``json_cases`` JSON mutants shared among its plan-input, stats and frame messages, each topic's
+    first message nested 100 000 deep, and :func:`specials`."""
     rng = random.Random(seed)
     data = good.read_bytes()
     messages = read_messages(good)
-    plain = write_messages(messages, compression="")
     yield from (Mutant("zstd:" + m.name, m.data) for m in byte_mutants(data, rng, byte_cases, edge=edge))
+    plain = plain_file(messages)
     yield from (Mutant("plain:" + m.name, m.data) for m in byte_mutants(plain, rng, byte_cases, edge=edge))
-    targets = [i for i, m in enumerate(messages) if m.topic in TOPICS]
-    per = max(1, json_cases // len(targets))
-    made = 0
-    for i in targets:
-        doc = json.loads(messages[i].data)
-        for m in json_mutants(doc, rng, per, big=1 << 16):
-            if made >= json_cases:
-                break
-            edited = messages[:i] + [_replace(messages[i], m.data)] + messages[i + 1:]
-            yield Mutant(f"{messages[i].topic}[{i}]:{m.name}", write_messages(edited))
-            made += 1
+    for topic in TOPICS:
+        on = [i for i, m in enumerate(messages) if m.topic == topic]
+        yield Mutant(f"{topic}:deep_json", write_messages(_edited(messages, on[0], nested_json(100_000))))
+        for k in range(json_cases // len(TOPICS)):
+            i = on[k % len(on)]
+            (m,) = json_mutants(json.loads(messages[i].data), rng, 1, big=1 << 16)
+            yield Mutant(f"{topic}[{i}]:{m.name}", write_messages(_edited(messages, i, m.data)))
     yield from specials(large=large)
+
+
+def _edited(messages: list[_Message], i: int, data: bytes) -> list[_Message]:
+    return messages[:i] + [_replace(messages[i], data)] + messages[i + 1:]
 
 
 def _replace(m: _Message, data: bytes) -> _Message:
@@ -280,18 +298,37 @@ class CommandFailure(Exception):
     or a failure that is not one error line."""
 
 
+@contextlib.contextmanager
+def _native_stderr(into: list[str]):
+    """What native code (libpng, zstd, ...) writes to file descriptor 2 meanwhile, appended to
+    ``into`` (Python's own sys.stderr is redirected apart)."""
+    import os
+
+    with tempfile.TemporaryFile() as f:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(f.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            f.seek(0)
+            into.append(f.read().decode(errors="replace"))
+
+
 def replay_command(path: Path, *args: str, checkpoint: str = "preset:tiny") -> tuple[int, str]:
     """``hydra-replay PATH --checkpoint CHECKPOINT ARGS`` in this process: (exit code, stderr);
     CommandFailure when it broke its contract."""
     from ..serving.recording import replay
 
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+    out, err, native = io.StringIO(), io.StringIO(), []
+    with _native_stderr(native), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
             rc = replay.main([str(path), "--checkpoint", checkpoint, *args])
-        except BaseException as e:
+        except BaseException as e:  # main must never raise
             raise CommandFailure(f"main raised {type(e).__name__}: {e}") from e
-    text = err.getvalue()
+    text = err.getvalue() + "".join(native)
     errors = [line for line in text.splitlines() if line.startswith("hydra-replay: ")]
     if rc not in (0, 2) or "Traceback" in text or "internal error" in text:
         raise CommandFailure(f"exit {rc}: {text.strip()[-600:]}")
@@ -301,6 +338,10 @@ def replay_command(path: Path, *args: str, checkpoint: str = "preset:tiny") -> t
         raise CommandFailure(f"an error that does not name the file: {errors[0]}")
     if rc == 0 and errors:
         raise CommandFailure(f"exit 0 with an error line: {errors[0]}")
+    stray = [line for line in text.splitlines() if line and not line.startswith("hydra-replay: ")
+             and "with RANDOM weights" not in line]  # the preset's own warning
+    if stray:
+        raise CommandFailure(f"stray output on stderr beside the error line: {stray[0][:200]}")
     return rc, text
 
 

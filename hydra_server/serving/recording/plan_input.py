@@ -43,6 +43,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .png_check import checked_png
+
 __all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "frame_digest", "encode_frame", "decode_frame",
            "frame_refs", "SCHEMA", "FRAME_SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES", "MAX_FRAMES",
            "MAX_FRAME_BYTES", "MAX_FRAME_PNG_BYTES", "MAX_DECODED_BYTES"]
@@ -322,6 +324,10 @@ def _png_image(data: bytes, size: int, field: str) -> np.ndarray:
     wh = _png_size(data)
     if wh is not None and wh != (size, size):
         raise _bad(field, f"the PNG is {wh[0]}x{wh[1]} px but the plan's image_size is {size}: expected {size}x{size}")
+    try:
+        data = checked_png(data)  # whole: the decoder's own complaints never reach stderr
+    except ValueError as e:
+        raise _bad(field, str(e)) from None
     return decode_image(hydra_pb2.Image(encoded=data), size, field).numpy().copy()
 
 
