@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], check=False, capture_output=True, text=True,
                               cwd=Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
     except OSError:
         return "unknown"
@@ -45,6 +45,7 @@ def recordings(args) -> dict:
         "reader": "recordings", "seed": args.seed, "seed_file_bytes": size, "large": args.large,
         "cases": run.cases, "command_cases": run.command.cases, "seconds": round(run.seconds, 1),
         "outcomes": {"reader": dict(run.reader.counts), "command": dict(run.command.counts)},
+        "command_exits": {str(k): n for k, n in sorted(run.exits.items())},
         "by_mutator": {f"{k} {o}": n for (k, o), n in sorted(run.reader.kinds.items())},
         "crashes": [list(c) for c in run.reader.crashes + run.command.crashes],
         "refusals": dict(run.reader.messages.most_common(25)),

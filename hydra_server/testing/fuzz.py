@@ -124,14 +124,7 @@ def _replaced(doc, path: tuple, value):
     if not path:
         return value
     head, rest = path[0], path[1:]
-    if isinstance(doc, dict):
-        out = dict(doc)
-        if rest or value is not _DROP:
-            out[head] = _replaced(doc[head], rest, value)
-        else:
-            del out[head]
-        return out
-    out = list(doc)
+    out = dict(doc) if isinstance(doc, dict) else list(doc)
     if rest or value is not _DROP:
         out[head] = _replaced(doc[head], rest, value)
     else:

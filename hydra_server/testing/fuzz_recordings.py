@@ -26,6 +26,7 @@ import struct
 import sys
 import tempfile
 import zlib
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -381,6 +382,7 @@ class CorpusRun:
 
     reader: FuzzReport
     command: FuzzReport
+    exits: Counter  # the command's exit codes
     baseline_rss: int
     peak_rss: int
     seconds: float
@@ -397,13 +399,17 @@ def run_corpus(good: Path, mutants, *, every: int = 1, checkpoint: str = "preset
 
     replay_command(good, checkpoint=checkpoint)  # torch, the model, the planner: the baseline
     baseline, t0 = peak_rss_bytes(), time.perf_counter()
-    reader, command = FuzzReport(), FuzzReport()
+    reader, command, exits = FuzzReport(), FuzzReport(), Counter()
     folder = Path(tempfile.mkdtemp(prefix="hydra-fuzz-"))
     read = in_temp_file(read_recording, folder)
-    replay = in_temp_file(lambda p: replay_command(p, checkpoint=checkpoint), folder)
+
+    def command_target(p: Path) -> None:
+        exits[replay_command(p, checkpoint=checkpoint)[0]] += 1
+
+    replay = in_temp_file(command_target, folder)
     for i, m in enumerate(mutants):
         reader.merge(run([m], read))
         if i % every == 0 or m.name.startswith("special:"):
             command.merge(run([m], replay, rejects=()))
     folder.rmdir()
-    return CorpusRun(reader, command, baseline, peak_rss_bytes(), time.perf_counter() - t0)
+    return CorpusRun(reader, command, exits, baseline, peak_rss_bytes(), time.perf_counter() - t0)
