@@ -7,7 +7,8 @@ end points, poses, the first action, every cost term and the plan time. With the
 checkpoint and settings it reproduces the recorded plans to floating-point rounding, so what
 differs is the checkpoint's or the setting's doing. Output: a markdown table, ``--json FILE`` and
 ``--out-mcap FILE`` (the replayed plans as a recording to open beside the original). Bad input
-exits 2 with a message saying what was expected. Measures and examples: docs/recording.md §4.
+is one line naming the file, the record and the field, exit 2. Measures and examples:
+docs/recording.md §4; what a recording may hold: §6.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from hydra_client.command import run_command
 
 from ...timing import percentile, sync
 from .reader import MAX_PLANS, RecordedPlan, Recording
@@ -311,6 +314,18 @@ def _fail(message: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """hydra-replay: 0, or 2 with one line on stderr (argparse's usage errors too)."""
+    return run_command(_main, argv, prog="hydra-replay")
+
+
+def _no_plans(recording: Recording) -> ReplayError:
+    names = ", ".join(p.name for p in recording.paths)
+    cut = "; ".join(f"{name} is cut short" + (f" at {recording.cut_at[name]}" if name in recording.cut_at else
+                                               " (it ends without its footer)") for name in recording.cut_short)
+    return ReplayError(f"no complete plans (input and answer) in {names}" + (f": {cut}" if cut else ""))
+
+
+def _main(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     # Every error here is a ValueError (ReplayError, RecordingError, the wire's WireError,
     # ModelLoadError) or an OSError; the files are checked before the model loads.
@@ -349,10 +364,12 @@ def main(argv: list[str] | None = None) -> int:
             for _ in replayed():
                 pass
         if not rows:
-            raise ReplayError("no complete plans (input and answer) in the recording")
+            raise _no_plans(recording)
     except (ValueError, OSError) as e:
         if args.out_mcap is not None:  # no half-written comparison file left behind
             Path(args.out_mcap).unlink(missing_ok=True)
+        if isinstance(e, OSError) and args.out_mcap is not None:  # reading the recording raises RecordingError
+            return _fail(f"--out-mcap {args.out_mcap}: {e}")
         return _fail(str(e))
     summary = summarise(rows)
     settings = {k: v for k, v in dataclasses.asdict(overrides).items() if v is not None}
@@ -377,10 +394,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def cli() -> int:
-    """The ``hydra-replay`` console script: :func:`main` inside :func:`hydra_client.command.run_command`."""
-    from hydra_client.command import run_command
-
-    return run_command(main, prog="hydra-replay")
+    """The ``hydra-replay`` console script (:func:`main` already runs inside
+    :func:`hydra_client.command.run_command`)."""
+    return main()
 
 
 if __name__ == "__main__":
