@@ -1,75 +1,13 @@
 """Capacity model: predicted plans per second and p95 plan latency of one hydra-server against the
 number of robots R, for a device given by its matmul rate and memory bandwidth.
 
-A prediction, not a measurement: it is checked against the fleet rows ``hydra-bench`` measures
-(``hydra-bench --capacity --measure --compare bench.json``) on the machine at hand, and it is what
-``deploy/README.md`` ("Sizing") uses for GPUs nobody measured.
-
-Inputs
-------
-- the plan's model passes (:func:`plan_passes`): per pass its matmul FLOPs per robot F (the
-  analytic counts of :mod:`.flops`; the VAE's counted on the meta device), the bytes of weights it
-  reads W and the activation bytes per robot A (estimates, below), how many times a plan runs it
-  n, and how many kernels it launches k;
-- the device (:class:`Device`): peak matmul rate C (FLOP/s) and memory bandwidth M (B/s), the
-  efficiencies eta_c and eta_m reached on them, the launch cost per kernel tau; presets for an
-  NVIDIA RTX A5000, L4 and H100 SXM from their datasheets (:data:`DEVICES`);
-- per plan: work on the model worker that does not batch f (scoring, setup, reply), and the time
-  off the worker o (RPC, JPEG decode on the CPU pool) that adds to latency only.
-
-Equations
----------
-(E1) one pass over a batch of b robots (the weights are read once per batch, FLOPs and
-     activations grow with b):
-
-         t_p(b) = max( b F_p / (eta_c C),  (W_p + b A_p) / (eta_m M) ) / kappa_p  +  k_p tau
-
-     kappa_p = 1 for a device preset; calibrated on a measured machine (:func:`calibrate`) so that
-     t_p(1) equals the measured stage time (kappa_p = the stage's fraction of roofline).
-(E2) one batch of b plans:   T(b) = sum_p n_p t_p(b) + b f.   Unbatched: every plan is a batch of 1.
-(E3) closed loop, R robots calling Plan back to back (what ``hydra-bench``'s concurrency rows
-     measure), batch b = min(B_max, ceil(R / 2)) (b = 1 when B_max = 1): the robots fall into two
-     cohorts, each queueing in full while the other's batch runs, since a robot can only ask
-     again once its reply is back (measured mean batch 2.00 at R = 4 and 4.00 at R = 8,
-     benchmarks/results/fleet.md):
-
-         X = min( b / T(b),  R / (T(b) + o) )      latency = R / X   (Little's law)
-
-     The model worker serves the robots round robin, deterministically: every plan waits for the
-     other R - 1 (or R / b - 1 batches), so p50 = p95 = R / X.
-(E4) open loop, R robots each planning at lambda = 4 Hz (a robot asks at its control rate, not
-     when the server is ready; Drive keeps the newest observation). Batch size is the fixed point
-     of the robots that arrive while a batch is collected and runs:
-
-         b = min( B_max, R, 1 + lambda (R - 1) (w + T(b)) )     (b = 1 when B_max = 1)
-
-     with w the batch window (0 when unbatched). Capacity X_max = b* / T(b*), b* = min(B_max, R).
-     Offered load lambda R >= X_max (equivalently rho >= 1 below): saturated, the queue grows
-     without bound and latency is reported as infinite.
-(E5) p95 latency under (E4): the batches form a GI/D/1 queue with arrival rate lambda R / b and
-     deterministic service T(b), utilisation rho = lambda R T(b) / b. Kingman's approximation with
-     the plans' squared coefficient of variation of interarrival times 1 - 1/R (one periodic
-     robot: 0, so it never waits; many robots with independent phases tend to Poisson, 1 — the
-     M/D/1 limit, whose mean wait rho T / (2 (1 - rho)) this reproduces exactly), and that of the
-     batches, each b consecutive plans, c_a^2 = (1 - 1/R) / b:
-
-         E[Wq]   = rho / (1 - rho) * c_a^2 / 2 * T(b)
-         P(Wq > t) = rho exp(-rho t / E[Wq])                     (wait 0 w.p. 1 - rho, else exponential)
-         Wq95    = E[Wq] / rho * ln(rho / 0.05)   if rho > 0.05, else 0
-         L95     = w + T(b) + o + Wq95
-
-     Why GI/D/1 rather than a deterministic round robin: robots are not synchronised (their 4 Hz
-     phases are independent), so plans arrive in bursts the server did not schedule; a round robin
-     with evenly spread phases would predict no waiting at all below saturation, which no fleet
-     gets. Why not plain M/D/1: with few robots the arrivals are far smoother than Poisson (one
-     robot: exactly periodic), and M/D/1 would charge a lone robot a queue.
-
-Estimates behind W and A: weights at the precision's bytes per parameter; activations written
-once and read once per matmul (2 accesses), per token per layer 7 d + ff values in an encoder
-layer, 10 d + ff in a decoder layer (the cross-attention's query, output and projection added),
-attention scores never materialised (fused SDPA); the VAE's from the outputs of its layers on the
-meta device. These bytes matter only where a pass is bandwidth-bound (a small batch of a large
-model); the paper preset's passes at B = 18 candidates are compute-bound on every preset device.
+A prediction, not a measurement: ``deploy/README.md`` ("Sizing") uses it for GPUs nobody measured,
+and ``hydra-bench --capacity --measure --compare bench.json`` checks it against the fleet rows
+measured on the machine at hand. A model pass takes its roofline time plus its kernel launches
+(E1, :func:`pass_time`); robots calling back to back follow Little's law (E3, :func:`closed_loop`);
+robots planning at 4 Hz form a GI/D/1 queue under Kingman's approximation (E4, E5,
+:func:`open_loop`), because their phases are independent, yet few robots arrive far more smoothly
+than Poisson. The inputs, the equations E1-E5 and the byte estimates: docs/benchmarking.md §5.
 """
 
 from __future__ import annotations
@@ -80,8 +18,10 @@ import math
 import sys
 from dataclasses import dataclass, replace
 
+from hydra_client.command import CommandParser, finite_float, non_negative_float, positive_float, positive_int, run_command
+
 __all__ = ["Pass", "Device", "DEVICES", "pass_time", "batch_time", "closed_loop", "open_loop", "batch_fixed_point",
-           "kingman_p95_wait", "plan_passes", "calibrate", "predict_table", "max_robots", "main"]
+           "kingman_p95_wait", "plan_passes", "calibrate", "predict_table", "max_robots", "build_parser", "main"]
 
 RATE_HZ = 4.0  # the control and model rate (docs/DESIGN.md §2)
 P95_TAIL = 0.05
@@ -259,7 +199,7 @@ def plan_passes(config, *, iterations: int = 3, candidates: int = 18, horizon: i
                 vae: tuple | None = None) -> list[Pass]:
     """The passes of one DLP plan (N iterations x B candidates x h steps) of ``config``, in the
     order the planner runs them, with FLOPs from :mod:`.flops` (the same counts as hydra-bench's
-    roofline) and byte estimates (module docstring). ``vae``: :func:`_vae_trace`'s tuple, to skip
+    roofline) and byte estimates (docs/benchmarking.md §5). ``vae``: :func:`_vae_trace`'s tuple, to skip
     tracing again. ``flow_decode``: the winner is flow-decoded (DLPConfig ``execute="flow"``; the
     default executes it as scored, and the pass is there with count 0)."""
     from ..model.parameter_counts import describe
@@ -400,45 +340,69 @@ def format_table(rows, measured=None) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="hydra-bench --capacity",
+_COMPARED = {"robots", "plans_per_s", "latency_ms_p50", "latency_ms_p95"}  # what format_table shows of a row
+
+
+def _read_report(flag: str, path: str, keys) -> dict:
+    """A hydra-bench --json report with ``keys``; ValueError naming ``flag`` and the file."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            report = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: {e.strerror or e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, bad UTF-8, nesting
+        raise ValueError(f"{flag} {path}: not JSON ({type(e).__name__}: {e})") from None
+    missing = [k for k in keys if not isinstance(report, dict) or k not in report]
+    if missing:
+        raise ValueError(f"{flag} {path}: not a hydra-bench --json report with {', '.join(keys)} "
+                         f"(no {', '.join(missing)})")
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = CommandParser(prog="hydra-bench --capacity",
                                  description="Predicted plans/s and p95 latency against robots R "
-                                             "(hydra_server.benchmarking.capacity has the equations).")
+                                             "(docs/benchmarking.md, section 5, has the equations).")
     ap.add_argument("--preset", default="paper", choices=["tiny", "small", "paper"])
     ap.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
-    ap.add_argument("--iterations", type=int, default=3)
-    ap.add_argument("--candidates", type=int, default=18)
-    ap.add_argument("--horizon", type=int, default=None, help="plan horizon h (default the preset's H)")
+    ap.add_argument("--iterations", type=positive_int, default=3)
+    ap.add_argument("--candidates", type=positive_int, default=18)
+    ap.add_argument("--horizon", type=positive_int, default=None, help="plan horizon h (default the preset's H)")
     ap.add_argument("--execute", default="scored", choices=["scored", "flow"],
                     help="DLPConfig.execute: flow adds the winner's flow decode pass (default scored)")
     ap.add_argument("--device-preset", choices=sorted(DEVICES), default=None,
                     help="a GPU's datasheet rate and bandwidth (bf16 dense tensor or fp32, by --precision)")
-    ap.add_argument("--device-tflops", type=float, default=None, help="peak matmul TFLOP/s (over the preset's)")
-    ap.add_argument("--device-gbps", type=float, default=None, help="memory bandwidth GB/s (over the preset's)")
-    ap.add_argument("--efficiency", type=float, default=None, help="fraction of the peak matmul rate reached "
+    ap.add_argument("--device-tflops", type=positive_float, default=None, help="peak matmul TFLOP/s (over the preset's)")
+    ap.add_argument("--device-gbps", type=positive_float, default=None, help="memory bandwidth GB/s (over the preset's)")
+    ap.add_argument("--efficiency", type=finite_float(0, 1, lo_open=True), default=None, help="fraction of the peak matmul rate reached "
                                                                     "(default 0.5)")
-    ap.add_argument("--launch-us", type=float, default=None, help="launch cost per kernel, us (default 10)")
+    ap.add_argument("--launch-us", type=non_negative_float, default=None, help="launch cost per kernel, us (default 10)")
     ap.add_argument("--measure", action="store_true",
                     help="measure this machine instead (hydra-bench stages + roofline on --measure-device, "
                          "copy bandwidth) and calibrate every pass to its measured time")
     ap.add_argument("--measure-device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--measured", metavar="FILE", help="a hydra-bench --json report with stages and roofline "
                                                        "(instead of measuring now)")
-    ap.add_argument("--measured-gbps", type=float, default=None, help="with --measured: this machine's bandwidth")
+    ap.add_argument("--measured-gbps", type=positive_float, default=None, help="with --measured: this machine's bandwidth")
     ap.add_argument("--compare", metavar="FILE", help="a hydra-bench --json report with concurrency rows: "
                                                       "printed beside the prediction")
     ap.add_argument("--robots", default="1,2,4,8")
     ap.add_argument("--batch-max-robots", default="1,8")
-    ap.add_argument("--batch-window-ms", type=float, default=2.0)
-    ap.add_argument("--fixed-ms", type=float, default=None,
+    ap.add_argument("--batch-window-ms", type=finite_float(0, 1000), default=2.0)
+    ap.add_argument("--fixed-ms", type=non_negative_float, default=None,
                     help="per-plan work on the model worker that does not batch (default 5 on a device preset; "
                          "measured with --measure)")
-    ap.add_argument("--overhead-ms", type=float, default=5.0,
+    ap.add_argument("--overhead-ms", type=non_negative_float, default=5.0,
                     help="per-plan time off the model worker: RPC, JPEG decode (default 5)")
-    ap.add_argument("--rate-hz", type=float, default=RATE_HZ)
-    ap.add_argument("--p95-budget-ms", type=float, default=250.0,
+    ap.add_argument("--rate-hz", type=positive_float, default=RATE_HZ)
+    ap.add_argument("--p95-budget-ms", type=positive_float, default=250.0,
                     help="a robot is served when its p95 plan latency is within this (default 250 = one 4 Hz period)")
     ap.add_argument("--json", metavar="FILE")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     from .cli_common import int_list, write_json
 
@@ -454,8 +418,7 @@ def main(argv: list[str] | None = None) -> int:
                          precision=args.precision, flow_decode=args.execute == "flow")
     if args.measure or args.measured:
         if args.measured:
-            with open(args.measured) as f:
-                bench = json.load(f)
+            bench = _read_report("--measured", args.measured, ("preset", "device", "stages", "roofline"))
             gbps = args.measured_gbps or bench.get("bandwidth_gbps") or measure_bandwidth(bench.get("device", "cpu"))
         else:
             from .bench import run_bench
@@ -466,13 +429,19 @@ def main(argv: list[str] | None = None) -> int:
             gbps = measure_bandwidth(args.measure_device)
         if bench.get("preset") != args.preset:
             ap.error(f"--measured: a {bench.get('preset')} report, not {args.preset}")
-        dev = _measured_device(bench, gbps)
-        passes, fixed_s = calibrate(passes, dev, bench["stages"])
+        try:
+            dev = _measured_device(bench, gbps)
+            passes, fixed_s = calibrate(passes, dev, bench["stages"])
+            rep["measured"] = {"stages_ms": {k: v["ms"] for k, v in bench["stages"].items() if isinstance(v, dict)
+                                             and "ms" in v}, "matmul_gflops": bench["roofline"]["matmul_gflops"],
+                               "bandwidth_gbps": gbps, "loadavg_1m": bench.get("loadavg_1m")}
+        except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+            if not args.measured:  # this run's own measurement: a bug, reported as one
+                raise
+            raise ValueError(f"--measured {args.measured}: the report lacks what calibration needs "
+                             f"({type(e).__name__}: {e}); expected hydra-bench --json with stages and roofline") from None
         if args.fixed_ms is not None:
             fixed_s = args.fixed_ms / 1e3
-        rep["measured"] = {"stages_ms": {k: v["ms"] for k, v in bench["stages"].items() if isinstance(v, dict)
-                                         and "ms" in v}, "matmul_gflops": bench["roofline"]["matmul_gflops"],
-                           "bandwidth_gbps": gbps, "loadavg_1m": bench.get("loadavg_1m")}
     else:
         if args.device_preset is None and (args.device_tflops is None or args.device_gbps is None):
             ap.error("give --device-preset, or both --device-tflops and --device-gbps, or --measure/--measured")
@@ -490,8 +459,10 @@ def main(argv: list[str] | None = None) -> int:
              for bm in batches}
     measured_rows = None
     if args.compare:
-        with open(args.compare) as f:
-            measured_rows = json.load(f).get("concurrency") or []
+        measured_rows = _read_report("--compare", args.compare, ("concurrency",))["concurrency"] or []
+        if not (isinstance(measured_rows, list) and all(isinstance(r, dict) and _COMPARED <= r.keys()
+                                                         for r in measured_rows)):
+            raise ValueError(f"--compare {args.compare}: its concurrency rows lack {', '.join(sorted(_COMPARED))}")
     plan_s = batch_time(passes, dev, 1, fixed_s)
     rep.update({"device": {"name": dev.name, "tflops": dev.tflops, "gbps": dev.gbps,
                            "compute_efficiency": dev.compute_efficiency,
@@ -524,4 +495,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main, prog="hydra-bench --capacity"))

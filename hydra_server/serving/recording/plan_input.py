@@ -1,31 +1,13 @@
 """What one plan was computed from, recorded (``/hydra/plan_input``) so ``hydra-replay`` can plan it again.
 
-Per plan, as JSON (schema ``hydra.PlanInput``):
-
-- ``history``: the decoded observations exactly as the planner got them (1..K, oldest first):
-  ``stamp``, ``frame`` (the digest of the S x S uint8 RGB frame the planner used; null = none),
-  ``pose`` (odometry frame) and ``action`` (a_{t-1}); a missing reading is null.
-- ``goal``: the planning Goal in the robot frame at the newest observation (``frame`` =
-  ``base_link``): ``position`` or ``path``, the goal image's digest (``image_frame``) and ``visible``.
-- ``planner`` (the registry name) and ``options`` (the registry overrides the request set; null =
-  the planner's default), ``constraints``, the request's ``seed`` (0 = none), ``budget_ms``, and
-  ``generator_state``: the random generator's state when the plan started (base64), so the same
-  checkpoint draws the same noise again and replays the recorded plan.
-- ``precision``, and the model's ``image_size``, ``context_length`` and ``horizon``.
-
-Frames are stored once per file: each distinct frame is a ``/hydra/frame`` message (schema
-``hydra.Frame``: ``digest``, ``image`` = PNG then base64, lossless, and ``shape`` [3, S, S]),
-written before the first plan that references it (consecutive Drive plans share K-1 of their K
-frames). The digest (:func:`frame_digest`) is blake2b, 16 bytes, hex, over the frame's shape and
-raw uint8 bytes. Recordings from before this (the PNG inline as ``image``, ``goal.image``) are
-still read.
-
-Planning side: :func:`capture` copies arrays only (K frames of S*S*3 bytes and a few small ones).
-:func:`encode`, :func:`frame_digest` and :func:`encode_frame` (PNG, base64) run on the recorder
-thread. :func:`decode` and :func:`decode_frame` read records back from a file that may come from
-anywhere: JSON only, every field checked and bounded (counts, sizes, finite numbers within the
-wire's limits, digests 32 hex digits), images through the wire's own PNG checks, and a frame's
-pixels must hash to the digest the plan references; an error names the field.
+Per plan, as JSON (``hydra.PlanInput``): the observations exactly as the planner got them (frames
+by digest), the goal in the robot frame, the planner, its options, seed and budget, and the
+generator's state when the plan started, so the same checkpoint draws the same noise again; each
+distinct frame is one ``/hydra/frame`` message (PNG, lossless), named by :func:`frame_digest`.
+:func:`capture` runs on the planning side and copies arrays only; encoding runs on the recorder
+thread. :func:`decode` and :func:`decode_frame` read files that may come from anywhere: JSON only,
+every field checked and bounded, a frame's pixels must hash to its digest, and an error names the
+field. The fields one by one: docs/recording.md §2.
 """
 
 from __future__ import annotations
@@ -41,9 +23,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .png_check import checked_png
+
 __all__ = ["PlanInput", "capture", "encode", "decode", "field_error", "frame_digest", "encode_frame", "decode_frame",
            "frame_refs", "SCHEMA", "FRAME_SCHEMA", "FRAME", "MAX_HISTORY", "MAX_INPUT_BYTES", "MAX_FRAMES",
-           "MAX_FRAME_BYTES", "MAX_FRAME_PNG_BYTES"]
+           "MAX_FRAME_BYTES", "MAX_FRAME_PNG_BYTES", "MAX_DECODED_BYTES"]
 
 FRAME = "base_link"
 # A history longer than this is no model's context (the paper's K is 8).
@@ -60,6 +44,9 @@ MAX_FRAMES = 1024
 MAX_FRAME_BYTES = 256 << 20
 # One frame's PNG at most (a 2048 x 2048 noise frame is 12.6 MB; presets are 224 px at most).
 MAX_FRAME_PNG_BYTES = 16 << 20
+# The pixels one plan's frames decode to (K + 1 frames of 3 x S x S bytes): checked before any is
+# decoded. The paper's K = 8 at 224 px is 1.4 MB; K = 64 at 512 px is 51 MB.
+MAX_DECODED_BYTES = 64 << 20
 _DIGEST_BYTES = 16
 _DIGEST = re.compile(r"[0-9a-f]{%d}" % (2 * _DIGEST_BYTES))
 # torch's CPU generator (mt19937) state: exactly this many bytes.
@@ -308,10 +295,19 @@ def _png_bytes(b64, field: str) -> bytes:
 
 
 def _png_image(data: bytes, size: int, field: str) -> np.ndarray:
+    """The PNG ``data`` decoded: it must be ``size`` x ``size`` (recorded frames are the planner's,
+    never resized on the way back)."""
     from hydra_client._proto import hydra_pb2
 
-    from ..wire import decode_image
+    from ..wire import _png_size, decode_image
 
+    wh = _png_size(data)
+    if wh is not None and wh != (size, size):
+        raise _bad(field, f"the PNG is {wh[0]}x{wh[1]} px but the plan's image_size is {size}: expected {size}x{size}")
+    try:
+        data = checked_png(data)  # whole: the decoder's own complaints never reach stderr
+    except ValueError as e:
+        raise _bad(field, str(e)) from None
     return decode_image(hydra_pb2.Image(encoded=data), size, field).numpy().copy()
 
 
@@ -370,7 +366,13 @@ def decode_frame(msg) -> tuple[str, bytes]:
         raise _bad("shape", f"expected [3, S, S] with S in 1..4096, got {str(shape)[:40]}")
     png = _png_bytes(_get(msg, "image", "", str), "image")
     if len(png) > MAX_FRAME_PNG_BYTES:
-        raise _bad("image", f"{len(png)} bytes exceeds the limit of {MAX_FRAME_PNG_BYTES}")
+        raise _bad("image", f"{len(png)} bytes exceeds the limit of {MAX_FRAME_PNG_BYTES} (MAX_FRAME_PNG_BYTES)")
+    from ..wire import _png_size
+
+    wh = _png_size(png)
+    if wh != (shape[2], shape[1]):
+        shown = "an unreadable header" if wh is None else f"{wh[0]}x{wh[1]} px"
+        raise _bad("shape", f"{shape} but the PNG has {shown}: expected the PNG's own size")
     return digest, png
 
 
@@ -420,6 +422,15 @@ def _constraints(d, field: str) -> dict | None:
     return dict(d)
 
 
+def _check_pixels(history: list, goal: dict, size: int) -> None:
+    """The frames a plan references decode to at most :data:`MAX_DECODED_BYTES`."""
+    n = sum(isinstance(h, dict) and (h.get("frame") is not None or h.get("image") is not None) for h in history)
+    n += goal.get("image_frame") is not None or goal.get("image") is not None
+    if n * 3 * size * size > MAX_DECODED_BYTES:
+        raise _bad("image_size", f"{n} frames of 3 x {size} x {size} decode to {n * 3 * size * size} bytes, over "
+                                 f"the limit of {MAX_DECODED_BYTES} (MAX_DECODED_BYTES)")
+
+
 def decode(msg: dict, frames=None) -> PlanInput:
     """A ``/hydra/plan_input`` message (parsed JSON) -> :class:`PlanInput`; a ``WireError`` names
     the first bad field. ``frames`` maps a digest to its PNG's bytes (:func:`decode_frame`): the
@@ -447,9 +458,12 @@ def decode(msg: dict, frames=None) -> PlanInput:
             raise _bad("generator_state", f"expected {_GENERATOR_STATE_BYTES} bytes (a CPU generator's state), "
                                           f"got {len(state)}")
     budget = _get(msg, "budget_ms", "", (int, float), nullable=True)
+    if budget is not None and not (math.isfinite(budget) and budget > 0):
+        raise _bad("budget_ms", f"expected null or a finite time > 0 ms, got {budget}")
     history = _get(msg, "history", "", list)
     if not 1 <= len(history) <= MAX_HISTORY:
         raise _bad("history", f"expected 1..{MAX_HISTORY} observations, got {len(history)}")
+    _check_pixels(history, _get(msg, "goal", "", dict), size)
     stamps, images, poses, actions = [], [], [], []
     for i, h in enumerate(history):
         f = f"history[{i}]"

@@ -1,50 +1,15 @@
 """``hydra-server --record DIR``: every plan the server answers, written to MCAP files Foxglove opens.
 
-One record per plan (Plan, FollowPath, Drive), all on one timeline (log time = the server's wall
-clock when the reply was packed):
-
-==================  ========================  ==========================================
-channel             schema                    what
-==================  ========================  ==========================================
-/hydra/camera       foxglove.CompressedImage  the newest observation frame (JPEG)
-/hydra/robot        foxglove.SceneUpdate      pose history and goal, frame ``base_link``
-/hydra/candidates   foxglove.SceneUpdate      candidates coloured by cost rank (green
-                                              low, red high); the winner thick and blue
-/hydra/plan_stats   hydra.PlanStats (JSON)    actions, the winner's poses, cost terms,
-                                              timing: plottable
-/hydra/frame        hydra.Frame (JSON)        a frame a plan input references, once per
-                                              file: its digest, PNG (lossless) and shape
-/hydra/plan_input   hydra.PlanInput (JSON)    what the plan was computed from: the K
-                                              frames as the planner saw them (by
-                                              digest), poses, last actions, stamps,
-                                              goal, planner, options, seed and generator
-                                              state (:mod:`.plan_input`; ``hydra-replay``)
-==================  ========================  ==========================================
-
-Frames are stored once per file: consecutive Drive plans share K-1 of their K frames, so a plan
-writes as ``/hydra/frame`` (before its ``/hydra/plan_input``, at the same log time) only the
-frames not yet in the current file. The recorder thread keeps the digests written to the current
-file; a new file starts with none (every file stands alone: a rotated file writes again the
-frames its plans need), and past :data:`.plan_input.MAX_FRAMES` digests (or
-:data:`.plan_input.MAX_FRAME_BYTES`) the set starts over: frames are written again, so a file
-never counts on more than a reader keeps. Live view gets the same messages (a viewer that joins
-late has only the frames written since).
-
-The planning side only copies arrays into a bounded queue (:meth:`Recorder.submit`): the K
-frames and a few small ones; frame digests, JPEG and PNG encoding and writing happen on the
-recorder's own thread. The queue bounds the frames held (``queue_size`` x K frames: 64 x 8 x
-147 kB = 75 MB at 224 px). A full queue drops the record (counted), so a slow disk never stalls
-a plan. Files rotate at ``max_mb`` and at most ``max_files`` ``hydra-*.mcap`` files are kept in
-the directory, earlier runs' included (oldest deleted), so the disk used stays bounded across
-restarts. A writer error disables recording with one logged error; replies never notice.
-
-So that a plan can be replayed draw for draw, an unseeded request is planned, while recording,
-with a fresh randomly seeded CPU generator instead of torch's global one (what a seeded request
-gets anyway); the generator's state at the start of each plan is recorded.
-
-``--foxglove-port N``: the same channels, in the same context, also go to a Foxglove WebSocket
-server (live view) started with the recorder; with no directory nothing is written to disk. The
-WebSocket has no authentication of its own: it binds loopback unless told otherwise.
+One record per plan (Plan, FollowPath, Drive) on :data:`CHANNELS`: the newest frame, the robot's
+poses and goal, the candidates, the plan's stats and its input (:mod:`.plan_input`), so that
+``hydra-replay`` can plan it again draw for draw; each frame is written once per file, and every
+file stands alone. Recording never delays or fails a reply: the planning side only copies arrays
+into a bounded queue (:meth:`Recorder.submit`; a full queue drops the record, counted), encoding
+and writing happen on the recorder's own thread, and a writer error disables recording with one
+logged error. Files rotate and are capped in number, so the disk used stays bounded.
+``--foxglove-port N`` sends the same channels to a Foxglove WebSocket (live view, no
+authentication of its own, so loopback unless told otherwise). Channels, schemas and the frame
+rules: docs/recording.md §1.
 """
 
 from __future__ import annotations
@@ -60,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hydra_client.bounded_json import dumps as _json_text
 from hydra_client.recording.bounded_writer import BoundedWriter
 
 from . import plan_input as _input
@@ -176,6 +142,33 @@ def _create(path: Path):
     return open(path, "xb")
 
 
+class _KeepsWriteError:
+    """The file the MCAP writer writes through, keeping the OSError of a failed write: the writer
+    reports only "I/O error", and a user needs to read "No space left on device"."""
+
+    def __init__(self, file):
+        self._file, self.error = file, None
+
+    def _kept(self, method, *args):
+        try:
+            return method(*args)
+        except OSError as e:
+            self.error = e
+            raise
+
+    def write(self, data):
+        return self._kept(self._file.write, data)
+
+    def flush(self):
+        return self._kept(self._file.flush)
+
+    def seek(self, *args):
+        return self._kept(self._file.seek, *args)
+
+    def __getattr__(self, name):
+        return getattr(self._file, name)
+
+
 class _McapFiles:
     """The channels of one recording and its rotating files: ``hydra-<start>-<k>.mcap`` in
     ``directory``, a new one past ``max_bytes``, at most ``max_files`` kept; or, with ``path``,
@@ -226,7 +219,7 @@ class _McapFiles:
         options = MCAPWriteOptions(chunk_size=max(4096, min(_CHUNK_BYTES, self.max_bytes // 8)),
                                    compression_threads=0)
         # The writer gets a file object of ours: its tell() is the size on disk, for rotation.
-        self.file = _create(self.path)
+        self.file = _KeepsWriteError(_create(self.path))
         try:
             self.writer = foxglove.open_mcap(self.file, context=self.context, writer_options=options)
         except BaseException:
@@ -242,8 +235,16 @@ class _McapFiles:
             writer, self.writer = self.writer, None
             try:
                 writer.close()
+            except RuntimeError as e:
+                self._raise_write_error(e)
             finally:
                 self.file.close()
+
+    def _raise_write_error(self, e: RuntimeError):
+        """The writer's error, as the OSError behind it where the file kept one."""
+        if self.file.error is None:
+            raise e
+        raise self.file.error from e
 
     def write(self, r: PlanRecord) -> None:
         from foxglove.messages import (ArrowPrimitive, CompressedImage, LinePrimitive, LinePrimitiveLineType,
@@ -297,20 +298,24 @@ class _McapFiles:
         self.candidates.log(SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id=FRAME, id="candidates",
                                                               lines=cand + [winner])]), log_time=t)
         v, w = [float(a[0]) for a in r.actions], [float(a[1]) for a in r.actions]
-        self.stats.log({"rpc": r.rpc, "planner": r.planner, "robot_id": r.robot_id, "request_id": r.request_id,
-                        "iterations_done": r.iterations_done, "iterations_requested": r.iterations_requested,
-                        "v": v, "w": w, "v0": v[0] if v else 0.0, "w0": w[0] if w else 0.0,
-                        "x": [float(p[0]) for p in r.poses], "y": [float(p[1]) for p in r.poses],
-                        "yaw": [float(p[2]) for p in r.poses],
-                        "cost": {k: float(x) for k, x in r.cost_terms.items()},
-                        "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
-                        "candidates": int(len(costs))}, log_time=t)
+        self._log_json(self.stats, t, {
+            "rpc": r.rpc, "planner": r.planner, "robot_id": r.robot_id, "request_id": r.request_id,
+            "iterations_done": r.iterations_done, "iterations_requested": r.iterations_requested,
+            "v": v, "w": w, "v0": v[0] if v else 0.0, "w0": w[0] if w else 0.0,
+            "x": [float(p[0]) for p in r.poses], "y": [float(p[1]) for p in r.poses],
+            "yaw": [float(p[2]) for p in r.poses],
+            "cost": {k: float(x) for k, x in r.cost_terms.items()},
+            "timing_ms": {k: float(x) for k, x in r.timing_ms.items()},
+            "candidates": int(len(costs))})
         if r.inputs is not None:
             self._log_inputs(r.inputs, t)
         # foxglove's log() reports a failed write (a full disk) only on its stderr; flush raises it.
         # Once per plan also puts each plan on disk as it happens (a crash loses at most one).
         if self.writer is not None:
-            self.writer.flush()
+            try:
+                self.writer.flush()
+            except RuntimeError as e:
+                self._raise_write_error(e)
             if self.file.tell() >= self.max_bytes:
                 self.close()  # the next record opens the next file
 
@@ -325,9 +330,14 @@ class _McapFiles:
             seen.clear()
             new = {d: new.get(d) or _input.encode_frame(d, im) for d, im in frames}
         for digest, m in new.items():
-            self.frames.log(m, log_time=t)
+            self._log_json(self.frames, t, m)
             seen[digest] = len(m["image"])
-        self.inputs.log(msg, log_time=t)
+        self._log_json(self.inputs, t, msg)
+
+    @staticmethod
+    def _log_json(channel, t: int, message: dict) -> None:
+        """Standard JSON (a non-finite cost term is null, never NaN), as the channel would write it."""
+        channel.log(_json_text(message).encode(), log_time=t)
 
 
 def write_mcap(path: str | os.PathLike, records, *, prefix: str = "") -> int:
