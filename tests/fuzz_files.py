@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import random
 import resource
-import struct
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -156,7 +155,3 @@ def corpus(make: Callable[[random.Random], tuple[str, Any]], n: int, seed: int) 
     for i in range(n):
         label, value = make(random.Random(seed * 1_000_003 + i))
         yield i, label, value
-
-
-def u64(n: int) -> bytes:
-    return struct.pack("<Q", n)
