@@ -223,7 +223,7 @@ def main(argv=None) -> int:
                            args.max_attempts, args.supersample, args.overwrite, progress, perturb=perturb)
     except (FileExistsError, ValueError) as e:
         raise SystemExit(f"hydra-sim: error: record: {e}")
-    print(f"recorded into {s['out']}: kept {s['kept']}/{s['episodes_requested']} episodes, "
+    print(f"recorded into {args.out}: kept {s['kept']}/{s['episodes_requested']} episodes, "
           f"discarded {s['discarded']} attempts, {s['frames']} frames in {s['seconds']:.1f}s "
           f"({s['frames_per_second']:.0f} frames/s, {args.workers} worker(s))")
     if "perturbation" in s:

@@ -191,7 +191,9 @@ def record_dataset(out: str, episodes: int, seed: int, families=("training",), i
                          "discard_rate": n_disc / max(1, kept + n_disc)}
     frames = sum(r.frames for r in results)
     summary = {
-        "out": os.path.abspath(out), "episodes_requested": episodes, "seed": seed, "families": list(families),
+        # The folder's name, not its path: a dataset.json travels, this machine's folders do not.
+        "out": os.path.basename(os.path.abspath(out)),
+        "episodes_requested": episodes, "seed": seed, "families": list(families),
         "image_size": image_size, "workers": workers, "max_attempts": max_attempts, "supersample": supersample,
         "kept": sum(r.kept for r in results),
         "discarded": sum(v["discarded"] for v in per_family.values()),
