@@ -1,20 +1,10 @@
 """Recordings fuzzed: mutants of a real ``hydra-server --record`` file (:mod:`.fuzz`) run through
 the reader (:class:`~hydra_server.serving.recording.reader.Recording`) and through ``hydra-replay``
-in this process.
-
-- :func:`record_session`: a small real recording (preset:tiny server, seeded, unseeded and
-  deadline-cut plans, a path follower, a Drive session): the corpus's seed.
-- :func:`corpus`: byte mutants of it as written (zstd chunks) and rewritten uncompressed (so flips
-  land in JSON, not only in compressed data); JSON mutants of its plan inputs, stats and frames;
-  and hand-made hostile files (:func:`specials`): deep nesting on each topic, chunks that lie
-  about their size, decompression bombs, halves that never pair, channel tricks; with
-  ``large=True`` the records at the limits' size too (the memory bound's worst cases).
-- :func:`read_recording` and :func:`replay_command`: the targets. The reader may only end or
-  raise ValueError; the command may only exit 0 or 2, with no traceback, no internal error, a
-  failure as one ``hydra-replay: error:`` line that names the file, and nothing else on stderr
-  (native code's writes to it included) but the preset model's warning.
-- :func:`run_corpus`: both over a corpus, with the process's peak resident memory against
-  :func:`replay_memory_bound`.
+in this process. :func:`record_session` makes the seed recording, :func:`corpus` its byte, JSON
+and hand-made hostile mutants, :func:`read_recording` and :func:`replay_command` are the targets
+(the reader may only end or raise ValueError; the command may only exit 0 or 2 with one
+``hydra-replay: error:`` line and nothing else on stderr), and :func:`run_corpus` runs both with
+the peak resident memory against :func:`replay_memory_bound`. The corpus: docs/recording.md §6.5.
 """
 from __future__ import annotations
 
