@@ -322,7 +322,7 @@ def test_template_variables():
         m = re.fullmatch(r"label_values\((\w+)\s*,\s*(\w+)\)", q)
         assert m, (v["name"], q)
         series, label = m.groups()
-        assert series in SERIES and label in CATALOGUE[SERIES[series]][1], (v["name"], q)
+        assert series in SERIES and label in CATALOGUE[SERIES[series]][1] | TARGET_LABELS, (v["name"], q)
     assert robot["includeAll"]
     used = {m for _, t in all_targets() for m in GRAFANA_VAR_RE.findall(t["expr"])}
     assert used - GRAFANA_BUILTINS <= set(variables), used - GRAFANA_BUILTINS - set(variables)
@@ -330,6 +330,22 @@ def test_template_variables():
     for p, t in all_targets():
         for name in set(variables):
             assert not re.search(r'[^=!~]=\s*"\$' + name, t["expr"]), (p["title"], t["expr"])
+
+
+def test_every_query_uses_the_instance_selector():
+    """Every series selector filters on a fleet selector: the robots' client metrics on $client
+    (their own endpoints), everything else on $instance (the servers)."""
+    variables = {v["name"]: v for v in dashboard()["templating"]["list"]}
+    for name, series in (("instance", "hydra_latency_budget_seconds"), ("client", "hydra_client_commands_total")):
+        v = variables[name]
+        assert v["query"] == f"label_values({series}, instance)" and v["multi"] and v["includeAll"], v
+    missing = []
+    for p, t in all_targets():
+        for m in re.finditer(r"\b(hydra_[a-z_]+|up)\b(?!\s*\()\s*(\{[^}]*\})?", t["expr"]):
+            var = "$client" if m.group(1).startswith("hydra_client_") else "$instance"
+            if f'instance=~"{var}"' not in (m.group(2) or ""):
+                missing.append((p["title"], t["refId"], m.group(1)))
+    assert missing == []
 
 
 def _rows() -> dict[str, list[dict]]:
@@ -357,7 +373,7 @@ def test_a_row_per_rpc(rpc):
     for e in exprs:
         others = set(re.findall(r'rpc="(\w+)"', e)) - {rpc}
         assert not others, (rpc, e)
-    assert any(f"hydra_request_duration_seconds_count{{{sel}}}" in e and 'code!="OK"' not in e
+    assert any(f"hydra_request_duration_seconds_count{{{sel}" in e and 'code!="OK"' not in e
                for e in exprs), f"{rpc}: no request rate"
     assert any(sel in e and e.startswith("histogram_quantile(0.95") and "hydra_request_duration_seconds_bucket" in e
                for e in exprs), f"{rpc}: no p95 duration"
