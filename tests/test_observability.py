@@ -9,11 +9,9 @@ import asyncio
 import json
 import re
 import shutil
-import socket
 import subprocess
 import threading
 import time
-import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -23,28 +21,23 @@ import pytest
 pytest.importorskip("torch", reason="the server needs torch (the [server] extra)")
 yaml = pytest.importorskip("yaml")
 
-import torch  # noqa: E402
+import torch
+from prometheus_process import PROMETHEUS, Prometheus
 
-from hydra_client import ClientMetrics, HydraClient, HydraError, observation  # noqa: E402
-from hydra_server.model.config import get_preset  # noqa: E402
-from hydra_server.model.hydra import HydraModel  # noqa: E402
-from hydra_server.serving.server import create_server  # noqa: E402
+from hydra_client import ClientMetrics, HydraClient, HydraError, observation
+from hydra_server.model.config import get_preset
+from hydra_server.model.hydra import HydraModel
+from hydra_server.serving.server import create_server
 
 ROOT = Path(__file__).resolve().parent.parent
 DASHBOARD = ROOT / "deploy" / "grafana" / "dashboards" / "hydra-plan-time.json"
 ALERTS = ROOT / "deploy" / "prometheus" / "alerts.yml"
-PROMETHEUS, PROMTOOL = shutil.which("prometheus"), shutil.which("promtool")
+PROMTOOL = shutil.which("promtool")
 needs_prometheus = pytest.mark.skipif(PROMETHEUS is None or PROMTOOL is None,
                                       reason="prometheus/promtool not installed (Debian package 'prometheus')")
 # Panels that have no data on a CPU-only server by design.
 NO_DATA_ON_CPU = ("hydra_device_memory_bytes",)
 WINDOW = "30s"  # stands in for Grafana's $__rate_interval with a 1 s scrape interval
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def panels(dash):
@@ -112,15 +105,6 @@ class Traffic:
         self.loop.call_soon_threadsafe(self.loop.stop)
 
 
-def api(base: str, path: str, **params) -> dict:
-    url = f"{base}{path}?{urllib.parse.urlencode(params)}"
-    try:
-        with urllib.request.urlopen(url, timeout=10) as r:
-            return json.loads(r.read())
-    except urllib.error.HTTPError as e:  # a bad query is a 400 with a JSON error body
-        return json.loads(e.read())
-
-
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     if PROMETHEUS is None or PROMTOOL is None:
@@ -133,30 +117,16 @@ def stack(tmp_path_factory):
                                "static_configs": [{"targets": [f"127.0.0.1:{traffic.metrics_port}"]}]},
                               {"job_name": "hydra-client",
                                "static_configs": [{"targets": [f"127.0.0.1:{traffic.client_metrics.port}"]}]}]}
-    (tmp / "prometheus.yml").write_text(yaml.safe_dump(cfg))
-    port = free_port()
-    proc = subprocess.Popen([PROMETHEUS, f"--config.file={tmp / 'prometheus.yml'}",
-                             f"--storage.tsdb.path={tmp / 'data'}", f"--web.listen-address=127.0.0.1:{port}"],
-                            stdout=subprocess.DEVNULL, stderr=open(tmp / "prometheus.log", "w"))
-    base = f"http://127.0.0.1:{port}"
+    prom = None
     try:
-        deadline = time.monotonic() + 30
-        while True:  # ready, and the target scraped at least once
-            try:
-                r = api(base, "/api/v1/query", query='up{job="hydra-server"}')
-                if r.get("data", {}).get("result"):
-                    break
-            except OSError:
-                pass
-            if time.monotonic() > deadline or proc.poll() is not None:
-                pytest.fail(f"prometheus did not come up: {(tmp / 'prometheus.log').read_text()[-2000:]}")
-            time.sleep(0.3)
+        prom = Prometheus(cfg, tmp)
+        prom.wait_for(lambda: prom.query('up{job="hydra-server"}')["data"]["result"], 30, "the target scraped")
         traffic.run(8.0)
         time.sleep(2.5)  # the last traffic scraped
-        yield base, traffic
+        yield prom, traffic
     finally:
-        proc.terminate()
-        proc.wait(10)
+        if prom is not None:
+            prom.close()
         traffic.close()
 
 
@@ -164,7 +134,7 @@ def stack(tmp_path_factory):
 def test_exposition_passes_promtool(stack):
     _, traffic = stack
     body = urllib.request.urlopen(f"http://127.0.0.1:{traffic.metrics_port}/metrics", timeout=5).read()
-    r = subprocess.run([PROMTOOL, "check", "metrics"], input=body, capture_output=True, timeout=30)
+    r = subprocess.run([PROMTOOL, "check", "metrics"], check=False, input=body, capture_output=True, timeout=30)
     assert r.returncode == 0, r.stdout.decode() + r.stderr.decode()
     text = body.decode()
     for name in ("hydra_plan_iterations_completed_total", "hydra_plan_anytime_cutoffs_total",
@@ -174,13 +144,13 @@ def test_exposition_passes_promtool(stack):
 
 @needs_prometheus
 def test_every_dashboard_query_parses_and_returns_data(stack):
-    base, _ = stack
+    prom, _ = stack
     dash = json.loads(DASHBOARD.read_text())
     queries = dashboard_queries(dash)
     assert len(queries) >= 15
     empty = []
     for title, expr in queries:
-        r = api(base, "/api/v1/query", query=expr)
+        r = prom.query(expr)
         assert r["status"] == "success", f"panel {title!r}: {expr}: {r.get('error')}"
         if not r["data"]["result"] and not any(m in expr for m in NO_DATA_ON_CPU):
             empty.append(f"{title}: {expr}")
@@ -189,18 +159,18 @@ def test_every_dashboard_query_parses_and_returns_data(stack):
 
 @needs_prometheus
 def test_every_alert_rule_parses_and_evaluates(stack):
-    base, _ = stack
+    prom, _ = stack
     rules = yaml.safe_load(ALERTS.read_text())
     exprs = [(r.get("alert") or r.get("record"), r["expr"]) for g in rules["groups"] for r in g["rules"]]
     assert {"HydraPlanLatencyBudgetBurn", "HydraServerDown", "HydraErrorRatio", "HydraQueueSaturated"} <= {
         n for n, _ in exprs}
     for name, expr in exprs:
-        r = api(base, "/api/v1/query", query=expr)
+        r = prom.query(expr)
         assert r["status"] == "success", f"rule {name}: {expr}: {r.get('error')}"
     # Prometheus itself loaded and evaluated them without error.
     deadline = time.monotonic() + 10
     while True:
-        groups = api(base, "/api/v1/rules")["data"]["groups"]
+        groups = prom.get("/api/v1/rules")["data"]["groups"]
         loaded = [r for g in groups for r in g["rules"]]
         if len(loaded) == len(exprs) and all(r.get("lastEvaluation", "").startswith("2") for r in loaded):
             break
@@ -209,4 +179,4 @@ def test_every_alert_rule_parses_and_evaluates(stack):
     assert all(r["health"] == "ok" for r in loaded), [(r["name"], r.get("lastError")) for r in loaded]
     # With a 5 ms budget and a real model, p95 is over budget: the burn alert's condition holds now.
     burn = next(e for n, e in exprs if n == "HydraPlanLatencyBudgetBurn")
-    assert api(base, "/api/v1/query", query=burn)["data"]["result"], burn
+    assert prom.query(burn)["data"]["result"], burn
