@@ -725,6 +725,8 @@ def test_podmonitor():
     assert pm["apiVersion"] == "monitoring.coreos.com/v1" and pm["metadata"]["name"]
     pod_labels = _one("Deployment")["spec"]["template"]["metadata"]["labels"]
     assert pm["spec"]["selector"]["matchLabels"].items() <= pod_labels.items()
+    # The operator's default job is <namespace>/<name>: the alerts match job="hydra-server".
+    assert pod_labels[pm["spec"]["jobLabel"]] == _hydra_job()["job_name"]
     known = {"port", "targetPort", "path", "scheme", "interval", "scrapeTimeout", "honorLabels",
              "relabelings", "metricRelabelings", "params"}
     for ep in pm["spec"]["podMetricsEndpoints"]:

@@ -7,6 +7,9 @@ metadata:
   labels:
     app.kubernetes.io/name: hydra-server
 spec:
+  # job="hydra-server", as the alerts and the dashboard expect (up{job="hydra-server"}); without
+  # it the operator names the job <namespace>/hydra-server and HydraServerDown never matches.
+  jobLabel: app.kubernetes.io/name
   selector:
     matchLabels:
       app.kubernetes.io/name: hydra-server
