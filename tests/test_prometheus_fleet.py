@@ -266,12 +266,19 @@ def substitute(expr: str, selected: dict[str, list[str]], range_s: float) -> str
     return re.sub(r"\$(\w+)|\$\{(\w+)(?::\w+)?\}", one, expr)
 
 
-def data_problem(result: list[dict], instances: list[str]) -> str | None:
-    """Why ``result`` is not data from exactly ``instances``: no series, no finite value, or
-    per-instance series that miss one of them or include another."""
+def is_fallback(result: list[dict]) -> bool:
+    """Only an `or on() vector(0)` fallback answered: one label-less 0."""
+    return len(result) == 1 and result[0]["metric"] == {} and float(result[0]["value"][1]) == 0
+
+
+def data_problem(expr: str, result: list[dict], instances: list[str]) -> str | None:
+    """Why ``result`` is not data from exactly ``instances``: no series, no finite value, only a
+    fallback, or per-instance series that miss one of them or include another."""
     finite = [s for s in result if math.isfinite(float(s["value"][1]))]
     if not finite:
         return f"no finite value in {result}"
+    if "vector(0)" in expr and is_fallback(result):
+        return "only the vector(0) fallback answered"
     seen = {s["metric"]["instance"] for s in finite if "instance" in s["metric"]}
     if seen and seen != set(instances):
         return f"series from instances {sorted(seen)}, expected {sorted(instances)}"
@@ -300,13 +307,25 @@ def test_every_dashboard_query_answers_for_both_servers_and_each(fleet):
             if (title, ref) in EMPTY:
                 problem = None if result == [] else f"listed as empty, got {result}"
             elif (title, ref) in FALLBACK_ONLY:
-                fallback = len(result) == 1 and result[0]["metric"] == {} and float(result[0]["value"][1]) == 0
-                problem = None if fallback else f"listed as only the vector(0) fallback, got {result}"
+                problem = None if is_fallback(result) else f"listed as only the vector(0) fallback, got {result}"
             else:
-                problem = data_problem(result, clients if "hydra_client_" in expr else servers)
+                problem = data_problem(expr, result, clients if "hydra_client_" in expr else servers)
             if problem:
                 problems.append(f"{where}: {problem}")
     assert problems == [], "\n".join(problems)
+
+
+def test_selectors_offer_both_servers_and_both_robots(fleet):
+    """Each template variable's label_values() as Grafana asks for it: the instance selector lists
+    both servers, the client selector both robots' endpoints, the others something."""
+    expected = {"instance": fleet.server_targets, "client": fleet.client_targets}
+    for v in DASHBOARD["templating"]["list"]:
+        series, label = re.fullmatch(r"label_values\((\w+),\s*(\w+)\)", v["query"]).groups()
+        r = fleet.prom.get(f"/api/v1/label/{label}/values", **{"match[]": series}, start=f"{fleet.started:.3f}",
+                           end=f"{fleet.load_end:.3f}")
+        assert r["status"] == "success" and r["data"], (v["name"], r)
+        if v["name"] in expected:
+            assert sorted(r["data"]) == sorted(expected[v["name"]]), v["name"]
 
 
 # --- alerts -------------------------------------------------------------------------------------
