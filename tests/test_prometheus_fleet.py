@@ -182,6 +182,7 @@ class Fleet:
 
     def __init__(self, workdir: Path):
         self.servers, self.metrics, self.prom = [], [], None
+        self.load_end = 0.0  # unix time; set by run_load's caller
         try:
             for _ in ROBOTS:
                 torch.manual_seed(0)
