@@ -32,12 +32,14 @@ from hydra_client.messages import (
     unpack_array,
 )
 from hydra_client.metrics import ClientMetrics
+from hydra_client.service_config import ServiceConfig
 from hydra_client.session import DriveSession, SessionStats
 from hydra_client.tracking import PathTracker
 
 __all__ = [
     "HydraClient",
     "HydraError",
+    "ServiceConfig",
     "tls_credentials",
     "Plan",
     "ImaginedFrame",

@@ -8,6 +8,9 @@ code, details and request id.
 
 Frames: history poses are (x, y, yaw) in the robot's odometry frame; plan poses and actions come
 back in the robot frame of the newest observation. Stamps are robot-clock seconds.
+
+Several servers: any gRPC target (``dns:///name:port``, ``ipv4:a:p,b:p``, ...) or a list of
+addresses; calls are spread and failed over as docs/client.md §6 describes.
 """
 from __future__ import annotations
 
@@ -32,10 +35,14 @@ from hydra_client.messages import (
     model_info_from_proto,
     plan_from_proto,
 )
+from hydra_client.service_config import ServiceConfig
 from hydra_client.session import DriveSession
+from hydra_client.targets import grpc_target
 from hydra_client import requests as rq
 
 __all__ = ["HydraClient", "DEFAULT_CHANNEL_OPTIONS"]
+
+_MAX_MESSAGE = 32 * 1024 * 1024
 
 # gRPC's own reconnect backoff defaults to 1 s growing to 120 s: after a server restart the channel
 # could sit in TRANSIENT_FAILURE for minutes. Keep it short; DriveSession adds its own jittered
@@ -53,8 +60,15 @@ DEFAULT_CHANNEL_OPTIONS = (
     ("grpc.http2.ping_timeout_ms", 2000),
     ("grpc.keepalive_timeout_ms", 2000),
     # Room for raw images and candidate sets (the default 4 MiB is tight for raw 224^2 histories).
-    ("grpc.max_receive_message_length", 32 * 1024 * 1024),
-    ("grpc.max_send_message_length", 32 * 1024 * 1024),
+    ("grpc.max_receive_message_length", _MAX_MESSAGE),
+    ("grpc.max_send_message_length", _MAX_MESSAGE),
+    # round_robin over every address of the target, health-checked, idempotent calls retried on
+    # UNAVAILABLE (hydra_client.service_config). A "grpc.service_config" in `options` replaces it.
+    ("grpc.service_config", ServiceConfig().json()),
+    ("grpc.enable_retries", 1),  # the C core's default too; the retry policy above needs it
+    # A request is retried only while it fits gRPC's retry buffer (256 KiB by default): a raw-image
+    # history is larger, and would fail on the first dead server instead of going to the next.
+    ("grpc.per_rpc_retry_buffer_size", _MAX_MESSAGE),
 )
 
 
@@ -79,7 +93,10 @@ class HydraClient:
     """Client for ``hydra.v1.HydraPlanner``.
 
     Args:
-        target: "host:port" of the hydra-server.
+        target: where the servers are: a gRPC target ("host:port", "dns:///name:port" for every
+            address a name resolves to, "ipv4:a.b.c.d:port,...", "ipv6:[addr]:port,...",
+            "unix:/path") or a list of "ip:port" addresses (made one "ipv4:"/"ipv6:" target). See
+            :func:`hydra_client.targets.grpc_target`; docs/client.md §6.
         timeout: default deadline of every call, seconds.
         credentials: ``grpc.ChannelCredentials`` for a TLS channel (see
             :func:`hydra_client.tls_credentials`, mutual TLS included); None = insecure channel (a
@@ -96,12 +113,10 @@ class HydraClient:
     Usable as a context manager; :meth:`close` also closes Drive sessions it started.
     """
 
-    def __init__(self, target: str, timeout: float = 2.0, credentials: Optional[grpc.ChannelCredentials] = None,
-                 options: Optional[Sequence[tuple]] = None, robot_id: str = "", metrics: Any = None,
-                 token: Optional[str] = None):
-        if not isinstance(target, str) or not target:
-            raise ValueError(f"target: expected 'host:port', got {target!r}")
-        self.target = target
+    def __init__(self, target: str | Sequence[str], timeout: float = 2.0,
+                 credentials: Optional[grpc.ChannelCredentials] = None, options: Optional[Sequence[tuple]] = None,
+                 robot_id: str = "", metrics: Any = None, token: Optional[str] = None):
+        self.target = target = grpc_target(target)
         self.timeout = _check_timeout(timeout)
         self.robot_id = str(robot_id)
         self.metrics = metrics
@@ -311,7 +326,8 @@ class HydraClient:
         return session
 
     def wait_ready(self, timeout: Optional[float] = None) -> None:
-        """Block until the channel is connected (raises HydraError DEADLINE_EXCEEDED otherwise)."""
+        """Block until a server of the target is connected and, with the default health checking,
+        reports SERVING (after its warm-up); raises HydraError DEADLINE_EXCEEDED otherwise."""
         t = self._deadline(timeout)
         try:
             grpc.channel_ready_future(self._channel).result(timeout=t)
