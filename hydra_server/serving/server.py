@@ -173,9 +173,11 @@ class HydraServer:
 
     async def begin_drain(self) -> None:
         """Health NOT_SERVING, new calls UNAVAILABLE, Drive sessions end after their current plan;
-        unary calls and Imagine streams in flight continue."""
-        self.service.begin_drain()
+        unary calls and Imagine streams in flight continue. Health first: a client watching it
+        (hydra_client's default service config) stops picking this server for new calls as the
+        status reaches it, and one that still sends gets UNAVAILABLE, which it retries elsewhere."""
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
+        self.service.begin_drain()
 
     async def stop(self, grace: float | None = 5.0) -> None:
         """Drain: :meth:`begin_drain`, wait up to ``grace`` seconds for calls in flight (then
