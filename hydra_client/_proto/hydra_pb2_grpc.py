@@ -26,7 +26,11 @@ if _version_not_supported:
 
 
 class HydraPlannerStub:
-    """The planning service. One server holds one model on one device.
+    """The planning service. One server holds one model on one device. Servers of the same model are
+    interchangeable: Plan, FollowPath, Imagine and GetModelInfo are idempotent reads (they change no
+    server state), so a client may send any call to any server and retry a failed one on another
+    (hydra_client retries the unary ones on UNAVAILABLE). A Drive session lives on the one server
+    its stream opened on.
     """
 
     def __init__(self, channel):
@@ -63,45 +67,52 @@ class HydraPlannerStub:
 
 
 class HydraPlannerServicer:
-    """The planning service. One server holds one model on one device.
+    """The planning service. One server holds one model on one device. Servers of the same model are
+    interchangeable: Plan, FollowPath, Imagine and GetModelInfo are idempotent reads (they change no
+    server state), so a client may send any call to any server and retry a failed one on another
+    (hydra_client retries the unary ones on UNAVAILABLE). A Drive session lives on the one server
+    its stream opened on.
     """
 
     def Plan(self, request, context):
-        """Unary, robot -> server -> robot. Discrete Latent Planning (or a CEM/MPPI baseline) from the
-        observation history toward a goal; returns one plan (an action chunk). The call's gRPC
-        deadline is the planner's time budget: near it, the planner returns its best plan so far.
+        """Unary, robot -> server -> robot; idempotent. Discrete Latent Planning (or a CEM/MPPI
+        baseline) from the observation history toward a goal; returns one plan (an action chunk).
+        The call's gRPC deadline is the planner's time budget: near it, the planner returns its best
+        plan so far.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def FollowPath(self, request, context):
-        """Unary. Local path following (paper Sec. "Path Following"): track a reference path or a
-        subgoal given by an external global planner, in CFG or SAMPLING mode.
+        """Unary; idempotent. Local path following (paper Sec. "Path Following"): track a reference
+        path or a subgoal given by an external global planner, in CFG or SAMPLING mode.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Imagine(self, request, context):
-        """Server-streaming. World-model rollout for commanded actions: one ImaginedFrame per
-        predicted step, each sent as soon as it has been computed.
+        """Server-streaming; idempotent. World-model rollout for commanded actions: one ImaginedFrame
+        per predicted step, each sent as soon as it has been computed.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Drive(self, request_iterator, context):
-        """Bidirectional streaming session. The robot streams observations (and goal/path updates);
-        the server plans on the NEWEST observation it holds whenever the model is free (an older
-        observation still waiting is dropped and counted) and streams a DriveResponse per plan.
+        """Bidirectional streaming session; not idempotent (the server holds the session's context and
+        target), so never retried by gRPC: the client reopens it, re-sending what the server needs.
+        The robot streams observations (and goal/path updates); the server plans on the NEWEST
+        observation it holds whenever the model is free (an older observation still waiting is
+        dropped and counted) and streams a DriveResponse per plan.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def GetModelInfo(self, request, context):
-        """Unary. What the loaded model is and can do.
+        """Unary; idempotent. What the loaded model is and can do.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -144,7 +155,11 @@ def add_HydraPlannerServicer_to_server(servicer, server):
 
  # This class is part of an EXPERIMENTAL API.
 class HydraPlanner:
-    """The planning service. One server holds one model on one device.
+    """The planning service. One server holds one model on one device. Servers of the same model are
+    interchangeable: Plan, FollowPath, Imagine and GetModelInfo are idempotent reads (they change no
+    server state), so a client may send any call to any server and retry a failed one on another
+    (hydra_client retries the unary ones on UNAVAILABLE). A Drive session lives on the one server
+    its stream opened on.
     """
 
     @staticmethod
