@@ -76,12 +76,15 @@ class DriveFailover:
         wait_until(lambda: self.fresh(), self.wait)
         time.sleep(settle)
         t_kill = self.t_kill
-        history = [r for r in self.robot.since(t_kill - 2.0) if r[0] <= t_kill]
         last = max(r[0] for r in self.tap.replies if r[0] <= t_kill)
-        v = max((abs(r[1]) for r in history), default=0.0)
-        w = max((abs(r[2]) for r in history), default=0.0)
         fresh = self.fresh()
         fresh_at = fresh[0][0] if fresh else None
+        # The deadman ramps from the last command it passed through, at the latest when the link
+        # counts as down: bound its ramp by the fastest command of the second before.
+        link_down = min(last + self.dm.link_timeout, fresh_at if fresh_at is not None else float("inf"))
+        recent = [r for r in self.robot.since(t_kill - 1.0) if r[0] <= link_down]
+        v = max((abs(r[1]) for r in recent), default=0.0)
+        w = max((abs(r[2]) for r in recent), default=0.0)
         rows = self.robot.since(t_kill)
         deadman = next((r[0] for r in rows if r[3]), None)
         zero = next((r[0] for r in rows if r[1] == 0.0 and r[2] == 0.0), None)
