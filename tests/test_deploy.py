@@ -689,7 +689,7 @@ def _container_ports() -> dict[str, int]:
 
 def test_k8s_files_hold_the_expected_kinds():
     kinds = sorted(d["kind"] for _, d in _k8s_docs())
-    assert kinds == ["Deployment", "HorizontalPodAutoscaler", "PodMonitor", "Service"]
+    assert kinds == ["ConfigMap", "Deployment", "HorizontalPodAutoscaler", "PodMonitor", "Service"]
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in K8S.glob("*.yaml")))
@@ -763,6 +763,31 @@ def test_headless_service():
     for p in ports.values():
         target = p.get("targetPort", p["port"])
         assert target in container or target in container.values(), p
+
+
+def test_client_config_is_what_the_fleet_tests_run():
+    """client-config.yaml: the target over the headless Service and hydra_client's default service
+    config (round_robin, health checks, retries), as tests/test_fleet.py runs them; the probes ask
+    for the health service name the clients watch."""
+    from hydra_client.client import DEFAULT_CHANNEL_OPTIONS
+    from hydra_client.service_config import HEALTH_SERVICE
+    from hydra_client.targets import grpc_target
+
+    data = _one("ConfigMap")["data"]
+    target = data["HYDRA_TARGET"]
+    assert grpc_target(target) == target
+    m = re.fullmatch(r"dns:///([a-z0-9-]+)\.([a-z0-9-]+)\.svc\.cluster\.local:(\d+)", target)
+    assert m, target
+    svc = _one("Service")
+    grpc_port = {p["name"]: p["port"] for p in svc["spec"]["ports"]}["grpc"]
+    assert (m.group(1), m.group(2), int(m.group(3))) == (
+        svc["metadata"]["name"], svc["metadata"].get("namespace", "default"), grpc_port)
+    config = json.loads(data["HYDRA_SERVICE_CONFIG"])
+    assert config == json.loads(dict(DEFAULT_CHANNEL_OPTIONS)["grpc.service_config"])
+    assert config["healthCheckConfig"]["serviceName"] == HEALTH_SERVICE
+    c = _container()
+    for probe in ("startupProbe", "readinessProbe"):
+        assert c[probe]["grpc"].get("service") == HEALTH_SERVICE, probe
 
 
 def test_hpa_scales_on_queue_depth():

@@ -32,6 +32,10 @@ spec:
         prometheus.io/path: /metrics
     spec:
       # preStop sleep (5 s) + --grace (20 s) to drain + 15 s for the worker's last plan and exit.
+      # Health-checking clients (client-config.yaml) leave at the drain's start (SIGTERM, after the
+      # sleep): the server reports NOT_SERVING first, then refuses new calls with UNAVAILABLE,
+      # which they retry on another pod; Drive sessions end after their current plan and reconnect
+      # elsewhere (benchmarks/results/failover.md).
       terminationGracePeriodSeconds: 40
       securityContext:
         runAsNonRoot: true
@@ -75,10 +79,12 @@ spec:
             limits:
               memory: 16Gi
               nvidia.com/gpu: 1
-          # Model load + warm-up plan before health says SERVING: up to 5 minutes.
+          # Model load + warm-up plan before health says SERVING: up to 5 minutes. The probes ask
+          # for the service name the clients' health checks watch (client-config.yaml).
           startupProbe:
             grpc:
               port: 50051
+              service: hydra.v1.HydraPlanner
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 60
@@ -86,6 +92,7 @@ spec:
           readinessProbe:
             grpc:
               port: 50051
+              service: hydra.v1.HydraPlanner
             periodSeconds: 5
             timeoutSeconds: 3
             failureThreshold: 2
@@ -98,8 +105,8 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 3
           lifecycle:
-            # Keep serving while endpoint removal propagates to clients and kube-proxy; SIGTERM
-            # (and the drain) follows.
+            # Keep serving while endpoint removal propagates to DNS and kube-proxy, so a client
+            # that resolves the name now does not get this pod; SIGTERM (and the drain) follows.
             preStop:
               exec:
                 command: ["sleep", "5"]
