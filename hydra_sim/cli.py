@@ -91,7 +91,8 @@ def _parser() -> argparse.ArgumentParser:
     pg.add_argument("--perturb-recovery", choices=("replan", "pursuit"),
                     help="after a burst: re-plan A* from the current pose (default) or pursue the old path")
     ev = sub.add_parser("eval", help="closed-loop evaluation against a hydra-server")
-    ev.add_argument("--server", help="HOST:PORT of a running hydra-server (not needed for expert/pursuit)")
+    ev.add_argument("--server", help="HOST:PORT of a running hydra-server, or any gRPC target (dns:///NAME:PORT, "
+                                     "ipv4:A:P,B:P: several servers, docs/client.md §6); not needed for expert/pursuit")
     ev.add_argument("--planner", default="dlp", choices=(*PLANNERS, "expert", "pursuit"),
                     help="expert = A* on the map (ceiling), pursuit = straight at the goal without a map (floor)")
     ev.add_argument("--scenario", default="obstructed", choices=FAMILIES + FOLLOW_FAMILIES)
