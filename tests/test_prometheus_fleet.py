@@ -31,7 +31,7 @@ import torch
 from hydra_client import ClientMetrics, HydraClient, HydraError, observation
 from hydra_server.model.config import get_preset
 from hydra_server.model.hydra import HydraModel
-from hydra_server.testing.server_thread import ServerThread
+from hydra_server.testing.fleet import Fleet as Servers
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 DASHBOARD = json.loads((DEPLOY / "grafana" / "dashboards" / "hydra-plan-time.json").read_text())
@@ -184,11 +184,10 @@ class Fleet:
         self.servers, self.metrics, self.prom = [], [], None
         self.load_end = 0.0  # unix time; set by run_load's caller
         try:
-            for _ in ROBOTS:
-                torch.manual_seed(0)
-                self.servers.append(ServerThread(HydraModel(get_preset("tiny")).eval(), metrics_port=0, **SERVER))
-                self.metrics.append(ClientMetrics(port=0))
-            self.server_targets = [f"127.0.0.1:{s.server.metrics_port}" for s in self.servers]
+            torch.manual_seed(0)
+            self.servers = Servers(HydraModel(get_preset("tiny")).eval(), n=len(ROBOTS), **SERVER)
+            self.metrics = [ClientMetrics(port=0) for _ in ROBOTS]
+            self.server_targets = [f"127.0.0.1:{s.metrics_port}" for s in self.servers]
             self.client_targets = [f"127.0.0.1:{m.port}" for m in self.metrics]
             config = prometheus_config(shortened_rules(workdir / "alerts.yml"), self.server_targets,
                                        self.client_targets)
@@ -220,8 +219,8 @@ class Fleet:
     def close(self) -> None:
         if self.prom is not None:
             self.prom.close()
-        for s in self.servers:
-            s.stop()
+        if self.servers:
+            self.servers.close()
         for m in self.metrics:
             m.close()
 
