@@ -20,6 +20,7 @@ from ..model.anchor import anchor_loss
 from ..model.flow import flow_matching_loss, flow_path
 from ..model.geometry import poses_to_deltas
 from ..model.tokenizer import patchify
+from .noise import SampleNoise
 
 if TYPE_CHECKING:
     from ..model.config import HydraConfig
@@ -30,6 +31,8 @@ __all__ = ["MASK_STATES", "curriculum_probabilities", "sample_mask_states", "com
 
 # Order of the mask states sampled per sample (which future conditions the decoder sees).
 MASK_STATES = ("joint", "fkd", "ikd", "unconditional")
+# Where compute_losses draws its randomness (None: torch's global generator).
+Noise = torch.Generator | SampleNoise | None
 
 
 def curriculum_probabilities(epoch: float, config: "HydraConfig") -> dict[str, float]:
@@ -47,28 +50,45 @@ def curriculum_probabilities(epoch: float, config: "HydraConfig") -> dict[str, f
             "unconditional": c.p_unconditional}
 
 
-def sample_mask_states(batch_size: int, probs: dict[str, float], generator: torch.Generator | None = None,
+def sample_mask_states(batch_size: int, probs: dict[str, float], generator: Noise = None,
                        device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per sample, which future conditions are given: (pose_given, action_given), each (B,) bool.
     joint: both; FKD: actions only (infer poses); IKD: poses only (infer actions); unconditional: none."""
     p = torch.tensor([probs[s] for s in MASK_STATES], dtype=torch.float32)
-    state = torch.multinomial(p, batch_size, replacement=True, generator=generator).to(device)
+    if isinstance(generator, SampleNoise):
+        state = generator.multinomial(p, batch_size).to(device)
+    else:
+        state = torch.multinomial(p, batch_size, replacement=True, generator=generator).to(device)
     pose_given = (state == 0) | (state == 2)
     action_given = (state == 0) | (state == 1)
     return pose_given, action_given
 
 
-def _rand(shape, generator, device) -> torch.Tensor:
+def _rand(shape, generator: Noise, device) -> torch.Tensor:
+    if isinstance(generator, SampleNoise):
+        return generator.rand(shape).to(device)
     return torch.rand(shape, generator=generator).to(device)
 
 
-def _randn(shape, generator, device) -> torch.Tensor:
+def _randn(shape, generator: Noise, device) -> torch.Tensor:
+    if isinstance(generator, SampleNoise):
+        return generator.randn(shape).to(device)
     return torch.randn(shape, generator=generator).to(device)
 
 
+def _target_horizon(low: int, high: int, generator: Noise) -> int:
+    """h in [low, high]: one per batch (per micro-batch, the same on every process, with SampleNoise)."""
+    if isinstance(generator, SampleNoise):
+        return generator.randint(low, high + 1)
+    return int(torch.randint(low, high + 1, (1,), generator=generator))
+
+
 def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: float = 1.0,
-                   generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                   generator: Noise = None) -> dict[str, torch.Tensor]:
     """All training losses for one batch; ``loss`` is the total to back-propagate.
+
+    ``generator``: a torch.Generator (or None, the global one), or the trainer's
+    :class:`~.noise.SampleNoise`, whose draws depend on each sample's place in the data order only.
 
     loss = L_flow(image) + L_flow(pose) + L_flow(action) + sum of VQ commitments
            + det_loss_weight * (MSE_pose + MSE_action + MSE_image)
@@ -90,8 +110,7 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
     if "target_horizon" in batch:
         h = int(batch["target_horizon"])
     else:
-        lo = min(c.min_target_horizon, available)
-        h = int(torch.randint(lo, available + 1, (1,), generator=generator))
+        h = _target_horizon(min(c.min_target_horizon, available), available, generator)
     if not 1 <= h <= available:
         raise ValueError(f"target_horizon={h} is invalid: expected 1..{available}")
 
@@ -184,7 +203,7 @@ def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
 
 
 def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
-                   epoch: float = 1.0, generator: torch.Generator | None = None,
+                   epoch: float = 1.0, generator: Noise = None,
                    autocast=contextlib.nullcontext) -> dict[str, float]:
     """One update: losses (under ``autocast()``, e.g. bf16 where the device runs it natively; the
     weights, gradients and AdamW state stay fp32), backward, gradient clipping (1.0), AdamW step.
