@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import ema_sync
+
 __all__ = ["GroundTruthEmbedding", "anchor_loss"]
 
 
@@ -46,12 +48,18 @@ class GroundTruthEmbedding(nn.Module):
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         """(..., patch_dim) -> (..., D) unit vectors; in training, the mean is updated first."""
         flat = patches.detach().float().reshape(-1, patches.shape[-1])  # (N, patch_dim)
-        if self.training and flat.shape[0]:
-            with torch.no_grad():
-                if float(self.mean_ready) == 0.0:
-                    self.patch_mean.copy_(flat.mean(0))
-                    self.mean_ready.fill_(1.0)
-                else:
-                    self.patch_mean.mul_(self.decay).add_(flat.mean(0), alpha=1 - self.decay)
+        if self.training:
+            self._update_mean(flat)
         y = (flat - self.patch_mean) @ self.projection.t()  # (N, D)
         return F.normalize(y, dim=-1).reshape(*patches.shape[:-1], -1)
+
+    @torch.no_grad()
+    def _update_mean(self, flat: torch.Tensor) -> None:
+        batch_mean = ema_sync.batch_mean(flat)  # (over every process's patches)
+        if batch_mean is None:
+            return
+        if float(self.mean_ready) == 0.0:
+            self.patch_mean.copy_(batch_mean)
+            self.mean_ready.fill_(1.0)
+        else:
+            self.patch_mean.mul_(self.decay).add_(batch_mean, alpha=1 - self.decay)

@@ -6,7 +6,8 @@ Manifold Rejection scores (C_vq). Codes are EMA means of the intents (or, ``fit_
 ground-truth future embeddings) assigned to them, with dead-code restarts; ``centre=True``
 matches intents after subtracting their running mean, so a shared offset cannot collapse the
 codebook onto one direction; ``learn_temperature`` calibrates the logits so C_ent reads a fitted
-categorical. Why each of these exists: docs/model.md §3.
+categorical. Why each of these exists: docs/model.md §3. In a data-parallel run the EMA statistics
+are summed over the processes (``ema_sync``), so every process keeps the same codebook.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from . import ema_sync
 
 __all__ = ["FIT_ON", "VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error", "spherical_kmeans"]
 
@@ -166,9 +169,9 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def _update_mean(self, flat: torch.Tensor) -> None:
-        if flat.shape[0] == 0:
+        batch_mean = ema_sync.batch_mean(flat)  # (over every process's intents)
+        if batch_mean is None:
             return
-        batch_mean = flat.float().mean(0)
         if float(self.centre_ready) == 0.0:
             self.intent_mean.copy_(batch_mean)
             self.centre_ready.fill_(1.0)
@@ -181,6 +184,8 @@ class VectorQuantizer(nn.Module):
         onehot = F.one_hot(codes, self.num_codes).to(flat.dtype)  # (N, V)
         counts = onehot.sum(0)  # (V,)
         sums = onehot.t() @ flat  # (V, D)
+        if ema_sync.active():
+            ema_sync.sum_over_ranks(counts, sums)
         self.usage.mul_(self.decay).add_(counts, alpha=1 - self.decay)
         self.embedding_sum.mul_(self.decay).add_(sums, alpha=1 - self.decay)
         n = self.usage.sum()
@@ -194,10 +199,11 @@ class VectorQuantizer(nn.Module):
     def _restart_dead(self, flat: torch.Tensor) -> None:
         dead = self.usage < self.dead_threshold
         n_dead = int(dead.sum())
-        if n_dead == 0 or flat.shape[0] == 0:
+        if n_dead == 0:
             return
-        pick = torch.randint(0, flat.shape[0], (n_dead,), device=flat.device)
-        fresh = flat[pick]
+        fresh = ema_sync.pick_rows(flat, n_dead)  # (torch's global generator)
+        if fresh is None:
+            return
         self.embedding[dead] = fresh
         # Restarted codes start with one sample's worth of usage so they are not immediately
         # restarted again, and will be released if nothing picks them.
