@@ -99,7 +99,7 @@ def test_resume_continues_exactly(first_run, data_dir, tmp_path):
 
     opt = build_optimizer(model)
     ometa, extra = load_optimizer_state(opt, model, optimizer_path(resumed.checkpoint))
-    assert ometa["steps"] == str(STEPS + 20) and "rng.loss_generator" in extra
+    assert ometa["steps"] == str(STEPS + 20) and "rng.torch" in extra  # (the loss noise needs no state)
     steps = {float(s["step"]) for s in opt.state_dict()["state"].values()}
     assert steps == {float(STEPS + 20)}
 

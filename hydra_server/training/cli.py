@@ -8,7 +8,9 @@
 ``--steps`` and ``--minutes`` the first limit reached ends the run. ``--vae`` takes the VAE from an
 existing hydra-nav checkpoint (or a local diffusers AutoencoderKL folder) instead of fitting one.
 Ctrl-C, SIGINT and SIGTERM save a checkpoint and exit with status 130. Any error is one line on stderr and exit
-status 2. docs/training.md describes what is trained and recorded.
+status 2. ``torchrun --nproc-per-node N --no-python hydra-train ...`` trains on N processes (one per GPU);
+``--resume auto`` resumes --out when it exists, so torchrun's restarts carry on. docs/training.md
+describes what is trained and recorded.
 """
 
 from __future__ import annotations
@@ -45,7 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.safetensors", help="checkpoint to write")
     p.add_argument("--minutes", type=positive_float, help="wall-time budget of this run (VAE fit included)")
     p.add_argument("--steps", type=non_negative_int, help="optimizer steps of this run")
-    p.add_argument("--resume", metavar="FILE", help="continue from this checkpoint (and FILE.optim.safetensors)")
+    p.add_argument("--resume", metavar="FILE|auto",
+                   help="continue from this checkpoint (and FILE.optim.safetensors); auto: from --out when it exists, "
+                        "to the step its run aimed for, else start as without --resume (for torchrun's restarts)")
     p.add_argument("--init", metavar="FILE|demo",
                    help="start from this checkpoint's weights (model and VAE), with a fresh optimizer and step count "
                         "(fine-tuning, or a new schedule warm-started from the shipped demo)")
@@ -92,13 +96,22 @@ def _one_line(error: BaseException) -> str:
 def _stop_on_signals() -> dict:
     """SIGTERM (a session or a scheduler ending the run) and SIGINT stop training the way Ctrl-C
     does: a checkpoint at the current step, then status 130. SIGINT is re-armed because a
-    background job starts with it ignored, and Python then never raises KeyboardInterrupt."""
+    background job starts with it ignored, and Python then never raises KeyboardInterrupt.
+    Under torchrun (several processes) a signal only asks to stop: the processes stop together at
+    the next step and rank 0 saves (raising inside a collective would leave the others waiting
+    in it); torchrun's own SIGKILL, after its shutdown timeout, is the hard stop."""
+    from .distributed import from_env, request_stop
+
     def stop(signum, frame):
         raise KeyboardInterrupt
 
+    def ask(signum, frame):
+        request_stop()
+
+    several = from_env().distributed
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, ask if several else stop)
+    signal.signal(signal.SIGINT, ask if several else signal.default_int_handler)
     return previous
 
 
@@ -108,11 +121,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     prog = parser.prog
     if args.minutes is None and args.steps is None:
         parser.error("give --minutes or --steps")
-    if args.resume is not None and args.vae is not None:
+    # --resume auto starts as without --resume when --out does not exist yet: --init, --vae and --set apply then.
+    resume = None if args.resume == "auto" else args.resume
+    if resume is not None and args.vae is not None:
         parser.error("--vae cannot be combined with --resume (a resumed run keeps its checkpoint's VAE)")
-    if args.init is not None and (args.resume is not None or args.vae is not None):
+    if args.init is not None and (resume is not None or args.vae is not None):
         parser.error("--init cannot be combined with --resume or --vae (it starts from the checkpoint's weights and VAE)")
-    if args.overrides is not None and (args.resume is not None or args.init is not None):
+    if args.overrides is not None and (resume is not None or args.init is not None):
         parser.error("--set cannot be combined with --resume or --init (a resumed or warm-started run keeps its "
                      "checkpoint's config)")
     if args.recentre_image_codes and args.init is None:
@@ -120,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.lr_schedule == "cosine" and args.steps is None:
         parser.error("--lr-schedule cosine needs --steps")
     # A preset name, or with --set the preset's HydraConfig with the overrides (train takes either).
-    preset = args.preset if args.preset is not None else (None if args.resume or args.init else "small")
+    preset = args.preset if args.preset is not None else (None if resume or args.init else "small")
     if args.overrides is not None:
         try:  # parse_overrides' errors name the item, HydraConfig's the field
             preset = get_preset(preset).replace(**parse_overrides(args.overrides))
@@ -149,6 +164,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = train(config, progress=not args.no_progress)
     except (ValueError, OSError) as e:  # TrainError, GNMError, CheckpointError are ValueErrors
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        from .distributed import from_env
+
+        w = from_env()
+        if not w.distributed:
+            raise
+        # (a collective fails as a RuntimeError when another process of the run has died)
+        print(f"{prog}: error: rank {w.rank}: {_one_line(e)}; if another process of the run failed first, its "
+              "error is above", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

@@ -16,9 +16,11 @@ from typing import Any
 from ..model.config import HydraConfig, get_preset
 from ..model.precision import PRECISIONS
 
-__all__ = ["SCHEDULES", "TrainConfig", "TrainError"]
+__all__ = ["AUTO_RESUME", "SCHEDULES", "TrainConfig", "TrainError"]
 
 SCHEDULES = ("constant", "cosine")
+# resume=AUTO_RESUME: resume from out when it exists, else start (a file named "auto": ./auto).
+AUTO_RESUME = "auto"
 
 
 class TrainError(ValueError):
@@ -45,7 +47,9 @@ class TrainConfig:
     # optimizer steps (a resumed run continues the count); minutes include the VAE fit and caching.
     steps: int | None = None
     minutes: float | None = None
-    # Continue this checkpoint's run: weights, optimizer file, data position and generator states.
+    # Continue this checkpoint's run: weights, optimizer file, data position and generator state.
+    # AUTO_RESUME: continue out when it exists (to the step its run aimed for: an elastic restart
+    # carries on the interrupted attempt), else start as without resume (init and vae apply).
     resume: str | os.PathLike[str] | None = None
     # Start a new run from this checkpoint's weights (model and VAE): fresh optimizer and step count.
     init: str | os.PathLike[str] | None = None
@@ -98,7 +102,7 @@ class TrainConfig:
         if self.out.suffix != ".safetensors":
             raise TrainError(f"out {str(self.out)!r}: expected a .safetensors file name")
         for name in ("resume", "init"):
-            if getattr(self, name) is not None:
+            if getattr(self, name) is not None and not (name == "resume" and self.resume == AUTO_RESUME):
                 object.__setattr__(self, name, Path(getattr(self, name)))
         if isinstance(self.model_config, str):
             try:
@@ -131,9 +135,11 @@ class TrainConfig:
         if self.recentre_image_codes and self.init is None:
             raise TrainError("--recentre-image-codes needs --init: it refits a warm-started model's image codebook "
                              "(a fresh model's config centres already, a resumed run keeps its codebook)")
-        if self.init is not None and self.resume is not None:
+        # (with resume=auto, init and vae are how a run that has not started yet starts)
+        resume = None if self.resume == AUTO_RESUME else self.resume
+        if self.init is not None and resume is not None:
             raise TrainError("--init cannot be combined with --resume: resume continues a run, init starts one")
-        if self.resume is not None and self.vae is not None:
+        if resume is not None and self.vae is not None:
             raise TrainError("--vae cannot be combined with --resume: a resumed run keeps its checkpoint's VAE")
         if self.init is not None and self.vae is not None:
             raise TrainError("--vae cannot be combined with --init: the run starts from the checkpoint's VAE")

@@ -489,6 +489,18 @@ def load_frames(paths: Sequence[Path], size: int, workers: int = 2) -> np.ndarra
     return out
 
 
+def _encode_frames(vae: VAEAdapter, paths: Sequence[Path], batch_size: int, workers: int,
+                   sink: Callable[[int, torch.Tensor], None], progress: Callable[[int, int], None] | None) -> None:
+    """VAE latents of the frames ``paths``, ``batch_size`` at a time: ``sink(first, z)`` with z
+    (n, C, h, w) the latents of paths[first:first + n]."""
+    vae_device = next(vae.parameters()).device
+    for start in range(0, len(paths), batch_size):
+        chunk = paths[start:start + batch_size]
+        sink(start, vae.encode(_to_float_images(load_frames(chunk, vae.image_size, workers)).to(vae_device)))
+        if progress is not None:
+            progress(start + len(chunk), len(paths))
+
+
 def _to_float_images(frames: np.ndarray) -> torch.Tensor:
     """uint8 (..., S, S, 3) -> float32 (..., 3, S, S) in [0, 1]."""
     t = torch.from_numpy(frames)
@@ -515,7 +527,10 @@ class LatentCache:
               store: str | os.PathLike[str] | None = None) -> LatentCache:
         """Encode every frame once with the frozen VAE (posterior mean x scaling factor).
         ``store``: a directory of latents on disk (:mod:`.latent_store`): trajectories found there
-        are read instead of encoded, and the ones encoded are added."""
+        are read instead of encoded, and the ones encoded are added. In a process group of several
+        processes each encodes a share and every one gets all latents (:mod:`.latent_share`)."""
+        from .distributed import world
+        from .latent_share import share_latents
         from .latent_store import LatentStore
 
         trajectories = list(trajectories)
@@ -532,6 +547,13 @@ class LatentCache:
             unique.append(t)
         C, h, w = vae.latent_shape
         latents = torch.empty((total, C, h, w), dtype=dtype, device=device)
+
+        def encode(some: Sequence[Trajectory], sink: Callable[[int, torch.Tensor], None]) -> None:
+            _encode_frames(vae, [p for t in some for p in t.images], batch_size, workers, sink, progress)
+
+        if world().distributed:
+            share_latents(unique, latents, offsets, disk, encode)
+            return cls(latents, offsets, lengths)
         missing: list[Trajectory] = []
         for t in unique:
             stored = disk.get(t.key, t.images) if disk is not None else None
@@ -540,20 +562,15 @@ class LatentCache:
             else:
                 latents[offsets[t.key]:offsets[t.key] + len(t)] = stored.to(device=device, dtype=dtype)
         # Encode what the store lacks, in batches that span trajectories (64 frames per pass).
-        paths = [p for t in missing for p in t.images]
-        encoded = torch.empty((len(paths), C, h, w), dtype=torch.float32) if disk is not None else None
-        where = [offsets[t.key] + i for t in missing for i in range(len(t))]  # row of each path in latents
-        vae_device = next(vae.parameters()).device
-        for start in range(0, len(paths), batch_size):
-            chunk = paths[start:start + batch_size]
-            images = _to_float_images(load_frames(chunk, vae.image_size, workers)).to(vae_device)
-            z = vae.encode(images)  # (n, C, h, w)
-            rows = torch.as_tensor(where[start:start + len(chunk)], device=device)
-            latents[rows] = z.to(device=device, dtype=dtype)
+        where = [offsets[t.key] + i for t in missing for i in range(len(t))]  # row of each frame in latents
+        encoded = torch.empty((len(where), C, h, w), dtype=torch.float32) if disk is not None else None
+
+        def keep(start: int, z: torch.Tensor) -> None:
+            latents[torch.as_tensor(where[start:start + len(z)], device=device)] = z.to(device=device, dtype=dtype)
             if encoded is not None:
-                encoded[start:start + len(chunk)] = z.float().cpu()
-            if progress is not None:
-                progress(start + len(chunk), len(paths))
+                encoded[start:start + len(z)] = z.float().cpu()
+
+        encode(missing, keep)
         if disk is not None:
             start = 0
             for t in missing:

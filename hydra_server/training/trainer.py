@@ -1,12 +1,12 @@
 """Train Hydra on GNM-format data: :func:`train` runs one :class:`~.config.TrainConfig` through
 its stages (data, VAE, latent cache, model, optimizer and resume, the loop, checkpoints) and
-writes a checkpoint with its provenance, from which a later run resumes exactly.
-docs/training.md describes the stages, the checkpoint metadata and the resume contract.
+writes a checkpoint with its provenance, from which a later run resumes exactly. Under torchrun
+each process trains its share of every step (.step) and rank 0 writes. docs/training.md describes
+the stages, the checkpoint metadata, the resume contract and the several-process run.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
@@ -36,7 +36,9 @@ from ..model.loading import resolve_device
 from ..model.precision import autocast_context, resolve_precision
 from ..model.vae import VAEAdapter
 from ..model.vq import VectorQuantizer
-from .config import TrainConfig, TrainError
+from . import distributed
+from .config import AUTO_RESUME, TrainConfig, TrainError
+from .distributed import World
 from .gnm import (
     GNMDataset,
     LatentCache,
@@ -45,7 +47,7 @@ from .gnm import (
     load_trajectories,
     split_trajectories,
 )
-from .objective import build_optimizer, compute_losses, optimizer_step
+from .objective import build_optimizer, compute_losses
 from .optimizer_state import load_optimizer_state, optimizer_path, save_optimizer_state
 from .provenance import (
     DATA_ROOT,
@@ -56,6 +58,7 @@ from .provenance import (
     in_root,
     portable_command,
 )
+from .step import Share, Stepper, wrap
 from .vae_fit import VAEFitReport, fit_vae
 
 __all__ = [
@@ -276,25 +279,6 @@ def fit_target_statistics(model: HydraModel, dataset: GNMDataset, max_windows: i
     model.action_target.fit(k["fut_actions"].reshape(-1, 2))  # (n*H, 2)
 
 
-def _accumulated_step(model: HydraModel, optimizer: torch.optim.Optimizer, dataset: GNMDataset, sampler: _Sampler,
-                      samples_seen: int, B: int, accum: int, epoch: float, generator: torch.Generator,
-                      device: torch.device, autocast=contextlib.nullcontext) -> dict[str, float]:
-    """optimizer_step over ``accum`` micro-batches (the paper's 8 x 32): mean of the gradients."""
-    model.train()
-    optimizer.zero_grad(set_to_none=True)
-    sums: dict[str, float] = {}
-    for i in range(accum):
-        batch = dataset.batch(sampler.indices(samples_seen + i * B, B), device=device)
-        with autocast():
-            losses = compute_losses(model, batch, epoch=epoch, generator=generator)
-        (losses["loss"] / accum).backward()
-        for k, v in losses.items():
-            sums[k] = sums.get(k, 0.0) + float(v.detach()) / accum
-    torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], model.config.grad_clip)
-    optimizer.step()
-    return sums
-
-
 def _default_log(progress: bool) -> Callable[[str], None]:
     def emit(message: str) -> None:
         if progress:
@@ -317,6 +301,7 @@ class _Origin:
     config: HydraConfig  # the given one, or the checkpoint's
     model: HydraModel | None = None
     resumed: dict[str, str] = field(default_factory=dict)  # the resumed checkpoint's metadata
+    auto: bool = False  # resumed by --resume auto: continue to the step the parent aimed for
     init: dict[str, str] = field(default_factory=dict)  # the init checkpoint's metadata
     # The resumed or init checkpoint as {"name", "digest"}, taken before this run can overwrite it.
     ref: dict[str, str] = field(default_factory=dict)
@@ -349,6 +334,7 @@ class _Schedule:
     base_lr: float
     total_steps: int | None  # None: bounded by minutes only
     accum: int  # micro-batches per optimizer step
+    share: Share  # this process's share of each step's samples
     precision: str  # resolved: fp32 or bf16
     autocast: Any  # a context manager factory for the model calls
     schedule_epochs: float
@@ -364,7 +350,8 @@ class _Run:
     cfg: TrainConfig
     config: HydraConfig  # the model's config, with its VAE's
     device: torch.device
-    batch_size: int
+    batch_size: int  # per process and micro-batch
+    world: World
     t_start: float
     data: _Data
     origin: _Origin
@@ -373,7 +360,7 @@ class _Run:
     target_stats: dict[str, Any]
     recentred: dict[str, float] | None
     optimizer: torch.optim.Optimizer
-    loss_gen: torch.Generator
+    stepper: Stepper
     start_step: int
     samples_seen: int
     optimizer_restored: bool
@@ -442,6 +429,29 @@ def _check_resumed_data(origin: _Origin, data: _Data, emit: Callable[[str], None
              f"with other batches than an uninterrupted run would draw")
 
 
+def _check_resumed_batch(origin: _Origin, share: Share, emit: Callable[[str], None]) -> None:
+    """Warn when the global batch differs from the resumed checkpoint's. A resume with the same
+    global batch continues the curve at any world size; another one is allowed (a single process
+    could always resume with another --batch-size, and a larger batch on more GPUs is a choice),
+    continuing the data order but not the uninterrupted run's curve."""
+    meta = origin.resumed
+    try:
+        if meta.get("global_batch"):
+            parent = int(meta["global_batch"])
+        else:  # written by one process: its batch x accumulation
+            opt = json.loads(meta.get("optimizer") or "{}")
+            parent = int(opt["batch_size"]) * int(opt.get("grad_accum_steps", 1))
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        return
+    G = share.global_batch
+    if parent == G:
+        return
+    per = share.world.size * share.accum
+    hint = f"; --batch-size {parent // per} keeps it" if parent % per == 0 else ""
+    emit(f"warning: global batch {G}, the resumed checkpoint's was {parent}: the run continues the data order at "
+         f"sample {meta.get('samples_seen', '0')}, but not the curve of an uninterrupted run{hint}")
+
+
 def _load_vae(cfg: TrainConfig, config: HydraConfig, origin: _Origin, data: _Data, dev: torch.device,
               emit: Callable[[str], None], progress: bool) -> _VAE:
     """The frozen VAE: the starting checkpoint's, the given one, or one fitted on the training frames."""
@@ -471,6 +481,10 @@ def _load_vae(cfg: TrainConfig, config: HydraConfig, origin: _Origin, data: _Dat
     emit(f"vae: fitting a {config.vae.block_out_channels} AutoencoderKL on the training frames "
          f"({vae_steps if vae_steps is not None else 'no step limit'} steps"
          f"{f', at most {vae_minutes:.1f} min' if vae_minutes else ''})")
+    W = distributed.world().size
+    if cfg.vae_batch_size % W:
+        raise TrainError(f"vae_batch_size={cfg.vae_batch_size} is invalid: expected a multiple of the {W} processes "
+                         "(each fits the VAE on an equal share of every batch)")
     train_frames = _vae_frames(data.train_trajs, config.image_size, VAE_MAX_FRAMES)
     val_frames = _vae_frames(data.val_trajs, config.image_size, VAE_VAL_FRAMES) if data.val_trajs else None
     try:  # auto: bf16 where the device runs it natively (a VAE step is convolutions, where it pays)
@@ -521,14 +535,14 @@ def _prepare_model(cfg: TrainConfig, config: HydraConfig, origin: _Origin, vae: 
 
 
 def _restore_optimizer(cfg: TrainConfig, origin: _Origin, model: HydraModel, dev: torch.device,
-                       emit: Callable[[str], None]) -> tuple[torch.optim.Optimizer, torch.Generator, bool]:
-    """AdamW over ``model`` and the loss generator: with resume, restored from the optimizer file
-    beside the checkpoint (with the RNG states) when it is from the same step. Returns
-    (optimizer, loss generator, whether the state was restored)."""
+                       emit: Callable[[str], None]) -> tuple[torch.optim.Optimizer, bool]:
+    """AdamW over ``model``: with resume, restored from the optimizer file beside the checkpoint
+    (with torch's RNG state, which the VQ's dead-code restarts draw from) when it is from the same
+    step. The loss's noise needs no state (.noise); an ``rng.loss_generator`` in files written
+    before is ignored. Returns (optimizer, whether the state was restored)."""
     optimizer = build_optimizer(model)
-    loss_gen = torch.Generator().manual_seed(cfg.seed)
     if cfg.resume is None:
-        return optimizer, loss_gen, False
+        return optimizer, False
     restored = False
     opath = optimizer_path(cfg.resume)
     if opath.exists():
@@ -539,8 +553,6 @@ def _restore_optimizer(cfg: TrainConfig, origin: _Origin, model: HydraModel, dev
             optimizer = build_optimizer(model)
         else:
             restored = True
-            if "rng.loss_generator" in extra:
-                loss_gen.set_state(extra["rng.loss_generator"])
             if "rng.torch" in extra:
                 torch.set_rng_state(extra["rng.torch"])
             if "rng.cuda" in extra and dev.type == "cuda":
@@ -550,15 +562,22 @@ def _restore_optimizer(cfg: TrainConfig, origin: _Origin, model: HydraModel, dev
     if not restored:
         start_step = int(origin.resumed.get("steps", "0") or 0)
         torch.manual_seed(cfg.seed + start_step)
-        loss_gen.manual_seed(cfg.seed + start_step)
-    return optimizer, loss_gen, restored
+    return optimizer, restored
 
 
 def _plan_schedule(cfg: TrainConfig, config: HydraConfig, origin: _Origin, start_step: int, batch_size: int,
-                   train_windows: int, dev: torch.device, emit: Callable[[str], None]) -> _Schedule:
-    """The run's length, learning rate, precision and curriculum layout (resumed: the parent's)."""
+                   world: World, train_windows: int, dev: torch.device, emit: Callable[[str], None]) -> _Schedule:
+    """The run's length, learning rate, precision, this process's share of the steps and the
+    curriculum layout (resumed: the parent's)."""
     total_steps = start_step + cfg.steps if cfg.steps is not None else None
+    if origin.auto and origin.resumed.get("target_steps"):  # the interrupted attempt's end
+        total_steps = int(origin.resumed["target_steps"])
     accum = max(1, config.grad_accum_steps)
+    share = Share(batch_size, world, accum)
+    G, W = share.global_batch, share.world.size
+    emit(f"global batch {G} = {share.batch_size} per rank x {W} ranks x {accum} accumulation")
+    if cfg.resume is not None:
+        _check_resumed_batch(origin, share, emit)
     try:
         # auto trains the model in fp32 on a CPU: bf16 autocast ran a small-p4 step at 0.87x on an
         # AMX Xeon (the casts outweigh the faster matmuls at these widths); CUDA takes bf16 where it has it.
@@ -570,39 +589,34 @@ def _plan_schedule(cfg: TrainConfig, config: HydraConfig, origin: _Origin, start
         if cfg.resume is not None and origin.resumed.get("schedule_epochs"):
             schedule_epochs = float(origin.resumed["schedule_epochs"])
         elif total_steps:  # (a 0-step run, e.g. a VAE fit only, keeps the config's layout)
-            schedule_epochs = total_steps * batch_size * accum / train_windows
+            schedule_epochs = total_steps * G / train_windows
         else:
             schedule_epochs = float(config.epochs)
     curriculum_scale = config.epochs / schedule_epochs
     emit(f"precision {precision}; curriculum laid out over {schedule_epochs:.3g} epochs (warm-up done at epoch "
          f"{config.curriculum_warmup_epochs / curriculum_scale:.3g})")
     return _Schedule(base_lr=cfg.lr if cfg.lr is not None else config.learning_rate, total_steps=total_steps,
-                     accum=accum, precision=precision, autocast=autocast_context(precision, dev),
+                     accum=accum, share=share, precision=precision, autocast=autocast_context(precision, dev),
                      schedule_epochs=schedule_epochs, curriculum_scale=curriculum_scale)
 
 
 def _validate_now(run: _Run, windows: torch.Tensor) -> None:
-    if len(windows):
-        run.val_losses = _validate(run.model, run.data.val_set, windows, run.batch_size, run.device)
+    """Rank 0 validates, in batches of the micro-batch over all processes (B x W): the windows and
+    draws of one process at batch B x W, so the curve continues when a resume changes W."""
+    if len(windows) and run.world.is_main:
+        run.val_losses = _validate(run.model, run.data.val_set, windows, run.schedule.share.micro_batch, run.device)
         run.val_history.append({"step": run.step, "losses": run.val_losses})
 
 
-def _train_step(run: _Run, sampler: _Sampler) -> None:
-    """One optimizer step (``accum`` micro-batches) at the run's position in the data order."""
-    train_set, B, plan = run.data.train_set, run.batch_size, run.schedule
-    epoch = 1.0 + run.samples_seen / len(train_set) * plan.curriculum_scale  # the curriculum's epoch
+def _train_step(run: _Run) -> None:
+    """One optimizer step (``accum`` micro-batches on every process) at the run's position in the data order."""
+    plan = run.schedule
+    epoch = 1.0 + run.samples_seen / len(run.data.train_set) * plan.curriculum_scale  # the curriculum's epoch
     for group in run.optimizer.param_groups:
         group["lr"] = plan.base_lr * lr_factor(run.step, warmup_steps=run.cfg.warmup_steps, schedule=run.cfg.schedule,
                                                total_steps=plan.total_steps)
-    if plan.accum == 1:
-        batch = train_set.batch(sampler.indices(run.samples_seen, B), device=run.device)
-        losses = optimizer_step(run.model, run.optimizer, batch, epoch=epoch, generator=run.loss_gen,
-                                autocast=plan.autocast)
-        run.samples_seen += B
-    else:
-        losses = _accumulated_step(run.model, run.optimizer, train_set, sampler, run.samples_seen, B, plan.accum,
-                                   epoch, run.loss_gen, run.device, plan.autocast)
-        run.samples_seen += B * plan.accum
+    losses = run.stepper.step(run.step, run.samples_seen, epoch)
+    run.samples_seen += plan.share.global_batch
     run.step += 1
     if not math.isfinite(losses["loss"]):
         raise TrainError(f"step {run.step}: the training loss is {losses['loss']} (diverged); lower the "
@@ -614,31 +628,47 @@ def _train_step(run: _Run, sampler: _Sampler) -> None:
     run.train_history.append({"step": run.step, "loss": losses["loss"]})
 
 
+def _go_on(run: _Run, deadline: float) -> tuple[bool, bool]:
+    """(another step?, stopped by a signal?), decided together by every process: one reaching
+    the deadline, or asked by a signal to stop, stops them all at the same step."""
+    total = run.schedule.total_steps
+    if total is not None and run.step >= total:
+        return False, False
+    late, stop = time.monotonic() >= deadline, distributed.stop_requested()
+    if run.world.distributed:
+        late, stop = distributed.any_rank(late, stop)
+    return not (late or stop), stop
+
+
 def _loop(run: _Run, emit: Callable[[str], None], progress: bool) -> tuple[bool, float]:
-    """Train until the step count or the deadline (or Ctrl-C), validating every ``val_every``
-    steps and checkpointing every ``checkpoint_minutes``. Returns (interrupted, loop seconds)."""
-    cfg, B = run.cfg, run.batch_size
+    """Train until the step count or the deadline (or Ctrl-C, or a signal to several processes),
+    validating every ``val_every`` steps and checkpointing every ``checkpoint_minutes``.
+    Returns (interrupted, loop seconds)."""
+    cfg = run.cfg
     deadline = run.t_start + 60.0 * cfg.minutes if cfg.minutes is not None else math.inf
-    sampler = _Sampler(len(run.data.train_set), cfg.seed)
-    val_set = run.data.val_set
-    val_windows = (torch.linspace(0, len(val_set) - 1, min(len(val_set), VAL_BATCHES * B)).round().long()
+    val_set, micro = run.data.val_set, run.schedule.share.micro_batch
+    val_windows = (torch.linspace(0, len(val_set) - 1, min(len(val_set), VAL_BATCHES * micro)).round().long()
                    if len(val_set) else torch.zeros(0, dtype=torch.long))
     _validate_now(run, val_windows)
     if run.val_losses is not None:
         emit(f"step {run.step}: val loss {run.val_losses['loss']:.4f}")
     bar = None
-    if progress:
+    if progress and run.world.is_main:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=0, desc="hydra-train", unit="step", dynamic_ncols=True)
+        total = run.schedule.total_steps
+        bar = tqdm(total=None if total is None else total - run.step, initial=0, desc="hydra-train", unit="step",
+                   dynamic_ncols=True)
     last_ckpt = time.monotonic()
     interrupted = False
     t_loop = time.monotonic()
     start_samples = run.samples_seen
     try:
-        total = run.schedule.total_steps
-        while (total is None or run.step < total) and time.monotonic() < deadline:
-            _train_step(run, sampler)
+        while True:
+            more, interrupted = _go_on(run, deadline)
+            if not more:
+                break
+            _train_step(run)
             if run.step % cfg.val_every == 0:
                 _validate_now(run, val_windows)
                 if run.val_losses is not None:  # a line per validation: the run's log (bars are off in the background)
@@ -656,11 +686,14 @@ def _loop(run: _Run, emit: Callable[[str], None], progress: bool) -> tuple[bool,
                 _save(run)
                 last_ckpt = time.monotonic()
     except KeyboardInterrupt:
+        if run.world.distributed:  # (the signal handler of several processes never raises it)
+            raise
         interrupted = True
-        emit(f"interrupted at step {run.step}: saving {cfg.out}")
     finally:
         if bar is not None:
             bar.close()
+    if interrupted:
+        emit(f"interrupted at step {run.step}: saving {cfg.out}")
     loop_s = time.monotonic() - t_loop
     if not run.val_history or run.val_history[-1]["step"] != run.step:
         _validate_now(run, val_windows)
@@ -674,6 +707,8 @@ def _run_metadata(run: _Run, interrupted: bool) -> dict[str, str]:
     run_wall = time.monotonic() - run.t_start
     this = _reproduce_command(cfg, run.config, run.step - run.start_step, run.batch_size, run.device, run.vae.report,
                               plan.precision, plan.schedule_epochs)
+    if run.world.distributed:  # W processes on one node draw what W over several nodes do
+        this = f"torchrun --nproc-per-node {run.world.size} --no-python {this}"
     parent = origin.resumed.get("reproduce") if cfg.resume is not None else origin.init.get("reproduce")
     parent = portable_command(parent) if parent else parent
     prev_wall = float(origin.resumed.get("wall_time_s", "0") or 0) if cfg.resume is not None else 0.0
@@ -696,7 +731,10 @@ def _run_metadata(run: _Run, interrupted: bool) -> dict[str, str]:
                                  "total_steps": plan.total_steps, "batch_size": run.batch_size,
                                  "grad_accum_steps": plan.accum, "grad_clip": run.config.grad_clip}, sort_keys=True),
         "device": run.device.type, "torch": torch.__version__,
+        "world_size": str(run.world.size), "global_batch": str(plan.share.global_batch),
     }
+    if plan.total_steps is not None:  # what --resume auto continues to
+        meta["target_steps"] = str(plan.total_steps)
     if cfg.resume is not None:
         meta["resumed_from"] = json.dumps(origin.ref, sort_keys=True)
     if cfg.init is not None:
@@ -709,9 +747,11 @@ def _run_metadata(run: _Run, interrupted: bool) -> dict[str, str]:
 
 
 def _save(run: _Run, interrupted: bool = False) -> None:
-    """The optimizer file (with the RNG states), then the checkpoint (both atomic)."""
+    """The optimizer file (with the RNG state), then the checkpoint (both atomic); rank 0 only."""
+    if not run.world.is_main:
+        return
     meta = _run_metadata(run, interrupted)
-    extra = {"rng.loss_generator": run.loss_gen.get_state(), "rng.torch": torch.get_rng_state()}
+    extra = {"rng.torch": torch.get_rng_state()}
     if run.device.type == "cuda":
         extra["rng.cuda"] = torch.cuda.get_rng_state()
     # Optimizer first, checkpoint second: a checkpoint never points at an older optimizer file.
@@ -729,7 +769,11 @@ def train(config: TrainConfig | HydraConfig | str | None, data_dirs: Any = None,
     ``train(TrainConfig(...))``, or ``train(model_config, data_dirs, out, **settings)`` with
     :class:`TrainConfig`'s field names as keywords (``model_config`` a HydraConfig, a preset name
     or None with ``resume``/``init``). ``log`` takes each progress line (default: the logger, or
-    above the tqdm bars with ``progress``)."""
+    above the tqdm bars with ``progress``); only rank 0 logs.
+
+    Under torchrun (WORLD_SIZE > 1) it joins the process group (unless the caller did) and trains
+    this process's share of every step; rank 0 writes the checkpoint, and every process returns
+    once it is written."""
     t_start = time.monotonic()
     if isinstance(config, TrainConfig):
         if data_dirs is not None or out is not None or settings:
@@ -740,32 +784,73 @@ def train(config: TrainConfig | HydraConfig | str | None, data_dirs: Any = None,
     emit = log or _default_log(progress)
     if not cfg.out.parent.is_dir():
         raise TrainError(f"out {str(cfg.out)!r}: directory {str(cfg.out.parent)!r} does not exist")
-    dev = resolve_device(cfg.device)
+    try:
+        world, dev, owned = distributed.init(resolve_device(cfg.device))
+    except ValueError as e:
+        raise TrainError(str(e)) from None
+    try:
+        return _train(cfg, world, dev, emit if world.is_main else (lambda message: None), progress, t_start)
+    finally:
+        if owned:
+            distributed.teardown()
+
+
+def _resolve_resume(cfg: TrainConfig, world: World, emit: Callable[[str], None]) -> tuple[TrainConfig, bool]:
+    """``resume="auto"``: resume from ``out`` when rank 0 finds it, else start as without resume.
+    Returns (the config with resume a file or None, whether it was auto)."""
+    if cfg.resume != AUTO_RESUME:
+        if world.restart:
+            emit(f"warning: torchrun restart {world.restart} without --resume auto: the run starts over")
+        return cfg, False
+    found = distributed.broadcast_object(cfg.out.is_file())  # rank 0's view: every process decides alike
+    if found:
+        return dataclasses.replace(cfg, resume=cfg.out, init=None, vae=None, recentre_image_codes=False), True
+    if cfg.model_config is None and cfg.init is None:
+        raise TrainError(f"--resume auto: {str(cfg.out)!r} does not exist yet, and there is no preset or --init to "
+                         "start from")
+    return dataclasses.replace(cfg, resume=None), True
+
+
+def _train(cfg: TrainConfig, world: World, dev: torch.device, emit: Callable[[str], None], progress: bool,
+           t_start: float) -> TrainResult:
+    """The stages, in this process (one of ``world``), on ``dev``."""
+    cfg, auto = _resolve_resume(cfg, world, emit)
     origin = _load_origin(cfg)
+    origin.auto = auto and cfg.resume is not None
+    if origin.auto:
+        emit(f"--resume auto: resuming {cfg.out} at step {origin.resumed.get('steps', '0')}"
+             + (f" (torchrun restart {world.restart})" if world.restart else ""))
     data = _load_data(cfg, origin.config, emit)
     if cfg.resume is not None:
         _check_resumed_data(origin, data, emit)
-    vae = _load_vae(cfg, origin.config, origin, data, dev, emit, progress)
+    vae = _load_vae(cfg, origin.config, origin, data, dev, emit, progress and world.is_main)
     model_config = origin.config.replace(vae=vae.adapter.vae_config)
     batch_size = cfg.batch_size or model_config.batch_size
     model, target_stats, recentred = _prepare_model(cfg, model_config, origin, vae, data, dev, batch_size, emit)
     if recentred is not None:
         model_config = model.config
-    optimizer, loss_gen, restored = _restore_optimizer(cfg, origin, model, dev, emit)
+    optimizer, restored = _restore_optimizer(cfg, origin, model, dev, emit)
     resumed = origin.resumed  # (empty without resume)
     start_step = int(resumed.get("steps", "0") or 0)
-    schedule = _plan_schedule(cfg, model_config, origin, start_step, batch_size, len(data.train_set), dev, emit)
-    run = _Run(cfg=cfg, config=model_config, device=dev, batch_size=batch_size, t_start=t_start, data=data,
-               origin=origin, vae=vae, model=model, target_stats=target_stats, recentred=recentred,
-               optimizer=optimizer, loss_gen=loss_gen, optimizer_restored=restored, schedule=schedule,
+    schedule = _plan_schedule(cfg, model_config, origin, start_step, batch_size, world, len(data.train_set), dev,
+                              emit)
+    # (wrapping broadcasts rank 0's weights and buffers: every process starts from the same model)
+    stepper = Stepper(module=wrap(model, world, dev), model=model, optimizer=optimizer, dataset=data.train_set,
+                      order=_Sampler(len(data.train_set), cfg.seed).indices, share=schedule.share, seed=cfg.seed,
+                      device=dev, autocast=schedule.autocast)
+    run = _Run(cfg=cfg, config=model_config, device=dev, batch_size=batch_size, world=world, t_start=t_start,
+               data=data, origin=origin, vae=vae, model=model, target_stats=target_stats, recentred=recentred,
+               optimizer=optimizer, stepper=stepper, optimizer_restored=restored, schedule=schedule,
                start_step=start_step, step=start_step, samples_seen=int(resumed.get("samples_seen", "0") or 0))
     interrupted, loop_s = _loop(run, emit, progress)
     _save(run, interrupted)
+    distributed.barrier()  # every process returns once the checkpoint is written
     meta = _run_metadata(run, interrupted)
     steps = run.step - run.start_step
     sps = steps / loop_s if loop_s > 0 else 0.0
-    emit(f"wrote {cfg.out} at step {run.step} ({steps} steps this run, {sps:.3f} steps/s at batch {batch_size}); "
-         f"val loss {run.val_losses['loss']:.4f}" if run.val_losses else f"wrote {cfg.out} at step {run.step}")
+    emit(f"wrote {cfg.out} at step {run.step} ({steps} steps this run, {sps:.3f} steps/s at batch "
+         f"{schedule.share.global_batch}); val loss {run.val_losses['loss']:.4f}" if run.val_losses
+         else f"wrote {cfg.out} at step {run.step}")
     return TrainResult(checkpoint=cfg.out, steps=run.step, start_step=run.start_step, samples_seen=run.samples_seen,
                        val_losses=run.val_losses, train_losses=dict(run.running), val_history=run.val_history,
                        train_history=run.train_history, optimizer_restored=restored, interrupted=interrupted,

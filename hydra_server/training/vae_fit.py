@@ -20,10 +20,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.nn.parallel import DistributedDataParallel
 
 from ..model.config import VAEConfig
 from ..model.precision import autocast_context
 from ..model.vae import VAEAdapter
+from . import distributed
 
 __all__ = ["VAEFitReport", "fit_vae", "reconstruction_psnr", "latent_std"]
 
@@ -96,6 +98,65 @@ def latent_std(autoencoder: torch.nn.Module, frames: np.ndarray, batch_size: int
     return math.sqrt(max(var, 1e-12))
 
 
+class _Autoencode(torch.nn.Module):
+    """One fit step's forward (encode, sample the posterior, decode) as a module's forward, so
+    DistributedDataParallel can wrap it: (reconstruction in fp32, the posterior)."""
+
+    def __init__(self, autoencoder: torch.nn.Module) -> None:
+        super().__init__()
+        self.autoencoder = autoencoder
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        posterior = self.autoencoder.encode(x).latent_dist
+        z = posterior.sample(generator=None)
+        return self.autoencoder.decode(z).sample.float(), posterior
+
+
+def _check_fit_inputs(train_frames: np.ndarray, image_size: int, steps: int | None, minutes: float | None,
+                      precision: str, batch_size: int, world_size: int) -> None:
+    if steps is None and minutes is None:
+        raise ValueError("fit_vae: give steps or minutes")
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"fit_vae: precision={precision!r} is invalid: expected 'fp32' or 'bf16'")
+    if steps is not None and steps < 1:
+        raise ValueError(f"fit_vae: steps={steps!r} is invalid: expected an integer >= 1")
+    if minutes is not None and not minutes > 0:
+        raise ValueError(f"fit_vae: minutes={minutes!r} is invalid: expected a positive number")
+    if (train_frames.ndim != 4 or train_frames.shape[1:] != (image_size, image_size, 3)
+            or train_frames.dtype != np.uint8):
+        raise ValueError(f"fit_vae: train_frames: expected uint8 (N, {image_size}, {image_size}, 3), got "
+                         f"{train_frames.dtype} {train_frames.shape}")
+    if len(train_frames) == 0:
+        raise ValueError("fit_vae: no training frames")
+    if batch_size % world_size:
+        raise ValueError(f"fit_vae: batch_size={batch_size!r} is invalid: expected a multiple of the {world_size} "
+                         "processes")
+
+
+def _frozen(ae: torch.nn.Module, vae_config: VAEConfig, image_size: int, train_frames: np.ndarray,
+            val_frames: np.ndarray | None, scale_frames: int) -> tuple[VAEAdapter, float, float | None]:
+    """The fitted autoencoder as a VAEAdapter with its data-derived scaling factor, and its (train,
+    val) PSNR. Rank 0 measures; every process gets its numbers (one scaling factor everywhere,
+    however each GPU rounds)."""
+    ae.eval()
+    numbers = vae = None
+    if distributed.world().is_main:
+        n = len(train_frames)
+        scale_idx = np.linspace(0, n - 1, min(n, scale_frames)).astype(np.int64)
+        std = latent_std(ae, train_frames[scale_idx])
+        scaling_factor = float(f"{1.0 / std:.6g}")
+        ae.register_to_config(scaling_factor=scaling_factor)
+        vae = VAEAdapter(dataclasses.replace(vae_config, scaling_factor=scaling_factor), image_size, autoencoder=ae)
+        train_psnr = reconstruction_psnr(vae, train_frames[np.linspace(0, n - 1, min(n, 256)).astype(np.int64)])
+        val_psnr = reconstruction_psnr(vae, val_frames) if val_frames is not None and len(val_frames) else None
+        numbers = (scaling_factor, train_psnr, val_psnr)
+    scaling_factor, train_psnr, val_psnr = distributed.broadcast_object(numbers)
+    if vae is None:
+        ae.register_to_config(scaling_factor=scaling_factor)
+        vae = VAEAdapter(dataclasses.replace(vae_config, scaling_factor=scaling_factor), image_size, autoencoder=ae)
+    return vae, train_psnr, val_psnr
+
+
 def fit_vae(
     train_frames: np.ndarray,
     vae_config: VAEConfig,
@@ -123,21 +184,13 @@ def fit_vae(
     the forward under bf16 autocast, weights and AdamW state in fp32 (convolutions are where bf16
     pays: 2.5x a step on an AMX CPU). Returns the frozen :class:`VAEAdapter`
     (its ``vae_config.scaling_factor`` set from the data, see the module docstring) and a report.
+
+    In a process group of W > 1 (torchrun) every process calls it with the same frames: each step's
+    batch is drawn alike everywhere and each process fits on its 1/W of it, under
+    DistributedDataParallel (``batch_size`` must be a multiple of W); rank 0 measures the result.
     """
-    if steps is None and minutes is None:
-        raise ValueError("fit_vae: give steps or minutes")
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"fit_vae: precision={precision!r} is invalid: expected 'fp32' or 'bf16'")
-    if steps is not None and steps < 1:
-        raise ValueError(f"fit_vae: steps={steps!r} is invalid: expected an integer >= 1")
-    if minutes is not None and not minutes > 0:
-        raise ValueError(f"fit_vae: minutes={minutes!r} is invalid: expected a positive number")
-    if (train_frames.ndim != 4 or train_frames.shape[1:] != (image_size, image_size, 3)
-            or train_frames.dtype != np.uint8):
-        raise ValueError(f"fit_vae: train_frames: expected uint8 (N, {image_size}, {image_size}, 3), got "
-                         f"{train_frames.dtype} {train_frames.shape}")
-    if len(train_frames) == 0:
-        raise ValueError("fit_vae: no training frames")
+    world = distributed.world()
+    _check_fit_inputs(train_frames, image_size, steps, minutes, precision, batch_size, world.size)
     from diffusers import AutoencoderKL
 
     device = torch.device(device)
@@ -146,6 +199,10 @@ def fit_vae(
     g = torch.Generator().manual_seed(seed)
     ae = AutoencoderKL(**vae_config.diffusers_kwargs(image_size)).to(device)
     ae.train()
+    step_module = _Autoencode(ae)
+    if world.distributed:
+        step_module = DistributedDataParallel(step_module, device_ids=[device.index] if device.type == "cuda" else None)
+    share = batch_size // world.size  # this process's frames of every batch
     optimizer = torch.optim.AdamW(ae.parameters(), lr=lr, weight_decay=0.0)
     autocast = autocast_context(precision, device)
     bar = None
@@ -157,18 +214,23 @@ def fit_vae(
     start = time.monotonic()
     n, step, running = len(train_frames), 0, None
     perm, pos = torch.randperm(n, generator=g), 0
-    while (steps is None or step < steps) and time.monotonic() < deadline:
+    while steps is None or step < steps:
+        late, stop = time.monotonic() >= deadline, distributed.stop_requested()
+        if world.distributed:  # every process ends the fit at the same step
+            late, stop = distributed.any_rank(late, stop)
+        if stop:  # a signal to several processes: stop them all, as Ctrl-C stops one
+            raise KeyboardInterrupt
+        if late:
+            break
         if pos + batch_size > n:
             perm, pos = torch.randperm(n, generator=g), 0
-        idx = perm[pos:pos + batch_size].numpy()
+        idx = np.sort(perm[pos:pos + batch_size].numpy())[world.rank * share:(world.rank + 1) * share]
         pos += batch_size
-        x = _shift(_frames_to_tensor(train_frames[np.sort(idx)], device), max_shift, g) * 2.0 - 1.0
+        x = _shift(_frames_to_tensor(train_frames[idx], device), max_shift, g) * 2.0 - 1.0
         for group in optimizer.param_groups:
             group["lr"] = lr * min(1.0, (step + 1) / max(1, warmup_steps))
         with autocast():
-            posterior = ae.encode(x).latent_dist
-            z = posterior.sample(generator=None)
-            rec = ae.decode(z).sample.float()
+            rec, posterior = step_module(x)
         loss = F.l1_loss(rec, x) + F.mse_loss(rec, x) + kl_weight * posterior.kl().float().mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -176,6 +238,8 @@ def fit_vae(
         optimizer.step()
         step += 1
         value = float(loss.detach())
+        if world.distributed:
+            value = distributed.all_sum([value])[0] / world.size
         running = value if running is None else 0.95 * running + 0.05 * value
         if bar is not None:
             bar.update(1)
@@ -186,15 +250,8 @@ def fit_vae(
     if step == 0:
         raise ValueError("fit_vae: the time budget ended before the first step")
 
-    ae.eval()
-    scale_idx = np.linspace(0, n - 1, min(n, scale_frames)).astype(np.int64)
-    std = latent_std(ae, train_frames[scale_idx])
-    scaling_factor = float(f"{1.0 / std:.6g}")
-    ae.register_to_config(scaling_factor=scaling_factor)
-    config = dataclasses.replace(vae_config, scaling_factor=scaling_factor)
-    vae = VAEAdapter(config, image_size, autoencoder=ae)
-    train_psnr = reconstruction_psnr(vae, train_frames[np.linspace(0, n - 1, min(n, 256)).astype(np.int64)])
-    val_psnr = reconstruction_psnr(vae, val_frames) if val_frames is not None and len(val_frames) else None
+    vae, train_psnr, val_psnr = _frozen(ae, vae_config, image_size, train_frames, val_frames, scale_frames)
+    scaling_factor = vae.vae_config.scaling_factor
     report = VAEFitReport(steps=step, seconds=seconds, train_frames=n,
                           val_frames=0 if val_frames is None else len(val_frames), batch_size=batch_size,
                           final_loss=float(running), val_psnr_db=val_psnr, train_psnr_db=train_psnr,
