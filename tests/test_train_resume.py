@@ -3,6 +3,9 @@ per-step losses of a short tiny-preset run (straight, and half + resume) match n
 an earlier version of the trainer (tests/data/train_resume_golden.json), so checkpoints, metadata,
 optimizer files, data order and generator states written by it still resume exactly.
 
+The loss's noise is drawn by sample (training/noise.py), so a resume restores no loss generator;
+torch's global generator (the VQ's dead-code restarts) is restored from the optimizer file.
+
 Regenerate (only when the training numerics are meant to change) with
 ``PYTHONPATH=$PWD OMP_NUM_THREADS=1 python tests/test_train_resume.py``."""
 
@@ -93,6 +96,37 @@ def test_checkpoint_and_optimizer_files_keep_their_keys(curves):
     for key in ("checkpoint_metadata_keys", "resumed_metadata_keys", "optimizer_metadata_keys",
                 "optimizer_tensor_keys", "optimizer_state_entries"):
         assert curves[key] == golden[key], key
+
+
+def test_an_optimizer_file_with_a_loss_generator_state_still_resumes(tmp_path):
+    """Files written before the loss noise went by sample hold ``rng.loss_generator``: it is read
+    past, and the resumed run draws what the uninterrupted one does."""
+    import torch
+    from safetensors import safe_open
+
+    from hydra_server.model.checkpoint import atomic_save_safetensors
+    from hydra_server.training.synthetic import write_synthetic_gnm
+    from hydra_server.training.trainer import optimizer_path, train
+
+    data = tmp_path / "data"
+    write_synthetic_gnm(data, n_trajectories=4, length=24, seed=0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        half = train("tiny", [data], tmp_path / "half.safetensors", steps=STEPS // 2, vae_steps=2, warmup_steps=2,
+                     val_every=STEPS, seed=0, schedule_epochs=SCHEDULE_EPOCHS, **QUIET)
+        path = optimizer_path(half.checkpoint)
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        tensors["rng.loss_generator"] = torch.Generator().manual_seed(99).get_state()
+        atomic_save_safetensors(tensors, path, meta)
+        resumed = train(None, [data], tmp_path / "resumed.safetensors", steps=STEPS - STEPS // 2,
+                        resume=half.checkpoint, warmup_steps=2, val_every=STEPS, **QUIET)
+    finally:
+        torch.set_num_threads(threads)
+    assert resumed.optimizer_restored
+    golden = json.loads(GOLDEN.read_text())
+    assert [h["loss"] for h in resumed.train_history] == pytest.approx(golden["resumed"], rel=0, abs=1e-6)
 
 
 if __name__ == "__main__":
