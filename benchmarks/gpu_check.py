@@ -1,4 +1,4 @@
-"""One prepared command for a GPU machine: tests, hydra-bench, the batched fleet, in at most 8 minutes.
+"""One prepared command for a GPU machine: tests, hydra-bench, the batched fleet, a torchrun training run, in at most 8 minutes.
 
     python benchmarks/gpu_check.py --out gpu_check/            # on the GPU machine (CUDA)
     python benchmarks/gpu_check.py --device cpu --quick --out /tmp/gc   # dry run, about 1 min on 2 cores
@@ -14,7 +14,10 @@ Steps, in this order (each a subprocess with its own timeout, so a hang costs on
    8, 16 robots, once unbatched (one server, ``--batch-max-robots 1``) and once with a server per
    R at ``batch_max_robots = R`` (``--batch-max-robots R``), two runs; mean batch size where the server
    reports ``hydra_batch_robots``. Runs after the eager benches and before the compiled ones.
-4. **report**: ``gpu_check.json`` (every step's output, its command, its wall time, what was
+4. **train**: ``torchrun --standalone --nproc-per-node 1 --no-python hydra-train`` on the tiny preset
+   and a small synthetic dataset (a VAE fit, then a few steps, ``--resume auto``): NCCL on one GPU,
+   where CUDA is (on a CPU it is not run, and a note says so). Runs after the fleet.
+5. **report**: ``gpu_check.json`` (every step's output, its command, its wall time, what was
    skipped and why) and ``gpu_check.md`` (the tables) under ``--out``.
 
 A global budget (``--budget-s``, default 480 s) is kept: a step starts only if its estimated
@@ -40,7 +43,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 # The top-level keys of gpu_check.json.
-REPORT_KEYS = ("meta", "tests", "bench", "fleet", "skipped", "notes")
+REPORT_KEYS = ("meta", "tests", "bench", "fleet", "train", "skipped", "notes")
+# The torchrun training run: tiny preset, this many optimizer steps after a VAE fit of TRAIN_VAE_STEPS.
+TRAIN_STEPS, TRAIN_VAE_STEPS = 20, 10
 
 
 class Budget:
@@ -94,6 +99,45 @@ def _bench_row(rep: dict) -> dict:
             "compile_graphs": cp.get("graphs"), "compile_failed": cp.get("failed"), "compile_warm_s": cp.get("warm_s")}
 
 
+def _train_cmd(data: Path, out: Path, device: str) -> list[str]:
+    """torchrun on one GPU running hydra-train (the console script beside this Python, else the module)."""
+    script = Path(sys.executable).parent / "hydra-train"
+    program = [str(script)] if script.exists() else [sys.executable, "-m", "hydra_server.training.cli"]
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "1", "--no-python",
+            *program, "--data", str(data), "--preset", "tiny", "--out", str(out), "--steps", str(TRAIN_STEPS),
+            "--vae-steps", str(TRAIN_VAE_STEPS), "--device", device, "--resume", "auto", "--val-every",
+            str(TRAIN_STEPS), "--no-progress"]
+
+
+def _train_run(args, out: Path, budget: Budget, log) -> dict:
+    """Synthetic data, then the torchrun run; what its log says (the global batch, the speed)."""
+    data, ckpt = (out / "train_data").resolve(), (out / "train_tiny.safetensors").resolve()  # (the runs start in ROOT)
+    code = ("import sys; from hydra_server.training.synthetic import write_synthetic_gnm; "
+            "write_synthetic_gnm(sys.argv[1], n_trajectories=8, length=40)")
+    make = _run([sys.executable, "-c", code, str(data)], min(60.0, budget.left()), log)
+    if make["rc"] != 0:
+        return {"cmd": make["cmd"], "rc": make["rc"], "timed_out": make["timed_out"], "wall_s": make["wall_s"],
+                "output_tail": make["output_tail"]}
+    r = _run(_train_cmd(data, ckpt, args.device), min(args.step_timeout_s, budget.left()), log)
+    row = {k: r[k] for k in ("cmd", "rc", "timed_out", "wall_s")}
+    meta = _safetensors_metadata(ckpt) if ckpt.exists() else {}
+    speed = re.search(r"\(\d+ steps this run, ([\d.]+) steps/s", r["output_tail"])
+    row.update({"checkpoint": bool(meta), "steps": int(meta["steps"]) if "steps" in meta else None,
+                "global_batch": int(meta["global_batch"]) if "global_batch" in meta else None,
+                "world_size": int(meta["world_size"]) if "world_size" in meta else None,
+                "steps_per_s": float(speed.group(1)) if speed else None})
+    if r["rc"] != 0 or not meta:
+        row["output_tail"] = r["output_tail"]
+    return row
+
+
+def _safetensors_metadata(path: Path) -> dict:
+    """A safetensors file's string metadata (its header: an 8-byte little-endian length, then JSON)."""
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        return json.loads(f.read(n)).get("__metadata__") or {}
+
+
 def _pytest_counts(text: str) -> dict:
     return {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|skipped|errors?|deselected)", text)}
 
@@ -108,7 +152,7 @@ def run_check(args) -> dict:
                           "platform": platform.platform(), "started": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                                                       time.gmtime()),
                           "loadavg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
-                 "tests": None, "bench": [], "fleet": None, "skipped": [], "notes": []}
+                 "tests": None, "bench": [], "fleet": None, "train": None, "skipped": [], "notes": []}
 
     def fits(name: str, need_s: float) -> bool:
         if budget.left() >= need_s:
@@ -186,6 +230,13 @@ def run_check(args) -> dict:
                                 "batch_max_robots > 1 rows may have run unbatched")
         rep["fleet"] = fleet if fleet["runs"] else None
 
+    # 4. hydra-train under torchrun on one GPU
+    if "train" in args.steps:
+        if not args.device.startswith("cuda"):
+            rep["notes"].append("train: the torchrun run needs CUDA (NCCL on one GPU); not run without it")
+        elif fits("train torchrun", 60):
+            rep["train"] = _train_run(args, out, budget, log)
+
     bench(compiled)
     rep["meta"]["wall_s"] = budget.elapsed()
     return rep
@@ -232,6 +283,15 @@ def format_markdown(rep: dict) -> str:
     else:
         lines.append("not run" if not fl else "failed: " + "; ".join(
             f"rc {r['rc']}{', timed out' if r['timed_out'] else ''}" for r in fl["runs"]))
+    tr = rep.get("train")
+    lines += ["", "## hydra-train under torchrun (1 GPU, tiny preset)", ""]
+    if tr:
+        lines.append(f"rc {tr['rc']}{' (timed out)' if tr['timed_out'] else ''} in {tr['wall_s']:.0f} s; "
+                     + (f"checkpoint at step {tr['steps']}, global batch {tr['global_batch']} on "
+                        f"{tr['world_size']} rank(s), {_f(tr.get('steps_per_s'), '{:.2f}')} steps/s"
+                        if tr.get("checkpoint") else "no checkpoint"))
+    else:
+        lines.append("not run")
     if rep["skipped"] or rep["notes"]:
         lines += ["", "## Skipped and notes", ""]
         lines += [f"- skipped {s['step']}: {s['why']}" for s in rep["skipped"]]
@@ -245,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--quick", action="store_true", help="CPU dry run: tiny for paper, 1 repeat, R in 1,2")
     ap.add_argument("--budget-s", type=float, default=480.0, help="global time budget (default 480 = 8 min)")
-    ap.add_argument("--steps", default="tests,bench,fleet", help="comma-separated subset of tests,bench,fleet")
+    ap.add_argument("--steps", default="tests,bench,fleet,train",
+                    help="comma-separated subset of tests,bench,fleet,train")
     ap.add_argument("--tests", nargs="*", default=None, help="pytest paths (default tests/; tests/test_gpu.py "
                                                              "with --quick)")
     ap.add_argument("--tests-timeout-s", type=float, default=150.0)
@@ -264,8 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-window-ms", type=float, default=2.0)
     args = ap.parse_args(argv)
     args.steps = {s.strip() for s in args.steps.split(",") if s.strip()}
-    if not args.steps <= {"tests", "bench", "fleet"}:
-        ap.error("--steps: expected some of tests,bench,fleet")
+    if not args.steps <= {"tests", "bench", "fleet", "train"}:
+        ap.error("--steps: expected some of tests,bench,fleet,train")
     args.presets = [p for p in args.presets.split(",") if p] if args.presets else None
     args.precisions = [p for p in args.precisions.split(",") if p]
     args.tests = args.tests or (["tests/test_gpu.py"] if args.quick else ["tests"])

@@ -66,6 +66,19 @@ def test_budget_skips_steps_with_a_note(tmp_path):
     assert "skipped fleet batch_max_robots=R" in (tmp_path / "gpu_check.md").read_text()
 
 
+def test_the_torchrun_training_run_needs_cuda(tmp_path):
+    gc = _gpu_check()
+    assert gc.main(["--device", "cpu", "--quick", "--out", str(tmp_path), "--steps", "train"]) == 0
+    rep = _report(tmp_path)
+    assert rep["train"] is None and rep["skipped"] == []
+    assert any(n.startswith("train: the torchrun run needs CUDA") for n in rep["notes"])
+    assert "## hydra-train under torchrun (1 GPU, tiny preset)\n\nnot run" in (tmp_path / "gpu_check.md").read_text()
+    cmd = gc._train_cmd(tmp_path / "data", tmp_path / "x.safetensors", "cuda")
+    run = cmd.index("torch.distributed.run")
+    assert cmd[run + 1:run + 5] == ["--standalone", "--nproc-per-node", "1", "--no-python"]
+    assert cmd[cmd.index("--preset") + 1] == "tiny" and cmd[cmd.index("--resume") + 1] == "auto"
+
+
 @pytest.mark.slow
 def test_full_cpu_dry_run(tmp_path):
     gc = _gpu_check()
