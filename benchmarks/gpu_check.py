@@ -1,4 +1,4 @@
-"""One prepared command for a GPU machine: tests, hydra-bench, the batched fleet, a torchrun training run, in at most 8 minutes.
+"""One prepared command for a GPU machine: tests, hydra-bench, the batched fleet, torchrun training, in 8 minutes.
 
     python benchmarks/gpu_check.py --out gpu_check/            # on the GPU machine (CUDA)
     python benchmarks/gpu_check.py --device cpu --quick --out /tmp/gc   # dry run, about 1 min on 2 cores
