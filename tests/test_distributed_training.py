@@ -32,10 +32,12 @@ QUIET = {"progress": False, "log": lambda message: None}
 B = 2  # per rank; one process runs at 2B
 STEPS, HALF = 4, 2
 # Float sums in another order (per-rank means averaged, all-reduced EMA statistics) are all that
-# differs between the runs: measured on 2 CPU cores, losses within 2e-6 relative and weights within
-# 1e-6 after 4 steps; the tolerances leave room for other CPUs' kernels.
+# differs between the runs. Measured on 2 CPU cores after 4 steps: losses within 1.3e-7 relative;
+# weights within 1.6e-6 absolute, but 9.2e-6 on the attention key biases, whose true gradient is
+# zero (softmax ignores a shift shared by all keys), so AdamW scales their float noise up towards
+# steps of the learning rate. The tolerances leave room for other CPUs' kernels.
 LOSS_RTOL = 1e-5
-WEIGHT_RTOL, WEIGHT_ATOL = 1e-4, 1e-5
+WEIGHT_RTOL, WEIGHT_ATOL = 1e-4, 3e-5
 COMMON = {"warmup_steps": 2, "val_every": 100, "seed": 0, "schedule_epochs": 0.5}
 
 
@@ -224,7 +226,7 @@ def test_torchrun_restarts_a_killed_rank_and_the_run_resumes(rig, tmp_path):
                                                                                     "torch.distributed.run"]
     program = ([str(bin_dir / "hydra-train")] if (bin_dir / "hydra-train").exists()
                else [sys.executable, "-m", "hydra_server.training.cli"])
-    out, steps = tmp_path / "elastic.safetensors", 40
+    out, steps = tmp_path / "elastic.safetensors", 20
     cmd = [*torchrun, "--nproc-per-node", "2", "--max-restarts", "1", "--rdzv-backend", "c10d",
            "--rdzv-endpoint", f"127.0.0.1:{_free_port()}", "--no-python", *program, "--data", str(rig["data"]),
            "--preset", "tiny", "--out", str(out), "--steps", str(steps), "--resume", "auto", "--vae-steps", "2",

@@ -49,17 +49,6 @@ class GroundTruthEmbedding(nn.Module):
         """(..., patch_dim) -> (..., D) unit vectors; in training, the mean is updated first."""
         flat = patches.detach().float().reshape(-1, patches.shape[-1])  # (N, patch_dim)
         if self.training:
-            self._update_mean(flat)
+            ema_sync.update_mean(self.patch_mean, self.mean_ready, flat, self.decay)
         y = (flat - self.patch_mean) @ self.projection.t()  # (N, D)
         return F.normalize(y, dim=-1).reshape(*patches.shape[:-1], -1)
-
-    @torch.no_grad()
-    def _update_mean(self, flat: torch.Tensor) -> None:
-        batch_mean = ema_sync.batch_mean(flat)  # (over every process's patches)
-        if batch_mean is None:
-            return
-        if float(self.mean_ready) == 0.0:
-            self.patch_mean.copy_(batch_mean)
-            self.mean_ready.fill_(1.0)
-        else:
-            self.patch_mean.mul_(self.decay).add_(batch_mean, alpha=1 - self.decay)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.distributed as dist
 
-__all__ = ["active", "batch_mean", "pick_rows", "sum_over_ranks"]
+__all__ = ["active", "batch_mean", "pick_rows", "sum_over_ranks", "update_mean"]
 
 
 def active() -> bool:
@@ -41,6 +41,20 @@ def batch_mean(flat: torch.Tensor) -> torch.Tensor | None:
     count = torch.tensor([float(flat.shape[0])], device=flat.device)
     sum_over_ranks(total, count)
     return total / count if float(count) > 0 else None
+
+
+@torch.no_grad()
+def update_mean(mean: torch.Tensor, ready: torch.Tensor, flat: torch.Tensor, decay: float) -> None:
+    """An EMA of the rows' mean (:func:`batch_mean`), in place; the first batch (``ready`` 0) sets
+    it outright rather than averaging it in from zero, and sets ``ready`` to 1."""
+    batch = batch_mean(flat)
+    if batch is None:
+        return
+    if float(ready) == 0.0:
+        mean.copy_(batch)
+        ready.fill_(1.0)
+    else:
+        mean.mul_(decay).add_(batch, alpha=1 - decay)
 
 
 def pick_rows(flat: torch.Tensor, n: int) -> torch.Tensor | None:

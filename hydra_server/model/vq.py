@@ -141,7 +141,7 @@ class VectorQuantizer(nn.Module):
         """Quantise intents z (..., D). ``forbidden`` (V,) bool marks codes never to choose
         (code masking, App. "Emergent Physical Grounding"); they get -inf logits."""
         if self.centre and self.training and torch.is_grad_enabled():
-            self._update_mean(z.detach().reshape(-1, self.dim))
+            ema_sync.update_mean(self.intent_mean, self.centre_ready, z.detach().reshape(-1, self.dim), self.decay)
         z_unit = self.unit(z)
         book = self.codebook()
         sim = z_unit @ book.t()  # (..., V)
@@ -166,17 +166,6 @@ class VectorQuantizer(nn.Module):
             self._ema_update(flat, codes)
             codes = (flat @ self.codebook().t()).argmax(dim=-1)  # against the updated (and restarted) codes
         return codes.reshape(targets_unit.shape[:-1])
-
-    @torch.no_grad()
-    def _update_mean(self, flat: torch.Tensor) -> None:
-        batch_mean = ema_sync.batch_mean(flat)  # (over every process's intents)
-        if batch_mean is None:
-            return
-        if float(self.centre_ready) == 0.0:
-            self.intent_mean.copy_(batch_mean)
-            self.centre_ready.fill_(1.0)
-        else:
-            self.intent_mean.mul_(self.decay).add_(batch_mean, alpha=1 - self.decay)
 
     @torch.no_grad()
     def _ema_update(self, flat: torch.Tensor, codes: torch.Tensor) -> None:
