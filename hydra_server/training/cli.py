@@ -22,8 +22,15 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from hydra_client.command import (CommandParser, fraction, non_negative_int, positive_float, positive_int,
-                                  run_command, seed)
+from hydra_client.command import (
+    CommandParser,
+    fraction,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    run_command,
+    seed,
+)
 
 from ..model.config import get_preset, parse_overrides, preset_names
 

@@ -26,8 +26,14 @@ if TYPE_CHECKING:
     from ..model.config import HydraConfig
     from ..model.hydra import HydraModel
 
-__all__ = ["MASK_STATES", "curriculum_probabilities", "sample_mask_states", "compute_losses", "build_optimizer",
-           "optimizer_step"]
+__all__ = [
+    "MASK_STATES",
+    "build_optimizer",
+    "compute_losses",
+    "curriculum_probabilities",
+    "optimizer_step",
+    "sample_mask_states",
+]
 
 # Order of the mask states sampled per sample (which future conditions the decoder sees).
 MASK_STATES = ("joint", "fkd", "ikd", "unconditional")
@@ -35,7 +41,7 @@ MASK_STATES = ("joint", "fkd", "ikd", "unconditional")
 Noise = torch.Generator | SampleNoise | None
 
 
-def curriculum_probabilities(epoch: float, config: "HydraConfig") -> dict[str, float]:
+def curriculum_probabilities(epoch: float, config: HydraConfig) -> dict[str, float]:
     """Eq. curriculum: p_joint = end + (start - end) * 1/2 (1 + cos(pi * min(1, (e - 1) / E_warmup))),
     p_fkd = p_ikd = (1 - p_joint) / 2 — paper values start 0.5, end 0.1, E_warmup 10.
 
@@ -83,7 +89,7 @@ def _target_horizon(low: int, high: int, generator: Noise) -> int:
     return int(torch.randint(low, high + 1, (1,), generator=generator))
 
 
-def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: float = 1.0,
+def compute_losses(model: HydraModel, batch: dict[str, torch.Tensor], epoch: float = 1.0,
                    generator: Noise = None) -> dict[str, torch.Tensor]:
     """All training losses for one batch; ``loss`` is the total to back-propagate.
 
@@ -188,7 +194,7 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
     }
 
 
-def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
+def build_optimizer(model: HydraModel) -> torch.optim.AdamW:
     """AdamW with the Table's settings (lr 2e-4, weight decay 0.08). Weight decay applies to
     matrices only; biases, norms, mask embeddings and prediction tokens are not decayed."""
     c = model.config
@@ -202,7 +208,7 @@ def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
                               {"params": no_decay, "weight_decay": 0.0}], lr=c.learning_rate)
 
 
-def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+def optimizer_step(model: HydraModel, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
                    epoch: float = 1.0, generator: Noise = None,
                    autocast=contextlib.nullcontext) -> dict[str, float]:
     """One update: losses (under ``autocast()``, e.g. bf16 where the device runs it natively; the

@@ -14,8 +14,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ from ..model.precision import autocast_context
 from ..model.vae import VAEAdapter
 from . import distributed
 
-__all__ = ["VAEFitReport", "fit_vae", "reconstruction_psnr", "latent_std"]
+__all__ = ["VAEFitReport", "fit_vae", "latent_std", "reconstruction_psnr"]
 
 
 @dataclass
