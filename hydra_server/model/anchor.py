@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import ema_sync
+
 __all__ = ["GroundTruthEmbedding", "anchor_loss"]
 
 
@@ -46,12 +48,7 @@ class GroundTruthEmbedding(nn.Module):
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         """(..., patch_dim) -> (..., D) unit vectors; in training, the mean is updated first."""
         flat = patches.detach().float().reshape(-1, patches.shape[-1])  # (N, patch_dim)
-        if self.training and flat.shape[0]:
-            with torch.no_grad():
-                if float(self.mean_ready) == 0.0:
-                    self.patch_mean.copy_(flat.mean(0))
-                    self.mean_ready.fill_(1.0)
-                else:
-                    self.patch_mean.mul_(self.decay).add_(flat.mean(0), alpha=1 - self.decay)
+        if self.training:
+            ema_sync.update_mean(self.patch_mean, self.mean_ready, flat, self.decay)
         y = (flat - self.patch_mean) @ self.projection.t()  # (N, D)
         return F.normalize(y, dim=-1).reshape(*patches.shape[:-1], -1)

@@ -6,7 +6,8 @@ Manifold Rejection scores (C_vq). Codes are EMA means of the intents (or, ``fit_
 ground-truth future embeddings) assigned to them, with dead-code restarts; ``centre=True``
 matches intents after subtracting their running mean, so a shared offset cannot collapse the
 codebook onto one direction; ``learn_temperature`` calibrates the logits so C_ent reads a fitted
-categorical. Why each of these exists: docs/model.md §3.
+categorical. Why each of these exists: docs/model.md §3. In a data-parallel run the EMA statistics
+are summed over the processes (``ema_sync``), so every process keeps the same codebook.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from . import ema_sync
 
 __all__ = ["FIT_ON", "VQOutput", "VectorQuantizer", "cosine_logits", "quantisation_error", "spherical_kmeans"]
 
@@ -138,7 +141,7 @@ class VectorQuantizer(nn.Module):
         """Quantise intents z (..., D). ``forbidden`` (V,) bool marks codes never to choose
         (code masking, App. "Emergent Physical Grounding"); they get -inf logits."""
         if self.centre and self.training and torch.is_grad_enabled():
-            self._update_mean(z.detach().reshape(-1, self.dim))
+            ema_sync.update_mean(self.intent_mean, self.centre_ready, z.detach().reshape(-1, self.dim), self.decay)
         z_unit = self.unit(z)
         book = self.codebook()
         sim = z_unit @ book.t()  # (..., V)
@@ -165,22 +168,13 @@ class VectorQuantizer(nn.Module):
         return codes.reshape(targets_unit.shape[:-1])
 
     @torch.no_grad()
-    def _update_mean(self, flat: torch.Tensor) -> None:
-        if flat.shape[0] == 0:
-            return
-        batch_mean = flat.float().mean(0)
-        if float(self.centre_ready) == 0.0:
-            self.intent_mean.copy_(batch_mean)
-            self.centre_ready.fill_(1.0)
-        else:
-            self.intent_mean.mul_(self.decay).add_(batch_mean, alpha=1 - self.decay)
-
-    @torch.no_grad()
     def _ema_update(self, flat: torch.Tensor, codes: torch.Tensor) -> None:
         flat = flat.to(self.embedding.dtype)  # the EMA state stays fp32 under bf16 autocast
         onehot = F.one_hot(codes, self.num_codes).to(flat.dtype)  # (N, V)
         counts = onehot.sum(0)  # (V,)
         sums = onehot.t() @ flat  # (V, D)
+        if ema_sync.active():
+            ema_sync.sum_over_ranks(counts, sums)
         self.usage.mul_(self.decay).add_(counts, alpha=1 - self.decay)
         self.embedding_sum.mul_(self.decay).add_(sums, alpha=1 - self.decay)
         n = self.usage.sum()
@@ -194,10 +188,11 @@ class VectorQuantizer(nn.Module):
     def _restart_dead(self, flat: torch.Tensor) -> None:
         dead = self.usage < self.dead_threshold
         n_dead = int(dead.sum())
-        if n_dead == 0 or flat.shape[0] == 0:
+        if n_dead == 0:
             return
-        pick = torch.randint(0, flat.shape[0], (n_dead,), device=flat.device)
-        fresh = flat[pick]
+        fresh = ema_sync.pick_rows(flat, n_dead)  # (torch's global generator)
+        if fresh is None:
+            return
         self.embedding[dead] = fresh
         # Restarted codes start with one sample's worth of usage so they are not immediately
         # restarted again, and will be released if nothing picks them.

@@ -20,19 +20,28 @@ from ..model.anchor import anchor_loss
 from ..model.flow import flow_matching_loss, flow_path
 from ..model.geometry import poses_to_deltas
 from ..model.tokenizer import patchify
+from .noise import SampleNoise
 
 if TYPE_CHECKING:
     from ..model.config import HydraConfig
     from ..model.hydra import HydraModel
 
-__all__ = ["MASK_STATES", "curriculum_probabilities", "sample_mask_states", "compute_losses", "build_optimizer",
-           "optimizer_step"]
+__all__ = [
+    "MASK_STATES",
+    "build_optimizer",
+    "compute_losses",
+    "curriculum_probabilities",
+    "optimizer_step",
+    "sample_mask_states",
+]
 
 # Order of the mask states sampled per sample (which future conditions the decoder sees).
 MASK_STATES = ("joint", "fkd", "ikd", "unconditional")
+# Where compute_losses draws its randomness (None: torch's global generator).
+Noise = torch.Generator | SampleNoise | None
 
 
-def curriculum_probabilities(epoch: float, config: "HydraConfig") -> dict[str, float]:
+def curriculum_probabilities(epoch: float, config: HydraConfig) -> dict[str, float]:
     """Eq. curriculum: p_joint = end + (start - end) * 1/2 (1 + cos(pi * min(1, (e - 1) / E_warmup))),
     p_fkd = p_ikd = (1 - p_joint) / 2 — paper values start 0.5, end 0.1, E_warmup 10.
 
@@ -47,28 +56,45 @@ def curriculum_probabilities(epoch: float, config: "HydraConfig") -> dict[str, f
             "unconditional": c.p_unconditional}
 
 
-def sample_mask_states(batch_size: int, probs: dict[str, float], generator: torch.Generator | None = None,
+def sample_mask_states(batch_size: int, probs: dict[str, float], generator: Noise = None,
                        device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per sample, which future conditions are given: (pose_given, action_given), each (B,) bool.
     joint: both; FKD: actions only (infer poses); IKD: poses only (infer actions); unconditional: none."""
     p = torch.tensor([probs[s] for s in MASK_STATES], dtype=torch.float32)
-    state = torch.multinomial(p, batch_size, replacement=True, generator=generator).to(device)
+    if isinstance(generator, SampleNoise):
+        state = generator.multinomial(p, batch_size).to(device)
+    else:
+        state = torch.multinomial(p, batch_size, replacement=True, generator=generator).to(device)
     pose_given = (state == 0) | (state == 2)
     action_given = (state == 0) | (state == 1)
     return pose_given, action_given
 
 
-def _rand(shape, generator, device) -> torch.Tensor:
+def _rand(shape, generator: Noise, device) -> torch.Tensor:
+    if isinstance(generator, SampleNoise):
+        return generator.rand(shape).to(device)
     return torch.rand(shape, generator=generator).to(device)
 
 
-def _randn(shape, generator, device) -> torch.Tensor:
+def _randn(shape, generator: Noise, device) -> torch.Tensor:
+    if isinstance(generator, SampleNoise):
+        return generator.randn(shape).to(device)
     return torch.randn(shape, generator=generator).to(device)
 
 
-def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: float = 1.0,
-                   generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def _target_horizon(low: int, high: int, generator: Noise) -> int:
+    """h in [low, high]: one per batch (per micro-batch, the same on every process, with SampleNoise)."""
+    if isinstance(generator, SampleNoise):
+        return generator.randint(low, high + 1)
+    return int(torch.randint(low, high + 1, (1,), generator=generator))
+
+
+def compute_losses(model: HydraModel, batch: dict[str, torch.Tensor], epoch: float = 1.0,
+                   generator: Noise = None) -> dict[str, torch.Tensor]:
     """All training losses for one batch; ``loss`` is the total to back-propagate.
+
+    ``generator``: a torch.Generator (or None, the global one), or the trainer's
+    :class:`~.noise.SampleNoise`, whose draws depend on each sample's place in the data order only.
 
     loss = L_flow(image) + L_flow(pose) + L_flow(action) + sum of VQ commitments
            + det_loss_weight * (MSE_pose + MSE_action + MSE_image)
@@ -90,8 +116,7 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
     if "target_horizon" in batch:
         h = int(batch["target_horizon"])
     else:
-        lo = min(c.min_target_horizon, available)
-        h = int(torch.randint(lo, available + 1, (1,), generator=generator))
+        h = _target_horizon(min(c.min_target_horizon, available), available, generator)
     if not 1 <= h <= available:
         raise ValueError(f"target_horizon={h} is invalid: expected 1..{available}")
 
@@ -169,7 +194,7 @@ def compute_losses(model: "HydraModel", batch: dict[str, torch.Tensor], epoch: f
     }
 
 
-def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
+def build_optimizer(model: HydraModel) -> torch.optim.AdamW:
     """AdamW with the Table's settings (lr 2e-4, weight decay 0.08). Weight decay applies to
     matrices only; biases, norms, mask embeddings and prediction tokens are not decayed."""
     c = model.config
@@ -183,8 +208,8 @@ def build_optimizer(model: "HydraModel") -> torch.optim.AdamW:
                               {"params": no_decay, "weight_decay": 0.0}], lr=c.learning_rate)
 
 
-def optimizer_step(model: "HydraModel", optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
-                   epoch: float = 1.0, generator: torch.Generator | None = None,
+def optimizer_step(model: HydraModel, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+                   epoch: float = 1.0, generator: Noise = None,
                    autocast=contextlib.nullcontext) -> dict[str, float]:
     """One update: losses (under ``autocast()``, e.g. bf16 where the device runs it natively; the
     weights, gradients and AdamW state stay fp32), backward, gradient clipping (1.0), AdamW step.
