@@ -54,6 +54,7 @@ SERVER_METRICS = {
     "hydra_plan_iterations_completed_total": ("counter", {"planner"}),
     "hydra_plan_anytime_cutoffs_total": ("counter", {"planner"}),
     "hydra_candidates_evaluated_total": ("counter", {"planner"}),
+    "hydra_frame_cache_frames_total": ("counter", {"result"}),
     "hydra_batch_robots": ("histogram", set()),
     "hydra_batch_wait_seconds": ("histogram", set()),
     "hydra_recording_dropped_total": ("counter", set()),

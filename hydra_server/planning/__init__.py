@@ -9,6 +9,7 @@ from .cem import CEMConfig, CEMPlanner
 from .cfg import CFGConfig, CFGPathFollower
 from .costs import KPCWeights
 from .dlp import DiscreteLatentPlanner, DLPConfig
+from .frame_cache import FrameCache, FrameCacheConfig
 from .imagine import ImaginedFrame, imagine
 from .motion import CodeConstraints, CodeMotionTable
 from .mppi import MPPIConfig, MPPIPlanner
@@ -17,4 +18,4 @@ from .types import Deadline, Goal, History, Plan
 
 __all__ = ["Planner", "DiscreteLatentPlanner", "DLPConfig", "CFGPathFollower", "CFGConfig", "SamplingPathFollower",
            "SamplingConfig", "CEMPlanner", "CEMConfig", "MPPIPlanner", "MPPIConfig", "imagine", "ImaginedFrame",
-           "KPCWeights", "CodeConstraints", "CodeMotionTable", "Deadline", "Goal", "History", "Plan"]
+           "KPCWeights", "FrameCache", "FrameCacheConfig", "CodeConstraints", "CodeMotionTable", "Deadline", "Goal", "History", "Plan"]

@@ -11,6 +11,7 @@ import torch
 from ..model.hydra import HydraModel
 from .batching import Steps, run_alone
 from .context import PlanningContext
+from .frame_cache import FrameCache
 from .motion import CodeConstraints, CodeMotionTable
 from .types import Deadline, Goal, History, Plan
 
@@ -40,16 +41,21 @@ class Planner(ABC):
         self.motion = motion if motion is not None else CodeMotionTable(model)
 
     def plan(self, history: History, goal: Goal, *, constraints: CodeConstraints | None = None,
-             deadline: Deadline | None = None, generator: torch.Generator | None = None) -> Plan:
+             deadline: Deadline | None = None, generator: torch.Generator | None = None,
+             frame_cache: FrameCache | None = None) -> Plan:
+        """``frame_cache``: the robot's latents of frames seen before (:mod:`.frame_cache`); the
+        plan is the same with or without it, only the frames it holds are not encoded again."""
         return run_alone(self.model, self.plan_steps(history, goal, constraints=constraints, deadline=deadline,
-                                                     generator=generator))
+                                                     generator=generator, frame_cache=frame_cache))
 
     def plan_steps(self, history: History, goal: Goal, *, constraints: CodeConstraints | None = None,
-                   deadline: Deadline | None = None, generator: torch.Generator | None = None) -> Steps:
+                   deadline: Deadline | None = None, generator: torch.Generator | None = None,
+                   frame_cache: FrameCache | None = None) -> Steps:
         """:meth:`plan` as a generator of model calls, for :func:`.batching.run_batched`."""
         t0 = time.perf_counter()
         forbidden_pose, forbidden_action = self.motion.forbidden(constraints)
-        ctx = yield from PlanningContext.steps(self.model, history, self.horizon, forbidden_pose, forbidden_action)
+        ctx = yield from PlanningContext.steps(self.model, history, self.horizon, forbidden_pose, forbidden_action,
+                                               frame_cache)
         plan = yield from self.search_steps(ctx, goal, deadline or Deadline(None), generator)
         plan.timing = {**ctx.timing, **plan.timing, "total": time.perf_counter() - t0}
         return plan

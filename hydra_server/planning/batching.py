@@ -9,8 +9,8 @@ hands each request its own slice. Everything that makes a request itself (its me
 constraints, planner settings and random generator) stays inside its generator, so a batched
 plan draws the same numbers in the same order as the plan made alone.
 
-Compatible: encodes always (one VAE pass over every robot's K frames, one encoder pass of batch
-R); decodes of the same candidate count, horizon and forbidden-code masks (each memory then
+Compatible: encodes always (each robot's frames VAE-encoded frame by frame, the ones its frame
+cache lacks, :mod:`.frame_latents`; one encoder pass of batch R); decodes of the same candidate count, horizon and forbidden-code masks (each memory then
 serves its own candidates, folded into its query axis as a batch-1 memory is, ``CrossAttention``).
 """
 
@@ -24,6 +24,8 @@ from typing import Any, Callable, Generator
 import torch
 
 from ..model.hydra import HydraModel, Intents
+from .frame_cache import FrameCache
+from .frame_latents import FrameCounts, history_latents
 
 __all__ = ["EncodeCall", "DecodeCall", "Steps", "run_alone", "run_batched", "Cancelled", "batchable_model"]
 
@@ -33,8 +35,9 @@ Memory = list  # per decoder layer (k, v), each (1, heads, L, hd)
 @dataclass
 class EncodeCall:
     """One history -> its memory K/V. ``latents`` (1, K, C, h, w), or ``images`` (1, K, 3, S, S)
-    float in [0, 1] for the model's VAE; poses (1, K, 3), actions (1, K, 2), masks (1, K) or None.
-    Answered with ``(memory, vae_seconds)``."""
+    as the :class:`~.types.History` holds them, for the model's VAE (``image_digests`` and
+    ``frame_cache`` as :func:`.frame_latents.history_latents` takes them); poses (1, K, 3),
+    actions (1, K, 2), masks (1, K) or None. Answered with ``(memory, vae_seconds, FrameCounts)``."""
 
     poses: torch.Tensor
     actions: torch.Tensor
@@ -43,6 +46,8 @@ class EncodeCall:
     image_valid: torch.Tensor | None = None
     pose_valid: torch.Tensor | None = None
     action_valid: torch.Tensor | None = None
+    image_digests: tuple | None = None
+    frame_cache: FrameCache | None = None
 
 
 @dataclass
@@ -74,17 +79,19 @@ def _stack(ts: list[torch.Tensor]) -> torch.Tensor:
     return ts[0] if len(ts) == 1 else torch.cat(ts)
 
 
-def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, float]]:
-    """One VAE pass over every call's frames that need it, one encoder pass of batch R."""
-    t0 = time.perf_counter()
-    need = [i for i, c in enumerate(calls) if c.latents is None]
-    latents = [c.latents for c in calls]
-    if need:
-        imgs = _stack([calls[i].images for i in need])  # (n, K, 3, S, S)
-        enc = model.encode_images(imgs)  # (n, K, C, h, w)
-        for j, i in enumerate(need):
-            latents[i] = enc[j:j + 1]
-    t1 = time.perf_counter()
+def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, float, FrameCounts]]:
+    """Each call's frames VAE-encoded (those its cache lacks), one encoder pass of batch R."""
+    latents, vae = [], []
+    for c in calls:
+        if c.latents is not None:
+            latents.append(c.latents)
+            vae.append((0.0, FrameCounts()))
+            continue
+        t0 = time.perf_counter()
+        valid = None if c.image_valid is None else c.image_valid[0]
+        lat, counts = history_latents(model, c.images[0], valid, c.poses.device, c.image_digests, c.frame_cache)
+        latents.append(lat[None])  # (1, K, C, h, w)
+        vae.append((time.perf_counter() - t0, counts))
     R, K = len(calls), calls[0].poses.shape[1]
 
     def mask(name: str) -> torch.Tensor | None:
@@ -98,10 +105,9 @@ def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, fl
                                _stack([c.actions for c in calls]), mask("image_valid"), mask("pose_valid"),
                                mask("action_valid"))  # (R, H*P, d)
     kv = model.memory_kv(ctx)  # per layer (R, heads, L, hd)
-    vae_s = (t1 - t0) if need else 0.0
     if R == 1:  # as the model returned it (an ONNX Runtime session's memory is its own type)
-        return [(kv, vae_s)]
-    return [([(k[r:r + 1], v[r:r + 1]) for k, v in kv], vae_s) for r in range(R)]
+        return [(kv, *vae[0])]
+    return [([(k[r:r + 1], v[r:r + 1]) for k, v in kv], *vae[r]) for r in range(R)]
 
 
 def _slice(x: Any, a: int, b: int) -> Any:

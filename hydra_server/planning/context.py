@@ -17,7 +17,9 @@ import torch
 from ..model.geometry import integrate_deltas
 from ..model.hydra import HydraModel, Intents
 from .batching import DecodeCall, EncodeCall, Steps
-from .types import Goal, History, pixels
+from .frame_cache import FrameCache
+from .frame_latents import frame_latent
+from .types import Goal, History
 
 __all__ = ["PlanningContext", "Rollout"]
 
@@ -36,40 +38,46 @@ class PlanningContext:
     """Encodes a :class:`History` once and decodes the unconditional prior for ``horizon`` steps.
 
     ``forbidden_pose`` / ``forbidden_action`` (V,) bool are applied to every quantisation made
-    through this context, so no planner can pick a masked code.
+    through this context, so no planner can pick a masked code. ``frame_cache``: the robot's
+    :class:`~.frame_cache.FrameCache`, so frames (and a goal image) it has seen are not encoded
+    again; ``timing`` then counts the frames encoded and found (``vae_frames_*``).
     """
 
     def __init__(self, model: HydraModel, history: History, horizon: int,
-                 forbidden_pose: torch.Tensor | None = None, forbidden_action: torch.Tensor | None = None):
+                 forbidden_pose: torch.Tensor | None = None, forbidden_action: torch.Tensor | None = None,
+                 frame_cache: FrameCache | None = None):
         from .batching import run_alone
 
-        run_alone(model, self._build(model, history, horizon, forbidden_pose, forbidden_action))
+        run_alone(model, self._build(model, history, horizon, forbidden_pose, forbidden_action, frame_cache))
 
     @classmethod
     def steps(cls, model: HydraModel, history: History, horizon: int, forbidden_pose: torch.Tensor | None = None,
-              forbidden_action: torch.Tensor | None = None) -> Steps:
+              forbidden_action: torch.Tensor | None = None, frame_cache: FrameCache | None = None) -> Steps:
         """The context built as a generator of model calls (:mod:`.batching`): its history
         encode, then its prior's decode, each answered alone or batched with other requests'."""
         ctx = cls.__new__(cls)
-        yield from ctx._build(model, history, horizon, forbidden_pose, forbidden_action)
+        yield from ctx._build(model, history, horizon, forbidden_pose, forbidden_action, frame_cache)
         return ctx
 
     def _build(self, model: HydraModel, history: History, horizon: int, forbidden_pose: torch.Tensor | None,
-               forbidden_action: torch.Tensor | None) -> Steps:
+               forbidden_action: torch.Tensor | None, frame_cache: FrameCache | None) -> Steps:
         c = model.config
         if not 1 <= horizon <= c.horizon:
             raise ValueError(f"horizon={horizon} is invalid: expected 1..{c.horizon}")
         self.model, self.horizon = model, horizon
         self.device = next(model.parameters()).device
         self.forbidden_pose, self.forbidden_action = forbidden_pose, forbidden_action
+        self.frame_cache = frame_cache
         self.timing: dict[str, float] = {}
         t0 = time.perf_counter()
         # Per layer K/V, shared by every decode below.
-        self.memory, vae_s = yield self._encode_call(history)
+        self.memory, vae_s, frames = yield self._encode_call(history)
         self.prior_query = model.intent_queries(batch_size=1, horizon=horizon)  # (1, h, d)
         self.prior = yield self.decode_call(self.prior_query)
         self.prior_rollout = self.rollout(self.prior.pose.codes, self.prior.action.codes)
-        self.timing.update(vae=vae_s, encode=time.perf_counter() - t0 - vae_s)
+        # Counts beside the seconds: where this plan's frame latents came from.
+        self.timing.update(vae=vae_s, encode=time.perf_counter() - t0 - vae_s, vae_frames_encoded=frames.encoded,
+                           vae_frames_cached=frames.cached)
 
     def _encode_call(self, history: History) -> EncodeCall:
         c, dev = self.model.config, self.device
@@ -83,16 +91,17 @@ class PlanningContext:
         return EncodeCall(
             poses=history.poses.to(dev).float()[None], actions=history.actions.to(dev).float()[None],  # (1, K, .)
             latents=None if history.latents is None else history.latents.to(dev).float()[None],  # (1, K, C, h, w)
-            images=None if history.images is None else pixels(history.images, dev)[None],  # (1, K, 3, S, S)
+            images=None if history.images is None else history.images[None],  # (1, K, 3, S, S), scaled per frame
             image_valid=opt(history.image_valid), pose_valid=opt(history.pose_valid),
-            action_valid=opt(history.action_valid))
+            action_valid=opt(history.action_valid), image_digests=history.image_digests,
+            frame_cache=self.frame_cache)
 
     def goal_latent(self, goal: Goal) -> torch.Tensor | None:
         """The goal view as a latent (C, h, w), VAE-encoding a goal image if needed."""
         if goal.latent is not None:
             return goal.latent.to(self.device).float()
         if goal.image is not None:
-            return self.model.encode_images(pixels(goal.image, self.device)[None, None])[0, 0]
+            return frame_latent(self.model, goal.image, self.device, self.frame_cache)[0]
         return None
 
     def decode(self, queries: torch.Tensor) -> Intents:

@@ -36,7 +36,9 @@ def _finite(name: str, t: torch.Tensor | None) -> None:
 class History:
     """K observations O_{t-K+1..t}. Give ``images`` (K, 3, S, S) (float in [0, 1] or uint8) or ``latents``
     (K, C, h, w); ``poses`` (K, 3) in the robot frame at t (the last is the origin);
-    ``actions`` (K, 2) = a_{t-K}..a_{t-1}. ``*_valid`` (K,) bool mark missing readings."""
+    ``actions`` (K, 2) = a_{t-K}..a_{t-1}. ``*_valid`` (K,) bool mark missing readings.
+    ``image_digests``: each image's :func:`.frame_cache.frame_digest` (None where unknown), where
+    the frames were decoded, so a plan with a frame cache need not hash them again."""
 
     poses: torch.Tensor
     actions: torch.Tensor
@@ -45,10 +47,17 @@ class History:
     image_valid: torch.Tensor | None = None
     pose_valid: torch.Tensor | None = None
     action_valid: torch.Tensor | None = None
+    image_digests: tuple[bytes | None, ...] | None = None
 
     def __post_init__(self) -> None:
         if (self.images is None) == (self.latents is None):
             raise ValueError("history: expected exactly one of images or latents")
+        if self.image_digests is not None:
+            self.image_digests = tuple(self.image_digests)
+            n = None if self.images is None else self.images.shape[0]
+            if len(self.image_digests) != n or not all(d is None or isinstance(d, bytes) for d in self.image_digests):
+                raise ValueError(f"history.image_digests: expected one digest (bytes or None) per image "
+                                 f"({n if n is not None else 'no images given'}), got {len(self.image_digests)}")
         for name in ("poses", "actions", "images", "latents"):
             _finite(f"history.{name}", getattr(self, name))
 

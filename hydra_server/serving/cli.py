@@ -69,6 +69,10 @@ def _parser() -> argparse.ArgumentParser:
                          "measure it on your device first, benchmarks/results/fleet.md)")
     ap.add_argument("--batch-window-ms", type=finite_float(0, 1000), default=2.0, metavar="MS",
                     help="how long a batch waits for more robots after the first (default 2)")
+    # The default is FrameCacheConfig's (planning imports torch; --help must not).
+    ap.add_argument("--frame-cache-frames", type=int_in(0, 4096), default=None, metavar="N",
+                    help="latents of each robot's last N frames kept, so a Drive window encodes only its new "
+                         "frame (default 16; 0 = off)")
     ap.add_argument("--max-message-mb", type=finite_float(0, MAX_MESSAGE_MB, lo_open=True), default=16,
                     help="largest message in MiB (default 16)")
     ap.add_argument("--latency-budget-ms", type=positive_float, default=1000,
@@ -130,6 +134,7 @@ async def _serve(config, loaded: LoadedModel, grace: float) -> None:
 def _config(args):
     """The flags -> a :class:`~.config.ServerConfig` (security files read, listen policy checked);
     ValueError naming the bad option."""
+    from ..planning.frame_cache import FrameCacheConfig
     from .auth import AuthError, check_listen_policy, is_loopback, load_tokens, server_credentials
     from .config import ServerConfig
     from .limits import ServingLimits
@@ -160,7 +165,9 @@ def _config(args):
                         record_dir=args.record, record_max_mb=args.record_max_mb,
                         record_max_files=args.record_max_files, foxglove_port=args.foxglove_port,
                         foxglove_host=args.foxglove_host, batch_max_robots=args.batch_max_robots,
-                        batch_window_ms=args.batch_window_ms)
+                        batch_window_ms=args.batch_window_ms,
+                        frame_cache=FrameCacheConfig() if args.frame_cache_frames is None else
+                        FrameCacheConfig(max_frames=args.frame_cache_frames))
 
 
 def _check_start(config) -> None:

@@ -11,6 +11,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from ..planning.frame_cache import FrameCacheConfig
 from .limits import ServingLimits
 from .metrics import validate_robot_ids
 
@@ -61,6 +62,9 @@ class ServerConfig:
     # How long the worker holds a batch open for more robots after the first, in ms: a bound on
     # the latency batching adds (0 = only plans already queued join).
     batch_window_ms: float = 2.0
+    # Latents of each robot's recent frames (planning.frame_cache, .frame_caches): a Drive window
+    # then VAE-encodes only its new frame. Exact, so on by default; max_frames=0 turns it off.
+    frame_cache: FrameCacheConfig = field(default_factory=FrameCacheConfig)
 
     def __post_init__(self):
         if not (isinstance(self.max_queue, int) and not isinstance(self.max_queue, bool) and self.max_queue >= 1):
@@ -94,6 +98,10 @@ class ServerConfig:
             object.__setattr__(self, "limits", ServingLimits())
         if not isinstance(self.limits, ServingLimits):
             raise ValueError(f"limits={self.limits!r} is invalid: expected a ServingLimits")
+        if self.frame_cache is None:
+            object.__setattr__(self, "frame_cache", FrameCacheConfig())
+        if not isinstance(self.frame_cache, FrameCacheConfig):
+            raise ValueError(f"frame_cache={self.frame_cache!r} is invalid: expected a FrameCacheConfig")
         object.__setattr__(self, "robot_ids", validate_robot_ids(self.robot_ids))
         object.__setattr__(self, "checkpoint_metadata", dict(self.checkpoint_metadata or {}))
 

@@ -46,8 +46,9 @@ class DriveSession:
     """State of one Drive stream, shared by its reader task and its planning loop (both on the
     event loop)."""
 
-    def __init__(self, context_length: int, rate: RateLimiter):
+    def __init__(self, context_length: int, rate: RateLimiter, frame_cache=None):
         self.window: deque[wire.ObservationEntry] = deque(maxlen=context_length)
+        self.frame_cache = frame_cache  # the session's own latents of its frames, dropped with it
         self.rate = rate
         self.received_at = 0.0  # perf_counter() when the newest observation arrived
         self.received_mono = 0.0  # the same instant on the monotonic clock (deadlines)
@@ -170,14 +171,14 @@ class DriveSessions:
         with validation():
             goal = s.spec.resolve(newest.pose)
         call = PlanCall("Drive", rid, s.received_at, s.received_mono, deadline,
-                        omit_candidates=s.options.omit_candidates, robot_id=s.robot_id)
+                        omit_candidates=s.options.omit_candidates, robot_id=s.robot_id, frame_cache=s.frame_cache)
         return await self.pipeline.run(call, s.choice, entries, goal, newest.decode_seconds)
 
     async def run(self, request_iterator, context, rid: str, call_deadline: float | None):
         """The DriveResponses of one session."""
         lim = self.limits
-        s = DriveSession(self.pipeline.config.context_length, RateLimiter(lim.max_observation_hz,
-                                                                          lim.observation_burst))
+        s = DriveSession(self.pipeline.config.context_length, RateLimiter(lim.max_observation_hz, lim.observation_burst),
+                         self.pipeline.frame_caches.session())
         s.robot_id = self.robots.authorize("", context)
         reader = asyncio.create_task(self._read_updates(request_iterator, s, context))
         plans = 0
@@ -209,5 +210,7 @@ class DriveSessions:
             reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reader
+            if s.frame_cache is not None:  # now, not when the last plan job lets go of it
+                s.frame_cache.clear()
             log.info("Drive %s robot=%s: session closed after %d plans, %d observations (%d dropped)", rid,
                      robot_label(s.robot_id), plans, s.received, s.dropped)

@@ -121,6 +121,10 @@ class ServerMetrics:
                                        ("planner",), registry=r)
         self.candidates = Counter("hydra_candidates_evaluated", "Candidate trajectories scored", ("planner",),
                                   registry=r)
+        # Each plan's valid history frames: a hit came from the robot's frame cache, a miss was
+        # VAE-encoded (all of them with the cache off).
+        self.frame_cache_frames = Counter("hydra_frame_cache_frames", "History frames by frame cache hit or miss",
+                                          ("result",), registry=r)
         # Cross-robot batching (--batch-max-robots > 1): plans per batched run and how long the
         # batch waited for company after its first plan.
         self.batch_robots = Histogram("hydra_batch_robots", "Plans sharing one batched run of the model worker",
@@ -147,6 +151,8 @@ class ServerMetrics:
         for rpc in PLAN_RPCS:
             for robot in (*sorted(self.robot_ids), OTHER_ROBOT):
                 self.budget_violations.labels(rpc=rpc, robot=robot)
+        for result in ("hit", "miss"):
+            self.frame_cache_frames.labels(result=result)
         self._device_collector: _DeviceMemoryCollector | None = None
         self._http = None
 
@@ -168,8 +174,9 @@ class ServerMetrics:
         self.batch_wait.observe(wait_s)
 
     def observe_plan(self, rpc: str, plan, stages_s: dict[str, float], total_s: float, robot_id: str = "") -> None:
-        """One plan: its stage times (seconds), total, iterations, candidates and elite cost terms;
-        counts a budget violation when ``total_s`` exceeds the latency budget."""
+        """One plan: its stage times (seconds), total, iterations, candidates, frame cache hits and
+        misses (``plan.timing``'s frame counts) and elite cost terms; counts a budget violation
+        when ``total_s`` exceeds the latency budget."""
         robot = self.robot_label(robot_id)
         for stage in STAGES:
             if stage in stages_s:
@@ -183,6 +190,8 @@ class ServerMetrics:
         if plan.iterations_done < plan.iterations_requested:
             cutoffs.inc()
         self.candidates.labels(planner=plan.planner).inc(int(plan.candidate_costs.shape[0]))
+        self.frame_cache_frames.labels(result="hit").inc(int(plan.timing.get("vae_frames_cached", 0)))
+        self.frame_cache_frames.labels(result="miss").inc(int(plan.timing.get("vae_frames_encoded", 0)))
         for term, value in plan.cost_terms.items():
             self.elite_cost.labels(planner=plan.planner, term=term).set(value)
 

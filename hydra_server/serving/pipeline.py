@@ -9,6 +9,7 @@ never leaves: it fails with INTERNAL.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import functools
 import logging
 import math
@@ -22,9 +23,11 @@ from hydra_client._proto import hydra_pb2
 
 from ..model.precision import autocast_context, resolve_precision
 from ..planning.batching import batchable_model
+from ..planning.frame_cache import FrameCache
 from . import wire
 from .config import ServerConfig
 from .deadline import ReplyTail, planner_deadline
+from .frame_caches import FrameCaches
 from .metrics import ServerMetrics
 from .plan_job import PlanJob, run_batch
 from .planners import PlannerChoice, PlannerFactory
@@ -50,6 +53,7 @@ class PlanCall:
     deadline: float | None  # the call's deadline (monotonic), None without one
     omit_candidates: bool = False
     robot_id: str = ""
+    frame_cache: FrameCache | None = None  # the robot's latents of frames seen before (.frame_caches)
 
 
 def check_finite_plan(plan) -> None:
@@ -78,6 +82,7 @@ class PlanPipeline:
         self.model, self.config = model, model.config
         self.worker, self.metrics, self.recorder = worker, metrics, recorder
         self.factory = PlannerFactory(model)
+        self.frame_caches = FrameCaches(sc.frame_cache)
         self.tail = ReplyTail()
         self._decode_pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="hydra-decode")
         self.device = sc.device or str(next(model.parameters()).device)
@@ -127,16 +132,21 @@ class PlanPipeline:
         return entries, spec.resolve(entries[-1].pose), time.perf_counter() - t0
 
     # --- the unary requests -----------------------------------------------------------------------
+    def _robot_call(self, call: PlanCall) -> PlanCall:
+        """A unary call with its robot's frame cache (after the request decoded: a bad frame
+        never reaches a cache)."""
+        return dataclasses.replace(call, frame_cache=self.frame_caches.for_robot(call.robot_id))
+
     async def plan(self, request: hydra_pb2.PlanRequest, call: PlanCall) -> hydra_pb2.PlanResponse:
         """A PlanRequest: options checked first (before a queue slot or a decode), then the history."""
         choice = self.choose_plan(request.options)
         entries, goal, decode_s = await self.decode(self._decode_plan_request, request)
-        return await self.run(call, choice, entries, goal, decode_s)
+        return await self.run(self._robot_call(call), choice, entries, goal, decode_s)
 
     async def follow(self, request: hydra_pb2.FollowPathRequest, call: PlanCall) -> hydra_pb2.PlanResponse:
         choice = self.choose_follow(request.mode, request.omega, request.options)
         entries, goal, decode_s = await self.decode(self._decode_follow_request, request)
-        return await self.run(call, choice, entries, goal, decode_s)
+        return await self.run(self._robot_call(call), choice, entries, goal, decode_s)
 
     # --- the plan itself --------------------------------------------------------------------------
     def _timing_ms(self, plan, *, queue_s: float, run_s: float, decode_s: float,
@@ -155,7 +165,8 @@ class PlanPipeline:
         kind = type(choice.planner).__name__
         deadline = planner_deadline(call.received_mono, call.deadline, choice.budget_s, self.tail.get(kind))
         recording = call.rpc is not None and self.recorder is not None and self.recorder.enabled
-        request = PlanJob(entries, goal, choice, deadline, c, self.autocast, record=recording)
+        request = PlanJob(entries, goal, choice, deadline, c, self.autocast, record=recording,
+                          frame_cache=call.frame_cache)
         batch = None
         if self.batching and choice.planner.batchable:
             batch = Batchable(key="plan", run=functools.partial(run_batch, self.model, self.autocast),

@@ -18,11 +18,13 @@ __all__ = ["PlanJob", "run_batch"]
 
 class PlanJob:
     """One plan's inputs on their way to the worker, run alone or in a batch. ``record``: the plan
-    is recorded, so its draws must be replayable (``start_state``)."""
+    is recorded, so its draws must be replayable (``start_state``). ``frame_cache``: the robot's
+    (.frame_caches), None = every frame encoded."""
 
     def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline, config, autocast, *,
-                 record: bool = False):
+                 record: bool = False, frame_cache=None):
         self.entries, self.goal, self.choice, self.deadline = entries, goal, choice, deadline
+        self.frame_cache = frame_cache
         self.config, self.autocast = config, autocast  # the model's config; the precision's context
         self.plan_end = 0.0  # time.monotonic() when the search and its decode ended
         self.record = record
@@ -44,7 +46,7 @@ class PlanJob:
         history, ch = self._history(), self.choice
         with self.autocast():  # thread-local: entered on the worker thread
             out = ch.planner.plan(history, self.goal, constraints=ch.constraints, deadline=self.deadline,
-                                  generator=self.generator)
+                                  generator=self.generator, frame_cache=self.frame_cache)
         self.plan_end = time.monotonic()
         return out
 
@@ -52,7 +54,7 @@ class PlanJob:
         """The same plan as a generator of model calls, for a batch."""
         ch = self.choice
         return ch.planner.plan_steps(self._history(), self.goal, constraints=ch.constraints,
-                                     deadline=self.deadline, generator=self.generator)
+                                     deadline=self.deadline, generator=self.generator, frame_cache=self.frame_cache)
 
 
 def run_batch(model, autocast, jobs) -> list:

@@ -26,6 +26,7 @@ from ..model.images import MAX_ASPECT, to_model_size, within_aspect
 from ..model.images import PNG_SIGNATURE as _PNG_SIGNATURE
 from ..model.images import jpeg_size as _jpeg_size
 from ..model.images import png_size as _png_size
+from ..planning.frame_cache import frame_digest
 from ..planning.types import Goal, History, Plan
 
 __all__ = [
@@ -162,6 +163,9 @@ class ObservationEntry:
     pose: np.ndarray | None  # (3,) x m, y m, yaw rad; odometry frame
     action: np.ndarray | None  # (2,) v m/s, w rad/s: a_{t-1}
     decode_seconds: float = 0.0
+    # The image's planning.frame_cache.frame_digest, hashed here on the decode pool once, not on
+    # the model worker at every plan whose window holds it; None = not computed.
+    digest: bytes | None = None
 
 
 def decode_observation(obs: hydra_pb2.Observation, image_size: int, field: str) -> ObservationEntry:
@@ -178,9 +182,11 @@ def decode_observation(obs: hydra_pb2.Observation, image_size: int, field: str) 
         a = obs.last_action
         action = np.array([finite(f"{field}.last_action.v", a.v, MAX_SPEED, " m/s"),
                            finite(f"{field}.last_action.w", a.w, MAX_SPEED, " rad/s")], dtype=np.float64)
+    digest = None
     if obs.HasField("image"):
         image = decode_image(obs.image, image_size, f"{field}.image")
-    return ObservationEntry(stamp, image, pose, action, time.perf_counter() - t0)
+        digest = frame_digest(image)
+    return ObservationEntry(stamp, image, pose, action, time.perf_counter() - t0, digest)
 
 
 def decode_history(observations, image_size: int, context_length: int,
@@ -229,11 +235,12 @@ def build_history(entries: list[ObservationEntry], image_size: int, context_leng
     image_valid = torch.zeros(K, dtype=torch.bool)
     pose_valid = torch.zeros(K, dtype=torch.bool)
     action_valid = torch.zeros(K, dtype=torch.bool)
+    digests: list[bytes | None] = [None] * K
     newest = entries[-1].pose
     for j, e in enumerate(entries):
         k = pad + j
         if e.image is not None:
-            images[k], image_valid[k] = e.image, True
+            images[k], image_valid[k], digests[k] = e.image, True, e.digest
         # A pose implausibly far from the newest one (an odometry reset inside a Drive window)
         # is treated as missing rather than fed to the model as a kilometre-long history.
         if e.pose is not None and newest is not None and _spread(e.pose, newest) <= MAX_COORDINATE_M:
@@ -244,7 +251,7 @@ def build_history(entries: list[ObservationEntry], image_size: int, context_leng
         # float64 until the subtraction is done: odometry can be kilometres from its origin.
         poses = torch.where(pose_valid[:, None], to_frame(poses, torch.from_numpy(newest)), torch.zeros(()).double())
     return History(poses=poses.float(), actions=actions, images=images, image_valid=image_valid,
-                   pose_valid=pose_valid, action_valid=action_valid)
+                   pose_valid=pose_valid, action_valid=action_valid, image_digests=tuple(digests))
 
 
 # --- goals and paths -----------------------------------------------------------------------------
