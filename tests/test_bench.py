@@ -69,6 +69,17 @@ def test_quick_run_stages_cover_the_plan(quick_report):
     parts = sum(st[n]["ms"] for n in ("setup", "vae_encode", "history_encode", "prior_decode", "search",
                                       "flow_decode", "finish"))
     assert parts == pytest.approx(st["total"]["ms"], rel=1e-6)  # the stages tile the plan
+    # Paired per plan: each plan's shares tile it too, and the matmul rate around each plan is kept.
+    paired = st["paired"]
+    assert len(paired["matmul_gflops"]) == st["repeats"] and all(g > 0 for g in paired["matmul_gflops"])
+    stages = ("setup", "vae_encode", "history_encode", "prior_decode", "search", "flow_decode", "finish")
+    for i in range(st["repeats"]):
+        assert sum(paired["ms"][n][i] for n in stages) == pytest.approx(paired["ms"]["total"][i], rel=1e-6)
+    assert set(paired["share"]) == {*stages, "search.decoder_ms", "search.scoring_ms"}
+    assert all(0 <= v["min"] <= v["median"] <= v["max"] <= 1 for v in paired["share"].values())
+    for name in ("vae_encode", "history_encode", "prior_decode", "search"):
+        assert st[name]["pct_of_matmul_paired"]["median"] > 0, name
+    assert st["search"]["decoder_pct_of_matmul_paired"]["median"] > 0
 
 
 def test_quick_run_roofline_and_flop_crosscheck(quick_report):
@@ -81,6 +92,13 @@ def test_quick_run_roofline_and_flop_crosscheck(quick_report):
     for name, c in rf["components"].items():
         assert c["analytic"] == pytest.approx(c["counted"], rel=0.25), name
     assert rf["roofline_ratio"] == pytest.approx(rf["plan_time_ms_p50"] / rf["roofline_ms"])
+    # Paired: each plan against the matmul rate around it; the report's ratio is their median.
+    pr = rf["paired"]
+    r = pr["ratio"]
+    assert r["n"] == quick_report["repeats"] == len(pr["ratios"]) and r["min"] <= r["q25"] <= r["median"]
+    assert r["median"] <= r["q75"] <= r["max"] and quick_report["roofline_ratio"] == r["median"]
+    for ratio, ms, g in zip(pr["ratios"], pr["plans_ms"], pr["matmuls_gflops"]):
+        assert ratio == pytest.approx(ms / (rf["flops"] / (g * 1e9) * 1e3)) and g > 0
     # The search's decoder passes: two per iteration from 1 (Site 1's query, the rollouts' pass for the
     # image terms), one at iteration 0 (it reuses the prior's decode, then decodes its rollouts).
     se = quick_report["stages"]["search"]
@@ -180,7 +198,7 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
     # The prior's query, one per perturbed iteration (iteration 0 reuses the prior's decode), and one
     # per iteration for the image terms of the candidates' own rollouts.
     assert names.count("intent_queries") == 4 and names.count("decode_intents") == 4
-    assert names.count("encode_images") == 1
+    assert names.count("encode_images") == m.config.context_length  # frame by frame (planning.frame_latents)
     with pytest.raises(RuntimeError, match="call pattern"):
         dlp_stages(probe.calls, probe.calls[0].t0, probe.calls[-1].t1, iterations=5)
 
@@ -207,3 +225,18 @@ def test_precision_flag_runs_sections_and_roofline_in_bf16(tmp_path, one_thread)
     rep = json.loads(out.read_text())
     assert rep["precision"] == "bf16" and rep["autocast"] and rep["roofline"]["matmul"]["dtype"] == "bfloat16"
     assert rep["plan_time_ms_p50"]["dlp"] > 0 and math.isfinite(rep["grpc_overhead_ms_p50"])
+
+
+def test_plans_are_paired_with_the_probes_around_them():
+    from types import SimpleNamespace
+
+    from hydra_server.benchmarking.paired import interleaved, spread
+
+    rates = iter([100.0, 200.0, 50.0, 150.0])  # before plan 1, then after each plan
+    probe = SimpleNamespace(device=torch.device("cpu"), gflops=lambda: next(rates))
+    plans = []
+    pairs = interleaved(lambda: plans.append(len(plans)) or len(plans), probe, repeats=3, warmup=2)
+    assert len(plans) == 5 and [p.value for p in pairs] == [3, 4, 5]  # two untimed plans first
+    assert [p.gflops for p in pairs] == [150.0, 125.0, 100.0]  # the mean of the probes on either side
+    assert all(p.ms >= 0 and p.t1 >= p.t0 for p in pairs)
+    assert spread([4.0, 1.0, 3.0, 2.0]) == {"median": 2.5, "q25": 1.75, "q75": 3.25, "min": 1.0, "max": 4.0, "n": 4}

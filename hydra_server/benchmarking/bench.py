@@ -53,22 +53,20 @@ def _log(progress, msg: str) -> None:
 
 # --- sections ------------------------------------------------------------------------------------
 
-def _stages(model, planner, history, goal, dev, repeats: int, warmup: int, seed: int) -> dict:
-    """Median stage times over ``repeats`` probed plans (see :mod:`.call_timing`)."""
+def _stages(model, planner, history, goal, dev, repeats: int, warmup: int, seed: int, probe) -> dict:
+    """Median stage times over ``repeats`` probed plans (see :mod:`.call_timing`), each plan
+    between two matmul probes (:mod:`.paired`): per plan its stage shares and the matmul rate
+    around it, for the paired shares and rates (``paired``)."""
     from .call_timing import ModelProbe, dlp_stages
+    from .paired import interleaved, spread
 
     gen = torch.Generator().manual_seed(seed)
-    runs = []
-    with ModelProbe(model) as probe:
-        for r in range(warmup + repeats):
-            probe.reset()
-            sync(dev)
-            t0 = time.perf_counter()
-            plan = planner.plan(history, goal, generator=gen)
-            sync(dev)
-            t1 = time.perf_counter()
-            if r >= warmup:
-                runs.append(dlp_stages(probe.calls, t0, t1, plan.iterations_done))
+    with ModelProbe(model) as model_calls:
+        def plan():
+            model_calls.reset()
+            return planner.plan(history, goal, generator=gen), model_calls.calls
+        pairs = interleaved(plan, probe, repeats, warmup)
+    runs = [dlp_stages(p.value[1], p.t0, p.t1, p.value[0].iterations_done) for p in pairs]
     out = {name: {"ms": float(np.median([run[name]["ms"] for run in runs]))} for name in (*STAGES, "total")}
     for key in ("decoder_ms", "scoring_ms"):
         out["search"][key] = float(np.median([run["search"][key] for run in runs]))
@@ -76,6 +74,12 @@ def _stages(model, planner, history, goal, dev, repeats: int, warmup: int, seed:
     out["search"]["iterations"] = [
         {k: float(np.median([run["search"]["iterations"][i][k] for run in runs]))
          for k in ("ms", "decoder_ms", "scoring_ms")} for i in range(n_it)]
+    # Per plan: each stage's share of that plan (and the search's decoder and scoring parts).
+    parts = {name: [run[name]["ms"] for run in runs] for name in (*STAGES, "total")}
+    parts.update({f"search.{k}": [run["search"][k] for run in runs] for k in ("decoder_ms", "scoring_ms")})
+    totals = parts["total"]
+    out["paired"] = {"matmul_gflops": [p.gflops for p in pairs], "ms": parts,
+                     "share": {k: spread(v / t for v, t in zip(vs, totals)) for k, vs in parts.items() if k != "total"}}
     out["repeats"] = repeats
     return out
 
@@ -255,18 +259,24 @@ def _in_process_sections(rep: dict, s: _Setup, config, *, preset: str, planners,
     Run on their own thread, which ends before the loopback server's model worker starts: one
     OpenMP team at a time, as in hydra-server (see hydra_server.serving.worker); two would slow
     every plan on both."""
+    from .flops import MatmulProbe
+
     model, history, goal = _inputs(config, s)
     rep.update(_run_info(model, s, preset=preset, todo=todo, skipped=skipped))
     built, p50 = _planners_section(rep, s, model, history, goal, planners=planners, todo=todo, compile=compile)
     dlp = built.get("dlp")
+    probe = None
+    if "stages" in todo or "roofline" in todo:  # the matmul the stages and the roofline are paired with
+        probe = MatmulProbe(s.dev, matmul_n or (512 if s.quick and s.dev.type == "cpu" else None),
+                            torch.bfloat16 if s.prec == "bf16" else torch.float32, repeats=2 if s.quick else 3)
     if "stages" in todo:
         _log(s.progress, "stages")
-        rep["stages"] = _stages(model, dlp, history, goal, s.dev, s.repeats, s.warmup, s.seed)
+        rep["stages"] = _stages(model, dlp, history, goal, s.dev, s.repeats, s.warmup, s.seed, probe)
     if "stages" in rep and "dlp" in p50:
         # What the probe's wrappers (and, on CUDA, its syncs) add to a plan.
         rep["stages"]["probe_overhead_ms"] = rep["stages"]["total"]["ms"] - p50["dlp"]
-    if "roofline" in todo:  # before the sweep: it needs only one plan and the matmul
-        _roofline_section(rep, s, model, dlp, history, goal, p50, horizon_cap=horizon_cap, matmul_n=matmul_n)
+    if "roofline" in todo:  # before the sweep: it needs only a few plans and the matmul
+        _roofline_section(rep, s, model, dlp, history, goal, p50, probe, horizon_cap=horizon_cap)
     if "sweep" in todo:
         rep["sweep"] = _sweep(model, history, goal, s.dev, base=(s.iterations, s.candidates, s.h),
                               grid=_sweep_grid(s, config.horizon), repeats=s.repeats,
@@ -349,16 +359,17 @@ def _compile(model, built: dict, history, goal, s: _Setup) -> dict:
     return {"mode": cd.mode, "warm_s": time.perf_counter() - t0, "graphs": cd.graphs, "failed": cd.failed}
 
 
-def _roofline_section(rep: dict, s: _Setup, model, dlp, history, goal, p50: dict, *, horizon_cap: int,
-                      matmul_n: int | None) -> None:
+def _roofline_section(rep: dict, s: _Setup, model, dlp, history, goal, p50: dict, probe, *,
+                      horizon_cap: int) -> None:
     """4. roofline: DLP's FLOPs over the matmul rate, against its p50 (timed here when the
-    planners section did not run); the stages get their FLOPs too when they ran."""
+    planners section did not run) and, paired, plan by plan between matmul probes (.paired); the
+    stages get their FLOPs too when they ran."""
+    from .paired import interleaved, spread
+
     _log(s.progress, "roofline: FLOP count and matmul rate")
     roof = _roofline(model, dlp, history, goal, s.dev, s.seed, iterations=s.iterations, candidates=s.candidates,
                      horizon=s.h, horizon_cap=horizon_cap, image_goal=goal.visible and dlp.config.weights.img > 0,
-                     matmul_n=matmul_n or (512 if s.quick and s.dev.type == "cpu" else None),
-                     matmul_repeats=3 if s.quick else 5,
-                     matmul_dtype=torch.bfloat16 if s.prec == "bf16" else torch.float32)
+                     matmul_n=probe.n, matmul_repeats=3 if s.quick else 5, matmul_dtype=probe.dtype)
     if "dlp" in p50:
         dlp_ms = p50["dlp"]
     else:  # the planners section was not run: time DLP here
@@ -366,22 +377,41 @@ def _roofline_section(rep: dict, s: _Setup, model, dlp, history, goal, p50: dict
     roof["plan_time_ms_p50"] = dlp_ms
     roof["roofline_ratio"] = dlp_ms / roof["roofline_ms"]
     roof["achieved_gflops"] = roof["flops"] / (dlp_ms * 1e6)
+    _log(s.progress, "roofline: plans paired with matmul probes")
+    gen = torch.Generator().manual_seed(s.seed)
+    pairs = interleaved(lambda: dlp.plan(history, goal, generator=gen), probe, s.repeats, s.warmup)
+    ratios = [p.ms / (roof["flops"] / (p.gflops * 1e9) * 1e3) for p in pairs]
+    roof["paired"] = {"ratio": spread(ratios), "plan_ms": spread(p.ms for p in pairs),
+                      "matmul_gflops": spread(p.gflops for p in pairs), "ratios": ratios,
+                      "plans_ms": [p.ms for p in pairs], "matmuls_gflops": [p.gflops for p in pairs]}
     rep["roofline"] = roof
-    rep["roofline_ratio"] = roof["roofline_ratio"]
+    rep["roofline_ratio"] = roof["paired"]["ratio"]["median"]  # the measure that holds on a shared machine
     if "stages" in rep:
         _stage_flops(rep["stages"], roof, dlp)
 
 
 def _stage_flops(stages: dict, roof: dict, dlp) -> None:
-    """Per-stage FLOPs and rate against the measured matmul peak, into ``stages``."""
+    """Per-stage FLOPs and rate against the measured matmul peak, into ``stages``; with the
+    stages' paired runs also per plan against the rate around it (``pct_of_matmul_paired``)."""
+    from .paired import spread
+
+    paired = stages.get("paired")
+
+    def pct_paired(flops: int, ms_runs: list[float]) -> dict | None:
+        if paired is None or not flops or not all(ms > 0 for ms in ms_runs):
+            return None
+        return spread(100 * flops / (ms * 1e6) / g for ms, g in zip(ms_runs, paired["matmul_gflops"]))
+
     for name, comp in roof["components"].items():
         st = stages[name]
         st["flops"] = comp["analytic"]
         st["gflops"] = comp["analytic"] / (st["ms"] * 1e6) if st["ms"] > 0 else None
         st["pct_of_matmul"] = 100 * st["gflops"] / roof["matmul_gflops"] if st["gflops"] else None
+        if paired is not None:
+            st["pct_of_matmul_paired"] = pct_paired(comp["analytic"], paired["ms"][name])
     se = stages["search"]
-    # Iteration 0 reuses the prior's decode: its only pass is the rollouts' pass for the
-    # image terms (DLPConfig.safety_from="executed"); later iterations add Site 1's pass.
+    # Iteration 0 reuses the prior's decode: its only pass is the rollouts' pass for the image
+    # terms (DLPConfig.safety_from="executed"); later iterations add Site 1's pass.
     per_iter = roof["analytic"]["search_decoder_per_iteration"]
     first = per_iter // 2 if dlp.config.safety_from == "executed" else 0
     dec = first + per_iter * max(len(se["iterations"]) - 1, 0)
@@ -389,6 +419,8 @@ def _stage_flops(stages: dict, roof: dict, dlp) -> None:
     se["decoder_gflops"] = dec / (se["decoder_ms"] * 1e6) if se["decoder_ms"] > 0 else None
     se["decoder_pct_of_matmul"] = (100 * se["decoder_gflops"] / roof["matmul_gflops"]
                                    if se["decoder_gflops"] else None)
+    if paired is not None:
+        se["decoder_pct_of_matmul_paired"] = pct_paired(dec, paired["ms"]["search.decoder_ms"])
 
 
 def _sweep_grid(s: _Setup, H: int) -> dict:

@@ -65,29 +65,7 @@ def format_report(rep: dict) -> str:
                 lines.append(f"{label:<12}{rep[key]:>8.2f}x  (p50 plan time)")
     st = rep.get("stages")
     if st:
-        total = st["total"]["ms"]
-        lines += ["", "== DLP stages (probed model calls; median of repeats)",
-                  f"{'stage':<22}{'ms':>9}{'share':>8}{'FLOPs':>11}{'GFLOP/s':>10}{'% matmul':>10}"]
-
-        def row(label, s, ms):
-            fl = s.get("flops")
-            gf = s.get("gflops")
-            pct = s.get("pct_of_matmul")
-            lines.append(f"{label:<22}{ms:>9.2f}{100 * ms / total:>7.1f}%"
-                         f"{(_g(fl) if fl is not None else '-'):>11}{(f'{gf:.2f}' if gf else '-'):>10}"
-                         f"{(f'{pct:.1f}' if pct else '-'):>10}")
-        for name in STAGES:
-            row(name, st[name], st[name]["ms"])
-            if name == "search":
-                se = st["search"]
-                row("  decoder passes", {"flops": se.get("decoder_flops"), "gflops": se.get("decoder_gflops"),
-                                         "pct_of_matmul": se.get("decoder_pct_of_matmul")}, se["decoder_ms"])
-                row("  scoring", {}, st["search"]["scoring_ms"])
-                for i, it in enumerate(st["search"]["iterations"]):
-                    lines.append(f"{f'  iteration {i}':<22}{it['ms']:>9.2f}   (decoder {it['decoder_ms']:.2f}, "
-                                 f"scoring {it['scoring_ms']:.2f})")
-        lines.append(f"{'total':<22}{total:>9.2f}" + (f"   (unprobed p50 {total - st['probe_overhead_ms']:.2f})"
-                                                      if "probe_overhead_ms" in st else ""))
+        lines += _stage_lines(st)
     sw = rep.get("sweep")
     if sw:
         b = sw["base"]
@@ -117,6 +95,12 @@ def format_report(rep: dict) -> str:
                   f"(paper preset at N={rep['iterations']} B={rep['candidates']} h={rf['paper_horizon']}: "
                   f"{_g(rf['paper_model_flops'])}FLOP without the VAE = "
                   f"{rf['paper_model_flops'] / (rf['matmul_gflops'] * 1e9):.3g} s at this matmul rate)"]
+        pr = rf.get("paired")
+        if pr:
+            r, g = pr["ratio"], pr["matmul_gflops"]
+            lines.append(f"paired ({r['n']} plans, each between two matmul probes): {r['median']:.2f}x roofline "
+                         f"median, IQR {r['q25']:.2f}-{r['q75']:.2f}x, range {r['min']:.2f}-{r['max']:.2f}x; "
+                         f"matmul {g['median']:.1f} GFLOP/s median ({g['min']:.1f}-{g['max']:.1f})")
     gr = rep.get("grpc")
     if gr:
         lines += ["", f"== gRPC loopback vs in-process ({gr['repeats']} interleaved pairs, "
@@ -154,6 +138,42 @@ def format_report(rep: dict) -> str:
     if rep.get("sections_skipped"):
         lines.append(f"(skipped without DLP: {', '.join(rep['sections_skipped'])})")
     return "\n".join(lines)
+
+
+def _stage_lines(st: dict) -> list[str]:
+    """The DLP stage table: median ms; median and IQR of the per-plan shares; % of the matmul rate,
+    per plan against the probes around it (.paired; the single probe's where not paired)."""
+    total = st["total"]["ms"]
+    share = st.get("paired", {}).get("share", {})
+    lines = ["", "== DLP stages (probed model calls; median of repeats; share IQR and % matmul paired per plan)",
+             f"{'stage':<22}{'ms':>9}{'share':>8}{'IQR':>13}{'FLOPs':>11}{'GFLOP/s':>10}{'% matmul':>10}{'IQR':>13}"]
+
+    def iqr(d: dict | None, scale: float = 1.0) -> str:
+        return f"{scale * d['q25']:.1f}-{scale * d['q75']:.1f}" if d else "-"
+
+    def row(label, s, ms, key):
+        fl, gf = s.get("flops"), s.get("gflops")
+        pp = s.get("pct_of_matmul_paired")
+        pct = pp["median"] if pp else s.get("pct_of_matmul")
+        part = 100 * (share[key]["median"] if key in share else ms / total)
+        lines.append(f"{label:<22}{ms:>9.2f}{part:>7.1f}%{iqr(share.get(key), 100):>13}"
+                     f"{(_g(fl) if fl is not None else '-'):>11}{(f'{gf:.2f}' if gf else '-'):>10}"
+                     f"{(f'{pct:.1f}' if pct else '-'):>10}{iqr(pp):>13}")
+    for name in STAGES:
+        row(name, st[name], st[name]["ms"], name)
+        if name == "search":
+            se = st["search"]
+            row("  decoder passes", {"flops": se.get("decoder_flops"), "gflops": se.get("decoder_gflops"),
+                                     "pct_of_matmul": se.get("decoder_pct_of_matmul"),
+                                     "pct_of_matmul_paired": se.get("decoder_pct_of_matmul_paired")},
+                se["decoder_ms"], "search.decoder_ms")
+            row("  scoring", {}, se["scoring_ms"], "search.scoring_ms")
+            for i, it in enumerate(se["iterations"]):
+                lines.append(f"{f'  iteration {i}':<22}{it['ms']:>9.2f}   (decoder {it['decoder_ms']:.2f}, "
+                             f"scoring {it['scoring_ms']:.2f})")
+    lines.append(f"{'total':<22}{total:>9.2f}" + (f"   (unprobed p50 {total - st['probe_overhead_ms']:.2f})"
+                                                  if "probe_overhead_ms" in st else ""))
+    return lines
 
 
 def build_parser() -> argparse.ArgumentParser:

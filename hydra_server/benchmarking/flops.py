@@ -20,7 +20,7 @@ from ..timing import sync
 
 __all__ = ["ATTENTION_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
            "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops", "dlp_plan_flops",
-           "matmul_gflops"]
+           "MatmulProbe", "matmul_gflops"]
 
 aten = torch.ops.aten
 
@@ -151,29 +151,49 @@ def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_g
 
 # --- hardware --------------------------------------------------------------------------------
 
+class MatmulProbe:
+    """The device's n x n x n ``torch.mm`` rate in ``dtype`` (float32, or bfloat16 for plans under
+    bf16 autocast; default n: 1024 on CPU, 4096 on CUDA), measured as often as asked: between the
+    plans it is paired with (.paired), so each plan is set against the rate of its own moment.
+    Each :meth:`gflops` is the best of ``repeats`` products, with the current torch thread count."""
+
+    def __init__(self, device: str | torch.device = "cpu", n: int | None = None, dtype: torch.dtype = torch.float32,
+                 repeats: int = 3):
+        self.device = dev = torch.device(device)
+        self.n = n or (4096 if dev.type == "cuda" else 1024)
+        self.dtype, self.repeats = dtype, max(1, repeats)
+        g = torch.Generator().manual_seed(0)
+        self._a = torch.randn(self.n, self.n, generator=g).to(dev, dtype)
+        self._b = torch.randn(self.n, self.n, generator=g).to(dev, dtype)
+        self._out = torch.empty(self.n, self.n, device=dev, dtype=dtype)
+        for _ in range(2):
+            torch.mm(self._a, self._b, out=self._out)
+        sync(dev)
+
+    def best_seconds(self) -> float:
+        best = float("inf")
+        for _ in range(self.repeats):
+            sync(self.device)
+            t0 = time.perf_counter()
+            torch.mm(self._a, self._b, out=self._out)
+            sync(self.device)
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    def gflops(self) -> float:
+        return 2 * self.n ** 3 / self.best_seconds() / 1e9
+
+    def report(self) -> dict:
+        """One measurement: ``{"gflops", "n", "best_ms", "repeats", "dtype", "threads"[, "tf32"]}``."""
+        best = self.best_seconds()
+        rep = {"gflops": 2 * self.n ** 3 / best / 1e9, "n": self.n, "best_ms": best * 1e3, "repeats": self.repeats,
+               "dtype": str(self.dtype).removeprefix("torch."), "threads": torch.get_num_threads()}
+        if self.device.type == "cuda":
+            rep["tf32"] = bool(torch.backends.cuda.matmul.allow_tf32)
+        return rep
+
+
 def matmul_gflops(device: str | torch.device = "cpu", n: int | None = None, repeats: int = 5,
                   dtype: torch.dtype = torch.float32) -> dict:
-    """Best-of-``repeats`` throughput of one n x n x n ``torch.mm`` in ``dtype`` (float32, or
-    bfloat16 for plans under bf16 autocast; default n: 1024 on CPU, 4096 on CUDA), with the
-    current torch thread count; ``{"gflops", "n", "best_ms", ...}``."""
-    dev = torch.device(device)
-    n = n or (4096 if dev.type == "cuda" else 1024)
-    g = torch.Generator().manual_seed(0)
-    a = torch.randn(n, n, generator=g).to(dev, dtype)
-    b = torch.randn(n, n, generator=g).to(dev, dtype)
-    out = torch.empty(n, n, device=dev, dtype=dtype)
-    for _ in range(2):
-        torch.mm(a, b, out=out)
-    sync(dev)
-    best = float("inf")
-    for _ in range(max(1, repeats)):
-        sync(dev)
-        t0 = time.perf_counter()
-        torch.mm(a, b, out=out)
-        sync(dev)
-        best = min(best, time.perf_counter() - t0)
-    rep = {"gflops": 2 * n ** 3 / best / 1e9, "n": n, "best_ms": best * 1e3, "repeats": repeats,
-           "dtype": str(dtype).removeprefix("torch."), "threads": torch.get_num_threads()}
-    if dev.type == "cuda":
-        rep["tf32"] = bool(torch.backends.cuda.matmul.allow_tf32)
-    return rep
+    """One :class:`MatmulProbe` measurement, best of ``repeats``: ``{"gflops", "n", "best_ms", ...}``."""
+    return MatmulProbe(device, n, dtype, repeats).report()
