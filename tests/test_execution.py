@@ -189,3 +189,38 @@ def test_reference_rows_bound_the_table(tmp_path):
     assert s["outcomes"] == {"wall_contact": 1} and s["executor"] is None
     png = list(tmp_path.glob("pursuit_corner_500_*.png"))
     assert len(png) == 1 and png[0].stat().st_size > 1000
+
+
+def _stacked_unicycle_actions(poses, dt):
+    """Eq. arc on stacked (..., 3) poses, step by step: the reference the per-axis loop must match."""
+    from hydra_server.model.geometry import wrap_angle
+
+    def arc_end(q, v, w):
+        half = w * dt / 2
+        sinc = torch.where(half.abs() > 1e-6, torch.sin(half) / half.where(half.abs() > 1e-6, torch.ones_like(half)),
+                           torch.ones_like(half))
+        chord = v * dt * sinc
+        th = q[..., 2]
+        return torch.stack([q[..., 0] + chord * torch.cos(th + half), q[..., 1] + chord * torch.sin(th + half),
+                            wrap_angle(th + w * dt)], dim=-1)
+
+    q, out, reached = torch.zeros_like(poses[..., 0, :]), [], []
+    for k in range(poses.shape[-2]):
+        t = poses[..., k, :]
+        dx, dy = t[..., 0] - q[..., 0], t[..., 1] - q[..., 1]
+        c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
+        v, w = arc_command(c * dx + s * dy, -s * dx + c * dy, t[..., 2] - q[..., 2], dt)
+        out.append(torch.stack([v, w], dim=-1))
+        q = arc_end(q, v, w)
+        reached.append(q)
+    return torch.stack(out, dim=-2), torch.stack(reached, dim=-2)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.01])  # 0.01: below the arc speed, steered by heading
+def test_unicycle_recurrences_match_the_stacked_reference_bit_for_bit(scale):
+    g = torch.Generator().manual_seed(3)
+    poses = torch.cumsum(torch.randn(18, 12, 3, generator=g) * torch.tensor([0.2 * scale, 0.1 * scale, 0.3]), dim=1)
+    poses[::3, :, 2] = 0  # straight: the sinc's small-angle branch
+    actions, reached = _stacked_unicycle_actions(poses, DT)
+    assert torch.equal(unicycle_actions(poses, DT), actions)
+    assert torch.equal(integrate_unicycle(actions, DT), reached)

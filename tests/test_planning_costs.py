@@ -158,3 +158,19 @@ def test_deadline():
     assert Deadline(0.0).expired()
     with pytest.raises(ValueError, match="deadline"):
         Deadline(float("nan"))
+
+
+@pytest.mark.parametrize("shape", [(18, 12, 16, 512), (1, 12, 16, 512), (129, 1, 1, 512), (5, 4, 4, 32),
+                                   (7, 3, 5, 4096), (5, 1, 1, 20000), (3, 1, 1, 40000)])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_visual_entropy_in_blocks_is_the_formula_bit_for_bit(shape, threads):
+    # Blocked for the cache, with a last short block and one block for a huge V: the same bits as
+    # the formula over the whole tensor at once.
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(0)) * 3
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        logp = torch.log_softmax(x, dim=-1)
+        assert torch.equal(visual_entropy(x), -(logp.exp() * logp).sum(-1).mean(-1))
+    finally:
+        torch.set_num_threads(before)

@@ -134,11 +134,25 @@ def prior_nll(prior_logits: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
     return -logp.gather(-1, codes[..., None]).squeeze(-1)
 
 
+# Floats per block of visual_entropy: a block and its two temporaries stay in a core's cache,
+# where the whole (B, T, P, V) tensor (several MiB) would make three round trips through memory
+# (hydra-bench's stages table shows the scoring share). At least two rows a block: torch splits
+# a lone row's sum across threads, and the bits would then depend on the blocking.
+_ENTROPY_BLOCK = 1 << 16
+
+
 def visual_entropy(image_logits: torch.Tensor) -> torch.Tensor:
     """C_ent^(t): Shannon entropy (nats) of the visual code distribution, mean over the P slots.
-    image_logits (B, T, P, V) -> (B, T)."""
-    logp = torch.log_softmax(image_logits.float(), dim=-1)
-    return -(logp.exp() * logp).sum(-1).mean(-1)
+    image_logits (B, T, P, V) -> (B, T). Every candidate, step and slot at once, in blocks of rows:
+    each row's arithmetic is the same whatever block it is in, so the result is too."""
+    flat = image_logits.float().reshape(-1, image_logits.shape[-1])  # (B*T*P, V)
+    rows = _ENTROPY_BLOCK // flat.shape[1]
+    rows = rows if rows >= 2 else flat.shape[0]  # huge V: one block
+    neg = torch.empty(flat.shape[0], device=flat.device)  # sum_c p log p per row
+    for i in range(0, flat.shape[0], rows):
+        logp = torch.log_softmax(flat[i:i + rows], dim=-1)
+        torch.sum(logp.exp().mul_(logp), dim=-1, out=neg[i:i + rows])
+    return -neg.reshape(image_logits.shape[:-1]).mean(-1)
 
 
 def visual_quantisation_error(image_error: torch.Tensor) -> torch.Tensor:

@@ -43,13 +43,16 @@ def arc_command(lx: torch.Tensor, ly: torch.Tensor, dyaw: torch.Tensor, duration
     phi = phi.clamp(-math.pi, math.pi)
     half = phi / 2
     # s / c = (phi/2) / sin(phi/2) -> 1 as phi -> 0; sin(half) >= sin(pi/2) > 0 for |half| <= pi/2.
-    ratio = torch.where(half.abs() > 1e-6, half / torch.sin(half).where(half.abs() > 1e-6, torch.ones_like(half)),
-                        torch.ones_like(half))
+    turning = half.abs() > 1e-6
+    ratio = torch.where(turning, half / torch.sin(half).where(turning, 1.0), 1.0)
     moving = chord >= min_speed * duration
     v = torch.where(moving, chord * ratio / duration, lx.clamp_min(0) / duration)
     w = torch.where(moving, phi / duration, wrap_angle(dyaw) / duration)
     return v, w
 
+
+# The recurrences below run once per step over every candidate at once, on x, y and yaw as three
+# tensors (not one stacked pose): each step's arithmetic is the same, in fewer small kernels.
 
 def unicycle_actions(poses: torch.Tensor, dt: float, min_speed: float = MIN_ARC_SPEED) -> torch.Tensor:
     """Eq. arc along a path: actions (..., h, 2) that drive a unicycle from the origin through
@@ -62,30 +65,31 @@ def unicycle_actions(poses: torch.Tensor, dt: float, min_speed: float = MIN_ARC_
         raise ValueError(f"poses: expected shape (..., h, 3), got {tuple(poses.shape)}")
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt={dt!r} is invalid: expected seconds > 0")
-    q = torch.zeros_like(poses[..., 0, :])  # (..., 3) where the commands so far lead
-    out = []
+    px, py, pyaw = poses.unbind(-1)  # (..., h) each
+    x = y = yaw = poses.new_zeros(poses.shape[:-2])  # where the commands so far lead
+    vs, ws = [], []
     for k in range(poses.shape[-2]):
-        target = poses[..., k, :]
-        dx, dy = target[..., 0] - q[..., 0], target[..., 1] - q[..., 1]
-        c, s = torch.cos(q[..., 2]), torch.sin(q[..., 2])
+        dx, dy = px[..., k] - x, py[..., k] - y
+        c, s = torch.cos(yaw), torch.sin(yaw)
         lx, ly = c * dx + s * dy, -s * dx + c * dy  # waypoint k in q's frame
-        v, w = arc_command(lx, ly, target[..., 2] - q[..., 2], dt, min_speed)
-        out.append(torch.stack([v, w], dim=-1))
-        q = _arc_end(q, v, w, dt)
-    return torch.stack(out, dim=-2)  # (..., h, 2)
+        v, w = arc_command(lx, ly, pyaw[..., k] - yaw, dt, min_speed)
+        vs.append(v)
+        ws.append(w)
+        x, y, yaw = _arc_end(x, y, yaw, v, w, dt)
+    return torch.stack([torch.stack(vs, -1), torch.stack(ws, -1)], dim=-1)  # (..., h, 2)
 
 
-def _arc_end(q: torch.Tensor, v: torch.Tensor, w: torch.Tensor, dt: float) -> torch.Tensor:
-    """Pose after holding (v, w) for dt from q (..., 3): the exact unicycle arc."""
-    th = q[..., 2]
+def _arc_end(x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor, v: torch.Tensor, w: torch.Tensor,
+             dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pose (x, y, yaw) after holding (v, w) for dt from (x, y, yaw): the exact unicycle arc."""
     dth = w * dt
     # Chord of the arc: length v dt sinc(dth / 2), direction th + dth / 2 (exact for any w).
     half = dth / 2
-    sinc = torch.where(half.abs() > 1e-6, torch.sin(half) / half.where(half.abs() > 1e-6, torch.ones_like(half)),
-                       torch.ones_like(half))
+    turning = half.abs() > 1e-6
+    sinc = torch.where(turning, torch.sin(half) / half.where(turning, 1.0), 1.0)
     chord = v * dt * sinc
-    return torch.stack([q[..., 0] + chord * torch.cos(th + half), q[..., 1] + chord * torch.sin(th + half),
-                        wrap_angle(th + dth)], dim=-1)
+    heading = yaw + half
+    return x + chord * torch.cos(heading), y + chord * torch.sin(heading), wrap_angle(yaw + dth)
 
 
 def integrate_unicycle(actions: torch.Tensor, dt: float) -> torch.Tensor:
@@ -93,9 +97,12 @@ def integrate_unicycle(actions: torch.Tensor, dt: float) -> torch.Tensor:
     for dt: the exact arcs (what a robot executing the chunk open loop would drive)."""
     if actions.shape[-1] != 2 or actions.dim() < 2:
         raise ValueError(f"actions: expected shape (..., h, 2), got {tuple(actions.shape)}")
-    q = actions.new_zeros(*actions.shape[:-2], 3)
-    out = []
+    v, w = actions.unbind(-1)
+    x = y = yaw = actions.new_zeros(actions.shape[:-2])
+    xs, ys, yaws = [], [], []
     for k in range(actions.shape[-2]):
-        q = _arc_end(q, actions[..., k, 0], actions[..., k, 1], dt)
-        out.append(q)
-    return torch.stack(out, dim=-2)
+        x, y, yaw = _arc_end(x, y, yaw, v[..., k], w[..., k], dt)
+        xs.append(x)
+        ys.append(y)
+        yaws.append(yaw)
+    return torch.stack([torch.stack(xs, -1), torch.stack(ys, -1), torch.stack(yaws, -1)], dim=-1)
