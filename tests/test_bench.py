@@ -80,6 +80,9 @@ def test_quick_run_stages_cover_the_plan(quick_report):
     for name in ("vae_encode", "history_encode", "prior_decode", "search"):
         assert st[name]["pct_of_matmul_paired"]["median"] > 0, name
     assert st["search"]["decoder_pct_of_matmul_paired"]["median"] > 0
+    # A window sliding one frame at a time with a frame cache: one frame encoded per plan.
+    sv = st["vae_encode_steady"]
+    assert sv["frames_encoded"] == [1] * st["repeats"] and sv["ms"] > 0 and sv["of_cold"] > 0
 
 
 def test_quick_run_roofline_and_flop_crosscheck(quick_report):

@@ -84,6 +84,35 @@ def _stages(model, planner, history, goal, dev, repeats: int, warmup: int, seed:
     return out
 
 
+def _steady_vae(model, planner, history, goal, s: _Setup, stages: dict) -> dict:
+    """The VAE stage of a Drive session at steady state: plans on a window sliding one new frame
+    at a time, with a frame cache (planning.frame_cache) warmed by the first window; against the
+    cold plans' VAE stage (``stages``), whose K frames were all encoded."""
+    from dataclasses import replace
+
+    from ..planning.frame_cache import FrameCache
+    from .call_timing import ModelProbe, dlp_stages
+
+    K, S = model.config.context_length, model.config.image_size
+    g = torch.Generator().manual_seed(s.seed + 2)
+    frames = torch.cat([history.images, torch.rand(s.repeats, 3, S, S, generator=g).to(history.images)])
+    cache, gen, runs = FrameCache(), torch.Generator().manual_seed(s.seed), []
+    with ModelProbe(model) as calls:
+        for i in range(s.repeats + 1):  # the first window fills the cache
+            calls.reset()
+            sync(s.dev)
+            t0 = time.perf_counter()
+            plan = planner.plan(replace(history, images=frames[i:i + K]), goal, generator=gen, frame_cache=cache)
+            sync(s.dev)
+            if i:
+                runs.append((dlp_stages(calls.calls, t0, time.perf_counter(), plan.iterations_done)["vae_encode"]["ms"],
+                             plan.timing["vae_frames_encoded"]))
+    ms = float(np.median([r[0] for r in runs]))
+    cold = stages["vae_encode"]["ms"]
+    return {"ms": ms, "frames_encoded": [r[1] for r in runs], "cold_ms": cold,
+            "of_cold": ms / cold if cold > 0 else None, "context_length": K}
+
+
 def _count_plan(model, planner, history, goal, seed: int) -> dict:
     """One DLP plan under the FLOP-counting probe: counted FLOPs per stage and in all; and the
     stock FlopCounterMode's total of the same plan (which misses CPU attention)."""
@@ -272,6 +301,7 @@ def _in_process_sections(rep: dict, s: _Setup, config, *, preset: str, planners,
     if "stages" in todo:
         _log(s.progress, "stages")
         rep["stages"] = _stages(model, dlp, history, goal, s.dev, s.repeats, s.warmup, s.seed, probe)
+        rep["stages"]["vae_encode_steady"] = _steady_vae(model, dlp, history, goal, s, rep["stages"])
     if "stages" in rep and "dlp" in p50:
         # What the probe's wrappers (and, on CUDA, its syncs) add to a plan.
         rep["stages"]["probe_overhead_ms"] = rep["stages"]["total"]["ms"] - p50["dlp"]

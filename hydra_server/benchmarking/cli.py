@@ -173,6 +173,10 @@ def _stage_lines(st: dict) -> list[str]:
                              f"scoring {it['scoring_ms']:.2f})")
     lines.append(f"{'total':<22}{total:>9.2f}" + (f"   (unprobed p50 {total - st['probe_overhead_ms']:.2f})"
                                                   if "probe_overhead_ms" in st else ""))
+    sv = st.get("vae_encode_steady")
+    if sv and sv["of_cold"] is not None:
+        lines.append(f"vae_encode at a Drive session's steady state (window sliding one frame, frame cache): "
+                     f"{sv['ms']:.2f} ms = {sv['of_cold']:.2f} of the cold plan's = {sv['of_cold'] * sv['context_length']:.2f}/K")
     return lines
 
 
