@@ -38,7 +38,8 @@ class History:
     (K, C, h, w); ``poses`` (K, 3) in the robot frame at t (the last is the origin);
     ``actions`` (K, 2) = a_{t-K}..a_{t-1}. ``*_valid`` (K,) bool mark missing readings.
     ``image_digests``: each image's :func:`.frame_cache.frame_digest` (None where unknown), where
-    the frames were decoded, so a plan with a frame cache need not hash them again."""
+    the frames were decoded, so a plan with a frame cache need not hash them again. They must be
+    these images' digests (replace both together): a stale one hands a plan another frame's latent."""
 
     poses: torch.Tensor
     actions: torch.Tensor
