@@ -30,6 +30,14 @@ if grep -qx perturbed "$state/recipe" 2>/dev/null; then
     fi
     data+=("$state/perturbed")
 fi
+# Objective weights (lines KEY=VALUE in STATE/recipe, e.g. image_flow_weight=0.1): the recipe of a run
+# warm-started with INIT (hydra-train --init ... --set KEY=VALUE); a resumed run keeps its checkpoint's.
+objective=()
+if [ -f "$state/recipe" ]; then
+    while read -r line; do
+        case "$line" in *=*) objective+=("$line") ;; esac
+    done < "$state/recipe"
+fi
 common=(--data "${data[@]}" --out "$state/run.safetensors" --minutes "$minutes" --latent-cache "$state/latents"
         --checkpoint-minutes 12 --no-progress)
 # The VAE first, on its own (bf16 where the CPU has AMX: 2.5x a step), so the run starts from a file.
@@ -42,7 +50,8 @@ if [ -f "$state/run.safetensors" ]; then
 elif [ -n "${INIT:-}" ]; then
     # SCHEDULE_EPOCHS: a warm start's curriculum restarts; a short schedule takes it to its end state
     # quickly (the run's checkpoint keeps the value for every resume).
-    exec nice -n "$nice" hydra-train --init "$INIT" --schedule-epochs "${SCHEDULE_EPOCHS:-30}" --seed 0 "${common[@]}"
+    exec nice -n "$nice" hydra-train --init "$INIT" ${objective[@]:+--set "${objective[@]}"} \
+        --schedule-epochs "${SCHEDULE_EPOCHS:-30}" --seed 0 "${common[@]}"
 else
     exec nice -n "$nice" hydra-train --preset small-p4 --vae "$state/vae.safetensors" --schedule-epochs 30 --seed 0 \
         "${common[@]}"

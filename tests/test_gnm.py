@@ -397,9 +397,23 @@ def test_latent_store_reuses_latents_and_notices_changes(tmp_path, tiny_config):
     os.utime(frame, ns=(os.stat(frame).st_atime_ns, os.stat(frame).st_mtime_ns + 10**9))
     from hydra_server.training.latent_store import LatentStore
 
-    LatentStore(store, vae)._file(trajs[0].key).write_bytes(b"not a safetensors file")
+    from hydra_server.training.latent_store import store_key
+
+    LatentStore(store, vae)._file(store_key(trajs[0])).write_bytes(b"not a safetensors file")
     third = LatentCache.build(vae, trajs, batch_size=64, store=store, dtype=torch.float32)
     assert sum(calls) == 2 * 12 and torch.equal(third.latents, first.latents)
+    # The key is the trajectory's content: the same data under another path is not encoded again,
+    # and a file stored under a folder's path (before content keys) is still read.
+    os.symlink(tmp_path / "data", tmp_path / "moved")
+    moved = load_trajectories([tmp_path / "moved"])
+    assert [t.key for t in moved] != [t.key for t in trajs]
+    calls.clear()
+    assert torch.equal(LatentCache.build(vae, moved, store=store, dtype=torch.float32).latents, first.latents)
+    assert calls == []
+    disk = LatentStore(store, vae)
+    disk.put(moved[0].key, moved[0].images, disk.get_for(moved[0]))
+    disk._file(store_key(moved[0])).unlink()
+    assert torch.equal(disk.get_for(moved[0]), first.latents[:12])
     # Another VAE gets its own latents.
     torch.manual_seed(1)
     other = VAEAdapter(tiny_config.vae, tiny_config.image_size)

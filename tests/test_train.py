@@ -144,6 +144,19 @@ def test_init_warm_starts_a_new_run(first_run, data_dir, tmp_path):
     with pytest.raises(TrainError, match="--init cannot be combined with --resume"):
         train(None, [data_dir], tmp_path / "x.safetensors", steps=1, init=first_run.checkpoint,
               resume=first_run.checkpoint, **QUIET)
+    # A warm start may change the objective's weights (a recipe change), nothing else of the config.
+    light = train(None, [data_dir], tmp_path / "light.safetensors", steps=2, init=first_run.checkpoint,
+                  objective={"image_flow_weight": 0.1}, **QUIET)
+    light_meta = read_checkpoint_metadata(light.checkpoint)
+    assert load_checkpoint(light.checkpoint).config == load_checkpoint(first_run.checkpoint).config.replace(
+        image_flow_weight=0.1)
+    assert "--init" in light_meta["reproduce"] and "--set image_flow_weight=0.1" in light_meta["reproduce"]
+    with pytest.raises(TrainError, match="changes only image_flow_weight"):
+        train(None, [data_dir], tmp_path / "x.safetensors", steps=1, init=first_run.checkpoint,
+              objective={"nfe_pose": 3}, **QUIET)
+    with pytest.raises(TrainError, match="image_flow_weight=-1"):
+        train(None, [data_dir], tmp_path / "x.safetensors", steps=1, init=first_run.checkpoint,
+              objective={"image_flow_weight": -1.0}, **QUIET)
     with pytest.raises(TrainError, match="schedule_epochs=0"):
         train("tiny", [data_dir], tmp_path / "x.safetensors", steps=1, schedule_epochs=0, **QUIET)
 
@@ -301,7 +314,8 @@ def test_cli_set_overrides_the_preset_and_reproduce_rebuilds_it(first_run, data_
 
     for argv, needle in [
         (["--resume", str(out), "--set", "nfe_pose=3"], "--set cannot be combined with --resume"),
-        (["--init", str(out), "--set", "nfe_pose=3"], "--set cannot be combined with --resume or --init"),
+        (["--init", str(out), "--set", "nfe_pose=3"], "--set with --init changes only the objective's weights"),
+        (["--init", str(out), "--set", "image_flow_weight=-1"], "--set: image_flow_weight=-1"),
         (["--preset", "tiny", "--set", "nfe_pose=many"], "--set: nfe_pose=many: nfe_pose expects an integer"),
         (["--preset", "tiny", "--set", "patch_size=3"], "--set: patch_size=3 is invalid"),
         (["--preset", "tiny", "--set", "warp=1"], "unknown HydraConfig field 'warp'"),

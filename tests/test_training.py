@@ -40,12 +40,23 @@ def test_losses_are_finite_and_sum_up(tiny_model, tiny_batch):
               "det_image", "anchor_image", "code_ce_image"):
         assert math.isfinite(float(out[k].detach())), k
     c = tiny_model.config
-    expected = (out["flow_image"] + out["flow_pose"] + out["flow_action"] + out["commitment"]
+    expected = (c.image_flow_weight * out["flow_image"] + out["flow_pose"] + out["flow_action"] + out["commitment"]
                 + c.det_loss_weight * (out["det_pose"] + out["det_action"] + out["det_image"])
                 + c.anchor_weight * out["anchor_image"] + c.image_code_ce_weight * out["code_ce_image"])
     torch.testing.assert_close(out["loss"], expected)
     h = int(out["target_horizon"])
     assert c.min_target_horizon <= h <= c.horizon
+    # The visual flow term's weight scales that term alone: the same draws (generator seed) in eval
+    # mode, where the codebooks' EMA does not move between the two calls.
+    tiny_model.eval()
+    full = compute_losses(tiny_model, tiny_batch, generator=torch.Generator().manual_seed(0))
+    tiny_model.config = c.replace(image_flow_weight=0.25)
+    try:
+        light = compute_losses(tiny_model, tiny_batch, generator=torch.Generator().manual_seed(0))
+    finally:
+        tiny_model.config = c
+    torch.testing.assert_close(light["flow_image"], full["flow_image"])
+    torch.testing.assert_close(light["loss"], full["loss"] - 0.75 * full["flow_image"])
 
 
 def test_gradients_reach_the_trainable_parts_only(tiny_model, tiny_batch):

@@ -169,6 +169,11 @@ class HydraConfig:
     # "mean" = mean over elements (weighs 3 pose values like a frame's 256 latent values; older
     # checkpoints).
     flow_loss_reduction: str = "sum"
+    # Weight of the visual flow loss in the total. 1 = the paper's sum of the three flow losses.
+    # Under the squared norm a frame's latent outweighs the 3 pose values by two orders of
+    # magnitude, and the shared trunk then serves the image term; a weight below 1 gives the
+    # kinodynamic prior's losses a larger share of its gradient (benchmarks/results/demo_training.md).
+    image_flow_weight: float = 1.0
 
     # --- heads ----------------------------------------------------------------------------
     # Flow-matching heads' hidden width (paper: 512).
@@ -258,7 +263,7 @@ class HydraConfig:
             _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f, v, "a positive finite number")
         _check(self.fourier_max_freq >= self.fourier_min_freq, "fourier_max_freq", self.fourier_max_freq,
                f">= fourier_min_freq={self.fourier_min_freq}")
-        for f in ("weight_decay", "det_loss_weight", "dead_code_threshold"):
+        for f in ("weight_decay", "det_loss_weight", "dead_code_threshold", "image_flow_weight"):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, f, v, "a finite number >= 0")
 
@@ -331,6 +336,10 @@ class HydraConfig:
     def replace(self, **changes: Any) -> "HydraConfig":
         return dataclasses.replace(self, **changes)
 
+
+# Fields that only weigh the training objective's terms: a warm-started run (hydra-train --init)
+# may change them, as nothing the checkpoint computes at inference depends on them.
+OBJECTIVE_FIELDS = ("image_flow_weight", "det_loss_weight")
 
 # Fields added after checkpoints were first written, with the value those checkpoints mean.
 LEGACY_DEFAULTS: dict[str, Any] = {"image_vq_centering": False, "image_codebook_fit": "intents",

@@ -32,7 +32,7 @@ from hydra_client.command import (
     seed,
 )
 
-from ..model.config import get_preset, parse_overrides, preset_names
+from ..model.config import OBJECTIVE_FIELDS, get_preset, parse_overrides, preset_names
 
 __all__ = ["build_parser", "cli", "main"]
 
@@ -49,8 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model preset (default: small; with --resume, the checkpoint's)")
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", dest="overrides",
                    help="change model config fields of the preset, e.g. --set anchor_weight=0 "
-                        "flow_loss_reduction=mean: for ablations (not with --resume or --init, which keep their "
-                        "checkpoint's config)")
+                        "flow_loss_reduction=mean: for ablations. Not with --resume (it keeps its checkpoint's "
+                        "config); with --init only the objective's weights, e.g. image_flow_weight=0.1")
     p.add_argument("--out", required=True, metavar="FILE.safetensors", help="checkpoint to write")
     p.add_argument("--minutes", type=positive_float, help="wall-time budget of this run (VAE fit included)")
     p.add_argument("--steps", type=non_negative_int, help="optimizer steps of this run")
@@ -134,16 +134,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--vae cannot be combined with --resume (a resumed run keeps its checkpoint's VAE)")
     if args.init is not None and (resume is not None or args.vae is not None):
         parser.error("--init cannot be combined with --resume or --vae (it starts from the checkpoint's weights and VAE)")
-    if args.overrides is not None and (resume is not None or args.init is not None):
-        parser.error("--set cannot be combined with --resume or --init (a resumed or warm-started run keeps its "
-                     "checkpoint's config)")
+    if args.overrides is not None and resume is not None:
+        parser.error("--set cannot be combined with --resume (a resumed run keeps its checkpoint's config)")
+    objective = None
+    if args.overrides is not None and args.init is not None:
+        # A warm-started run keeps its checkpoint's config but for the objective's weights.
+        try:
+            objective = parse_overrides(args.overrides)
+        except ValueError as e:
+            parser.error(f"--set: {e}")
+        if not set(objective) <= set(OBJECTIVE_FIELDS):
+            parser.error(f"--set with --init changes only the objective's weights ({', '.join(OBJECTIVE_FIELDS)}), "
+                         f"not {', '.join(sorted(set(objective) - set(OBJECTIVE_FIELDS)))}")
     if args.recentre_image_codes and args.init is None:
         parser.error("--recentre-image-codes needs --init")
     if args.lr_schedule == "cosine" and args.steps is None:
         parser.error("--lr-schedule cosine needs --steps")
     # A preset name, or with --set the preset's HydraConfig with the overrides (train takes either).
     preset = args.preset if args.preset is not None else (None if resume or args.init else "small")
-    if args.overrides is not None:
+    if args.overrides is not None and objective is None:
         try:  # parse_overrides' errors name the item, HydraConfig's the field
             preset = get_preset(preset).replace(**parse_overrides(args.overrides))
         except ValueError as e:
@@ -161,7 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.init = str(DEMO_CHECKPOINT)
         config = TrainConfig(
             data_dirs=args.data, out=args.out, model_config=preset, steps=args.steps, minutes=args.minutes,
-            resume=args.resume, init=args.init, recentre_image_codes=args.recentre_image_codes, vae=args.vae,
+            resume=args.resume, init=args.init, recentre_image_codes=args.recentre_image_codes, objective=objective,
+            vae=args.vae,
             vae_steps=args.vae_steps, vae_minutes=args.vae_minutes, vae_batch_size=args.vae_batch_size,
             seed=args.seed, device=args.device, batch_size=args.batch_size, frame_step=args.frame_step,
             val_fraction=args.val_fraction, split_seed=args.split_seed, val_every=args.val_every,

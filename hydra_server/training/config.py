@@ -56,6 +56,10 @@ class TrainConfig:
     # With init: centre the image quantiser and refit its codebook on the model's own intents
     # (checkpoints trained without centring, such as the demo).
     recentre_image_codes: bool = False
+    # With init: new values of the objective's weights (model.config.OBJECTIVE_FIELDS), e.g.
+    # {"image_flow_weight": 0.1}: a recipe change of a run warm-started from a checkpoint, whose
+    # config is otherwise kept.
+    objective: dict[str, float] | None = None
     # The frozen VAE: a VAEAdapter, a hydra-nav checkpoint or a local diffusers folder; None = fit
     # one on the training frames (a resumed or warm-started run keeps its checkpoint's).
     vae: Any = None
@@ -132,6 +136,15 @@ class TrainConfig:
             raise TrainError(f"schedule_epochs={self.schedule_epochs!r} is invalid: expected a number of epochs > 0")
 
     def _check_start(self) -> None:
+        if self.objective is not None:
+            from ..model.config import OBJECTIVE_FIELDS
+
+            if self.init is None:
+                raise TrainError("objective (--set with --init) needs --init: a resumed run keeps its checkpoint's "
+                                 "objective, a fresh run takes the weights in its config")
+            if not isinstance(self.objective, dict) or not set(self.objective) <= set(OBJECTIVE_FIELDS):
+                raise TrainError(f"objective={self.objective!r} is invalid: with --init, --set changes only "
+                                 f"{', '.join(OBJECTIVE_FIELDS)}")
         if self.recentre_image_codes and self.init is None:
             raise TrainError("--recentre-image-codes needs --init: it refits a warm-started model's image codebook "
                              "(a fresh model's config centres already, a resumed run keeps its codebook)")

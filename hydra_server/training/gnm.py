@@ -556,7 +556,7 @@ class LatentCache:
             return cls(latents, offsets, lengths)
         missing: list[Trajectory] = []
         for t in unique:
-            stored = disk.get(t.key, t.images) if disk is not None else None
+            stored = disk.get_for(t) if disk is not None else None
             if stored is None:
                 missing.append(t)
             else:
@@ -574,7 +574,7 @@ class LatentCache:
         if disk is not None:
             start = 0
             for t in missing:
-                disk.put(t.key, t.images, encoded[start:start + len(t)])
+                disk.put_for(t, encoded[start:start + len(t)])
                 start += len(t)
         return cls(latents, offsets, lengths)
 

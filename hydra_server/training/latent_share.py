@@ -28,7 +28,7 @@ def share_latents(trajectories: Sequence[Any], latents: torch.Tensor, offsets: d
     stored: dict[str, torch.Tensor] = {}
     if w.is_main and store is not None:
         for t in trajectories:
-            got = store.get(t.key, t.images)
+            got = store.get_for(t)
             if got is not None:
                 stored[t.key] = got
     have = set(distributed.broadcast_object(sorted(stored)))
@@ -47,7 +47,7 @@ def share_latents(trajectories: Sequence[Any], latents: torch.Tensor, offsets: d
             part = buf[start:start + len(t)]
             latents[offsets[t.key]:offsets[t.key] + len(t)] = part.to(device=latents.device, dtype=latents.dtype)
             if w.is_main and store is not None and t.key not in have:
-                store.put(t.key, t.images, part)
+                store.put_for(t, part)
             start += len(t)
 
 

@@ -4,10 +4,11 @@ Encoding the frames is the slowest part of starting a CPU run (the 38.6k frames 
 take longer than many training minutes), and it gives the same answer every time for the same VAE
 and frames. So a store directory keeps one safetensors file per (VAE, trajectory):
 
-    STORE/<vae digest>/<trajectory digest>.safetensors     {"latents": (N, C, h, w)}
+    STORE/<vae digest>/<trajectory key, hashed>.safetensors     {"latents": (N, C, h, w)}
 
-The VAE digest hashes the VAE's weights, image size and scaling factor; the trajectory digest
-hashes its folder path, and the file's metadata records the frames' names, sizes and modification
+The VAE digest hashes the VAE's weights, image size and scaling factor; a trajectory's key is its
+content digest (so the data may move or be reached through another path), or its folder path for
+files written before, and the file's metadata records the frames' names, sizes and modification
 times, so an edited frame is re-encoded rather than served stale. Files are safetensors (no
 pickle); a file that does not parse, or whose shape or frames do not match, is encoded again.
 """
@@ -25,7 +26,7 @@ from safetensors import SafetensorError, safe_open
 
 from ..model.checkpoint import atomic_save_safetensors
 
-__all__ = ["vae_digest", "frames_signature", "LatentStore"]
+__all__ = ["vae_digest", "frames_signature", "store_key", "LatentStore"]
 
 
 def vae_digest(vae) -> str:
@@ -45,6 +46,11 @@ def frames_signature(paths: Sequence[Path]) -> str:
         st = os.stat(p)
         h.update(f"{Path(p).name}:{st.st_size}:{st.st_mtime_ns};".encode())
     return h.hexdigest()
+
+
+def store_key(trajectory) -> str:
+    """A trajectory's key in a store: its content digest (gnm.Trajectory.digest), else its folder."""
+    return f"sha256:{trajectory.digest}" if trajectory.digest else trajectory.key
 
 
 class LatentStore:
@@ -73,6 +79,17 @@ class LatentStore:
         if tuple(lat.shape) != (len(paths), *self.latent_shape):
             return None
         return lat
+
+    def get_for(self, trajectory) -> torch.Tensor | None:
+        """:meth:`get` by :func:`store_key`, falling back to a file stored under the folder's path."""
+        got = self.get(store_key(trajectory), trajectory.images)
+        if got is None and trajectory.digest:
+            got = self.get(trajectory.key, trajectory.images)
+        return got
+
+    def put_for(self, trajectory, latents: torch.Tensor) -> None:
+        """:meth:`put` by :func:`store_key`."""
+        self.put(store_key(trajectory), trajectory.images, latents)
 
     def put(self, key: str, paths: Sequence[Path], latents: torch.Tensor) -> None:
         """Store a trajectory's latents (atomically: a reader sees the old file or the new one)."""

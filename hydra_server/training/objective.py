@@ -96,7 +96,7 @@ def compute_losses(model: HydraModel, batch: dict[str, torch.Tensor], epoch: flo
     ``generator``: a torch.Generator (or None, the global one), or the trainer's
     :class:`~.noise.SampleNoise`, whose draws depend on each sample's place in the data order only.
 
-    loss = L_flow(image) + L_flow(pose) + L_flow(action) + sum of VQ commitments
+    loss = image_flow_weight * L_flow(image) + L_flow(pose) + L_flow(action) + sum of VQ commitments
            + det_loss_weight * (MSE_pose + MSE_action + MSE_image)
            + anchor_weight * L_anchor + image_code_ce_weight * CE(image logits, ground-truth codes)
 
@@ -181,7 +181,7 @@ def compute_losses(model: HydraModel, batch: dict[str, torch.Tensor], epoch: flo
 
     commit = intents.image.commitment + intents.pose.commitment + intents.action.commitment
     det_total = det_pose + det_action + det_image
-    loss = (flow_image + flow_pose + flow_action + commit + c.det_loss_weight * det_total
+    loss = (c.image_flow_weight * flow_image + flow_pose + flow_action + commit + c.det_loss_weight * det_total
             + c.anchor_weight * anchor + c.image_code_ce_weight * code_ce)
     return {
         "loss": loss,

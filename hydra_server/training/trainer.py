@@ -382,6 +382,12 @@ def _load_origin(cfg: TrainConfig) -> _Origin:
     if cfg.init is not None:
         origin.model, origin.init, origin.config = _start_from(cfg.init, "--init", origin.config)
         origin.ref = file_ref(cfg.init)
+        if cfg.objective:
+            try:
+                origin.config = origin.config.replace(**cfg.objective)
+            except ValueError as e:
+                raise TrainError(f"--set: {e}") from None
+            origin.model.config = origin.config
     return origin
 
 
@@ -804,7 +810,8 @@ def _resolve_resume(cfg: TrainConfig, world: World, emit: Callable[[str], None])
         return cfg, False
     found = distributed.broadcast_object(cfg.out.is_file())  # rank 0's view: every process decides alike
     if found:
-        return dataclasses.replace(cfg, resume=cfg.out, init=None, vae=None, recentre_image_codes=False), True
+        return dataclasses.replace(cfg, resume=cfg.out, init=None, vae=None, recentre_image_codes=False,
+                                   objective=None), True
     if cfg.model_config is None and cfg.init is None:
         raise TrainError(f"--resume auto: {str(cfg.out)!r} does not exist yet, and there is no preset or --init to "
                          "start from")
@@ -878,6 +885,8 @@ def _reproduce_command(cfg: TrainConfig, config: HydraConfig, steps: int, B: int
         parts += ["--resume", in_root(cfg.resume, RUNS_ROOT)]
     elif cfg.init is not None:
         parts += ["--init", in_root(cfg.init, RUNS_ROOT)]
+        if cfg.objective:
+            parts += ["--set", *(f"{k}={v!r}" for k, v in sorted(cfg.objective.items()))]
         if cfg.recentre_image_codes:
             parts += ["--recentre-image-codes"]
     elif vae_report is not None:
