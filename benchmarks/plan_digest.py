@@ -39,7 +39,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     torch.manual_seed(0)
     model = load_model(args.checkpoint, "cpu").model
-    srv = ServerThread(model, warm_up=False)
+    srv = ServerThread(model)  # warmed up: the client only calls a server reporting SERVING
     client = HydraClient(srv.address, timeout=600.0, robot_id="digest")
     try:
         info = client.model_info()
