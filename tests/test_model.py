@@ -97,6 +97,21 @@ def test_shared_memory_decoder_equals_naive(tiny_model, tiny_batch):
     torch.testing.assert_close(shared.tokens, rep.tokens, atol=1e-5, rtol=1e-5)
 
 
+def test_in_place_decoder_equals_the_autograd_one(tiny_model, tiny_batch):
+    """Without autograd the decoder adds residuals and applies GELU in place; the arithmetic, and
+    so every bit of the tokens and codes, is the autograd path's."""
+    with torch.no_grad():
+        kv = tiny_model.memory_kv(_ctx(tiny_model, tiny_batch))
+    q = tiny_model.intent_queries(tiny_batch["fut_poses"][:1].expand(5, -1, -1).contiguous() + 0.1)
+    graph = tiny_model.decode_intents(kv, q)
+    assert graph.tokens.requires_grad
+    with torch.inference_mode():
+        planning = tiny_model.decode_intents(kv, q)
+    assert torch.equal(planning.tokens, graph.tokens.detach())
+    assert torch.equal(planning.image.codes, graph.image.codes)
+    assert torch.equal(planning.pose.logits, graph.pose.logits.detach())
+
+
 @torch.no_grad()
 def test_memory_keys_values_computed_once(tiny_model, tiny_batch):
     ctx = _ctx(tiny_model, tiny_batch)

@@ -7,7 +7,8 @@ Shared memory: during planning B candidate queries attend to one context. The de
 the memory's keys/values once per layer (:meth:`IntentDecoder.memory_kv`) and, when the memory
 batch is 1, folds the B candidates into the query-length axis so one attention call serves all
 of them. Softmax is per query row, so this equals B separate calls exactly; no K/V is copied B
-times.
+times. Without autograd (planning) the decoder adds its residuals and applies GELU in place: the
+same arithmetic, bit for bit, without a fresh activation buffer per sub-layer.
 """
 
 from __future__ import annotations
@@ -77,7 +78,10 @@ class FeedForward(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc_out(self.drop(F.gelu(self.fc_in(x))))
+        h = self.fc_in(x)
+        # fc_in's output is this call's own: without autograd GELU may overwrite it.
+        h = F.gelu(h) if torch.is_grad_enabled() else torch.ops.aten.gelu_(h)
+        return self.fc_out(self.drop(h))
 
 
 class EncoderLayer(nn.Module):
@@ -106,9 +110,13 @@ class DecoderLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        x = x + self.drop(self.self_attn(self.norm_self(x)))
-        x = x + self.drop(self.cross_attn(self.norm_cross(x), kv))
-        return x + self.drop(self.ff(self.norm_ff(x)))
+        x = x + self.drop(self.self_attn(self.norm_self(x)))  # a new tensor: the caller's x is left alone
+        if torch.is_grad_enabled():  # autograd keeps each sub-layer's input
+            x = x + self.drop(self.cross_attn(self.norm_cross(x), kv))
+            return x + self.drop(self.ff(self.norm_ff(x)))
+        x += self.drop(self.cross_attn(self.norm_cross(x), kv))
+        x += self.drop(self.ff(self.norm_ff(x)))
+        return x
 
 
 class HistoryEncoder(nn.Module):
