@@ -468,6 +468,38 @@ def test_queue_full_is_resource_exhausted():
         s.close()
 
 
+def test_an_idle_worker_decodes_the_request_a_busy_one_has_it_decoded(monkeypatch):
+    """A request to an idle worker is decoded on the worker as its job starts (no hop to the decode
+    pool and back); one that arrives while a plan runs is decoded on the pool meanwhile. Either
+    way the reply counts the decode as image_decode_ms, not as model time."""
+    from hydra_server.serving import wire
+
+    threads = []
+    original = wire.decode_plan_request
+
+    def recording(*args):
+        threads.append(threading.current_thread().name)
+        return original(*args)
+
+    monkeypatch.setattr(wire, "decode_plan_request", recording)
+    model = tiny_model(2)
+    s = ServerThread(model)
+    try:
+        check_plan(s.stub.Plan(_plan(options=FAST), timeout=TIMEOUT), "dlp")
+        assert threads == ["hydra-model-worker"]
+        with patched(model, "encode_history", slow(0.5)):
+            first = s.stub.Plan.future(_plan(options=FAST), timeout=TIMEOUT)
+            time.sleep(0.2)  # the first plan is running
+            second = s.stub.Plan.future(_plan(options=FAST), timeout=TIMEOUT)
+            replies = [first.result(), second.result()]
+        assert threads[1] == "hydra-model-worker" and threads[2].startswith("hydra-decode")
+        for r in replies:
+            check_plan(r, "dlp")
+            assert r.timing.image_decode_ms > 0
+    finally:
+        s.close()
+
+
 def test_health_and_drain():
     model = tiny_model(2)
     s = ServerThread(model, warm_up=False, reflection=False)
@@ -742,8 +774,10 @@ def test_worker_queue_skip_and_stop():
             ran.append("blocker")
             return job.remaining()
 
+        assert w.idle
         first = w.submit(blocker)
         await asyncio.sleep(0.05)  # the worker has taken it: the queue is empty again
+        assert not w.idle, "running"
         expired = w.submit(lambda job: ran.append("expired"), deadline=time.monotonic() + 0.01)
         cancelled = w.submit(lambda job: ran.append("cancelled"))
         with pytest.raises(QueueFull):
@@ -757,6 +791,8 @@ def test_worker_queue_skip_and_stop():
             await expired
         late = await w.submit(lambda job: 42)
         assert late.value == 42
+        await asyncio.sleep(0.05)
+        assert w.idle
         assert ran == ["blocker"], "skipped jobs never run"
         await w.stop(timeout=5)
         with pytest.raises(WorkerStopped):

@@ -1,9 +1,11 @@
 """The plan pipeline every plan takes (Plan, FollowPath, Drive and the warm-up): decode the request,
 choose the planner, set its deadline, run it on the model worker, pack the reply, record it.
 
-Decoding runs on a small CPU thread pool, so the event loop never waits on a JPEG decoder; only
-the :class:`~.worker.ModelWorker` touches the model. A plan with a non-finite action, pose or cost
-never leaves: it fails with INTERNAL.
+Decoding runs off the event loop, so it never waits on a JPEG decoder: on the model worker itself
+when the worker is idle (two thread hand-offs fewer on the reply's path), else on a small CPU
+thread pool, so queued plans never wait on it either; only the :class:`~.worker.ModelWorker`
+touches the model. A plan with a non-finite action, pose or cost never leaves: it fails with
+INTERNAL.
 """
 
 from __future__ import annotations
@@ -31,7 +33,6 @@ from .planners import PlannerChoice, PlannerFactory
 from .recording.plan_input import capture as capture_input
 from .recording.recorder import plan_record
 from .status import NonFinitePlan, validation
-from .wire import WireError
 from .worker import Batchable, ModelWorker
 
 __all__ = ["PlanCall", "PlanPipeline", "check_finite_plan"]
@@ -109,34 +110,26 @@ class PlanPipeline:
         with validation():
             return self.factory.for_follow(mode, omega, options, **fields)
 
-    # --- request decoding (on the CPU pool) -------------------------------------------------------
-    def _decode_plan_request(self, request: hydra_pb2.PlanRequest):
-        t0 = time.perf_counter()
-        c = self.config
-        entries = wire.decode_history(request.history, c.image_size, c.context_length)
-        if not request.HasField("goal"):
-            raise WireError("goal", "expected a goal pose, a goal image, or both")
-        goal = wire.goal_spec(request.goal, c.image_size).resolve(entries[-1].pose)
-        return entries, goal, time.perf_counter() - t0
-
-    def _decode_follow_request(self, request: hydra_pb2.FollowPathRequest):
-        t0 = time.perf_counter()
-        c = self.config
-        entries = wire.decode_history(request.history, c.image_size, c.context_length)
-        spec = wire.path_spec(request.path, request.subgoal if request.HasField("subgoal") else None, request.frame)
-        return entries, spec.resolve(entries[-1].pose), time.perf_counter() - t0
-
     # --- the unary requests -----------------------------------------------------------------------
     async def plan(self, request: hydra_pb2.PlanRequest, call: PlanCall) -> hydra_pb2.PlanResponse:
         """A PlanRequest: options checked first (before a queue slot or a decode), then the history."""
         choice = self.choose_plan(request.options)
-        entries, goal, decode_s = await self.decode(self._decode_plan_request, request)
-        return await self.run(call, choice, entries, goal, decode_s)
+        return await self._decode_and_run(call, choice, wire.decode_plan_request, request)
 
     async def follow(self, request: hydra_pb2.FollowPathRequest, call: PlanCall) -> hydra_pb2.PlanResponse:
         choice = self.choose_follow(request.mode, request.omega, request.options)
-        entries, goal, decode_s = await self.decode(self._decode_follow_request, request)
-        return await self.run(call, choice, entries, goal, decode_s)
+        return await self._decode_and_run(call, choice, wire.decode_follow_request, request)
+
+    async def _decode_and_run(self, call: PlanCall, choice: PlannerChoice, decode, request) -> hydra_pb2.PlanResponse:
+        """``decode(request, S, K) -> (entries, goal)``, then the plan. An idle worker decodes the
+        request as its job starts, where the hops to the pool and back would only delay it; a busy
+        one gets it decoded, so the plans queued before it never wait on a JPEG decoder."""
+        fn = functools.partial(decode, request, self.config.image_size, self.config.context_length)
+        if self.worker.idle:
+            return await self.run(call, choice, decode=fn)
+        t0 = time.perf_counter()
+        entries, goal = await self.decode(fn)
+        return await self.run(call, choice, entries, goal, time.perf_counter() - t0)
 
     # --- the plan itself --------------------------------------------------------------------------
     def _timing_ms(self, plan, *, queue_s: float, run_s: float, decode_s: float,
@@ -147,24 +140,25 @@ class PlanPipeline:
                 "encode": t.get("encode", 0.0) * 1e3, "search": t.get("search", 0.0) * 1e3,
                 "decode": t.get("decode", 0.0) * 1e3, "total": (time.perf_counter() - received) * 1e3}
 
-    async def run(self, call: PlanCall, choice: PlannerChoice, entries: list[wire.ObservationEntry], goal,
-                  decode_s: float) -> hydra_pb2.PlanResponse:
+    async def run(self, call: PlanCall, choice: PlannerChoice, entries: list[wire.ObservationEntry] | None = None,
+                  goal=None, decode_s: float = 0.0, *, decode=None) -> hydra_pb2.PlanResponse:
         """Plan on the worker under the deadline policy (:mod:`.deadline`), pack the reply, observe
-        its metrics and hand it to the recorder."""
+        its metrics and hand it to the recorder. ``decode``: instead of ``entries`` and ``goal``,
+        the request's decoding, run on the worker (:class:`~.plan_job.PlanJob`)."""
         c = self.config
         kind = type(choice.planner).__name__
         deadline = planner_deadline(call.received_mono, call.deadline, choice.budget_s, self.tail.get(kind))
         recording = call.rpc is not None and self.recorder is not None and self.recorder.enabled
-        request = PlanJob(entries, goal, choice, deadline, c, self.autocast, record=recording)
+        request = PlanJob(entries, goal, choice, deadline, c, self.autocast, record=recording, decode=decode)
         batch = None
         if self.batching and choice.planner.batchable:
             batch = Batchable(key="plan", run=functools.partial(run_batch, self.model, self.autocast),
                               payload=request)
         done = await self.worker.submit(request.plan, deadline=call.deadline, batch=batch)
-        plan = done.value
+        plan, entries, goal = done.value, request.entries, request.goal
         check_finite_plan(plan)
-        timing = self._timing_ms(plan, queue_s=done.queue_seconds, run_s=done.run_seconds, decode_s=decode_s,
-                                 received=call.received)
+        timing = self._timing_ms(plan, queue_s=done.queue_seconds, run_s=done.run_seconds - request.decode_seconds,
+                                 decode_s=decode_s + request.decode_seconds, received=call.received)
         resp = wire.plan_response(plan, observation_stamp=entries[-1].stamp, request_id=call.rid, timing_ms=timing,
                                   omit_candidates=call.omit_candidates)
         # The tail this reply needed after the search ended: the winner's decode, then packing.

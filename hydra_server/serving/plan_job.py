@@ -1,10 +1,12 @@
 """A plan's work on the model worker's thread: alone, or in a batch with other robots' plans
-whose model passes it shares (``planning.batching``)."""
+whose model passes it shares (``planning.batching``); first, when the pipeline hands it the
+request undecoded, its decoding and validation."""
 
 from __future__ import annotations
 
 import secrets
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -12,17 +14,22 @@ from ..planning.batching import run_batched
 from ..planning.types import Deadline
 from . import wire
 from .planners import PlannerChoice
+from .status import validation
 
 __all__ = ["PlanJob", "run_batch"]
 
 
 class PlanJob:
     """One plan's inputs on their way to the worker, run alone or in a batch. ``record``: the plan
-    is recorded, so its draws must be replayable (``start_state``)."""
+    is recorded, so its draws must be replayable (``start_state``). ``decode``: in place of
+    ``entries`` and ``goal`` (then None), the request's ``() -> (entries, goal)``, run on the
+    worker as the job starts; a ValueError from it is the client's (INVALID_ARGUMENT)."""
 
     def __init__(self, entries, goal, choice: PlannerChoice, deadline: Deadline, config, autocast, *,
-                 record: bool = False):
+                 record: bool = False, decode: Callable[[], tuple] | None = None):
         self.entries, self.goal, self.choice, self.deadline = entries, goal, choice, deadline
+        self._decode = decode
+        self.decode_seconds = 0.0  # the time ``decode`` took on the worker
         self.config, self.autocast = config, autocast  # the model's config; the precision's context
         self.plan_end = 0.0  # time.monotonic() when the search and its decode ended
         self.record = record
@@ -33,7 +40,17 @@ class PlanJob:
             self.generator = torch.Generator().manual_seed(secrets.randbits(63))
         self.start_state = None  # the generator's state when the plan started (recorded plans)
 
+    def _decoded(self) -> None:
+        if self._decode is None:
+            return
+        t0 = time.perf_counter()
+        with validation():
+            self.entries, self.goal = self._decode()
+        self._decode = None
+        self.decode_seconds = time.perf_counter() - t0
+
     def _history(self):
+        self._decoded()
         if self.record:  # here, on the worker: a Drive session's generator moves on plan by plan
             self.start_state = self.generator.get_state()
         c = self.config

@@ -29,11 +29,28 @@ from ..model.images import png_size as _png_size
 from ..planning.types import Goal, History, Plan
 
 __all__ = [
-    "WireError", "MAX_IMAGE_SIDE", "MAX_ASPECT", "MAX_PATH_POINTS", "MAX_COORDINATE_M",
-    "MAX_ODOMETRY", "MAX_SPEED",
-    "ObservationEntry", "decode_image", "encode_image", "decode_observation", "decode_history",
-    "build_history", "TargetSpec", "goal_spec", "path_spec", "float_array", "plan_response", "check_enum",
+    "MAX_ASPECT",
+    "MAX_COORDINATE_M",
+    "MAX_IMAGE_SIDE",
+    "MAX_ODOMETRY",
+    "MAX_PATH_POINTS",
+    "MAX_SPEED",
+    "ObservationEntry",
+    "TargetSpec",
+    "WireError",
+    "build_history",
+    "check_enum",
+    "decode_follow_request",
+    "decode_history",
+    "decode_image",
+    "decode_observation",
+    "decode_plan_request",
+    "encode_image",
     "finite",
+    "float_array",
+    "goal_spec",
+    "path_spec",
+    "plan_response",
 ]
 
 # Largest accepted image side in pixels: a 4096^2 RGB frame is 48 MiB decoded, already far
@@ -207,6 +224,24 @@ def decode_history(observations, image_size: int, context_length: int,
     return entries
 
 
+def decode_plan_request(request: hydra_pb2.PlanRequest, image_size: int,
+                        context_length: int) -> tuple[list[ObservationEntry], Goal]:
+    """A PlanRequest's history and goal, validated: (entries, the goal in the robot frame of the
+    newest observation)."""
+    entries = decode_history(request.history, image_size, context_length)
+    if not request.HasField("goal"):
+        raise WireError("goal", "expected a goal pose, a goal image, or both")
+    return entries, goal_spec(request.goal, image_size).resolve(entries[-1].pose)
+
+
+def decode_follow_request(request: hydra_pb2.FollowPathRequest, image_size: int,
+                          context_length: int) -> tuple[list[ObservationEntry], Goal]:
+    """A FollowPathRequest's history and path (or subgoal), validated, as :func:`decode_plan_request`."""
+    entries = decode_history(request.history, image_size, context_length)
+    spec = path_spec(request.path, request.subgoal if request.HasField("subgoal") else None, request.frame)
+    return entries, spec.resolve(entries[-1].pose)
+
+
 def _spread(pose: np.ndarray | None, newest: np.ndarray | None) -> float:
     """Planar distance (m) of a history pose from the newest one; 0 when either is missing."""
     if pose is None or newest is None:
@@ -299,7 +334,7 @@ class TargetSpec:
             path, position = (t, None) if self.is_path else (None, t[0])
         return Goal(position=position, path=path, image=self.image, visible=self.visible)
 
-    def anchored(self, anchor_pose: np.ndarray | None) -> "TargetSpec":
+    def anchored(self, anchor_pose: np.ndarray | None) -> TargetSpec:
         """A FRAME_ROBOT target fixed in the odometry frame at ``anchor_pose`` (the robot's pose when
         it was given), so it stays put while the robot moves; unchanged without an anchor."""
         if self.frame != hydra_pb2.FRAME_ROBOT or anchor_pose is None or self.points is None:

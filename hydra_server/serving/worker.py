@@ -18,11 +18,20 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Hashable
+from typing import Any
 
-__all__ = ["ModelWorker", "Job", "Done", "Batchable", "QueueFull", "WorkerStopped", "DeadlineExpired",
-           "run_in_fresh_thread"]
+__all__ = [
+    "Batchable",
+    "DeadlineExpired",
+    "Done",
+    "Job",
+    "ModelWorker",
+    "QueueFull",
+    "WorkerStopped",
+    "run_in_fresh_thread",
+]
 
 log = logging.getLogger(__name__)
 
@@ -76,13 +85,13 @@ class Batchable:
     job's own input for it. A batch of one runs the job's plain ``fn`` instead."""
 
     key: Hashable
-    run: Callable[[list["Job"]], list[Any]]
+    run: Callable[[list[Job]], list[Any]]
     payload: Any = None
 
 
 @dataclass
 class Job:
-    fn: Callable[["Job"], Any]
+    fn: Callable[[Job], Any]
     deadline: float | None  # time.monotonic() seconds; None = none
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future
@@ -139,6 +148,7 @@ class ModelWorker:
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)
         self._waiting = 0
+        self._busy = False  # a job (or batch) is running
         self._accepting = True
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -147,6 +157,12 @@ class ModelWorker:
     def depth(self) -> int:
         """Jobs waiting (not counting the one running)."""
         return self._waiting
+
+    @property
+    def idle(self) -> bool:
+        """Nothing running and nothing waiting: a job submitted now starts at once (a hint, read
+        without the lock; another job may arrive a moment later)."""
+        return self._waiting == 0 and not self._busy
 
     def _depth_changed(self, delta: int) -> None:
         with self._lock:
@@ -220,26 +236,34 @@ class ModelWorker:
             job = self._take()
             if job is None:
                 return
-            taken = time.perf_counter()
-            jobs = self._take_batch(job) if job.batch is not None else [job]
-            for _ in jobs:
-                self._depth_changed(-1)
-            start = time.perf_counter()
-            live = []
-            for j in jobs:
-                waited = start - j.submitted
-                if j.cancelled():
-                    continue
-                if j.remaining() <= 0:
-                    self._post(j, exc=DeadlineExpired(f"deadline passed after {waited * 1e3:.0f} ms in the queue"))
-                    continue
-                live.append(j)
-            if job.batch is not None and self._on_batch is not None and live:
-                self._on_batch(len(live), start - taken)
-            if len(live) == 1:
-                self._run_one(live[0], start)
-            elif live:
-                self._run_many(live, start)
+            self._busy = True
+            try:
+                self._run_jobs(job)
+            finally:
+                self._busy = False
+
+    def _run_jobs(self, job: Job) -> None:
+        """``job`` and, if it is batchable, the jobs that join its batch."""
+        taken = time.perf_counter()
+        jobs = self._take_batch(job) if job.batch is not None else [job]
+        for _ in jobs:
+            self._depth_changed(-1)
+        start = time.perf_counter()
+        live = []
+        for j in jobs:
+            waited = start - j.submitted
+            if j.cancelled():
+                continue
+            if j.remaining() <= 0:
+                self._post(j, exc=DeadlineExpired(f"deadline passed after {waited * 1e3:.0f} ms in the queue"))
+                continue
+            live.append(j)
+        if job.batch is not None and self._on_batch is not None and live:
+            self._on_batch(len(live), start - taken)
+        if len(live) == 1:
+            self._run_one(live[0], start)
+        elif live:
+            self._run_many(live, start)
 
     def _run_one(self, job: Job, start: float) -> None:
         try:
