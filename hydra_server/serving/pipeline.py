@@ -63,6 +63,13 @@ def check_finite_plan(plan) -> None:
         raise NonFinitePlan(f"planner {plan.planner!r} produced non-finite {', '.join(bad)}")
 
 
+def _timed(fn):
+    """``(fn(), seconds it took)``, timed on the thread that runs it (the hops around it excluded)."""
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
 class PlanPipeline:
     """Args:
         model: a HydraModel in eval mode on its device (owned by ``worker`` from now on).
@@ -127,9 +134,8 @@ class PlanPipeline:
         fn = functools.partial(decode, request, self.config.image_size, self.config.context_length)
         if self.worker.idle:
             return await self.run(call, choice, decode=fn)
-        t0 = time.perf_counter()
-        entries, goal = await self.decode(fn)
-        return await self.run(call, choice, entries, goal, time.perf_counter() - t0)
+        (entries, goal), decode_s = await self.decode(_timed, fn)
+        return await self.run(call, choice, entries, goal, decode_s)
 
     # --- the plan itself --------------------------------------------------------------------------
     def _timing_ms(self, plan, *, queue_s: float, run_s: float, decode_s: float,
