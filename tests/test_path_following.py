@@ -171,7 +171,8 @@ def _forbidding_constraints(motion, chosen):
 @pytest.mark.parametrize("planner", ["cfg", "cfg-extrapolation", "sampling"])
 def test_forbidden_codes_are_never_chosen(tiny_model, history, planner):
     motion = CodeMotionTable(tiny_model)
-    p = {"cfg": lambda: CFGPathFollower(tiny_model, motion=motion),
+    # The corridor off: this checks the vocabulary's masks (the turn in place has its own test).
+    p = {"cfg": lambda: CFGPathFollower(tiny_model, CFGConfig(corridor_m=0.0), motion=motion),
          "cfg-extrapolation": lambda: CFGPathFollower(tiny_model, CFGConfig(variant="extrapolation", omega=2.0),
                                                       motion=motion),
          "sampling": lambda: SamplingPathFollower(tiny_model, motion=motion)}[planner]()
@@ -364,7 +365,8 @@ def test_lookahead_subgoal_follows_a_bend_and_never_cuts_it():
 def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, history):
     from hydra_server.planning.subgoal import MIN_REACH_M, lookahead_subgoal
 
-    planner = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17))
+    # The corridor off: it adds Eq. corridor's penalty (its own test below).
+    planner = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17, corridor_m=0.0))
     plan = planner.plan(history, Goal(path=BEND), generator=_gen())
     ctx = _ctx(tiny_model, history)
     prior = ctx.prior_rollout.poses[0, :, :2]
@@ -376,8 +378,84 @@ def test_cfg_tracks_the_lookahead_subgoal_of_a_path_not_its_end(tiny_model, hist
     # Eq. subgoal to g, plus the mean distance to the path itself (path_weight 1).
     expected = (subgoal_tracking_cost(poses, g) + chamfer_path_cost(poses, densify(BEND, shape="spline"), 0.0)).numpy()
     np.testing.assert_allclose(plan.candidate_costs, expected, rtol=1e-5)
-    subgoal_only = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17, path_weight=0.0)).plan(
+    subgoal_only = CFGPathFollower(tiny_model, CFGConfig(num_candidates=17, path_weight=0.0, corridor_m=0.0)).plan(
         history, Goal(path=BEND), generator=_gen())
     np.testing.assert_allclose(subgoal_only.candidate_costs, subgoal_tracking_cost(poses, g).numpy(), rtol=1e-5)
     far_end = subgoal_tracking_cost(torch.as_tensor(plan.candidate_poses), BEND[-1]).numpy()
     assert not np.allclose(plan.candidate_costs, far_end)
+
+
+def test_corridor_excess_is_the_distance_beyond_the_half_width():
+    from hydra_server.planning.costs import corridor_excess
+
+    path = densify(torch.tensor([[0.0, 1.0], [0.0, 3.0]]))  # from the robot straight along +y
+    poses = torch.zeros(3, 4, 3)
+    poses[0, :, 1] = torch.arange(1, 5) * 0.5  # on the path
+    poses[1, :, 0] = torch.tensor([0.1, 0.2, 0.5, 0.9])  # drifts off to +x
+    poses[1, :, 1] = torch.arange(1, 5) * 0.5
+    poses[2, :, 0] = torch.tensor([0.1, 0.2, 0.5, 0.9])
+    torch.testing.assert_close(corridor_excess(poses, path, 0.3, 4), torch.tensor([0.0, 0.6, 0.6]), atol=1e-6, rtol=0)
+    # Only the first steps count: the drift to 0.5 m at step 3 is outside a 2-step window.
+    torch.testing.assert_close(corridor_excess(poses, path, 0.3, 2), torch.tensor([0.0, 0.0, 0.0]))
+    torch.testing.assert_close(corridor_excess(poses, path, 0.3, 3)[1], torch.tensor(0.2), atol=1e-6, rtol=0)
+
+
+def _box_clearance(poses: np.ndarray, boxes) -> float:
+    """Smallest distance from any pose (x, y) to any axis-aligned box (x0, y0, x1, y1); 0 inside."""
+    xy = np.asarray(poses)[..., :2].reshape(-1, 2)
+    out = []
+    for x0, y0, x1, y1 in boxes:
+        dx = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), 0)
+        dy = np.maximum(np.maximum(y0 - xy[:, 1], xy[:, 1] - y1), 0)
+        out.append(np.hypot(dx, dy).min())
+    return float(min(out))
+
+
+# A route that turns to thread between two boxes, 0.5 m from each.
+GAP_ROUTE = torch.tensor([[0.0, 0.5], [0.0, 1.0], [0.0, 2.0]])
+GAP_BOXES = [(-0.9, 0.5, -0.5, 1.5), (0.5, 0.5, 0.9, 1.5)]
+
+
+def test_cfg_holds_the_corridor_between_two_boxes(tiny_model, history):
+    route_clearance = _box_clearance(densify(GAP_ROUTE).numpy(), GAP_BOXES)
+    assert route_clearance == pytest.approx(0.5)
+    goal = Goal(path=GAP_ROUTE)
+    held = CFGPathFollower(tiny_model).plan(history, goal, generator=_gen())
+    loose = CFGPathFollower(tiny_model, CFGConfig(corridor_m=0.0)).plan(history, goal, generator=_gen())
+    w = CFGConfig().corridor_m
+    # Without the corridor, the best-scored maneuver swings into a box (the test can fail)...
+    assert _box_clearance(loose.poses, GAP_BOXES) < route_clearance - w
+    # ...with it, the plan keeps within w of the route, so it comes at most w nearer a box than
+    # the route does: a 0.2 m robot's footprint stays clear of both.
+    assert held.cost_terms["corridor"] == 0.0
+    assert _box_clearance(held.poses, GAP_BOXES) >= route_clearance - w - 1e-6
+    assert _box_clearance(held.poses, GAP_BOXES) > 0.2
+
+
+def test_cfg_turns_in_place_when_no_maneuver_stays_inside(tiny_model, history):
+    # The route leaves to the robot's right, where none of the tiny model's arcs goes (a narrow
+    # corridor: its slowest arcs would otherwise stay within 0.3 m of the robot).
+    goal = Goal(path=[[0.3, -0.3], [1.0, -1.0], [2.0, -2.0]])
+    motion = CodeMotionTable(tiny_model)
+    planner = CFGPathFollower(tiny_model, CFGConfig(corridor_m=0.15), motion=motion)
+    plan = planner.plan(history, goal, generator=_gen())
+    n_vocab = CFGConfig().num_candidates
+    assert plan.candidate_poses.shape[0] == n_vocab + 1  # the turn in place joined the candidates
+    assert plan.cost_terms["corridor"] == 0.0
+    assert (plan.candidate_costs[:n_vocab] > 1000 * 1e-3).all()  # every maneuver left it, and pays
+    np.testing.assert_allclose(plan.poses[:, :2], 0.0, atol=1e-6)  # on the spot...
+    np.testing.assert_allclose(plan.actions[:, 0], 0.0, atol=1e-6)
+    g = planner.subgoal(_ctx(tiny_model, history), goal, 0.5, "spline")
+    bearing = math.atan2(float(g[1]), float(g[0]))  # about -45 deg
+    w_max = float(-motion.action_yaw_rate.min())  # the fastest right turn of an action code
+    assert bearing < 0 and (plan.actions[:, 1] < 0).all()  # ...turning right, toward the subgoal
+    assert float(-plan.actions[:, 1].min()) <= w_max + 1e-4
+    assert float(plan.poses[-1, 2]) == pytest.approx(-min(w_max * plan.dt * len(plan.poses), -bearing), abs=1e-4)
+    # A request that forbids right turns gets none faster than the constraint allows.
+    constraints = CodeConstraints(no_right_turns=True, turn_threshold=w_max / 2)
+    limited = planner.plan(history, goal, constraints=constraints, generator=_gen())
+    assert float(limited.actions[:, 1].min()) >= -constraints.turn_threshold - 1e-4
+    # The corridor off: no extra candidate, and an arc away from the route wins.
+    free = CFGPathFollower(tiny_model, CFGConfig(corridor_m=0.0), motion=motion).plan(history, goal, generator=_gen())
+    assert free.candidate_poses.shape[0] == n_vocab
+    assert float(np.abs(free.poses[-1, :2]).max()) > 0.15

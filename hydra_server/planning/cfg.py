@@ -5,7 +5,8 @@ The subgoal is the point the horizon can reach along the path (:mod:`.subgoal`),
 waypoint, so a path that bends around an obstacle gets a plan that bends with it. Candidates are
 scored by the tracking cost to that subgoal (Eq. subgoal) plus their distance to the path. The
 ``vocabulary`` variant (the default) scores fixed maneuvers re-quantised through the codebooks and
-executes the very decode it scored; ``extrapolation`` pushes the prior's intent toward the path's
+executes the very decode it scored, and keeps the robot inside a corridor around the path
+(Eq. corridor; turning in place when no maneuver can); ``extrapolation`` pushes the prior's intent toward the path's
 (z~_g = z_0 + omega (z_g - z_0)), cheaper but able to leave the codebook's manifold. Details:
 docs/planners.md §2.
 """
@@ -22,13 +23,17 @@ from .base import Planner
 from .candidates import decode_vocabulary_candidates
 from .context import PlanningContext
 from .kinematics import unicycle_actions
-from .costs import chamfer_path_cost, subgoal_tracking_cost
-from .subgoal import MIN_REACH_M, PATH_SHAPES, densify, lookahead_subgoal
+from .costs import chamfer_path_cost, corridor_excess, subgoal_tracking_cost
+from .subgoal import CORRIDOR_M, MIN_REACH_M, PATH_SHAPES, densify, lookahead_subgoal
 from .types import Deadline, Goal, Plan
 
 __all__ = ["CFGConfig", "CFGPathFollower", "guided_intent", "resample_path"]
 
 VARIANTS = ("vocabulary", "extrapolation")
+# Cost per metre outside the corridor: 1 cm outweighs any difference in the tracking and path
+# terms (metres), so a candidate inside always beats one outside; among candidates that all leave,
+# the one that leaves least wins.
+CORRIDOR_PENALTY = 1000.0
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,20 @@ class CFGConfig:
     # corner (tuning seeds at 2 m waypoints, fixed 0.22 s charge: corridor 6/10 -> 9/10, long
     # distance seed 102 3/5 -> 4/5).
     path_shape: str = "spline"
+    # Vocabulary only: the corridor's half-width (m) around the path (on the path_shape curve) that
+    # the plan's first corridor_s seconds must stay inside, Eq. corridor; 0 = no corridor. A
+    # global planner's route keeps its clearance (the sim's A*: 0.55 m from the robot's centre);
+    # 0.3 m of deviation leaves a 0.2 m robot's footprint clear of what the route passes. The
+    # codebook's tightest turn is an arc of ~0.7 m radius, which swings wide of a sharp bend and
+    # grazes what the route bends around; the path term alone only averages such a miss away.
+    corridor_m: float = CORRIDOR_M
+    # Only the part the robot executes before the next plan has to fit: it replans every
+    # 0.25-0.5 s, so 1 s is twice that; a longer window rejects arcs for bends it will replan for.
+    corridor_s: float = 1.0
+    # When no maneuver stays inside, one more candidate turns in place toward the subgoal at the
+    # allowed action codes' largest yaw rate (the data's fastest turn), so that there is always a
+    # way to hold the corridor; it loses to any maneuver inside (it makes no progress).
+    turn_in_place: bool = True
     # Extrapolation only: omega = 1 decodes the path-conditioned intent itself; 0 = the prior.
     omega: float = 1.0
     # Vocabulary only: no perturbation by default -- deterministic decode of fixed candidates is
@@ -79,6 +98,10 @@ class CFGConfig:
             raise ValueError(f"cfg.path_weight={self.path_weight!r} is invalid: expected a finite number >= 0")
         if self.path_shape not in PATH_SHAPES:
             raise ValueError(f"cfg.path_shape={self.path_shape!r} is invalid: expected one of {', '.join(PATH_SHAPES)}")
+        if not (math.isfinite(self.corridor_m) and self.corridor_m >= 0):
+            raise ValueError(f"cfg.corridor_m={self.corridor_m!r} is invalid: expected a finite half-width >= 0 m")
+        if not (math.isfinite(self.corridor_s) and self.corridor_s > 0):
+            raise ValueError(f"cfg.corridor_s={self.corridor_s!r} is invalid: expected a finite number of seconds > 0")
         if not (math.isfinite(self.omega) and self.omega >= 0):
             raise ValueError(f"cfg.omega={self.omega!r} is invalid: expected a finite guidance scale >= 0")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
@@ -131,10 +154,23 @@ class CFGPathFollower(Planner):
             pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
                                                              cfg.noise_scale, cfg.noise_alpha)
             costs = self._score(poses, subgoal, goal)  # (B,)
+            excess = costs.new_zeros(costs.shape)
+            if goal.path is not None and cfg.corridor_m > 0:
+                path = densify(goal.path.to(poses), shape=cfg.path_shape)
+                steps = max(1, min(self.horizon, math.ceil(cfg.corridor_s / self.model.config.dt - 1e-9)))
+                excess = corridor_excess(poses, path, cfg.corridor_m, steps)  # (B,)
+                turn = self._turn_in_place(ctx, subgoal) if cfg.turn_in_place and bool((excess > 0).all()) else None
+                if turn is not None:
+                    pose_codes = torch.cat([pose_codes, turn[0]])
+                    poses = torch.cat([poses, turn[1]])
+                    costs = torch.cat([costs, self._score(turn[1], subgoal, goal)])
+                    excess = torch.cat([excess, corridor_excess(turn[1], path, cfg.corridor_m, steps)])
+                costs = costs + CORRIDOR_PENALTY * excess
             b = int(costs.argmin())
             t1 = time.perf_counter()
             actions = unicycle_actions(poses[b:b + 1], self.model.config.dt)  # executes what was scored
             action_codes = ctx.action_codes_for(actions)
+            terms = {"track": costs[b] - CORRIDOR_PENALTY * excess[b], "corridor": excess[b], "total": costs[b]}
         else:
             pose_codes, action_codes = self._extrapolated_codes(ctx, goal)
             roll = ctx.rollout(pose_codes, action_codes)
@@ -142,9 +178,10 @@ class CFGPathFollower(Planner):
             costs = self._score(poses, subgoal, goal)
             b = 0
             t1 = time.perf_counter()
+            terms = {"track": costs[b], "total": costs[b]}
         t2 = time.perf_counter()
         return self._result(
-            actions=actions[0], poses=poses[b], cost_terms={"track": costs[b], "total": costs[b]},
+            actions=actions[0], poses=poses[b], cost_terms=terms,
             candidate_poses=poses, candidate_costs=costs, pose_codes=pose_codes[b], action_codes=action_codes[0],
             iterations_done=1, iterations_requested=1, timing={"search": t1 - t0, "decode": t2 - t1})
 
@@ -155,6 +192,28 @@ class CFGPathFollower(Planner):
             costs = costs + self.config.path_weight * chamfer_path_cost(
                 poses, densify(goal.path.to(poses), shape=self.config.path_shape), 0.0)
         return costs
+
+    def _turn_in_place(self, ctx: PlanningContext, subgoal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The candidate that turns on the spot toward the subgoal's bearing phi = atan2(g_y, g_x),
+        yaw_k = sign(phi) min(w_max k dt, |phi|), at the largest yaw rate w_max of the allowed
+        action codes that turn that way -> (pose codes (1, h), poses (1, h, 3)), the codes the
+        nearest allowed pose codes to each step; None when the request forbids that turn."""
+        dt, h = self.model.config.dt, self.horizon
+        bearing = math.atan2(float(subgoal[1]), float(subgoal[0]))
+        yaw_rate = self.motion.action_yaw_rate.to(ctx.device)  # (Va,)
+        if ctx.forbidden_action is not None:
+            yaw_rate = yaw_rate[~ctx.forbidden_action.to(ctx.device)]
+        w_max = float((yaw_rate if bearing >= 0 else -yaw_rate).max()) if yaw_rate.numel() else 0.0
+        if w_max <= 0 or abs(bearing) < 1e-6:
+            return None
+        k = torch.arange(1, h + 1, device=ctx.device, dtype=torch.float32)  # (h,)
+        yaw = math.copysign(1.0, bearing) * (w_max * dt * k).clamp_max(abs(bearing))  # (h,)
+        poses = torch.stack([torch.zeros_like(yaw), torch.zeros_like(yaw), yaw], dim=-1)[None]  # (1, h, 3)
+        step = torch.stack([torch.zeros_like(yaw), torch.zeros_like(yaw), torch.diff(yaw, prepend=yaw.new_zeros(1))], -1)
+        d = torch.cdist(step, self.motion.pose_delta.to(step))  # (h, Vp) to each code's one-step motion
+        if ctx.forbidden_pose is not None:
+            d = d.masked_fill(ctx.forbidden_pose.to(d.device), float("inf"))
+        return d.argmin(-1)[None], poses
 
     @staticmethod
     def subgoal(ctx: PlanningContext, goal: Goal, reach_fraction: float = 0.5,

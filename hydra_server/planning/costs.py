@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["GOAL_COSTS", "NORMALISE_FLOORS", "TURN_RADIUS", "KPCWeights", "chamfer_path_cost", "discount",
+__all__ = ["GOAL_COSTS", "NORMALISE_FLOORS", "TURN_RADIUS", "KPCWeights", "chamfer_path_cost", "corridor_excess", "discount",
            "geometric_goal_cost", "goal_reach_cost", "kpc_cost", "kpc_reference", "path_cost",
            "prior_deviation", "prior_nll", "spread", "subgoal_tracking_cost", "visual_entropy",
            "visual_goal_cost", "visual_quantisation_error"]
@@ -239,6 +239,20 @@ def chamfer_path_cost(poses: torch.Tensor, path: torch.Tensor, progress_weight: 
     reached = dist[:, -1].argmin(-1).float()  # (B,) index of the path point nearest tau_T
     progress = reached / max(S - 1, 1)
     return mean_near - progress_weight * progress
+
+
+def corridor_excess(poses: torch.Tensor, path: torch.Tensor, half_width: float, steps: int) -> torch.Tensor:
+    """Eq. corridor: how far a candidate's first ``steps`` poses leave the corridor of half-width
+    w around the reference path,
+
+        e = max_{t <= T_c} max(min_s ||tau_t - r_s|| - w, 0),
+
+    r the path resampled densely from the robot on (:func:`~.subgoal.densify`: a robot off the
+    path has the corridor of its way back onto it), T_c = ``steps``. poses (B, T, 3), path (S, 2)
+    -> (B,) metres, 0 inside."""
+    xy = poses[:, :steps, :2]  # (B, T_c, 2)
+    nearest = torch.cdist(xy, path.to(xy)[None].expand(xy.shape[0], -1, -1)).amin(-1)  # (B, T_c)
+    return (nearest - half_width).clamp_min(0).amax(-1)
 
 
 def prior_deviation(poses: torch.Tensor, prior_poses: torch.Tensor) -> torch.Tensor:
