@@ -226,7 +226,8 @@ def test_follow_path(srv, mode, name):
     r = srv.stub.FollowPath(pb.FollowPathRequest(history=history(), path=path, mode=mode, omega=1.5,
                                                  options=pb.PlanOptions(candidates=9)), timeout=TIMEOUT)
     check_plan(r, name, stamp=10.5)
-    assert floats(r.candidate_costs).shape == (9,)
+    # The 9 requested; CFG adds a turn in place when none of them holds the path's corridor.
+    assert floats(r.candidate_costs).shape[0] in ((9, 10) if name == "cfg" else (9,))
     # Subgoal instead of a path, in the odometry frame.
     r = srv.stub.FollowPath(pb.FollowPathRequest(history=history(), subgoal=pb.Point2D(x=3.0, y=0.0),
                                                  frame=pb.FRAME_ODOM, mode=mode), timeout=TIMEOUT)
