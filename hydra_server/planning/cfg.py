@@ -67,7 +67,7 @@ class CFGConfig:
     # the plan's first corridor_s seconds must stay inside, Eq. corridor; 0 = no corridor. A
     # global planner's route keeps its clearance (the sim's A*: 0.55 m from the robot's centre);
     # 0.3 m of deviation leaves a 0.2 m robot's footprint clear of what the route passes. The
-    # codebook's tightest turn is an arc of ~0.7 m radius, which swings wide of a sharp bend and
+    # demo codebook's tightest turn is an arc of ~0.7 m radius, which swings wide of a sharp bend and
     # grazes what the route bends around; the path term alone only averages such a miss away.
     corridor_m: float = CORRIDOR_M
     # Only the part the robot executes before the next plan has to fit: it replans every
