@@ -50,11 +50,10 @@ def main(argv=None) -> int:
     turning = CodeMotionTable(model).pose_yaw_rate.abs() > a.turn  # (V,)
     rows = {}
     # The same scenes as the health report's probes (seeds 9000 and 9500).
-    for name, family, seed in (("obstacle", "training", 9000), ("control", "unobstructed", 9500)):
-        kw = {} if family == "training" else {"family": family}
+    for name, family, seed in (("obstacle", "obstructed", 9000), ("control", "unobstructed", 9500)):
         seen, blind = [], []
         for ap_ in obstacle_approaches(a.scenes, seed=seed, context_length=c.context_length,
-                                       image_size=c.image_size, **kw):
+                                       image_size=c.image_size, family=family):
             h = ap_.history
             grey = History(poses=h.poses, actions=h.actions, images=torch.full_like(h.images, 128))
             seen.append(turn_mass(model, h, turning, a.steps))

@@ -153,29 +153,30 @@ class CFGPathFollower(Planner):
         if cfg.variant == "vocabulary":
             pose_codes, poses = decode_vocabulary_candidates(ctx, cfg.num_candidates, generator,
                                                              cfg.noise_scale, cfg.noise_alpha)
-            costs = self._score(poses, subgoal, goal)  # (B,)
-            excess = costs.new_zeros(costs.shape)
-            if goal.path is not None and cfg.corridor_m > 0:
-                path = densify(goal.path.to(poses), shape=cfg.path_shape)
+            path = None if goal.path is None else densify(goal.path.to(poses), shape=cfg.path_shape)  # once a plan
+            track = self._score(poses, subgoal, path)  # (B,)
+            excess = torch.zeros_like(track)
+            if path is not None and cfg.corridor_m > 0:
                 steps = max(1, min(self.horizon, math.ceil(cfg.corridor_s / self.model.config.dt - 1e-9)))
                 excess = corridor_excess(poses, path, cfg.corridor_m, steps)  # (B,)
                 turn = self._turn_in_place(ctx, subgoal) if cfg.turn_in_place and bool((excess > 0).all()) else None
                 if turn is not None:
                     pose_codes = torch.cat([pose_codes, turn[0]])
                     poses = torch.cat([poses, turn[1]])
-                    costs = torch.cat([costs, self._score(turn[1], subgoal, goal)])
+                    track = torch.cat([track, self._score(turn[1], subgoal, path)])
                     excess = torch.cat([excess, corridor_excess(turn[1], path, cfg.corridor_m, steps)])
-                costs = costs + CORRIDOR_PENALTY * excess
+            costs = track + CORRIDOR_PENALTY * excess
             b = int(costs.argmin())
             t1 = time.perf_counter()
             actions = unicycle_actions(poses[b:b + 1], self.model.config.dt)  # executes what was scored
             action_codes = ctx.action_codes_for(actions)
-            terms = {"track": costs[b] - CORRIDOR_PENALTY * excess[b], "corridor": excess[b], "total": costs[b]}
+            terms = {"track": track[b], "corridor": excess[b], "total": costs[b]}
         else:
             pose_codes, action_codes = self._extrapolated_codes(ctx, goal)
             roll = ctx.rollout(pose_codes, action_codes)
             poses, actions = roll.poses, roll.actions
-            costs = self._score(poses, subgoal, goal)
+            path = None if goal.path is None else densify(goal.path.to(poses), shape=cfg.path_shape)
+            costs = self._score(poses, subgoal, path)
             b = 0
             t1 = time.perf_counter()
             terms = {"track": costs[b], "total": costs[b]}
@@ -185,12 +186,11 @@ class CFGPathFollower(Planner):
             candidate_poses=poses, candidate_costs=costs, pose_codes=pose_codes[b], action_codes=action_codes[0],
             iterations_done=1, iterations_requested=1, timing={"search": t1 - t0, "decode": t2 - t1})
 
-    def _score(self, poses: torch.Tensor, subgoal: torch.Tensor, goal: Goal) -> torch.Tensor:
-        """Eq. subgoal, plus ``path_weight`` x the mean distance to the path when one is given."""
+    def _score(self, poses: torch.Tensor, subgoal: torch.Tensor, path: torch.Tensor | None) -> torch.Tensor:
+        """Eq. subgoal, plus ``path_weight`` x the mean distance to the densified path when one is given."""
         costs = subgoal_tracking_cost(poses, subgoal)  # (B,)
-        if goal.path is not None and self.config.path_weight > 0:
-            costs = costs + self.config.path_weight * chamfer_path_cost(
-                poses, densify(goal.path.to(poses), shape=self.config.path_shape), 0.0)
+        if path is not None and self.config.path_weight > 0:
+            costs = costs + self.config.path_weight * chamfer_path_cost(poses, path, 0.0)
         return costs
 
     def _turn_in_place(self, ctx: PlanningContext, subgoal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
