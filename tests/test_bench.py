@@ -12,6 +12,8 @@ torch = pytest.importorskip("torch")
 
 from hydra_server.benchmarking import flops as F  # noqa: E402
 from hydra_server.benchmarking.call_timing import ModelProbe, dlp_stages  # noqa: E402
+from hydra_server.benchmarking.decoder_ceiling import attention_flops, decoder_ceiling  # noqa: E402
+from hydra_server.planning.frame_latents import batch_invariant  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -57,6 +59,8 @@ def test_quick_run_reports_every_section(quick_report):
     assert all(0 < o < r for o, r in zip(g["overhead_per_call_ms"], g["grpc_ms"]))
     assert rep["grpc_overhead_ms_p50"] == g["overhead_per_call_ms_p50"]
     assert 0 < g["empty_rpc_ms_p50"] and 0 < g["empty_rpc_after_idle_ms_p50"]
+    assert {k: 0 < v["after_idle_ms_p50"] for k, v in g["floors"].items()} == {"bare_grpc": True, "tcp": True}
+    assert 0 < rep["roofline"]["decoder_ceiling"]["pass_ceiling_of_matmul"]
 
 
 def test_quick_run_stages_cover_the_plan(quick_report):
@@ -105,8 +109,15 @@ def test_quick_run_roofline_and_flop_crosscheck(quick_report):
     # The search's decoder passes: two per iteration from 1 (Site 1's query, the rollouts' pass for the
     # image terms), one at iteration 0 (it reuses the prior's decode, then decodes its rollouts).
     se = quick_report["stages"]["search"]
-    per_iter = rf["analytic"]["search_decoder_per_iteration"]
-    assert se["decoder_flops"] == per_iter * (len(se["iterations"]) - 1) + per_iter // 2
+    per_iter, first = rf["analytic"]["search_decoder_per_iteration"], rf["analytic"]["search_decoder_iteration0"]
+    from hydra_server.model import get_preset
+
+    c = get_preset(quick_report["preset"])
+    B, h = quick_report["candidates"], quick_report["horizon"]
+    # Site 1's pass is read for its pose logits only: it skips the visual codebook.
+    assert first == F.decoder_pass_flops(c, B, h)["total"]
+    assert per_iter == first + F.decoder_pass_flops(c, B, h, image=False)["total"] < 2 * first
+    assert se["decoder_flops"] == per_iter * (len(se["iterations"]) - 1) + first
 
 
 def test_quick_run_sweep_concurrency_client(quick_report):
@@ -179,8 +190,12 @@ def test_analytic_decoder_pass_equals_flop_counter(preset, batch, h):
                                torch.zeros(1, c.context_length, 2))
         kv_flops, _ = F.count_flops(m.memory_kv, ctx)
         flow, _ = F.count_flops(m.flow_decode_pose, torch.randn(1, h, c.code_dim))
+        pose_only, _ = F.count_flops(lambda: m.decode_intents(kv, q, image=False))
     assert F.decoder_pass_flops(c, batch, h)["total"] == counted
+    assert F.decoder_pass_flops(c, batch, h, image=False)["total"] == pose_only < counted
     assert stock.get_total_flops() <= counted  # the stock counter sees no CPU attention, never more
+    # What the stock counter misses is exactly the attention products the ceiling times alone.
+    assert counted - stock.get_total_flops() == attention_flops(c, batch, h)["total"]
     assert F.encoder_flops(c)["total"] == enc
     assert F.memory_kv_flops(c) == kv_flops
     assert F.pointwise_flow_flops(c, h, 3, c.pose_flow_depth, c.nfe_pose) == flow
@@ -194,6 +209,8 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
     m = _model("tiny")
     planner = DiscreteLatentPlanner(m, DLPConfig(iterations=2, candidates=4))
     history = random_history(m.config, "cpu", torch.Generator().manual_seed(0), images=True)
+    with torch.inference_mode():
+        assert batch_invariant(m, "cpu")  # checked once per VAE (hydra-server: at start-up)
     with ModelProbe(m) as probe:
         planner.plan(history, Goal(position=[3.0, 0.0]))
     assert not any(name in vars(m) for name in probe.methods)
@@ -201,7 +218,7 @@ def test_probe_restores_the_model_and_rejects_a_changed_call_pattern():
     # The prior's query, one per perturbed iteration (iteration 0 reuses the prior's decode), and one
     # per iteration for the image terms of the candidates' own rollouts.
     assert names.count("intent_queries") == 4 and names.count("decode_intents") == 4
-    assert names.count("encode_images") == m.config.context_length  # frame by frame (planning.frame_latents)
+    assert names.count("encode_images") == 1  # the history's frames in one batch (planning.frame_latents)
     with pytest.raises(RuntimeError, match="call pattern"):
         dlp_stages(probe.calls, probe.calls[0].t0, probe.calls[-1].t1, iterations=5)
 
@@ -243,3 +260,25 @@ def test_plans_are_paired_with_the_probes_around_them():
     assert [p.gflops for p in pairs] == [150.0, 125.0, 100.0]  # the mean of the probes on either side
     assert all(p.ms >= 0 and p.t1 >= p.t0 for p in pairs)
     assert spread([4.0, 1.0, 3.0, 2.0]) == {"median": 2.5, "q25": 1.75, "q75": 3.25, "min": 1.0, "max": 4.0, "n": 4}
+
+
+def test_decoder_ceiling_is_the_pass_at_the_measured_attention_rate(one_thread):
+    from hydra_server.model import get_preset
+
+    c = get_preset("tiny")
+    probe = F.MatmulProbe(n=128, repeats=1)
+    dc = decoder_ceiling(c, 5, 3, probe, repeats=2, warmup=1)
+    r, share = dc["attention_of_matmul"]["median"], dc["attention_share_of_pass_flops"]
+    assert dc["attention_of_matmul"]["n"] == 2 and dc["head_dim"] == c.d_model // c.n_heads and r > 0
+    assert share == attention_flops(c, 5, 3)["total"] / F.decoder_pass_flops(c, 5, 3)["total"] and 0 < share < 1
+    # F / (F_a / r + F - F_a), in units of the matmul rate: 1 only if attention ran at the matmul rate.
+    assert dc["pass_ceiling_of_matmul"] == pytest.approx(1 / (share / r + 1 - share))
+    assert (dc["pass_ceiling_of_matmul"] < 1) == (r < 1)
+
+
+def test_host_floors_time_a_bare_grpc_call_and_a_tcp_echo():
+    from hydra_server.benchmarking.rpc_floor import bare_grpc_floor, tcp_floor
+
+    for floor in (bare_grpc_floor(0.01, back_to_back=5, after_idle=2), tcp_floor(0.01, back_to_back=5, after_idle=2)):
+        assert floor["gap_s"] == 0.01 and floor["after_idle_n"] == 2
+        assert 0 < floor["back_to_back_ms_p50"] < 10_000 and 0 < floor["after_idle_ms_p50"] < 10_000

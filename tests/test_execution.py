@@ -217,10 +217,22 @@ def _stacked_unicycle_actions(poses, dt):
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.01])  # 0.01: below the arc speed, steered by heading
-def test_unicycle_recurrences_match_the_stacked_reference_bit_for_bit(scale):
+def test_unicycle_recurrences_match_the_stacked_reference(scale):
     g = torch.Generator().manual_seed(3)
     poses = torch.cumsum(torch.randn(18, 12, 3, generator=g) * torch.tensor([0.2 * scale, 0.1 * scale, 0.3]), dim=1)
     poses[::3, :, 2] = 0  # straight: the sinc's small-angle branch
     actions, reached = _stacked_unicycle_actions(poses, DT)
-    assert torch.equal(unicycle_actions(poses, DT), actions)
-    assert torch.equal(integrate_unicycle(actions, DT), reached)
+    # With autograd the recurrences run on torch tensors: bit for bit the stacked reference.
+    with_grad, grad_actions = poses.clone().requires_grad_(), actions.clone().requires_grad_()
+    assert torch.equal(unicycle_actions(with_grad, DT).detach(), actions)
+    assert torch.equal(integrate_unicycle(grad_actions, DT).detach(), reached)
+    unicycle_actions(with_grad, DT).sum().backward()
+    assert with_grad.grad is not None and torch.isfinite(with_grad.grad).all()
+    # Without, on NumPy arrays on the host: the same lines, float32 libm instead of torch's kernels.
+    host = unicycle_actions(poses, DT)
+    assert host.dtype == poses.dtype and host.device == poses.device and not host.requires_grad
+    torch.testing.assert_close(host, actions, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(integrate_unicycle(actions, DT), reached, rtol=1e-5, atol=1e-5)
+    # float64 stays float64 on the host, and the leading axes may be absent.
+    torch.testing.assert_close(unicycle_actions(poses.double(), DT), actions.double(), rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(unicycle_actions(poses[0], DT), actions[0], rtol=1e-5, atol=1e-4)

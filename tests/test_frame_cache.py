@@ -20,7 +20,7 @@ from hydra_server.planning import (
     History,
 )
 from hydra_server.planning.frame_cache import encoder_scope, frame_digest
-from hydra_server.planning.frame_latents import history_latents
+from hydra_server.planning.frame_latents import batch_invariant, history_latents
 from hydra_server.planning.sampling import SamplingPathFollower
 from hydra_server.serving.frame_caches import FrameCaches
 
@@ -30,12 +30,14 @@ def _latent(value: float, n: int = 4) -> torch.Tensor:
 
 
 def _counting(model):
-    """Patch model.encode_images to count the frames the VAE encodes: returns (context, counter)."""
-    counter = {"frames": 0}
+    """Patch model.encode_images to count the frames the VAE encodes and its calls: returns
+    (context, counter)."""
+    counter = {"frames": 0, "calls": 0}
 
     def wrap(fn):
         def counted(images):
             counter["frames"] += images.shape[0] * images.shape[1]
+            counter["calls"] += 1
             return fn(images)
         return counted
     return patched(model, "encode_images", wrap), counter
@@ -122,7 +124,10 @@ def _window(config, frames: torch.Tensor, t: int, valid: torch.Tensor | None = N
 
 @pytest.fixture(scope="module")
 def model():
-    return tiny_model()
+    m = tiny_model()
+    with torch.inference_mode():
+        assert batch_invariant(m, "cpu")  # checked once per encoder scope: before any frame is counted
+    return m
 
 
 @pytest.fixture(scope="module")
@@ -131,14 +136,66 @@ def frames(model):
     return (torch.rand(8, 3, S, S, generator=torch.Generator().manual_seed(0)) * 255).to(torch.uint8)
 
 
-def test_each_frame_encoded_alone_as_the_vae_would_alone(model, frames):
-    # Frame by frame, whatever else is in the history: the latent a frame gets never depends on its
-    # company, which is what makes a cached latent equal a fresh one.
+def test_frames_encoded_together_get_the_bits_each_gets_alone(model, frames):
+    # One VAE call for the history, and the latent a frame gets never depends on its company,
+    # which is what makes a cached latent equal a fresh one.
     K = model.config.context_length
+    ctx, vae = _counting(model)
     with torch.inference_mode():
-        lat, counts = history_latents(model, frames[:K], None, "cpu")
+        with ctx:
+            lat, counts = history_latents(model, frames[:K], None, "cpu")
+        assert vae == {"frames": K, "calls": 1}
         alone = torch.cat([model.encode_images(frames[k:k + 1][None].float() / 255)[0] for k in range(K)])
     assert torch.equal(lat, alone) and (counts.encoded, counts.cached) == (K, 0)
+
+
+def test_a_paper_sized_convolution_stack_is_batch_invariant_on_the_cpu():
+    # The small preset's VAE: for a batch of one torch would pick its own im2col kernel for some
+    # of these convolutions, a few ULPs off oneDNN's; the encoder runs them on one kernel.
+    from hydra_server.model import HydraModel, get_preset
+
+    torch.manual_seed(0)
+    m = HydraModel(get_preset("small")).eval()
+    x = torch.rand(4, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        together = m.vae.encode(x)
+        assert all(torch.equal(m.vae.encode(x[k:k + 1])[0], together[k]) for k in range(4))
+        assert batch_invariant(m, "cpu")
+    # The same parameters and state-dict keys as a plain AutoencoderKL.
+    assert all(isinstance(c, torch.nn.Conv2d) for c in m.vae.autoencoder.encoder.modules()
+               if "conv" in type(c).__name__.lower())
+    assert "autoencoder.encoder.conv_in.weight" in m.vae.state_dict()
+
+
+def test_a_vae_whose_bits_depend_on_the_batch_encodes_one_frame_per_call(frames):
+    fresh = tiny_model()  # its own encoder scope: checked anew
+
+    calls = []
+
+    def batch_dependent(fn):  # as a kernel chosen by batch size would: the last bits move with n
+        def encode(images):
+            calls.append(images.shape[1])
+            return fn(images) + 1e-6 * (images.shape[1] > 1)
+        return encode
+    K = fresh.config.context_length
+    with patched(fresh, "encode_images", batch_dependent), torch.inference_mode():
+        assert not batch_invariant(fresh, "cpu")
+        calls.clear()
+        lat, counts = history_latents(fresh, frames[:K], None, "cpu")
+        assert calls == [1] * K and counts.encoded == K
+        alone = torch.cat([fresh.encode_images(frames[k:k + 1][None].float() / 255)[0] for k in range(K)])
+    assert torch.equal(lat, alone)
+
+
+def test_a_frame_repeated_in_the_history_is_encoded_once(model, frames):
+    K = model.config.context_length
+    images = torch.cat([frames[:1], frames[:K - 1]])  # frame 0 twice
+    cache = FrameCache()
+    ctx, vae = _counting(model)
+    with ctx, torch.inference_mode():
+        lat, counts = history_latents(model, images, None, "cpu", cache=cache)
+    assert vae["frames"] == K - 1 and (counts.encoded, counts.cached) == (K - 1, 1) and len(cache) == K - 1
+    assert torch.equal(lat[0], lat[1])
 
 
 @pytest.mark.parametrize("planner", ["dlp", "sampling"])

@@ -288,10 +288,13 @@ def _in_process_sections(rep: dict, s: _Setup, config, *, preset: str, planners,
     Run on their own thread, which ends before the loopback server's model worker starts: one
     OpenMP team at a time, as in hydra-server (see hydra_server.serving.worker); two would slow
     every plan on both."""
+    from ..planning.frame_latents import batch_invariant
     from .flops import MatmulProbe
 
     model, history, goal = _inputs(config, s)
     rep.update(_run_info(model, s, preset=preset, todo=todo, skipped=skipped))
+    with torch.inference_mode():  # as hydra-server does at start-up, not inside a timed plan
+        rep["vae_batch_invariant"] = batch_invariant(model, s.dev)
     built, p50 = _planners_section(rep, s, model, history, goal, planners=planners, todo=todo, compile=compile)
     dlp = built.get("dlp")
     probe = None
@@ -394,6 +397,7 @@ def _roofline_section(rep: dict, s: _Setup, model, dlp, history, goal, p50: dict
     """4. roofline: DLP's FLOPs over the matmul rate, against its p50 (timed here when the
     planners section did not run) and, paired, plan by plan between matmul probes (.paired); the
     stages get their FLOPs too when they ran."""
+    from .decoder_ceiling import decoder_ceiling
     from .paired import interleaved, spread
 
     _log(s.progress, "roofline: FLOP count and matmul rate")
@@ -414,6 +418,8 @@ def _roofline_section(rep: dict, s: _Setup, model, dlp, history, goal, p50: dict
     roof["paired"] = {"ratio": spread(ratios), "plan_ms": spread(p.ms for p in pairs),
                       "matmul_gflops": spread(p.gflops for p in pairs), "ratios": ratios,
                       "plans_ms": [p.ms for p in pairs], "matmuls_gflops": [p.gflops for p in pairs]}
+    _log(s.progress, "roofline: the decoder's attention alone (.decoder_ceiling)")
+    roof["decoder_ceiling"] = decoder_ceiling(model.config, s.candidates, s.h, probe, repeats=3 if s.quick else 7)
     rep["roofline"] = roof
     rep["roofline_ratio"] = roof["paired"]["ratio"]["median"]  # the measure that holds on a shared machine
     if "stages" in rep:
@@ -443,8 +449,7 @@ def _stage_flops(stages: dict, roof: dict, dlp) -> None:
     # Iteration 0 reuses the prior's decode: its only pass is the rollouts' pass for the image
     # terms (DLPConfig.safety_from="executed"); later iterations add Site 1's pass.
     per_iter = roof["analytic"]["search_decoder_per_iteration"]
-    first = per_iter // 2 if dlp.config.safety_from == "executed" else 0
-    dec = first + per_iter * max(len(se["iterations"]) - 1, 0)
+    dec = roof["analytic"]["search_decoder_iteration0"] + per_iter * max(len(se["iterations"]) - 1, 0)
     se["decoder_flops"] = dec
     se["decoder_gflops"] = dec / (se["decoder_ms"] * 1e6) if se["decoder_ms"] > 0 else None
     se["decoder_pct_of_matmul"] = (100 * se["decoder_gflops"] / roof["matmul_gflops"]
@@ -475,6 +480,7 @@ def _server_runs(robots, batch_max_robots, todo: list) -> list[tuple]:
 def _loopback_sections(rep: dict, s: _Setup, model, config, todo: list, *, robots, batch_max_robots,
                        batch_window_ms: float, grpc_repeats: int | None, concurrency_plans: int | None) -> None:
     """5./6. gRPC overhead (on the first server) and concurrency, on loopback servers."""
+    from .rpc_floor import bare_grpc_floor, tcp_floor
     from .serving import LoopbackServer, concurrency, grpc_overhead
 
     robots = tuple(robots or ((1, 2) if s.quick else (1, 2, 4, 8)))
@@ -489,6 +495,10 @@ def _loopback_sections(rep: dict, s: _Setup, model, config, todo: list, *, robot
                                             horizon=s.h, repeats=n, warmup=1 if s.quick else 2, seed=s.seed + 1,
                                             precision=s.prec)
                 rep["grpc_overhead_ms_p50"] = rep["grpc"]["overhead_per_call_ms_p50"]
+                # The host's own floors under it, idle as long as a plan takes (.rpc_floor).
+                gap, idle_n = min(1.0, rep["grpc"]["grpc_ms_p50"] / 1e3), 3 if s.quick else 7
+                rep["grpc"]["floors"] = {"bare_grpc": bare_grpc_floor(gap, after_idle=idle_n),
+                                         "tcp": tcp_floor(gap, after_idle=idle_n)}
             if "concurrency" in todo:
                 _log(s.progress, f"concurrency R in {levels}, batch_max_robots={batch}")
                 rep.setdefault("concurrency", []).extend(

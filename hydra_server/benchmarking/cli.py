@@ -88,7 +88,7 @@ def format_report(rep: dict) -> str:
             lines.append(f"{name:<16}{_g(c['analytic']):>12}{_g(c['counted']):>12}")
         lines += [f"{'total':<16}{_g(rf['flops']):>12}{_g(rf['flops_counted']):>12}   "
                   f"(|analytic - counted| / counted = {100 * rf['relative_error']:.2f} %; VAE counted in both)",
-                  f"stock FlopCounterMode: {_g(rf['flops_counted_stock'])}FLOP (no attention on CPU)",
+                  f"stock FlopCounterMode: {_g(rf['flops_counted_stock'])}FLOP (no CPU attention, no direct oneDNN convolutions)",
                   f"matmul {rf['matmul']['n']}^3 {rf['matmul']['dtype']}: {rf['matmul_gflops']:.1f} GFLOP/s -> roofline "
                   f"{rf['roofline_ms']:.3f} ms; plan p50 {rf['plan_time_ms_p50']:.1f} ms = "
                   f"{rf['roofline_ratio']:.1f}x roofline ({rf['achieved_gflops']:.2f} GFLOP/s achieved)",
@@ -101,6 +101,14 @@ def format_report(rep: dict) -> str:
             lines.append(f"paired ({r['n']} plans, each between two matmul probes): {r['median']:.2f}x roofline "
                          f"median, IQR {r['q25']:.2f}-{r['q75']:.2f}x, range {r['min']:.2f}-{r['max']:.2f}x; "
                          f"matmul {g['median']:.1f} GFLOP/s median ({g['min']:.1f}-{g['max']:.1f})")
+        dc = rf.get("decoder_ceiling")
+        if dc:
+            a = dc["attention_of_matmul"]
+            lines.append(f"decoder ceiling: attention alone (head dim {dc['head_dim']}, the pass's shapes) runs at "
+                         f"{100 * a['median']:.1f} % of the matmul rate (IQR {100 * a['q25']:.1f}-{100 * a['q75']:.1f}) "
+                         f"and is {100 * dc['attention_share_of_pass_flops']:.1f} % of a pass's FLOPs: with every "
+                         f"other FLOP at the matmul rate and nothing else taking time, a pass reaches at most "
+                         f"{100 * dc['pass_ceiling_of_matmul']:.1f} %")
     gr = rep.get("grpc")
     if gr:
         lines += ["", f"== gRPC loopback vs in-process ({gr['repeats']} interleaved pairs, "
@@ -115,6 +123,12 @@ def format_report(rep: dict) -> str:
                   f"difference of medians {gr['overhead_median_diff_ms']:.2f} ms)",
                   f"empty RPC floor   p50 {gr['empty_rpc_ms_p50']:8.2f} ms back to back, "
                   f"{gr['empty_rpc_after_idle_ms_p50']:.2f} ms after idling one plan's time (GetModelInfo)"]
+        fl = gr.get("floors")
+        if fl:
+            b, t = fl["bare_grpc"], fl["tcp"]
+            lines.append(f"host floors       p50 {b['back_to_back_ms_p50']:8.2f} ms back to back, "
+                         f"{b['after_idle_ms_p50']:.2f} ms after idling (an empty Check on a bare grpc.aio server); "
+                         f"TCP echo {t['back_to_back_ms_p50']:.3f} / {t['after_idle_ms_p50']:.3f} ms")
     cc = rep.get("concurrency")
     if cc:
         lines += ["", "== concurrent robots (one server, one model worker; batch = --batch-max-robots, "

@@ -3,7 +3,8 @@
 :func:`dlp_plan_flops` counts matrix-multiply FLOPs analytically from the model's shapes (2*m*n*k
 per product, ``torch.utils.flop_counter``'s convention); :func:`count_flops` cross-checks it with
 ``FlopCounterMode``, to which :data:`ATTENTION_FORMULAS` adds the CPU attention kernels torch's
-registry does not know (the stock counter reports zero attention FLOPs on CPU). :func:`matmul_gflops`
+registry does not know (the stock counter reports zero attention FLOPs on CPU) and
+:data:`CONV_FORMULAS` the oneDNN convolutions the VAE encoder calls directly. :func:`matmul_gflops`
 measures the device's matmul rate, so ``flops / rate`` is the plan's roofline time, a lower bound
 that says how far the plan is from it. What each term counts: docs/benchmarking.md §3.
 """
@@ -14,11 +15,11 @@ import inspect
 import time
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+from torch.utils.flop_counter import FlopCounterMode, conv_flop_count, sdpa_flop_count
 
 from ..timing import sync
 
-__all__ = ["ATTENTION_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
+__all__ = ["ATTENTION_FORMULAS", "CONV_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
            "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops", "dlp_plan_flops",
            "MatmulProbe", "matmul_gflops"]
 
@@ -35,9 +36,19 @@ if hasattr(aten, "_scaled_dot_product_flash_attention_for_cpu"):
     ATTENTION_FORMULAS[aten._scaled_dot_product_flash_attention_for_cpu] = _sdpa_formula
 
 
+def _mkldnn_conv_formula(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+    return conv_flop_count(x_shape, w_shape, out_shape, transposed=False)
+
+
+# The VAE encoder calls oneDNN's convolution directly (model/vae.py), below the aten.convolution
+# the stock counter knows.
+CONV_FORMULAS = {aten.mkldnn_convolution: _mkldnn_conv_formula}
+
+
 def counting() -> FlopCounterMode:
-    """A silent ``FlopCounterMode`` that also counts CPU attention (see the module docstring)."""
-    return FlopCounterMode(display=False, custom_mapping=dict(ATTENTION_FORMULAS))
+    """A silent ``FlopCounterMode`` that also counts CPU attention and the VAE encoder's direct
+    oneDNN convolutions (see the module docstring)."""
+    return FlopCounterMode(display=False, custom_mapping={**ATTENTION_FORMULAS, **CONV_FORMULAS})
 
 
 def count_flops(fn, *args, **kwargs) -> tuple[int, object]:
@@ -76,9 +87,10 @@ def query_flops(c, batch: int, h: int, poses: bool = True) -> int:
     return _lin(batch * h, _fourier_dim(c, 3), c.d_model) if poses else 0
 
 
-def decoder_pass_flops(c, batch: int, h: int) -> dict[str, int]:
+def decoder_pass_flops(c, batch: int, h: int, image: bool = True) -> dict[str, int]:
     """One ``decode_intents`` of B queries of h steps against the shared H*P-token memory
-    (keys/values precomputed): decoder layers, code projections and cosine logits."""
+    (keys/values precomputed): decoder layers, code projections and cosine logits (the visual
+    codebook's only with ``image``)."""
     P, d, ff, D = c.tokens_per_frame, c.d_model, c.ff_dim, c.code_dim
     Lq, Lm, n = h * P, c.horizon * P, batch * h * P  # query tokens per candidate, memory tokens, all query tokens
     self_attn = _lin(n, d, 3 * d) + 4 * batch * Lq * Lq * d + _lin(n, d, d)
@@ -86,7 +98,7 @@ def decoder_pass_flops(c, batch: int, h: int) -> dict[str, int]:
     feed_forward = _lin(n, d, ff) + _lin(n, ff, d)
     layers = c.decoder_layers * (self_attn + cross_attn + feed_forward)
     steps = batch * h
-    vq = (_lin(n, d, D) + _lin(n, D, c.image_codebook_size)  # image: per slot
+    vq = ((_lin(n, d, D) + _lin(n, D, c.image_codebook_size) if image else 0)  # image: per slot
           + _lin(steps, d, D) + _lin(steps, D, c.pose_codebook_size)  # pose: per step
           + _lin(steps, d, D) + _lin(steps, D, c.action_codebook_size))  # action: per step
     return {"layers": layers, "self_attention": c.decoder_layers * self_attn,
@@ -124,9 +136,10 @@ def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_g
     """Matmul FLOPs of one DLP plan, per component, in the order the planner runs them.
 
     Iteration 0 reuses the prior's decoder output (Alg. 1's unperturbed first pass) and only
-    rolls its candidates out; each later iteration adds a query and a decoder pass.
+    rolls its candidates out; each later iteration adds a query and a decoder pass (Site 1).
     ``executed_pass`` (DLPConfig.safety_from="executed"): every iteration, 0 included, decodes its
-    candidates' rollouts once more (a query and a decoder pass) for the image terms.
+    candidates' rollouts once more (a query and a decoder pass) for the image terms, and Site 1's
+    pass skips the visual codebook (only its pose logits are read).
     ``image_goal``: the goal view is visible and weighted, so every iteration also decodes the
     candidates' image codes with the deterministic image head. ``vae_flops``: the VAE encode of
     the history frames (see :func:`vae_encode_flops`), added as its own component.
@@ -135,15 +148,17 @@ def dlp_plan_flops(c, *, iterations: int, candidates: int, horizon: int, image_g
     N, B, h = iterations, candidates, horizon
     enc = encoder_flops(c)["total"]
     prior = decoder_pass_flops(c, 1, h)["total"] + deterministic_flops(c, 1, h)
-    passes = 2 if executed_pass else 1  # decoder passes of an iteration after the first
     rollout = deterministic_flops(c, B, h) + (deterministic_flops(c, B, h, image=True) if image_goal else 0)
-    one_pass = query_flops(c, B, h) + decoder_pass_flops(c, B, h)["total"]
-    first = rollout + (one_pass if executed_pass else 0)
-    per_iter = passes * one_pass + rollout
+    site1_decoder = decoder_pass_flops(c, B, h, image=not executed_pass)["total"]
+    executed_decoder = decoder_pass_flops(c, B, h)["total"] if executed_pass else 0
+    executed = query_flops(c, B, h) + executed_decoder if executed_pass else 0
+    first = rollout + executed
+    per_iter = query_flops(c, B, h) + site1_decoder + executed + rollout
     flow = (pointwise_flow_flops(c, h, 3, c.pose_flow_depth, c.nfe_pose) if flow_decode else 0)
     parts = {"vae_encode": int(vae_flops), "history_encode": enc + memory_kv_flops(c), "prior_decode": prior,
              "search": first + max(N - 1, 0) * per_iter, "search_per_iteration": per_iter,
-             "search_decoder_per_iteration": passes * decoder_pass_flops(c, B, h)["total"], "flow_decode": flow}
+             "search_decoder_per_iteration": site1_decoder + executed_decoder,
+             "search_decoder_iteration0": executed_decoder, "flow_decode": flow}
     parts["model_total"] = parts["history_encode"] + prior + parts["search"] + flow
     parts["total"] = parts["model_total"] + parts["vae_encode"]
     return parts

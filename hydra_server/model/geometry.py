@@ -16,14 +16,16 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 __all__ = ["wrap_angle", "to_frame", "poses_to_deltas", "integrate_deltas"]
 
 
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to (-pi, pi]."""
-    return a - 2 * math.pi * torch.floor((a + math.pi) / (2 * math.pi))
+def wrap_angle(a):
+    """Wrap angles to (-pi, pi]: a tensor, or a NumPy array (the planners' host-side recurrences)."""
+    floor = torch.floor if isinstance(a, torch.Tensor) else np.floor
+    return a - 2 * math.pi * floor((a + math.pi) / (2 * math.pi))
 
 
 def to_frame(poses: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:

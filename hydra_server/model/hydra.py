@@ -33,7 +33,7 @@ class Intents:
     """Decoder output for a batch of queries."""
 
     tokens: torch.Tensor  # (B, h, P, d) raw intent tokens z_e
-    image: VQOutput  # z (B, h, P, D), logits (B, h, P, V_i), codes/error (B, h, P)
+    image: VQOutput | None  # z (B, h, P, D), logits (B, h, P, V_i), codes/error (B, h, P); None: not asked for
     pose: VQOutput  # z (B, h, D), logits (B, h, V_p), codes/error (B, h)
     action: VQOutput  # z (B, h, D), logits (B, h, V_a), codes/error (B, h)
 
@@ -162,9 +162,11 @@ class HydraModel(nn.Module):
 
     def decode_intents(self, ctx: torch.Tensor | list, queries: torch.Tensor,
                        forbidden_pose: torch.Tensor | None = None,
-                       forbidden_action: torch.Tensor | None = None) -> Intents:
+                       forbidden_action: torch.Tensor | None = None, *, image: bool = True) -> Intents:
         """Decode queries (B, h, d) against ctx (Bm, H*P, d), Bm dividing B — or its precomputed
-        :meth:`memory_kv` — into intent tokens and their per-modality quantisation."""
+        :meth:`memory_kv` — into intent tokens and their per-modality quantisation. ``image=False``
+        skips the visual codebook (``Intents.image`` is None): a pass read only for its pose codes
+        needs no B*h*P x V_i similarity matrix."""
         c = self.config
         P, d = c.tokens_per_frame, c.d_model
         B, h, _ = queries.shape
@@ -172,15 +174,15 @@ class HydraModel(nn.Module):
         pos = self.tokenizer.positional_encoding(self._step_times(1, h, queries.device))  # (h, P, d)
         x = (queries[:, :, None, :] + pos).reshape(B, h * P, d)  # (B, h*P, d)
         tokens = self.decoder(x, kv).reshape(B, h, P, d)  # (B, h, P, d)
-        return Intents(tokens=tokens, **self.quantize_tokens(tokens, forbidden_pose, forbidden_action))
+        return Intents(tokens=tokens, **self.quantize_tokens(tokens, forbidden_pose, forbidden_action, image=image))
 
     def quantize_tokens(self, tokens: torch.Tensor, forbidden_pose: torch.Tensor | None = None,
-                        forbidden_action: torch.Tensor | None = None) -> dict[str, VQOutput]:
-        """Project and quantise intent tokens (B, h, P, d): image per slot, pose/action per step
-        from the mean over the P slots."""
+                        forbidden_action: torch.Tensor | None = None, *, image: bool = True) -> dict:
+        """Project and quantise intent tokens (B, h, P, d): image per slot (unless ``image`` is
+        False: None), pose/action per step from the mean over the P slots."""
         step = tokens.mean(dim=2)  # (B, h, d)
         return dict(
-            image=self.image_codebook(self.image_projection(tokens)),
+            image=self.image_codebook(self.image_projection(tokens)) if image else None,
             pose=self.pose_codebook(self.pose_projection(step), forbidden_pose),
             action=self.action_codebook(self.action_projection(step), forbidden_action),
         )

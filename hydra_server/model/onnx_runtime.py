@@ -166,12 +166,12 @@ def use_onnxruntime(model, onnx_dir: str | os.PathLike[str] | None = None, threa
     def memory_kv(ctx):
         return [_OrtMemory(ctx)]
 
-    def decode_intents(ctx, queries, forbidden_pose=None, forbidden_action=None):
+    def decode_intents(ctx, queries, forbidden_pose=None, forbidden_action=None, *, image=True):
         mem = ctx[0].ctx if isinstance(ctx, list) else ctx
         if mem.shape[0] != 1:  # the graph broadcasts one history over the candidates
             raise OnnxModelError(f"ONNX decoder takes one context (1, H*P, d), got {tuple(mem.shape)}")
         tokens = torch.from_numpy(dec.run(None, {"ctx": _np(mem), "queries": _np(queries)})[0])
-        return Intents(tokens=tokens, **model.quantize_tokens(tokens, forbidden_pose, forbidden_action))
+        return Intents(tokens=tokens, **model.quantize_tokens(tokens, forbidden_pose, forbidden_action, image=image))
 
     def _heads(pose_codes, action_codes):
         lead = pose_codes.shape[:-1]

@@ -38,6 +38,28 @@ _FIXED_DIFFUSERS_ARGS: dict[str, Any] = {
 }
 
 
+class _OneKernelConv2d(torch.nn.Conv2d):
+    """An encoder convolution that runs through oneDNN for any batch on the CPU.
+
+    For a batch of one torch's CPU convolution picks its own im2col kernel, for larger batches
+    oneDNN, and the two differ in the last bits: a frame's latent would depend on the batch it was
+    encoded in. Always on oneDNN a frame gets the same bits alone as beside others, so frames can
+    be encoded in batches and cached one by one (``planning.frame_latents`` checks the whole VAE
+    for that before relying on it). Elsewhere (CUDA, autocast, autograd, mkldnn off) it is a
+    plain Conv2d.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w = self.weight
+        if (x.device.type == "cpu" and torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled
+                and x.dtype == w.dtype == torch.float32 and self.padding_mode == "zeros"
+                and not isinstance(self.padding, str) and not torch.is_autocast_enabled("cpu")
+                and not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad))):
+            return torch.ops.aten.mkldnn_convolution(x, w, self.bias, self.padding, self.stride, self.dilation,
+                                                     self.groups)
+        return super().forward(x)
+
+
 def _plain(value: Any) -> Any:
     """JSON lists and config tuples compare equal."""
     return tuple(value) if isinstance(value, (list, tuple)) else value
@@ -71,6 +93,10 @@ class VAEAdapter(torch.nn.Module):
         )
         self.autoencoder.requires_grad_(False)
         self.autoencoder.eval()
+        for part in (self.autoencoder.encoder, self.autoencoder.quant_conv):
+            for conv in part.modules():
+                if type(conv) is torch.nn.Conv2d:  # same parameters and state-dict keys, another forward
+                    conv.__class__ = _OneKernelConv2d
 
     def train(self, mode: bool = True) -> "VAEAdapter":
         # Frozen: model.train() on the parent must not switch the VAE to training behaviour.

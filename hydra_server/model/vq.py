@@ -150,7 +150,8 @@ class VectorQuantizer(nn.Module):
         best, codes = sim.max(dim=-1)
         e = book[codes]  # (..., D)
         commit = self.beta * (z_unit - e.detach()).pow(2).sum(-1).mean()
-        quantized = z_unit + (e - z_unit).detach()  # straight-through estimator
+        # Straight-through estimator; without autograd there is no gradient to pass, so the code itself.
+        quantized = z_unit + (e - z_unit).detach() if torch.is_grad_enabled() else e
         if self.fit_on == "intents" and self.training and torch.is_grad_enabled():
             self._ema_update(z_unit.detach().reshape(-1, self.dim), codes.reshape(-1))
         return VQOutput(z=z_unit, logits=sim / self.temperature, codes=codes, quantized=quantized,

@@ -11,7 +11,7 @@ plan draws the same numbers in the same order as the plan made alone.
 
 Compatible: encodes always (each robot's frames VAE-encoded frame by frame, those its frame
 cache lacks, :mod:`.frame_latents`; one encoder pass of batch R); decodes of the same candidate
-count, horizon and forbidden-code masks (each memory then serves its own candidates, folded into
+count, horizon, forbidden-code masks and ``image`` flag (each memory then serves its own candidates, folded into
 its query axis as a batch-1 memory is, ``CrossAttention``).
 """
 
@@ -53,13 +53,15 @@ class EncodeCall:
 
 @dataclass
 class DecodeCall:
-    """Queries (B, h, d) against one request's memory, quantised with its masks. Answered with
-    the :class:`Intents` that ``model.decode_intents`` would return."""
+    """Queries (B, h, d) against one request's memory, quantised with its masks (and through the
+    visual codebook unless ``image`` is False). Answered with the :class:`Intents` that
+    ``model.decode_intents`` would return."""
 
     memory: Memory
     queries: torch.Tensor
     forbidden_pose: torch.Tensor | None = None
     forbidden_action: torch.Tensor | None = None
+    image: bool = True
 
 
 Steps = Generator[Any, Any, Any]  # yields EncodeCall | DecodeCall, returns the request's result
@@ -114,6 +116,8 @@ def _encode(model: HydraModel, calls: list[EncodeCall]) -> list[tuple[Memory, fl
 def _slice(x: Any, a: int, b: int) -> Any:
     """Rows a:b of every batched tensor of an Intents / VQOutput (scalars such as the
     commitment loss are kept as they are)."""
+    if x is None:  # a modality the pass did not quantise
+        return None
     if isinstance(x, torch.Tensor):
         return x[a:b] if x.dim() > 0 else x
     return type(x)(**{f.name: _slice(getattr(x, f.name), a, b) for f in dataclasses.fields(x)})
@@ -128,12 +132,12 @@ def _decode(model: HydraModel, calls: list[DecodeCall]) -> list[Intents]:
     queries (R*B, h, d), robot r's candidates in rows r*B..(r+1)*B."""
     if len(calls) == 1:
         c = calls[0]
-        return [model.decode_intents(c.memory, c.queries, c.forbidden_pose, c.forbidden_action)]
+        return [model.decode_intents(c.memory, c.queries, c.forbidden_pose, c.forbidden_action, image=c.image)]
     B = calls[0].queries.shape[0]
     memory = [(torch.cat([c.memory[l][0] for c in calls]), torch.cat([c.memory[l][1] for c in calls]))
               for l in range(len(calls[0].memory))]  # per layer (R, heads, L, hd)
     out = model.decode_intents(memory, torch.cat([c.queries for c in calls]),  # (R*B, h, d)
-                               calls[0].forbidden_pose, calls[0].forbidden_action)
+                               calls[0].forbidden_pose, calls[0].forbidden_action, image=calls[0].image)
     return [_slice(out, r * B, (r + 1) * B) for r in range(len(calls))]
 
 
@@ -171,7 +175,7 @@ def _groups(calls: dict[int, Any]) -> list[list[int]]:
                 g.append(i)
                 break
             if (isinstance(call, DecodeCall) and isinstance(other, DecodeCall)
-                    and call.queries.shape == other.queries.shape
+                    and call.queries.shape == other.queries.shape and call.image == other.image
                     and _same_mask(call.forbidden_pose, other.forbidden_pose)
                     and _same_mask(call.forbidden_action, other.forbidden_action)):
                 g.append(i)

@@ -108,9 +108,10 @@ class PlanningContext:
         """One batched decoder pass for queries (B, h, d) against the shared memory."""
         return self.model.decode_intents(self.memory, queries, self.forbidden_pose, self.forbidden_action)
 
-    def decode_call(self, queries: torch.Tensor) -> DecodeCall:
-        """:meth:`decode` as a call a batchable search yields (``it = yield ctx.decode_call(q)``)."""
-        return DecodeCall(self.memory, queries, self.forbidden_pose, self.forbidden_action)
+    def decode_call(self, queries: torch.Tensor, image: bool = True) -> DecodeCall:
+        """:meth:`decode` as a call a batchable search yields (``it = yield ctx.decode_call(q)``);
+        ``image=False`` when only its pose and action codes are read."""
+        return DecodeCall(self.memory, queries, self.forbidden_pose, self.forbidden_action, image)
 
     def rollout(self, pose_codes: torch.Tensor, action_codes: torch.Tensor) -> Rollout:
         """Deterministic linear heads on codes (B, h) -> integrated poses and actions."""

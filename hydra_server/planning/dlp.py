@@ -163,7 +163,10 @@ class DiscreteLatentPlanner(Planner):
                 sigma = cfg.sigma0 * cfg.sigma_decay ** (i - 1)
                 cmds = intent + sigma * action_std * eps
                 cmds = torch.stack([cmds[..., 0].clamp_min(0), cmds[..., 1]], dim=-1)  # demonstrations never reverse
-                it = yield ctx.decode_call(m.intent_queries(poses=integrate_unicycle(cmds, dt)))  # one batched pass
+                # One batched pass; when the image terms read the executed pass, this one is read
+                # for its pose logits only and skips the visual codebook.
+                it = yield ctx.decode_call(m.intent_queries(poses=integrate_unicycle(cmds, dt)),
+                                           image=cfg.safety_from != "executed")
             # Site 2: top-K Gumbel-max with temporally smoothed Gumbel noise; candidate 0 greedy.
             rho, a_gum = gumbel_temperature(cfg.rho0, i), gumbel_smoothing(i)
             logits = it.pose.logits.expand(B, -1, -1)  # (B, h, V)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..model.geometry import wrap_angle
@@ -36,23 +37,45 @@ def arc_command(lx: torch.Tensor, ly: torch.Tensor, dyaw: torch.Tensor, duration
     more than pi: the step turns toward it by at most pi. When the chord is below
     ``min_speed * duration`` the step turns by the waypoint's heading change ``dyaw`` instead,
     w = dyaw / duration, and drives the point's forward offset, v = max(lx, 0) / duration.
-    Any matching shapes -> (v, w) of the same shape.
+    Any matching shapes -> (v, w) of the same shape (tensors, or NumPy arrays).
     """
-    chord = torch.hypot(lx, ly)
-    phi = 2.0 * torch.atan2(ly, lx)
-    phi = phi.clamp(-math.pi, math.pi)
+    xp = torch if isinstance(lx, torch.Tensor) else np
+    chord = xp.hypot(lx, ly)
+    phi = xp.clip(2.0 * xp.arctan2(ly, lx), -math.pi, math.pi)
     half = phi / 2
     # s / c = (phi/2) / sin(phi/2) -> 1 as phi -> 0; sin(half) >= sin(pi/2) > 0 for |half| <= pi/2.
-    turning = half.abs() > 1e-6
-    ratio = torch.where(turning, half / torch.sin(half).where(turning, 1.0), 1.0)
+    turning = xp.abs(half) > 1e-6
+    ratio = xp.where(turning, half / xp.sin(xp.where(turning, half, 1.0)), 1.0)
     moving = chord >= min_speed * duration
-    v = torch.where(moving, chord * ratio / duration, lx.clamp_min(0) / duration)
-    w = torch.where(moving, phi / duration, wrap_angle(dyaw) / duration)
+    v = xp.where(moving, chord * ratio / duration, xp.clip(lx, 0, None) / duration)
+    w = xp.where(moving, phi / duration, wrap_angle(dyaw) / duration)
     return v, w
 
 
-# The recurrences below run once per step over every candidate at once, on x, y and yaw as three
-# tensors (not one stacked pose): each step's arithmetic is the same, in fewer small kernels.
+# The recurrences below run once per step over every candidate at once, on x, y and yaw apart.
+# A search's are tiny (18 candidates) and serial, so a step is dozens of kernels of a few floats:
+# without autograd they run on NumPy arrays on the host, where an elementwise op on a few floats
+# costs a fraction of a torch kernel's dispatch (and a GPU would launch hundreds of kernels a call).
+# Both namespaces run the same lines below; the result comes back as a tensor like the input.
+
+def _host_arrays(t: torch.Tensor):
+    """(namespace, per-step arrays): ``t`` (..., h, n) split along its last axis into n arrays of
+    shape (h, ...), step-major so that step k is one contiguous row; NumPy when no gradient has to
+    flow (float32 unless the tensor is float64), else torch views of ``t`` itself."""
+    if t.requires_grad and torch.is_grad_enabled():
+        return torch, t.movedim(-2, 0).unbind(-1)
+    a = t.detach().to("cpu", torch.float64 if t.dtype == torch.float64 else torch.float32).numpy()
+    a = np.ascontiguousarray(np.moveaxis(a, -1, 0))  # (n, ..., h)
+    return np, tuple(np.ascontiguousarray(np.moveaxis(c, -1, 0)) for c in a)  # n x (h, ...)
+
+
+def _as_like(xp, rows: list, like: torch.Tensor) -> torch.Tensor:
+    """Per-step results (h x (...)) -> (..., h) on ``like``'s device and dtype."""
+    out = xp.stack(rows, -1)
+    if xp is np:
+        out = torch.from_numpy(out).to(like.device, like.dtype)
+    return out
+
 
 def unicycle_actions(poses: torch.Tensor, dt: float, min_speed: float = MIN_ARC_SPEED) -> torch.Tensor:
     """Eq. arc along a path: actions (..., h, 2) that drive a unicycle from the origin through
@@ -65,31 +88,32 @@ def unicycle_actions(poses: torch.Tensor, dt: float, min_speed: float = MIN_ARC_
         raise ValueError(f"poses: expected shape (..., h, 3), got {tuple(poses.shape)}")
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt={dt!r} is invalid: expected seconds > 0")
-    px, py, pyaw = poses.unbind(-1)  # (..., h) each
-    x = y = yaw = poses.new_zeros(poses.shape[:-2])  # where the commands so far lead
+    xp, (px, py, pyaw) = _host_arrays(poses)  # (h, ...) each
+    x = y = yaw = xp.zeros_like(px[0])  # where the commands so far lead
     vs, ws = [], []
-    for k in range(poses.shape[-2]):
-        dx, dy = px[..., k] - x, py[..., k] - y
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        lx, ly = c * dx + s * dy, -s * dx + c * dy  # waypoint k in q's frame
-        v, w = arc_command(lx, ly, pyaw[..., k] - yaw, dt, min_speed)
+    for k in range(px.shape[0]):
+        dx, dy = px[k] - x, py[k] - y
+        c, s = xp.cos(yaw), xp.sin(yaw)
+        lx, ly = c * dx + s * dy, c * dy - s * dx  # waypoint k in q's frame
+        v, w = arc_command(lx, ly, pyaw[k] - yaw, dt, min_speed)
         vs.append(v)
         ws.append(w)
         x, y, yaw = _arc_end(x, y, yaw, v, w, dt)
-    return torch.stack([torch.stack(vs, -1), torch.stack(ws, -1)], dim=-1)  # (..., h, 2)
+    return torch.stack([_as_like(xp, vs, poses), _as_like(xp, ws, poses)], dim=-1)  # (..., h, 2)
 
 
-def _arc_end(x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor, v: torch.Tensor, w: torch.Tensor,
-             dt: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pose (x, y, yaw) after holding (v, w) for dt from (x, y, yaw): the exact unicycle arc."""
+def _arc_end(x, y, yaw, v, w, dt: float):
+    """Pose (x, y, yaw) after holding (v, w) for dt from (x, y, yaw): the exact unicycle arc
+    (tensors, or NumPy arrays)."""
+    xp = torch if isinstance(x, torch.Tensor) else np
     dth = w * dt
     # Chord of the arc: length v dt sinc(dth / 2), direction th + dth / 2 (exact for any w).
     half = dth / 2
-    turning = half.abs() > 1e-6
-    sinc = torch.where(turning, torch.sin(half) / half.where(turning, 1.0), 1.0)
+    turning = xp.abs(half) > 1e-6
+    sinc = xp.where(turning, xp.sin(half) / xp.where(turning, half, 1.0), 1.0)
     chord = v * dt * sinc
     heading = yaw + half
-    return x + chord * torch.cos(heading), y + chord * torch.sin(heading), wrap_angle(yaw + dth)
+    return x + chord * xp.cos(heading), y + chord * xp.sin(heading), wrap_angle(yaw + dth)
 
 
 def integrate_unicycle(actions: torch.Tensor, dt: float) -> torch.Tensor:
@@ -97,12 +121,12 @@ def integrate_unicycle(actions: torch.Tensor, dt: float) -> torch.Tensor:
     for dt: the exact arcs (what a robot executing the chunk open loop would drive)."""
     if actions.shape[-1] != 2 or actions.dim() < 2:
         raise ValueError(f"actions: expected shape (..., h, 2), got {tuple(actions.shape)}")
-    v, w = actions.unbind(-1)
-    x = y = yaw = actions.new_zeros(actions.shape[:-2])
+    xp, (v, w) = _host_arrays(actions)  # (h, ...) each
+    x = y = yaw = xp.zeros_like(v[0])
     xs, ys, yaws = [], [], []
-    for k in range(actions.shape[-2]):
-        x, y, yaw = _arc_end(x, y, yaw, v[..., k], w[..., k], dt)
+    for k in range(v.shape[0]):
+        x, y, yaw = _arc_end(x, y, yaw, v[k], w[k], dt)
         xs.append(x)
         ys.append(y)
         yaws.append(yaw)
-    return torch.stack([torch.stack(xs, -1), torch.stack(ys, -1), torch.stack(yaws, -1)], dim=-1)
+    return torch.stack([_as_like(xp, xs, actions), _as_like(xp, ys, actions), _as_like(xp, yaws, actions)], dim=-1)

@@ -20,12 +20,14 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from hydra_client._proto import hydra_pb2
 
 from ..model.precision import autocast_context, resolve_precision
 from ..planning.batching import batchable_model
 from ..planning.frame_cache import FrameCache
+from ..planning.frame_latents import batch_invariant
 from . import wire
 from .config import ServerConfig
 from .deadline import ReplyTail, planner_deadline
@@ -205,6 +207,13 @@ class PlanPipeline:
             await self.run(call, self.factory.for_plan(options), entries, goal, 0.0)
 
         await plan(hydra_pb2.PlanOptions(iterations=1, candidates=2))
+
+        def frames_check(job) -> bool:  # once per encoder scope: here, not in a robot's first plan
+            with torch.inference_mode(), self.autocast():
+                return batch_invariant(self.model, self.device)
+
+        batched = (await self.worker.submit(frames_check)).value
+        log.info("history frames VAE-encoded %s", "together (batch-invariant)" if batched else "one per call")
         if self.compiled is not None:
             # The default request's shapes (DLP N x B x H: the prior pass and the candidates'),
             # twice: compiled now, not on a robot's first call; CUDA graphs record on the second.
