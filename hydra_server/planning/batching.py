@@ -9,10 +9,10 @@ hands each request its own slice. Everything that makes a request itself (its me
 constraints, planner settings and random generator) stays inside its generator, so a batched
 plan draws the same numbers in the same order as the plan made alone.
 
-Compatible: encodes always (each robot's frames VAE-encoded frame by frame, those its frame
-cache lacks, :mod:`.frame_latents`; one encoder pass of batch R); decodes of the same candidate
-count, horizon, forbidden-code masks and ``image`` flag (each memory then serves its own candidates, folded into
-its query axis as a batch-1 memory is, ``CrossAttention``).
+Compatible: encodes always (each robot's frames VAE-encoded together, those its frame cache
+lacks, :mod:`.frame_latents`; one encoder pass of batch R); decodes of the same candidate count,
+horizon, forbidden-code masks and ``image`` flag (each memory then serves its own candidates,
+folded into its query axis as a batch-1 memory is, ``CrossAttention``).
 """
 
 from __future__ import annotations
