@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from hydra_server.benchmarking import flops as F  # noqa: E402
 from hydra_server.benchmarking.call_timing import ModelProbe, dlp_stages  # noqa: E402
-from hydra_server.benchmarking.decoder_ceiling import attention_flops, decoder_ceiling  # noqa: E402
+from hydra_server.benchmarking.decoder_ceiling import decoder_ceiling  # noqa: E402
 from hydra_server.planning.frame_latents import batch_invariant  # noqa: E402
 
 
@@ -195,7 +195,7 @@ def test_analytic_decoder_pass_equals_flop_counter(preset, batch, h):
     assert F.decoder_pass_flops(c, batch, h, image=False)["total"] == pose_only < counted
     assert stock.get_total_flops() <= counted  # the stock counter sees no CPU attention, never more
     # What the stock counter misses is exactly the attention products the ceiling times alone.
-    assert counted - stock.get_total_flops() == attention_flops(c, batch, h)["total"]
+    assert counted - stock.get_total_flops() == F.attention_flops(c, batch, h)["total"]
     assert F.encoder_flops(c)["total"] == enc
     assert F.memory_kv_flops(c) == kv_flops
     assert F.pointwise_flow_flops(c, h, 3, c.pose_flow_depth, c.nfe_pose) == flow
@@ -270,7 +270,7 @@ def test_decoder_ceiling_is_the_pass_at_the_measured_attention_rate(one_thread):
     dc = decoder_ceiling(c, 5, 3, probe, repeats=2, warmup=1)
     r, share = dc["attention_of_matmul"]["median"], dc["attention_share_of_pass_flops"]
     assert dc["attention_of_matmul"]["n"] == 2 and dc["head_dim"] == c.d_model // c.n_heads and r > 0
-    assert share == attention_flops(c, 5, 3)["total"] / F.decoder_pass_flops(c, 5, 3)["total"] and 0 < share < 1
+    assert share == F.attention_flops(c, 5, 3)["total"] / F.decoder_pass_flops(c, 5, 3)["total"] and 0 < share < 1
     # F / (F_a / r + F - F_a), in units of the matmul rate: 1 only if attention ran at the matmul rate.
     assert dc["pass_ceiling_of_matmul"] == pytest.approx(1 / (share / r + 1 - share))
     assert (dc["pass_ceiling_of_matmul"] < 1) == (r < 1)

@@ -149,7 +149,7 @@ def test_frames_encoded_together_get_the_bits_each_gets_alone(model, frames):
     assert torch.equal(lat, alone) and (counts.encoded, counts.cached) == (K, 0)
 
 
-def test_a_paper_sized_convolution_stack_is_batch_invariant_on_the_cpu():
+def test_the_small_presets_vae_is_batch_invariant_on_the_cpu():
     # The small preset's VAE: for a batch of one torch would pick its own im2col kernel for some
     # of these convolutions, a few ULPs off oneDNN's; the encoder runs them on one kernel.
     from hydra_server.model import HydraModel, get_preset
@@ -161,10 +161,13 @@ def test_a_paper_sized_convolution_stack_is_batch_invariant_on_the_cpu():
         together = m.vae.encode(x)
         assert all(torch.equal(m.vae.encode(x[k:k + 1])[0], together[k]) for k in range(4))
         assert batch_invariant(m, "cpu")
-    # The same parameters and state-dict keys as a plain AutoencoderKL.
-    assert all(isinstance(c, torch.nn.Conv2d) for c in m.vae.autoencoder.encoder.modules()
-               if "conv" in type(c).__name__.lower())
-    assert "autoencoder.encoder.conv_in.weight" in m.vae.state_dict()
+    # The same parameters and state-dict keys as a plain AutoencoderKL of the same config.
+    from diffusers import AutoencoderKL
+
+    plain = AutoencoderKL(**m.config.vae.diffusers_kwargs(m.config.image_size))
+    assert type(m.vae.autoencoder.encoder.conv_in) is not torch.nn.Conv2d  # the encoder's own convolution
+    assert {k: v.shape for k, v in m.vae.autoencoder.state_dict().items()} == \
+        {k: v.shape for k, v in plain.state_dict().items()}
 
 
 def test_a_vae_whose_bits_depend_on_the_batch_encodes_one_frame_per_call(frames):

@@ -19,19 +19,10 @@ import torch
 import torch.nn.functional as F
 
 from ..timing import sync
-from .flops import MatmulProbe, decoder_pass_flops
+from .flops import MatmulProbe, attention_flops, decoder_pass_flops
 from .paired import spread
 
-__all__ = ["attention_flops", "decoder_ceiling"]
-
-
-def attention_flops(c, batch: int, h: int) -> dict[str, int]:
-    """The attention products (QK^T and PV) of one decoder pass, as ``decoder_pass_flops`` counts them."""
-    P, d = c.tokens_per_frame, c.d_model
-    Lq, Lm = h * P, c.horizon * P
-    self_attn, cross_attn = 4 * batch * Lq * Lq * d, 4 * batch * Lq * Lm * d
-    return {"self": c.decoder_layers * self_attn, "cross": c.decoder_layers * cross_attn,
-            "total": c.decoder_layers * (self_attn + cross_attn)}
+__all__ = ["decoder_ceiling"]
 
 
 def decoder_ceiling(c, batch: int, h: int, probe: MatmulProbe, repeats: int = 5, warmup: int = 2) -> dict:
@@ -46,7 +37,8 @@ def decoder_ceiling(c, batch: int, h: int, probe: MatmulProbe, repeats: int = 5,
 
     self_qkv = [rand(batch, heads, Lq, hd) for _ in range(3)]  # (B, heads, h*P, hd)
     cross_q, cross_kv = rand(1, heads, batch * Lq, hd), [rand(1, heads, Lm, hd) for _ in range(2)]
-    per_layer = attention_flops(c, batch, h)["total"] // c.decoder_layers
+    attn = attention_flops(c, batch, h)["total"]
+    per_layer = attn // c.decoder_layers
 
     def layer_attention() -> float:
         sync(probe.device)
@@ -67,9 +59,9 @@ def decoder_ceiling(c, batch: int, h: int, probe: MatmulProbe, repeats: int = 5,
         rates.append(per_layer / seconds / 1e9)
         ratios.append(rates[-1] / mm)
     pass_flops = decoder_pass_flops(c, batch, h)["total"]
-    attn = attention_flops(c, batch, h)["total"]
-    r = spread(ratios)["median"]
-    return {"attention_gflops": spread(rates), "attention_of_matmul": spread(ratios),
+    of_matmul = spread(ratios)
+    r = of_matmul["median"]
+    return {"attention_gflops": spread(rates), "attention_of_matmul": of_matmul,
             "attention_share_of_pass_flops": attn / pass_flops,
             "pass_ceiling_of_matmul": pass_flops / (attn / r + (pass_flops - attn)), "head_dim": hd,
             "batch": batch, "horizon": h}

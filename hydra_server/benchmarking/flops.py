@@ -19,9 +19,9 @@ from torch.utils.flop_counter import FlopCounterMode, conv_flop_count, sdpa_flop
 
 from ..timing import sync
 
-__all__ = ["ATTENTION_FORMULAS", "CONV_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops", "query_flops",
-           "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops", "dlp_plan_flops",
-           "MatmulProbe", "matmul_gflops"]
+__all__ = ["ATTENTION_FORMULAS", "CONV_FORMULAS", "counting", "count_flops", "encoder_flops", "memory_kv_flops",
+           "query_flops", "attention_flops", "decoder_pass_flops", "deterministic_flops", "pointwise_flow_flops",
+           "dlp_plan_flops", "MatmulProbe", "matmul_gflops"]
 
 aten = torch.ops.aten
 
@@ -87,14 +87,25 @@ def query_flops(c, batch: int, h: int, poses: bool = True) -> int:
     return _lin(batch * h, _fourier_dim(c, 3), c.d_model) if poses else 0
 
 
+def attention_flops(c, batch: int, h: int) -> dict[str, int]:
+    """The attention products (QK^T and PV over all heads) of one decoder pass: self-attention
+    over each candidate's h*P query tokens, cross-attention of them to the H*P memory tokens."""
+    P, d = c.tokens_per_frame, c.d_model
+    Lq, Lm = h * P, c.horizon * P
+    self_attn, cross_attn = 4 * batch * Lq * Lq * d, 4 * batch * Lq * Lm * d
+    return {"self": c.decoder_layers * self_attn, "cross": c.decoder_layers * cross_attn,
+            "total": c.decoder_layers * (self_attn + cross_attn)}
+
+
 def decoder_pass_flops(c, batch: int, h: int, image: bool = True) -> dict[str, int]:
     """One ``decode_intents`` of B queries of h steps against the shared H*P-token memory
     (keys/values precomputed): decoder layers, code projections and cosine logits (the visual
     codebook's only with ``image``)."""
     P, d, ff, D = c.tokens_per_frame, c.d_model, c.ff_dim, c.code_dim
-    Lq, Lm, n = h * P, c.horizon * P, batch * h * P  # query tokens per candidate, memory tokens, all query tokens
-    self_attn = _lin(n, d, 3 * d) + 4 * batch * Lq * Lq * d + _lin(n, d, d)
-    cross_attn = _lin(n, d, d) + 4 * batch * Lq * Lm * d + _lin(n, d, d)
+    n = batch * h * P  # all query tokens
+    att = attention_flops(c, batch, h)
+    self_attn = _lin(n, d, 3 * d) + att["self"] // c.decoder_layers + _lin(n, d, d)
+    cross_attn = _lin(n, d, d) + att["cross"] // c.decoder_layers + _lin(n, d, d)
     feed_forward = _lin(n, d, ff) + _lin(n, ff, d)
     layers = c.decoder_layers * (self_attn + cross_attn + feed_forward)
     steps = batch * h

@@ -33,6 +33,21 @@ class FrameCounts:
     cached: int = 0  # found in the robot's cache
 
 
+def _key(image: torch.Tensor, scope: tuple, digest: bytes | None) -> tuple:
+    """A frame's cache key: the encoder's scope and the pixels' digest (computed if not known)."""
+    return scope, digest if digest is not None else frame_digest(image)
+
+
+def _encode_alone(model, image: torch.Tensor, device) -> torch.Tensor:
+    """One frame (3, S, S) -> its latent (C, h, w), in a VAE call of its own."""
+    return model.encode_images(pixels(image, device)[None, None])[0, 0]
+
+
+def _keep(cache: FrameCache | None, key, latent: torch.Tensor) -> None:
+    if cache is not None and bool(torch.isfinite(latent).all()):  # a fault is not kept for later plans
+        cache.put(key, latent)
+
+
 def frame_latent(model, image: torch.Tensor, device, cache: FrameCache | None = None,
                  digest: bytes | None = None, scope: tuple | None = None) -> tuple[torch.Tensor, bool]:
     """One frame (3, S, S) -> (its latent (C, h, w) on ``device``, whether the cache had it).
@@ -40,14 +55,12 @@ def frame_latent(model, image: torch.Tensor, device, cache: FrameCache | None = 
     :func:`.frame_cache.encoder_scope` if known (both computed here otherwise, with a cache)."""
     key = None
     if cache is not None:
-        key = (scope if scope is not None else encoder_scope(model),
-               digest if digest is not None else frame_digest(image))
+        key = _key(image, scope if scope is not None else encoder_scope(model), digest)
         latent = cache.get(key)
         if latent is not None:
             return latent, True
-    latent = model.encode_images(pixels(image, device)[None, None])[0, 0]
-    if key is not None and bool(torch.isfinite(latent).all()):  # a fault is not kept for later plans
-        cache.put(key, latent)
+    latent = _encode_alone(model, image, device)
+    _keep(cache, key, latent)
     return latent, False
 
 
@@ -57,12 +70,12 @@ _CHECKED_MAX = 16
 _checked_lock = threading.Lock()
 
 
-def batch_invariant(model, device) -> bool:
+def batch_invariant(model, device, scope: tuple | None = None) -> bool:
     """Whether the model's VAE gives a frame the same latent bits in a batch of any size 1..K and
     at any place in it, under the current autocast state and torch thread count: checked once per
-    :func:`.frame_cache.encoder_scope` on K seeded probe frames (each alone, each at its place in
-    every batch 2..K, and the batch of K reversed)."""
-    key = (encoder_scope(model), torch.get_num_threads())
+    :func:`.frame_cache.encoder_scope` (``scope`` if already known) on K seeded probe frames (each
+    alone, each at its place in every batch 2..K, and the batch of K reversed)."""
+    key = (scope if scope is not None else encoder_scope(model), torch.get_num_threads())
     with _checked_lock:
         if key in _CHECKED:
             _CHECKED.move_to_end(key)
@@ -93,7 +106,7 @@ def history_latents(model, images: torch.Tensor, image_valid: torch.Tensor | Non
     (with a cache: the repeats count as cached)."""
     K = images.shape[0]
     valid = [True] * K if image_valid is None else [bool(v) for v in image_valid.tolist()]
-    scope = encoder_scope(model) if cache is not None else None
+    scope = encoder_scope(model)
     counts = FrameCounts()
     out: list[torch.Tensor | None] = [None] * K
     todo: dict = {}  # what to encode: cache key (or place, without a cache) -> the places showing it
@@ -102,7 +115,7 @@ def history_latents(model, images: torch.Tensor, image_valid: torch.Tensor | Non
             continue
         key = k
         if cache is not None:
-            key = (scope, digests[k] if digests is not None and digests[k] is not None else frame_digest(images[k]))
+            key = _key(images[k], scope, None if digests is None else digests[k])
             if key in todo:  # the same frame earlier in this history: encoded once, then found
                 todo[key].append(k)
                 counts.cached += 1
@@ -114,16 +127,15 @@ def history_latents(model, images: torch.Tensor, image_valid: torch.Tensor | Non
         todo[key] = [k]
         counts.encoded += 1
     firsts = [places[0] for places in todo.values()]
-    if len(firsts) > 1 and batch_invariant(model, device):
+    if len(firsts) > 1 and batch_invariant(model, device, scope):
         batch = model.encode_images(torch.stack([pixels(images[k], device) for k in firsts])[None])[0]  # (n, C, h, w)
         lat = [x.clone() for x in batch]  # each its own storage: the cache's byte bound counts what it holds
     else:
-        lat = [model.encode_images(pixels(images[k], device)[None, None])[0, 0] for k in firsts]
+        lat = [_encode_alone(model, images[k], device) for k in firsts]
     for (key, places), latent in zip(todo.items(), lat):
         for k in places:
             out[k] = latent
-        if cache is not None and bool(torch.isfinite(latent).all()):  # a fault is not kept for later plans
-            cache.put(key, latent)
+        _keep(cache, key, latent)
     ref = next((x for x in out if x is not None), None)
     if ref is None:  # every frame missing: nothing to encode, the mask embedding stands for them all
         c = model.config
